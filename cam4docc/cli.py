@@ -1,0 +1,73 @@
+"""``cam4docc``: one command with sub-commands.
+
+Each sub-command lives in its own module, which defines ``add_arguments(parser)`` and
+``run(args) -> int``; modules are imported only when their command runs, so
+``cam4docc --help`` stays fast. Errors that are the user's (bad input, missing files) are
+raised as ``UserError`` (or the package's format/config errors) and printed as one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: name -> (module, one-line help). Order is the order of ``--help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("cam4docc.synthetic.cli", "write a synthetic world in the exact nuScenes (or Lyft) format"),
+}
+
+
+class UserError(Exception):
+    """A problem with the user's input; printed without a traceback."""
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from cam4docc.config import ConfigError
+    from cam4docc.geometry import GeometryError
+    from cam4docc.io.labels import LabelFormatError
+
+    return (UserError, ConfigError, GeometryError, LabelFormatError, FileNotFoundError, FileExistsError)
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """The parser; only the module of the command named in ``argv`` is imported."""
+    parser = argparse.ArgumentParser(
+        prog="cam4docc", description="Cam4DOcc: camera-only 4D occupancy forecasting benchmark and toolkit."
+    )
+    from cam4docc import __version__
+
+    parser.add_argument("--version", action="version", version=f"cam4docc {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    chosen = next((a for a in argv if a in COMMANDS), None)
+    for name, (module_name, help_text) in COMMANDS.items():
+        sub = subparsers.add_parser(name, help=help_text, description=help_text)
+        sub.set_defaults(_module=module_name)
+        sub.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+        if name == chosen:
+            importlib.import_module(module_name).add_arguments(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 0
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("cam4docc: interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as error:
+        if getattr(args, "debug", False):
+            raise
+        print(f"cam4docc {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

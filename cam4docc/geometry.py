@@ -1,0 +1,316 @@
+"""The one geometry module: rotations, SE(3) transforms, the nuScenes frame chain, the voxel grid,
+boxes. Every other file uses these functions instead of re-deriving a transform.
+
+Conventions
+- Quaternions are (w, x, y, z), as nuScenes stores them.
+- A transform ``a_from_b`` is a 4 x 4 float64 matrix mapping points in frame b to frame a:
+  ``p_a = a_from_b @ p_b``. Compose by matrix product: ``a_from_c = a_from_b @ b_from_c``.
+- Boxes follow nuScenes: ``size = (w, l, h)`` metres, the box's x axis along its length,
+  y along its width, z up; ``centre`` is the box centre.
+- The voxel grid is indexed (X, Y, Z); voxel i has centre ``lower + (i + 0.5) * voxel_size``.
+  Flat index = ``(ix * ny + iy) * nz + iz`` (C order of an X x Y x Z array).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Mapping, Sequence
+
+import numpy as np
+
+ArrayLike = np.ndarray | Sequence[float]
+
+
+class GeometryError(ValueError):
+    """A pose, rotation or box is not valid (not a rotation, non-finite, ...)."""
+
+
+# --------------------------------------------------------------------------- rotations
+def quaternion_to_matrix(quaternion: ArrayLike) -> np.ndarray:
+    """Unit quaternion(s) (w, x, y, z), shape ``... x 4`` -> rotation matrices ``... x 3 x 3``.
+
+    The quaternion is normalised first; a zero or non-finite quaternion raises GeometryError.
+    """
+    q = np.asarray(quaternion, dtype=np.float64)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(q)) or np.any(norm < 1e-12):
+        raise GeometryError(f"quaternion {q.tolist()} is zero or not finite")
+    w, x, y, z = np.moveaxis(q / norm, -1, 0)
+    matrix = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return matrix.reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quaternion(rotation: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``3 x 3`` -> unit quaternion (w, x, y, z) with w >= 0."""
+    r = check_rotation(rotation)
+    trace = np.trace(r)
+    if trace > 0:
+        s = np.sqrt(trace + 1.0) * 2
+        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
+        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+    elif r[1, 1] > r[2, 2]:
+        s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
+        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
+    else:
+        s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
+        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def yaw_to_quaternion(yaw: float) -> np.ndarray:
+    """Rotation of ``yaw`` radians about +z -> quaternion (w, x, y, z)."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def yaw_to_matrix(yaw: float | np.ndarray) -> np.ndarray:
+    """Rotation(s) about +z by ``yaw`` radians, shape ``... x 3 x 3``."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    zero, one = np.zeros_like(yaw), np.ones_like(yaw)
+    return np.stack([c, -s, zero, s, c, zero, zero, zero, one], axis=-1).reshape(yaw.shape + (3, 3))
+
+
+def matrix_to_yaw(rotation: np.ndarray) -> np.ndarray:
+    """Heading (radians, about +z) of the x axis of rotation(s) ``... x 3 x 3``."""
+    rotation = np.asarray(rotation)
+    return np.arctan2(rotation[..., 1, 0], rotation[..., 0, 0])
+
+
+def wrap_angle(angle: float | np.ndarray) -> np.ndarray:
+    """Angle(s) in radians -> the same angle in [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def interpolate_yaw(yaw0: float, yaw1: float, fraction: float) -> float:
+    """Yaw between ``yaw0`` (fraction 0) and ``yaw1`` (fraction 1) along the shorter arc."""
+    return float(wrap_angle(yaw0 + fraction * wrap_angle(yaw1 - yaw0)))
+
+
+def check_rotation(rotation: np.ndarray, what: str = "rotation", tol: float = 1e-5) -> np.ndarray:
+    """Return ``rotation`` as float64 3 x 3 if it is a proper rotation; else GeometryError."""
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        raise GeometryError(f"{what}: expected a finite 3 x 3 matrix, got shape {r.shape}")
+    if np.abs(r @ r.T - np.eye(3)).max() > tol or abs(np.linalg.det(r) - 1) > tol:
+        raise GeometryError(f"{what}: matrix is not a rotation (R R^T != I or det != 1)")
+    return r
+
+
+# --------------------------------------------------------------------------- SE(3)
+def make_transform(rotation: ArrayLike, translation: ArrayLike) -> np.ndarray:
+    """Rotation (3 x 3 matrix or (w, x, y, z) quaternion) and translation (3,) -> 4 x 4."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    if rotation.shape == (4,):
+        rotation = quaternion_to_matrix(rotation)
+    translation = np.asarray(translation, dtype=np.float64)
+    if translation.shape != (3,) or not np.all(np.isfinite(translation)):
+        raise GeometryError(f"translation must be 3 finite numbers, got {translation.tolist()}")
+    transform = np.eye(4)
+    transform[:3, :3] = check_rotation(rotation)
+    transform[:3, 3] = translation
+    return transform
+
+
+def invert_transform(transform: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transform(s) ``... x 4 x 4`` (uses R^T, exact for rotations)."""
+    transform = np.asarray(transform, dtype=np.float64)
+    rotation_t = np.swapaxes(transform[..., :3, :3], -1, -2)
+    inverse = np.zeros_like(transform)
+    inverse[..., :3, :3] = rotation_t
+    inverse[..., :3, 3] = -(rotation_t @ transform[..., :3, 3:4])[..., 0]
+    inverse[..., 3, 3] = 1.0
+    return inverse
+
+
+def compose(*transforms: np.ndarray) -> np.ndarray:
+    """``compose(a_from_b, b_from_c, ...)`` -> ``a_from_...``: the matrix product, left to right."""
+    result = np.eye(4)
+    for transform in transforms:
+        result = result @ np.asarray(transform, dtype=np.float64)
+    return result
+
+
+def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply ``a_from_b`` (4 x 4) to points ``N x 3`` in frame b -> ``N x 3`` in frame a."""
+    points = np.asarray(points)
+    transform = np.asarray(transform, dtype=np.float64)
+    return points @ transform[:3, :3].T.astype(points.dtype, copy=False) + transform[:3, 3].astype(
+        points.dtype, copy=False
+    )
+
+
+def relative_transform(global_from_a: np.ndarray, global_from_b: np.ndarray) -> np.ndarray:
+    """``a_from_b`` from the two frames' global poses."""
+    return invert_transform(global_from_a) @ np.asarray(global_from_b, dtype=np.float64)
+
+
+def transform_to_pose_vector(transform: np.ndarray) -> np.ndarray:
+    """4 x 4 -> 6-DoF vector (tx, ty, tz [m], roll, pitch, yaw [rad]), rotation as intrinsic
+    z-y-x (yaw, pitch, roll) Euler angles. Used for the pose channels of OCFNet."""
+    r = check_rotation(np.asarray(transform)[:3, :3])
+    pitch = np.arcsin(np.clip(-r[2, 0], -1.0, 1.0))
+    roll = np.arctan2(r[2, 1], r[2, 2])
+    yaw = np.arctan2(r[1, 0], r[0, 0])
+    return np.array([*np.asarray(transform)[:3, 3], roll, pitch, yaw])
+
+
+# --------------------------------------------------------------------------- nuScenes chain
+def pose_record_to_transform(record: Mapping, what: str = "pose record") -> np.ndarray:
+    """A nuScenes ``ego_pose`` (-> global_from_ego) or ``calibrated_sensor`` (-> ego_from_sensor)
+    record with ``rotation`` (w, x, y, z) and ``translation`` -> 4 x 4."""
+    try:
+        return make_transform(record["rotation"], record["translation"])
+    except (KeyError, GeometryError) as error:
+        token = record.get("token", "?") if isinstance(record, Mapping) else "?"
+        raise GeometryError(f"{what} {token}: {error}") from error
+
+
+def global_from_sensor(ego_pose: Mapping, calibrated_sensor: Mapping) -> np.ndarray:
+    """global <- ego <- sensor for one nuScenes sample_data."""
+    return pose_record_to_transform(ego_pose, "ego_pose") @ pose_record_to_transform(
+        calibrated_sensor, "calibrated_sensor"
+    )
+
+
+def project_to_image(points_camera: np.ndarray, intrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``N x 3`` in a camera frame (z forward, metres) and 3 x 3 intrinsics ->
+    pixel coordinates ``N x 2`` (u right, v down) and depth ``N`` (metres, may be <= 0)."""
+    points_camera = np.asarray(points_camera, dtype=np.float64)
+    depth = points_camera[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uvw = points_camera @ np.asarray(intrinsic, dtype=np.float64).T
+        pixels = uvw[:, :2] / uvw[:, 2:3]
+    return pixels, depth
+
+
+# --------------------------------------------------------------------------- voxel grid
+@dataclasses.dataclass(frozen=True)
+class VoxelGrid:
+    """An axis-aligned voxel grid. ``lower``/``upper`` in metres, ``voxel_size`` in metres.
+
+    Default: the Cam4DOcc grid, x, y in [-51.2, 51.2), z in [-5, 3), 0.2 m -> 512 x 512 x 40.
+    """
+
+    lower: tuple[float, float, float] = (-51.2, -51.2, -5.0)
+    upper: tuple[float, float, float] = (51.2, 51.2, 3.0)
+    voxel_size: float = 0.2
+
+    def __post_init__(self) -> None:
+        extent = np.asarray(self.upper) - np.asarray(self.lower)
+        cells = extent / self.voxel_size
+        if np.any(extent <= 0) or np.abs(cells - np.round(cells)).max() > 1e-6:
+            raise GeometryError(f"grid {self}: extent must be positive and a multiple of voxel_size")
+
+    @classmethod
+    def from_config(cls, config) -> "VoxelGrid":
+        """From a ``cam4docc.config.GridConfig`` (or anything with lower/upper/voxel_size)."""
+        return cls(tuple(config.lower), tuple(config.upper), float(config.voxel_size))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        extent = (np.asarray(self.upper) - np.asarray(self.lower)) / self.voxel_size
+        return tuple(int(round(v)) for v in extent)
+
+    @property
+    def num_voxels(self) -> int:
+        nx, ny, nz = self.shape
+        return nx * ny * nz
+
+    def coarsen(self, factor: int | tuple[int, int, int]) -> "VoxelGrid":
+        """The same range at ``factor`` times larger voxels (isotropic factors only)."""
+        factors = np.broadcast_to(np.asarray(factor), (3,))
+        if len(set(factors.tolist())) != 1:
+            raise GeometryError("coarsen: only isotropic factors are supported")
+        coarse = VoxelGrid(self.lower, self.upper, self.voxel_size * int(factors[0]))
+        if any(f * c != s for f, c, s in zip(factors, coarse.shape, self.shape)):
+            raise GeometryError(f"coarsen: {self.shape} is not divisible by {factor}")
+        return coarse
+
+    def index_to_centre(self, index: np.ndarray) -> np.ndarray:
+        """Integer voxel indices ``N x 3`` -> voxel centres ``N x 3`` (metres)."""
+        return np.asarray(self.lower) + (np.asarray(index, dtype=np.float64) + 0.5) * self.voxel_size
+
+    def point_to_index(self, points: np.ndarray) -> np.ndarray:
+        """Points ``N x 3`` (metres) -> the integer indices of the voxels containing them
+        (``N x 3`` int64; may be out of range, see ``in_range``)."""
+        return np.floor((np.asarray(points, dtype=np.float64) - np.asarray(self.lower)) / self.voxel_size).astype(
+            np.int64
+        )
+
+    def in_range(self, index: np.ndarray) -> np.ndarray:
+        """Boolean mask ``N`` of indices ``N x 3`` that lie inside the grid."""
+        index = np.asarray(index)
+        return np.all((index >= 0) & (index < np.asarray(self.shape)), axis=-1)
+
+    def flatten(self, index: np.ndarray) -> np.ndarray:
+        """Indices ``N x 3`` (in range) -> flat indices ``N`` (int64, C order)."""
+        index = np.asarray(index, dtype=np.int64)
+        _, ny, nz = self.shape
+        return (index[:, 0] * ny + index[:, 1]) * nz + index[:, 2]
+
+    def unflatten(self, flat: np.ndarray) -> np.ndarray:
+        """Flat indices ``N`` -> indices ``N x 3`` (int64)."""
+        return np.stack(np.unravel_index(np.asarray(flat, dtype=np.int64), self.shape), axis=-1)
+
+    def flat_to_centre(self, flat: np.ndarray) -> np.ndarray:
+        """Flat indices ``N`` -> voxel centres ``N x 3`` (metres)."""
+        return self.index_to_centre(self.unflatten(flat))
+
+    def voxels_in_box(
+        self, centre: ArrayLike, size: ArrayLike, rotation: np.ndarray, mode: str = "oriented"
+    ) -> np.ndarray:
+        """Sorted flat indices (int64) of the voxels of this grid covered by a box.
+
+        ``centre`` (3,) metres and ``rotation`` (3 x 3, box -> grid frame) place the box,
+        ``size`` = (w, l, h) metres. ``mode="oriented"``: voxels whose centres lie inside the
+        oriented box. ``mode="hull"``: every voxel between the min and max of the box's 8
+        corners (the axis-aligned hull the reference implementation used).
+        Only voxels near the box are tested, so cost grows with the box, not the grid.
+        """
+        corners = box_corners(centre, size, rotation)
+        lo = np.maximum(self.point_to_index(corners.min(axis=0)), 0)
+        hi = np.minimum(self.point_to_index(corners.max(axis=0)), np.asarray(self.shape) - 1)
+        if np.any(hi < lo):
+            return np.zeros(0, dtype=np.int64)
+        axes = [np.arange(lo[d], hi[d] + 1) for d in range(3)]
+        index = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        if mode == "oriented":
+            index = index[points_in_box(self.index_to_centre(index), centre, size, rotation)]
+        elif mode != "hull":
+            raise GeometryError(f"voxels_in_box: unknown mode {mode!r} (oriented | hull)")
+        return self.flatten(index)  # meshgrid 'ij' order is already C order, hence sorted
+
+
+# --------------------------------------------------------------------------- boxes
+def box_corners(centre: ArrayLike, size: ArrayLike, rotation: np.ndarray) -> np.ndarray:
+    """The 8 corners ``8 x 3`` (metres) of a box with ``size`` = (w, l, h), its x axis along l.
+
+    Order: x-sign, y-sign, z-sign over {+,-}^3 in binary order (+++ first)."""
+    w, l, h = np.asarray(size, dtype=np.float64)
+    signs = np.array([[sx, sy, sz] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)], dtype=np.float64)
+    local = signs * np.array([l / 2, w / 2, h / 2])
+    return local @ np.asarray(rotation, dtype=np.float64).T + np.asarray(centre, dtype=np.float64)
+
+
+def points_in_box(
+    points: np.ndarray, centre: ArrayLike, size: ArrayLike, rotation: np.ndarray, margin: float = 0.0
+) -> np.ndarray:
+    """Mask ``N`` of points ``N x 3`` inside the oriented box (boundary inclusive, ``margin``
+    metres added on every side). ``size`` = (w, l, h), ``rotation`` box -> points' frame."""
+    local = (np.asarray(points, dtype=np.float64) - np.asarray(centre, dtype=np.float64)) @ np.asarray(
+        rotation, dtype=np.float64
+    )
+    w, l, h = np.asarray(size, dtype=np.float64)
+    half = np.array([l / 2, w / 2, h / 2]) + margin
+    return np.all(np.abs(local) <= half, axis=1)

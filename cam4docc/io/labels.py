@@ -1,0 +1,310 @@
+"""The built dataset ("new format"): reading and writing Cam4DOcc labels.
+
+Layout of a built root (documented in ``docs/format.md``)::
+
+    ROOT/index.json                      dataset facts: grid, version, Np, Nf, source, options
+    ROOT/<split>/<sequence_id>.npz       labels of one sequence (sparse, compressed)
+    ROOT/<split>/<sequence_id>.json      its metadata: frames, poses, cameras, instances
+
+Labels cover the Nf + 1 output frames t = 0..Nf, all in the present (t = 0) LIDAR_TOP frame:
+
+- ``gmo``  (SparseFrames): inflated GMO voxels (centre inside a valid box) with ``instance``
+  (uint16, 1..K, stable over the sequence).
+- ``fine`` (SparseFrames, absent without nuScenes-Occupancy): occupied voxels with ``cls``
+  (uint8, OpenOccupancy ids 1..16; ``IGNORE`` = noise, or a movable-class voxel that belongs to
+  no valid instance) and ``instance`` (uint16, the valid instance of a movable-class voxel, else 0).
+- ``centres`` float32 (Np + Nf + 1) x (K + 1) x 3: instance centres (metres) at t = -Np..Nf,
+  NaN where the instance is absent; row 0 is unused.
+
+3D backward centripetal flow is not stored per voxel: it is exactly
+``centre of the instance at t-1 - voxel centre`` (the instance's own centre at its first
+frame), computed by ``read_flow`` from ``centres``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cam4docc.geometry import VoxelGrid
+from cam4docc.io.atomic import atomic_path, atomic_write_json
+from cam4docc.io.sparse import SparseFrames
+
+FORMAT_NAME = "cam4docc-labels"
+FORMAT_VERSION = 1
+
+# Class ids of built labels.
+FREE, GMO, GSO, IGNORE = 0, 1, 2, 255
+CLASS_NAMES = {GMO: "GMO", GSO: "GSO"}
+#: The classes each task scores.
+TASK_CLASSES = {1: (GMO,), 2: (GMO,), 3: (GMO, GSO), 4: (GMO, GSO)}
+TASKS = tuple(TASK_CLASSES)
+
+# nuScenes-Occupancy (OpenOccupancy) class ids.
+OCC_NOISE = 0
+OCC_MOVABLE = (2, 3, 4, 5, 6, 7, 9, 10)  # bicycle bus car construction motorcycle pedestrian trailer truck
+OCC_STATIC = (1, 8, 11, 12, 13, 14, 15, 16)  # barrier cone driveable other-flat sidewalk terrain manmade vegetation
+
+
+class LabelFormatError(ValueError):
+    """A built root or sequence file is missing or malformed; the message names the file."""
+
+
+# --------------------------------------------------------------------------- metadata schema
+@dataclasses.dataclass
+class CameraMeta:
+    """One camera image of one input frame. Paths are relative to the dataset root."""
+
+    channel: str
+    path: str
+    width: int
+    height: int
+    intrinsic: list[list[float]]  # 3 x 3, pixels
+    lidar_from_camera: list[list[float]]  # 4 x 4: this frame's LIDAR_TOP <- camera (metres)
+
+
+@dataclasses.dataclass
+class FrameMeta:
+    """One key frame of the sequence, t = -Np..Nf."""
+
+    t: int
+    sample_token: str
+    timestamp: int  # microseconds
+    lidar_token: str
+    lidar_path: str
+    global_from_lidar: list[list[float]]  # 4 x 4
+    present_from_lidar: list[list[float]]  # 4 x 4: present LIDAR_TOP <- this frame's LIDAR_TOP
+    cameras: list[CameraMeta]
+
+
+@dataclasses.dataclass
+class InstanceMeta:
+    """One valid instance; ``id`` is its label id in this sequence."""
+
+    id: int
+    instance_token: str
+    category: str  # the dataset's own category name, e.g. "vehicle.car"
+    gmo_class: str  # one of the eight GMO classes, e.g. "car"
+    first_t: int
+    last_t: int
+
+
+@dataclasses.dataclass
+class SequenceMeta:
+    sequence_id: str
+    split: str
+    scene_token: str
+    scene_name: str
+    frames: list[FrameMeta]
+    instances: list[InstanceMeta]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "SequenceMeta":
+        frames = [
+            FrameMeta(**{**f, "cameras": [CameraMeta(**c) for c in f["cameras"]]}) for f in data["frames"]
+        ]
+        instances = [InstanceMeta(**i) for i in data["instances"]]
+        return cls(**{**data, "frames": frames, "instances": instances})
+
+
+# --------------------------------------------------------------------------- the root
+@dataclasses.dataclass
+class DatasetIndex:
+    """``index.json``: what every sequence of a built root shares."""
+
+    grid: VoxelGrid
+    num_past: int
+    num_future: int
+    source: str  # "nuscenes" | "lyft"
+    version: str  # dataset version, e.g. "v1.0-trainval"
+    dataroot: str  # where the camera images and point clouds are
+    has_fine: bool  # fine-grained labels present (nuScenes-Occupancy was given)
+    frame_interval: float  # seconds between key frames (0.5 nuScenes, 0.2 Lyft)
+    options: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["grid"] = {"lower": list(self.grid.lower), "upper": list(self.grid.upper), "voxel_size": self.grid.voxel_size}
+        return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **data}
+
+
+def write_index(root: str | os.PathLike, index: DatasetIndex) -> None:
+    atomic_write_json(Path(root) / "index.json", index.to_json())
+
+
+def read_index(root: str | os.PathLike) -> DatasetIndex:
+    path = Path(root) / "index.json"
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise LabelFormatError(f"{path}: not found; is {root} a built Cam4DOcc root (cam4docc build)?") from None
+    except json.JSONDecodeError as error:
+        raise LabelFormatError(f"{path}: broken JSON: {error}") from None
+    if data.get("format") != FORMAT_NAME:
+        raise LabelFormatError(f"{path}: not a {FORMAT_NAME} index (format={data.get('format')!r})")
+    if data.get("format_version") != FORMAT_VERSION:
+        raise LabelFormatError(f"{path}: format_version {data.get('format_version')} != {FORMAT_VERSION}")
+    grid = VoxelGrid(tuple(data["grid"]["lower"]), tuple(data["grid"]["upper"]), data["grid"]["voxel_size"])
+    fields = {f.name for f in dataclasses.fields(DatasetIndex)}
+    return DatasetIndex(**{**{k: v for k, v in data.items() if k in fields}, "grid": grid})
+
+
+def list_sequences(root: str | os.PathLike, split: str | None = None) -> list[str]:
+    """Sorted sequence ids of a built root, of one split (``train``, ``val``) or all."""
+    root = Path(root)
+    read_index(root)
+    splits = [split] if split else sorted(p.name for p in root.iterdir() if p.is_dir())
+    return sorted(p.stem for s in splits for p in (root / s).glob("*.npz"))
+
+
+def sequence_path(root: str | os.PathLike, sequence_id: str, suffix: str = ".npz") -> Path:
+    """Path of a sequence's file (any split); LabelFormatError if there is none."""
+    root = Path(root)
+    matches = sorted(root.glob(f"*/{sequence_id}{suffix}"))
+    if not matches:
+        raise LabelFormatError(f"sequence {sequence_id!r}: no {sequence_id}{suffix} under {root}")
+    return matches[0]
+
+
+def sequence_exists(root: str | os.PathLike, split: str, sequence_id: str) -> bool:
+    """True when both files of a finished sequence are on disk (used to resume builds)."""
+    base = Path(root) / split / sequence_id
+    return base.with_suffix(".npz").is_file() and base.with_suffix(".json").is_file()
+
+
+# --------------------------------------------------------------------------- writing
+def write_sequence(
+    root: str | os.PathLike,
+    meta: SequenceMeta,
+    gmo: SparseFrames,
+    centres: np.ndarray,
+    fine: SparseFrames | None = None,
+) -> None:
+    """Write one sequence's labels and metadata atomically (npz first, then json: a sequence
+    counts as finished only when its json exists)."""
+    base = Path(root) / meta.split / meta.sequence_id
+    arrays = {"centres": np.asarray(centres, dtype=np.float32), **gmo.encode("gmo")}
+    if fine is not None:
+        arrays.update(fine.encode("fine"))
+    with atomic_path(base.with_suffix(".npz")) as tmp:
+        with open(tmp, "wb") as handle:
+            np.savez_compressed(handle, **arrays)
+    atomic_write_json(base.with_suffix(".json"), dataclasses.asdict(meta))
+
+
+# --------------------------------------------------------------------------- reading
+def read_meta(root: str | os.PathLike, sequence_id: str) -> SequenceMeta:
+    path = sequence_path(root, sequence_id, ".json")
+    try:
+        return SequenceMeta.from_dict(json.loads(path.read_text()))
+    except (json.JSONDecodeError, TypeError, KeyError) as error:
+        raise LabelFormatError(f"{path}: malformed sequence metadata: {error}") from None
+
+
+def _load_arrays(root: str | os.PathLike, sequence_id: str) -> dict[str, np.ndarray]:
+    path = sequence_path(root, sequence_id)
+    try:
+        with np.load(path) as npz:
+            return {key: npz[key] for key in npz.files}
+    except (OSError, ValueError) as error:
+        raise LabelFormatError(f"{path}: cannot read labels: {error}") from None
+
+
+class SequenceLabels:
+    """All stored labels of one sequence, decoded once; derive any task from it."""
+
+    def __init__(self, root: str | os.PathLike, sequence_id: str):
+        self.index = read_index(root)
+        self.sequence_id = sequence_id
+        arrays = _load_arrays(root, sequence_id)
+        shape = self.index.grid.shape
+        self.gmo = SparseFrames.decode(arrays, "gmo", shape)
+        self.fine = SparseFrames.decode(arrays, "fine", shape) if "fine/offsets" in arrays else None
+        self.centres = arrays["centres"]
+
+    def _require_fine(self, task: int) -> SparseFrames:
+        if self.fine is None:
+            raise LabelFormatError(
+                f"sequence {self.sequence_id!r}: task {task} needs fine-grained labels, but this root was "
+                "built without nuScenes-Occupancy (--occ-root)"
+            )
+        return self.fine
+
+    def sparse_labels(self, task: int) -> SparseFrames:
+        """The task's labels as SparseFrames with payload ``label`` (GMO, GSO or IGNORE;
+        voxels not listed are FREE/other)."""
+        if task not in TASK_CLASSES:
+            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        frames = []
+        for t in range(self.gmo.num_frames):
+            gmo_index, _ = self.gmo.frame(t)
+            if task == 1:
+                frames.append((gmo_index, {"label": np.full(len(gmo_index), GMO, np.uint8)}))
+                continue
+            fine_index, fine = self._require_fine(task).frame(t)
+            cls, instance = fine["cls"], fine["instance"]
+            fine_label = np.full(len(fine_index), IGNORE, np.uint8)
+            fine_label[np.isin(cls, OCC_STATIC)] = GSO
+            fine_label[instance > 0] = GMO
+            if task == 2:
+                keep = fine_label != GSO
+                frames.append((fine_index[keep], {"label": fine_label[keep]}))
+            elif task == 4:
+                frames.append((fine_index, {"label": fine_label}))
+            else:  # task 3: inflated GMO over fine GSO; fine GMO outside the boxes is ambiguous
+                fine_label[fine_label == GMO] = IGNORE
+                outside = ~np.isin(fine_index, gmo_index, assume_unique=True)
+                index = np.concatenate([gmo_index, fine_index[outside]])
+                label = np.concatenate([np.full(len(gmo_index), GMO, np.uint8), fine_label[outside]])
+                frames.append((index, {"label": label}))
+        return SparseFrames.from_frames(self.gmo.shape, frames)
+
+    def sparse_instances(self, task: int) -> SparseFrames:
+        """GMO voxels of the task with payload ``instance`` (uint16 ids)."""
+        if task in (1, 3):
+            return self.gmo
+        fine = self._require_fine(task)
+        frames = []
+        for t in range(fine.num_frames):
+            index, values = fine.frame(t)
+            keep = values["instance"] > 0
+            frames.append((index[keep], {"instance": values["instance"][keep]}))
+        return SparseFrames.from_frames(fine.shape, frames)
+
+    def flow(self, task: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per output frame t = 0..Nf: (flat indices M of GMO voxels, flow M x 3 in metres),
+        the 3D backward centripetal flow: from the voxel centre to its instance's centre at
+        t - 1, or to its own centre at the instance's first frame."""
+        instances = self.sparse_instances(task)
+        num_past = self.index.num_past
+        result = []
+        for t in range(instances.num_frames):
+            index, values = instances.frame(t)
+            ids = values["instance"].astype(np.int64)
+            previous = self.centres[num_past + t - 1, ids]
+            current = self.centres[num_past + t, ids]
+            target = np.where(np.isfinite(previous), previous, current)
+            flow = target - self.index.grid.flat_to_centre(index)
+            result.append((index, flow.astype(np.float32)))
+        return result
+
+
+def read_labels(root: str | os.PathLike, sequence_id: str, task: int) -> np.ndarray:
+    """Labels of ``task`` (1-4): uint8 (Nf + 1) x X x Y x Z, 0 free/other, 1 GMO, 2 GSO, 255 ignore."""
+    return SequenceLabels(root, sequence_id).sparse_labels(task).to_dense("label", np.uint8, FREE)
+
+
+def read_instances(root: str | os.PathLike, sequence_id: str, task: int = 1) -> np.ndarray:
+    """Instance ids of the task's GMO voxels: int32 (Nf + 1) x X x Y x Z, 0 = none."""
+    return SequenceLabels(root, sequence_id).sparse_instances(task).to_dense("instance", np.int32, 0)
+
+
+def read_flow(root: str | os.PathLike, sequence_id: str, task: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per frame t = 0..Nf: (GMO voxel indices M x 3 (int64), flow M x 3 in metres)."""
+    labels = SequenceLabels(root, sequence_id)
+    return [(labels.index.grid.unflatten(flat), flow) for flat, flow in labels.flow(task)]

@@ -1,0 +1,117 @@
+"""Sparse voxel frames: the in-memory and on-disk form of labels and predictions.
+
+A ``SparseFrames`` holds T frames of a voxel grid; frame t's non-empty voxels are
+``index[offsets[t]:offsets[t+1]]`` (flat indices, strictly increasing inside a frame) with
+per-voxel payloads (class ids, instance ids, ...) in ``values``.
+
+On disk, indices are delta-encoded per frame (first index, then differences) before
+deflate: neighbouring voxels of one object differ by 1, so the stream compresses ~50x.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class SparseFrames:
+    """T sparse frames over a grid of ``shape`` (X, Y, Z).
+
+    offsets: int64 (T + 1,); index: int64 (M,) flat voxel indices, sorted inside each frame;
+    values: name -> array (M, ...) of per-voxel payloads.
+    """
+
+    shape: tuple[int, int, int]
+    offsets: np.ndarray
+    index: np.ndarray
+    values: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.offsets) - 1
+
+    def frame(self, t: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Flat indices of frame t and their payloads."""
+        lo, hi = self.offsets[t], self.offsets[t + 1]
+        return self.index[lo:hi], {name: value[lo:hi] for name, value in self.values.items()}
+
+    def to_dense(self, name: str, dtype=None, fill=0) -> np.ndarray:
+        """Dense ``T x X x Y x Z`` array of payload ``name`` (``fill`` elsewhere)."""
+        value = self.values[name]
+        dense = np.full((self.num_frames, int(np.prod(self.shape))), fill, dtype=dtype or value.dtype)
+        frame_of = np.repeat(np.arange(self.num_frames), np.diff(self.offsets))
+        dense[frame_of, self.index] = value
+        return dense.reshape((self.num_frames,) + tuple(self.shape))
+
+    @classmethod
+    def from_frames(
+        cls, shape: tuple[int, int, int], frames: list[tuple[np.ndarray, dict[str, np.ndarray]]]
+    ) -> "SparseFrames":
+        """From per-frame (flat index, payloads); each frame is sorted by index here."""
+        indices, payloads, offsets = [], {}, [0]
+        names = sorted(frames[0][1]) if frames else []
+        for index, values in frames:
+            index = np.asarray(index, dtype=np.int64)
+            order = np.argsort(index, kind="stable")
+            indices.append(index[order])
+            for name in names:
+                payloads.setdefault(name, []).append(np.asarray(values[name])[order])
+            offsets.append(offsets[-1] + len(index))
+        return cls(
+            shape=tuple(int(s) for s in shape),
+            offsets=np.asarray(offsets, dtype=np.int64),
+            index=np.concatenate(indices) if indices else np.zeros(0, np.int64),
+            values={name: np.concatenate(parts) for name, parts in payloads.items()},
+        )
+
+    @classmethod
+    def from_dense(cls, dense: np.ndarray, name: str, background=0) -> "SparseFrames":
+        """From a dense ``T x X x Y x Z`` array: voxels != ``background`` are kept."""
+        frames = []
+        flat = dense.reshape(dense.shape[0], -1)
+        for t in range(dense.shape[0]):
+            index = np.flatnonzero(flat[t] != background)
+            frames.append((index, {name: flat[t, index]}))
+        return cls.from_frames(dense.shape[1:], frames)
+
+    # ----------------------------------------------------------------------- encoding
+    def encode(self, prefix: str) -> dict[str, np.ndarray]:
+        """Arrays to store in an npz under ``prefix`` (delta-coded indices)."""
+        arrays = {f"{prefix}/offsets": self.offsets, f"{prefix}/delta": delta_encode(self.index, self.offsets)}
+        for name, value in self.values.items():
+            arrays[f"{prefix}/{name}"] = value
+        return arrays
+
+    @classmethod
+    def decode(cls, arrays, prefix: str, shape: tuple[int, int, int]) -> "SparseFrames":
+        """Inverse of ``encode``; ``arrays`` is an open npz or a dict."""
+        offsets = np.asarray(arrays[f"{prefix}/offsets"], dtype=np.int64)
+        index = delta_decode(arrays[f"{prefix}/delta"], offsets)
+        start = f"{prefix}/"
+        values = {
+            key[len(start):]: np.asarray(arrays[key])
+            for key in arrays.keys() if key.startswith(start) and key[len(start):] not in ("offsets", "delta")
+        }
+        return cls(tuple(int(s) for s in shape), offsets, index, values)
+
+
+def delta_encode(index: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Flat indices sorted per frame -> uint32 deltas (each frame restarts from 0)."""
+    index = np.asarray(index, dtype=np.int64)
+    delta = np.diff(index, prepend=0)
+    starts = offsets[:-1][np.diff(offsets) > 0]
+    delta[starts] = index[starts]
+    if len(delta) and (delta.min() < 0 or delta.max() >= 2**32):
+        raise ValueError("delta_encode: indices must be sorted inside each frame and < 2**32")
+    return delta.astype(np.uint32)
+
+
+def delta_decode(delta: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Inverse of ``delta_encode``."""
+    delta = np.asarray(delta, dtype=np.int64)
+    index = np.cumsum(delta)
+    counts = np.diff(offsets)
+    frame_start_cumsum = np.repeat(np.concatenate([[0], index])[offsets[:-1]], counts)
+    return index - frame_start_cumsum

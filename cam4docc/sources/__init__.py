@@ -1,0 +1,1 @@
+"""Dataset sources: read a dataset through its own devkit into ``cam4docc.sources.records``."""

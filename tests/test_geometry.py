@@ -1,0 +1,104 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cam4docc import geometry as geo
+
+finite = st.floats(-100, 100, allow_nan=False, allow_infinity=False)
+quaternions = st.tuples(*[st.floats(-1, 1, allow_nan=False) for _ in range(4)]).filter(
+    lambda q: np.linalg.norm(q) > 0.1
+)
+
+
+@given(quaternions, st.tuples(finite, finite, finite))
+@settings(max_examples=200, deadline=None)
+def test_inverse_after_transform_is_identity(q, t):
+    transform = geo.make_transform(q, t)
+    np.testing.assert_allclose(geo.invert_transform(transform) @ transform, np.eye(4), atol=1e-9)
+    points = np.array([[1.0, 2.0, 3.0], [-4.0, 0.5, 9.0]])
+    back = geo.transform_points(geo.invert_transform(transform), geo.transform_points(transform, points))
+    np.testing.assert_allclose(back, points, atol=1e-9)
+
+
+@given(quaternions)
+@settings(max_examples=200, deadline=None)
+def test_rotations_stay_orthonormal_and_round_trip(q):
+    r = geo.quaternion_to_matrix(q)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    np.testing.assert_allclose(geo.quaternion_to_matrix(geo.matrix_to_quaternion(r)), r, atol=1e-9)
+    composed = geo.compose(geo.make_transform(r, [0, 0, 0]), geo.make_transform(r.T, [0, 0, 0]))
+    np.testing.assert_allclose(composed, np.eye(4), atol=1e-12)
+
+
+@given(st.lists(st.tuples(st.integers(0, 511), st.integers(0, 511), st.integers(0, 39)), min_size=1, max_size=50))
+def test_index_centre_index_round_trip(indices):
+    grid = geo.VoxelGrid()
+    index = np.array(indices)
+    np.testing.assert_array_equal(grid.point_to_index(grid.index_to_centre(index)), index)
+    np.testing.assert_array_equal(grid.unflatten(grid.flatten(index)), index)
+    assert grid.in_range(index).all()
+
+
+def test_grid_defaults_and_errors():
+    grid = geo.VoxelGrid()
+    assert grid.shape == (512, 512, 40)
+    np.testing.assert_allclose(grid.index_to_centre([[0, 0, 0]]), [[-51.1, -51.1, -4.9]])
+    assert grid.coarsen(4).shape == (128, 128, 10)
+    assert not grid.in_range(np.array([[512, 0, 0], [-1, 0, 0]])).any()
+    with pytest.raises(geo.GeometryError):
+        geo.VoxelGrid((0, 0, 0), (1, 1, 1), 0.3)
+
+
+def test_make_transform_rejects_non_rotations_and_nan():
+    with pytest.raises(geo.GeometryError, match="not a rotation"):
+        geo.make_transform(np.diag([1.0, 1.0, -1.0]), [0, 0, 0])
+    with pytest.raises(geo.GeometryError):
+        geo.make_transform([1, 0, 0, 0], [np.nan, 0, 0])
+    with pytest.raises(geo.GeometryError):
+        geo.quaternion_to_matrix([0, 0, 0, 0])
+    with pytest.raises(geo.GeometryError, match="ego_pose tok"):
+        geo.pose_record_to_transform({"token": "tok", "rotation": [0, 0, 0, 0], "translation": [0, 0, 0]}, "ego_pose")
+
+
+def test_nuscenes_chain_matches_pyquaternion():
+    from pyquaternion import Quaternion
+
+    ego = {"rotation": list(Quaternion(axis=[0, 0, 1], angle=0.7)), "translation": [100.0, 50.0, 0.0]}
+    calib = {"rotation": list(Quaternion(axis=[1, 0, 0], angle=-np.pi / 2)), "translation": [1.5, 0.0, 1.8]}
+    point = np.array([[1.0, 2.0, 10.0]])
+    expected = Quaternion(ego["rotation"]).rotate(Quaternion(calib["rotation"]).rotate(point[0]) + calib["translation"])
+    expected = expected + ego["translation"]
+    np.testing.assert_allclose(geo.transform_points(geo.global_from_sensor(ego, calib), point)[0], expected)
+
+
+def test_yaw_interpolation_takes_the_shorter_arc():
+    assert geo.interpolate_yaw(np.pi - 0.1, -np.pi + 0.1, 0.5) == pytest.approx(-np.pi, abs=1e-9)
+    assert geo.interpolate_yaw(0.2, 0.4, 0.5) == pytest.approx(0.3)
+    assert geo.matrix_to_yaw(geo.yaw_to_matrix(1.2)) == pytest.approx(1.2)
+
+
+def test_pose_vector():
+    t = geo.make_transform(geo.yaw_to_matrix(0.3), [1, 2, 3])
+    np.testing.assert_allclose(geo.transform_to_pose_vector(t), [1, 2, 3, 0, 0, 0.3], atol=1e-12)
+
+
+def test_box_corners_and_points_in_box():
+    rotation = geo.yaw_to_matrix(np.pi / 2)
+    corners = geo.box_corners([0, 0, 0], [2.0, 4.0, 1.0], rotation)  # length 4 along global y
+    np.testing.assert_allclose(np.abs(corners).max(axis=0), [1.0, 2.0, 0.5])
+    points = np.array([[0.0, 1.9, 0.0], [1.9, 0.0, 0.0], [0.0, 0.0, 0.6]])
+    np.testing.assert_array_equal(geo.points_in_box(points, [0, 0, 0], [2.0, 4.0, 1.0], rotation), [True, False, False])
+
+
+def test_voxels_in_box_matches_brute_force():
+    grid = geo.VoxelGrid((-4, -4, -2), (4, 4, 2), 0.2)
+    centre, size, rotation = np.array([0.33, -0.71, 0.1]), np.array([1.3, 3.1, 1.2]), geo.yaw_to_matrix(0.4)
+    all_index = grid.unflatten(np.arange(grid.num_voxels))
+    brute = np.flatnonzero(geo.points_in_box(grid.index_to_centre(all_index), centre, size, rotation))
+    np.testing.assert_array_equal(grid.voxels_in_box(centre, size, rotation), brute)
+    hull = grid.voxels_in_box(centre, size, rotation, mode="hull")
+    assert set(brute) <= set(hull.tolist()) and len(hull) > len(brute)
+    # a box entirely outside the grid covers nothing
+    assert len(grid.voxels_in_box([100, 0, 0], size, rotation)) == 0

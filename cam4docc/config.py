@@ -119,6 +119,19 @@ def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: 
     return from_dict(cls, data)
 
 
+def load_section(
+    cls: type[T], path: str | os.PathLike | None, section: str, overrides: list[str] | None = None
+) -> T:
+    """One top-level section of a YAML file (e.g. ``model``) as dataclass ``cls``.
+
+    ``overrides`` use the section's prefix (``model.voxel_channels=32``); others are ignored."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        data = read_yaml(resolve_config_path(path)).get(section, {}) or {}
+    data = merge_dicts(data, parse_overrides(overrides).get(section, {}))
+    return from_dict(cls, data, section + ".")
+
+
 def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     """Build dataclass ``cls`` from a nested mapping; unknown keys and bad types fail loudly."""
     if not isinstance(data, dict):

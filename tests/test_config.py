@@ -40,3 +40,11 @@ def test_unknown_keys_and_bad_types_fail_loudly(tmp_path):
         load_config(Outer, tmp_path / "missing.yaml")
     with pytest.raises(ConfigError, match="key.sub=value"):
         load_config(Outer, None, ["lr"])
+
+
+def test_load_section(tmp_path):
+    from cam4docc.config import load_section
+
+    (tmp_path / "exp.yaml").write_text("model: {name: tiny}\nother: 1\n")
+    inner = load_section(Inner, tmp_path / "exp.yaml", "model", ["model.voxel_channels=8", "lr=1"])
+    assert inner == Inner(voxel_channels=8, name="tiny")

@@ -303,6 +303,18 @@ def box_corners(centre: ArrayLike, size: ArrayLike, rotation: np.ndarray) -> np.
     return local @ np.asarray(rotation, dtype=np.float64).T + np.asarray(centre, dtype=np.float64)
 
 
+def box_sample_points(centre: ArrayLike, size: ArrayLike, rotation: np.ndarray, per_axis: int = 5) -> np.ndarray:
+    """A regular lattice of ``per_axis**3 x 3`` points (metres) filling a box with ``size`` =
+    (w, l, h), its x axis along l; the points sit at cell centres, so all lie strictly inside.
+    Used to measure what fraction of a box projects into the camera images."""
+    if per_axis < 1:
+        raise GeometryError(f"box_sample_points: per_axis must be >= 1, got {per_axis}")
+    w, l, h = np.asarray(size, dtype=np.float64)
+    steps = (np.arange(per_axis) + 0.5) / per_axis - 0.5  # in (-0.5, 0.5)
+    grid = np.stack(np.meshgrid(steps * l, steps * w, steps * h, indexing="ij"), axis=-1).reshape(-1, 3)
+    return grid @ np.asarray(rotation, dtype=np.float64).T + np.asarray(centre, dtype=np.float64)
+
+
 def points_in_box(
     points: np.ndarray, centre: ArrayLike, size: ArrayLike, rotation: np.ndarray, margin: float = 0.0
 ) -> np.ndarray:

@@ -102,3 +102,16 @@ def test_voxels_in_box_matches_brute_force():
     assert set(brute) <= set(hull.tolist()) and len(hull) > len(brute)
     # a box entirely outside the grid covers nothing
     assert len(grid.voxels_in_box([100, 0, 0], size, rotation)) == 0
+
+
+def test_box_sample_points_fill_the_box():
+    centre, size, rotation = np.array([1.0, -2.0, 0.5]), np.array([1.5, 4.0, 2.0]), geo.yaw_to_matrix(0.7)
+    points = geo.box_sample_points(centre, size, rotation, per_axis=4)
+    assert points.shape == (64, 3)
+    assert geo.points_in_box(points, centre, size, rotation).all()
+    np.testing.assert_allclose(points.mean(axis=0), centre, atol=1e-12)
+    local = (points - centre) @ rotation  # extent along the box's length axis is 3/4 of l
+    np.testing.assert_allclose(np.ptp(local, axis=0), [3.0, 1.125, 1.5])
+    np.testing.assert_allclose(geo.box_sample_points(centre, size, rotation, per_axis=1), [centre])
+    with pytest.raises(geo.GeometryError):
+        geo.box_sample_points(centre, size, rotation, per_axis=0)

@@ -194,6 +194,46 @@ def project_to_image(points_camera: np.ndarray, intrinsic: np.ndarray) -> tuple[
     return pixels, depth
 
 
+# --------------------------------------------------------------------------- torch (batched)
+# The same transforms for torch tensors inside models: batched over leading dimensions,
+# differentiable, on the tensors' own device (meta included). torch is imported lazily so that
+# importing this module stays light.
+def torch_transform_points(transform, points):
+    """Apply ``a_from_b`` transforms ``... x 4 x 4`` to points ``... x P x 3`` (frame b, metres)
+    -> ``... x P x 3`` in frame a. Leading dimensions broadcast; torch tensors."""
+    return points @ transform[..., :3, :3].transpose(-1, -2) + transform[..., None, :3, 3]
+
+
+def torch_invert_transform(transform):
+    """Inverse of rigid transforms ``... x 4 x 4`` (torch tensors; R^T, exact for rotations)."""
+    import torch
+
+    rotation_t = transform[..., :3, :3].transpose(-1, -2)
+    top = torch.cat([rotation_t, -(rotation_t @ transform[..., :3, 3:4])], dim=-1)
+    bottom = transform.new_zeros(transform.shape[:-2] + (1, 4))
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], dim=-2)
+
+
+def torch_unproject(pixels, depth, intrinsics):
+    """Pixels ``... x P x 2`` (u right, v down; pixel centres at integers) at depths ``... x P``
+    (metres along the camera z axis) through intrinsics ``... x 3 x 3`` -> camera-frame points
+    ``... x P x 3`` (metres, z forward). The inverse of ``project_to_image``."""
+    import torch
+
+    fx, fy = intrinsics[..., 0, 0, None], intrinsics[..., 1, 1, None]
+    cx, cy, skew = intrinsics[..., 0, 2, None], intrinsics[..., 1, 2, None], intrinsics[..., 0, 1, None]
+    y = (pixels[..., 1] - cy) / fy
+    x = (pixels[..., 0] - cx - skew * y) / fx
+    return torch.stack(torch.broadcast_tensors(x * depth, y * depth, depth), dim=-1)
+
+
+def torch_voxel_coordinates(grid: "VoxelGrid", points):
+    """Points ``... x 3`` (metres, the grid's frame) -> continuous voxel coordinates ``... x 3``:
+    ``(p - lower) / voxel_size``, so voxel ``i`` spans [i, i + 1) and ``floor`` gives its index."""
+    return (points - points.new_tensor(grid.lower)) / grid.voxel_size
+
+
 # --------------------------------------------------------------------------- voxel grid
 @dataclasses.dataclass(frozen=True)
 class VoxelGrid:

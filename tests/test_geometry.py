@@ -115,3 +115,31 @@ def test_box_sample_points_fill_the_box():
     np.testing.assert_allclose(geo.box_sample_points(centre, size, rotation, per_axis=1), [centre])
     with pytest.raises(geo.GeometryError):
         geo.box_sample_points(centre, size, rotation, per_axis=0)
+
+
+# --------------------------------------------------------------------------- torch (batched)
+def test_torch_transforms_match_numpy():
+    import torch
+
+    rng = np.random.default_rng(0)
+    transforms = np.stack([geo.make_transform(q, t) for q, t in zip(rng.normal(size=(3, 4)), rng.normal(size=(3, 3)))])
+    points = rng.normal(size=(3, 5, 3)) * 10
+    expected = np.stack([geo.transform_points(t, p) for t, p in zip(transforms, points)])
+    got = geo.torch_transform_points(torch.from_numpy(transforms), torch.from_numpy(points))
+    np.testing.assert_allclose(got.numpy(), expected, atol=1e-9)
+    inverse = geo.torch_invert_transform(torch.from_numpy(transforms)).numpy()
+    np.testing.assert_allclose(inverse, geo.invert_transform(transforms), atol=1e-12)
+
+
+def test_torch_unproject_inverts_projection_and_voxel_coordinates_floor_to_index():
+    import torch
+
+    intrinsic = np.array([[800.0, 0.0, 640.0], [0.0, 780.0, 360.0], [0.0, 0.0, 1.0]])
+    points = np.array([[1.0, -2.0, 10.0], [-3.0, 0.5, 4.0], [0.0, 0.0, 50.0]])
+    pixels, depth = geo.project_to_image(points, intrinsic)
+    back = geo.torch_unproject(torch.from_numpy(pixels), torch.from_numpy(depth), torch.from_numpy(intrinsic))
+    np.testing.assert_allclose(back.numpy(), points, atol=1e-9)
+    grid = geo.VoxelGrid()
+    world = np.array([[-51.2, -51.2, -5.0], [0.05, -0.01, 2.99], [51.19, 10.3, 0.0]])
+    coords = geo.torch_voxel_coordinates(grid, torch.from_numpy(world))
+    np.testing.assert_array_equal(torch.floor(coords).long().numpy(), grid.point_to_index(world))

@@ -1,1 +1,8 @@
-"""cam4docc.viz"""
+"""Pictures of labels and forecasts: BEV and 3D views over t = 1..Nf (dark to light), motion
+arrows, the six cameras, and GIF animations. See ``render_sequence``."""
+
+from cam4docc.viz.figure import VizConfig
+from cam4docc.viz.render import render_sequence
+from cam4docc.viz.scene import OccupancyLayers, load_ground_truth, load_prediction
+
+__all__ = ["VizConfig", "render_sequence", "OccupancyLayers", "load_ground_truth", "load_prediction"]

@@ -1,0 +1,69 @@
+"""``cam4docc viz``: pictures of ground truth (and a forecast) for sequences of a built root.
+
+    cam4docc viz --gt BUILT [--pred PRED] --sequence ID [--sequence ID2 ...] [--task 1] [--out DIR] [--gif]
+
+Writes per sequence the figure PNG (cameras, BEV and 3D views of t = 1..Nf, dark to light,
+red motion arrows), raw one-pixel-per-voxel BEV PNGs, optionally a GIF; and into DIR the
+resolved settings (``viz_config.yaml``) and a JSON list of what was written (``viz.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from tqdm import tqdm
+
+from cam4docc.cli import UserError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = _defaults()
+    parser.add_argument("--gt", required=True, help="built root (cam4docc build output)")
+    parser.add_argument("--pred", help="forecast folder (cam4docc predict output) to show beside the ground truth")
+    parser.add_argument("--sequence", action="append", required=True, metavar="ID",
+                        help="sequence id to draw (repeat for several)")
+    parser.add_argument("--task", type=int, default=defaults.task, choices=(1, 2, 3, 4))
+    parser.add_argument("--out", default="viz", help="output folder (default: ./viz)")
+    parser.add_argument("--gif", action="store_true", help="also write an animated GIF of t = 0..Nf")
+    parser.add_argument("--no-cameras", action="store_true", help="leave the camera images out")
+    parser.add_argument("--bev-range", type=float, default=defaults.bev_range, metavar="M",
+                        help=f"BEV half-width in metres (default {defaults.bev_range})")
+    parser.add_argument("--crop-3d", type=float, default=defaults.crop_3d, metavar="M",
+                        help=f"3D view half-width in metres (default {defaults.crop_3d})")
+    parser.add_argument("--min-motion", type=float, default=defaults.min_motion, metavar="M",
+                        help=f"metres per frame below which an object gets no arrow (default {defaults.min_motion})")
+    parser.add_argument("--dpi", type=int, default=defaults.dpi)
+
+
+def _defaults():
+    from cam4docc.viz.figure import VizConfig
+
+    return VizConfig()
+
+
+def run(args: argparse.Namespace) -> int:
+    from cam4docc.config import save_config
+    from cam4docc.io.atomic import atomic_write_json
+    from cam4docc.viz import VizConfig, render_sequence
+
+    if args.bev_range <= 0 or args.crop_3d <= 0 or args.dpi <= 0:
+        raise UserError("--bev-range, --crop-3d and --dpi must be positive")
+    if args.pred is not None and not Path(args.pred).is_dir():
+        raise UserError(f"--pred {args.pred}: not a folder")
+    config = dataclasses.replace(
+        VizConfig(), task=args.task, bev_range=args.bev_range, crop_3d=args.crop_3d, min_motion=args.min_motion,
+        dpi=args.dpi, cameras=not args.no_cameras, gif=args.gif,
+    )
+    out = Path(args.out)
+    written = {}
+    for sequence_id in tqdm(args.sequence, desc="viz", unit="seq", disable=len(args.sequence) < 2):
+        written[sequence_id] = render_sequence(args.gt, sequence_id, out, pred_dir=args.pred, config=config)
+    save_config(config, out / "viz_config.yaml")
+    result = {"gt": str(args.gt), "pred": args.pred, "task": args.task, "files": written}
+    atomic_write_json(out / "viz.json", result)
+    for files in written.values():
+        for path in files.values():
+            print(path)
+    return 0

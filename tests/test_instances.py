@@ -236,3 +236,30 @@ def test_gpu_matches_cpu():
     cpu = track_flat(flats, flows, GRID).values["instance"]
     gpu = track_flat(flats, flows, GRID, device="cuda").values["instance"]
     np.testing.assert_array_equal(cpu, gpu)
+
+
+def test_ground_truth_through_pipeline_scores_vpq_100():
+    from cam4docc.io.sparse import SparseFrames
+    from cam4docc.metrics import VPQ
+
+    tracks = {
+        1: moving_car((-6.0, -1.1, 0.0), (3.0, 0.0, 0.0)),
+        2: moving_car((6.0, 1.1, 0.0), (-3.0, 0.0, 0.0), yaw=np.pi),
+        3: moving_car((2.0, 5.0, 0.0), (0.0, 0.0, 0.0), present=range(-1, 1)),
+        4: moving_car((-4.0, 5.0, 0.0), (0.4, 0.1, 0.0), size=(0.6, 0.6, 1.7)),
+    }
+    frames = gt_scene(tracks)
+    gt = SparseFrames.from_frames(GRID.shape, [(f, {"instance": i.astype(np.int32)}) for f, i, _ in frames])
+    metric = VPQ(num_future=4)
+    metric.update(gt, run_gt(frames))
+    result = metric.compute()
+    assert result["VPQ"] == pytest.approx(100.0)
+    # Swapping two ids from t = 2 on is a tracking error, and VPQ sees it.
+    swapped = run_gt(frames)
+    lo = swapped.offsets[2]
+    ids = swapped.values["instance"][lo:]
+    a, b = np.unique(ids)[:2]
+    swapped.values["instance"][lo:] = np.where(ids == a, b, np.where(ids == b, a, ids))
+    metric = VPQ(num_future=4)
+    metric.update(gt, swapped)
+    assert metric.compute()["VPQ"] < 90.0

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +93,10 @@ class InstanceMeta:
     gmo_class: str  # one of the eight GMO classes, e.g. "car"
     first_t: int
     last_t: int
+    #: Optional: its boxes in the present frame, one per frame t where it exists, as
+    #: {"t": int, "centre": [x, y, z] m, "size": [w, l, h] m, "rotation": [w, x, y, z] box -> present}
+    #: (used by the constant-velocity reference forecaster; empty if the builder stored none).
+    boxes: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
@@ -192,9 +197,19 @@ def write_sequence(
     if fine is not None:
         arrays.update(fine.encode("fine"))
     with atomic_path(base.with_suffix(".npz")) as tmp:
-        with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
+        write_npz_deterministic(tmp, arrays)
     atomic_write_json(base.with_suffix(".json"), dataclasses.asdict(meta))
+
+
+def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
+    """Like ``np.savez_compressed``, but byte-identical for identical arrays: every member
+    gets a fixed timestamp (numpy stamps the current time), so a rebuilt file equals the old one."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, value in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 # --------------------------------------------------------------------------- reading

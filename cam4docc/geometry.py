@@ -366,3 +366,77 @@ def points_in_box(
     w, l, h = np.asarray(size, dtype=np.float64)
     half = np.array([l / 2, w / 2, h / 2]) + margin
     return np.all(np.abs(local) <= half, axis=1)
+
+
+def ray_box_intersection(
+    origins: np.ndarray, directions: np.ndarray, centre: ArrayLike, size: ArrayLike, rotation: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First entry of rays into an oriented box (slab test), vectorised over rays.
+
+    ``origins`` ``R x 3`` (or ``3``) and ``directions`` ``R x 3`` (any length > 0) in one frame,
+    the box ``centre`` (3,) metres, ``size`` = (w, l, h) metres, ``rotation`` 3 x 3 box -> that frame.
+    Returns ``t`` ``R`` (ray parameter of the entry point, in units of the direction's length;
+    ``inf`` where the ray misses, or starts inside the box), ``face`` ``R`` int (entry face:
+    ``2 * axis + (1 if on the + side)``, axis 0 = box x/length, 1 = y/width, 2 = z; -1 on a miss) and
+    ``local`` ``R x 3`` (entry point in box coordinates, metres; undefined on a miss).
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    origins_local = (np.asarray(origins, dtype=np.float64) - np.asarray(centre, dtype=np.float64)) @ rotation
+    directions_local = np.asarray(directions, dtype=np.float64) @ rotation
+    origins_local = np.broadcast_to(origins_local, directions_local.shape)
+    w, l, h = np.asarray(size, dtype=np.float64)
+    half = np.array([l / 2, w / 2, h / 2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / directions_local
+        t_low = (-half - origins_local) * inverse
+        t_high = (half - origins_local) * inverse
+    # A ray parallel to a slab: inside it (t = -inf..inf) or outside (nan -> miss).
+    t_near_axis = np.fmin(t_low, t_high)
+    t_far_axis = np.fmax(t_low, t_high)
+    parallel = directions_local == 0
+    inside_slab = np.abs(origins_local) <= half
+    t_near_axis = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), t_near_axis)
+    t_far_axis = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), t_far_axis)
+    axis = np.argmax(t_near_axis, axis=-1)
+    t_near = np.take_along_axis(t_near_axis, axis[:, None], axis=-1)[:, 0]
+    t_far = t_far_axis.min(axis=-1)
+    hit = (t_near <= t_far) & (t_near > 0)
+    t = np.where(hit, t_near, np.inf)
+    local = origins_local + np.where(hit, t_near, 0.0)[:, None] * directions_local
+    positive = np.take_along_axis(directions_local, axis[:, None], axis=-1)[:, 0] < 0
+    face = np.where(hit, 2 * axis + positive, -1)
+    return t, face, local
+
+
+def boxes_overlap_bev(
+    centre_a: np.ndarray, size_a: np.ndarray, yaw_a: np.ndarray,
+    centre_b: np.ndarray, size_b: np.ndarray, yaw_b: np.ndarray,
+) -> np.ndarray:
+    """Whether yawed rectangles overlap in the x-y plane (separating-axis test), broadcast.
+
+    ``centre_*`` ``... x 2`` metres, ``size_*`` ``... x 2`` = (w, l) metres (l along the heading),
+    ``yaw_*`` ``...`` radians. All leading shapes broadcast together; returns a bool array of
+    that shape (touching rectangles count as overlapping).
+    """
+    centre_a, centre_b = np.asarray(centre_a, dtype=np.float64), np.asarray(centre_b, dtype=np.float64)
+    size_a, size_b = np.asarray(size_a, dtype=np.float64), np.asarray(size_b, dtype=np.float64)
+    yaw_a, yaw_b = np.asarray(yaw_a, dtype=np.float64), np.asarray(yaw_b, dtype=np.float64)
+
+    def axes(yaw):  # unit length and width directions, ... x 2 x 2
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2)
+
+    axes_a, axes_b = axes(yaw_a), axes(yaw_b)
+    half_a = size_a[..., ::-1] / 2  # (l/2, w/2) along (heading, normal)
+    half_b = size_b[..., ::-1] / 2
+    offset = centre_b - centre_a
+    separated = np.zeros(np.broadcast_shapes(offset.shape[:-1], yaw_a.shape, yaw_b.shape), dtype=bool)
+    for axis in (axes_a[..., 0, :], axes_a[..., 1, :], axes_b[..., 0, :], axes_b[..., 1, :]):
+        radius_a = half_a[..., 0] * np.abs(np.sum(axes_a[..., 0, :] * axis, -1)) + half_a[..., 1] * np.abs(
+            np.sum(axes_a[..., 1, :] * axis, -1)
+        )
+        radius_b = half_b[..., 0] * np.abs(np.sum(axes_b[..., 0, :] * axis, -1)) + half_b[..., 1] * np.abs(
+            np.sum(axes_b[..., 1, :] * axis, -1)
+        )
+        separated |= np.abs(np.sum(offset * axis, -1)) > radius_a + radius_b
+    return ~separated

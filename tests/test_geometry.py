@@ -117,6 +117,61 @@ def test_box_sample_points_fill_the_box():
         geo.box_sample_points(centre, size, rotation, per_axis=0)
 
 
+def test_ray_box_intersection_matches_ray_marching():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        centre = rng.uniform(-5, 5, 3)
+        size = rng.uniform(0.5, 4, 3)
+        rotation = geo.yaw_to_matrix(rng.uniform(-np.pi, np.pi))
+        origin = rng.uniform(-12, 12, 3)
+        if geo.points_in_box(origin[None], centre, size, rotation)[0]:
+            continue
+        directions = rng.normal(size=(200, 3))
+        directions[:100] = centre - origin + rng.normal(scale=1.0, size=(100, 3))  # many hits
+        t, face, local = geo.ray_box_intersection(origin, directions, centre, size, rotation)
+        steps = np.linspace(0, 40, 40001)  # slow reference: march along each ray
+        for i in range(len(directions)):
+            inside = geo.points_in_box(origin + steps[:, None] * directions[i], centre, size, rotation)
+            if not inside.any():  # a miss, or a chord shorter than the marching step
+                assert np.isinf(t[i]) or geo.points_in_box(
+                    (origin + t[i] * directions[i])[None], centre, size, rotation, margin=1e-9
+                )[0]
+                continue
+            first = steps[np.argmax(inside)]
+            assert t[i] == pytest.approx(first, abs=1e-3)
+            w, l, h = size
+            half = np.array([l, w, h]) / 2
+            axis, positive = divmod(face[i], 2)
+            assert local[i, axis] == pytest.approx(half[axis] if positive else -half[axis], abs=1e-9)
+
+
+def test_ray_box_intersection_axis_parallel_and_inside():
+    rotation = np.eye(3)
+    t, face, _ = geo.ray_box_intersection(
+        np.array([[-5.0, 0, 0], [-5.0, 3, 0], [0.0, 0, 0]]), np.array([[1.0, 0, 0]] * 3), [0, 0, 0], [2, 2, 2], rotation
+    )
+    assert t[0] == pytest.approx(4.0) and face[0] == 0  # enters through the -x face
+    assert np.isinf(t[1]) and np.isinf(t[2])  # parallel outside the slab; starting inside
+
+
+def test_boxes_overlap_bev_matches_sampling():
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        ca, cb = rng.uniform(-3, 3, 2), rng.uniform(-3, 3, 2)
+        sa, sb = rng.uniform(0.3, 3, 2), rng.uniform(0.3, 3, 2)
+        ya, yb = rng.uniform(-np.pi, np.pi, 2)
+        overlap = geo.boxes_overlap_bev(ca, sa, ya, cb, sb, yb)
+        u = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 80), np.linspace(-0.5, 0.5, 80)), -1).reshape(-1, 2)
+        points_a = ca + (u * sa[::-1]) @ geo.yaw_to_matrix(ya)[:2, :2].T
+        inside_b = geo.points_in_box(np.c_[points_a, np.zeros(len(u))], [*cb, 0], [*sb, 1], geo.yaw_to_matrix(yb))
+        if inside_b.any():
+            assert overlap
+        elif overlap:  # sampling found no common point: at most a sliver may overlap
+            assert not geo.boxes_overlap_bev(ca, sa * 0.97, ya, cb, sb * 0.97, yb)
+    shape = geo.boxes_overlap_bev(np.zeros((4, 1, 2)), np.ones((1, 5, 2)), np.zeros(5), np.zeros(2), np.ones(2), 0.0)
+    assert shape.shape == (4, 5) and shape.all()
+
+
 # --------------------------------------------------------------------------- torch (batched)
 def test_torch_transforms_match_numpy():
     import torch

@@ -1,0 +1,205 @@
+"""A torch Dataset over a built Cam4DOcc root: camera images + geometry + targets per sequence.
+
+One item is one sequence (see the batch contract in ``collate``). The dataset holds only
+paths and numbers, so it pickles cheaply into DataLoader worker processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from cam4docc import io
+from cam4docc.data.config import DataConfig, DataError
+from cam4docc.data.images import apply_transform, choose_transform, load_image
+from cam4docc.data.targets import depth_image, downsample_flow, downsample_labels, read_lidar_points
+from cam4docc.geometry import invert_transform, transform_to_pose_vector
+
+
+@dataclasses.dataclass(frozen=True)
+class InputSpec:
+    """What the model consumes (taken from its ModelConfig by the engine).
+
+    image_size (H, W) pixels; cameras: channel names in model order; voxel_factor: model voxel
+    = voxel_factor built voxels per axis."""
+
+    image_size: tuple[int, int]
+    cameras: tuple[str, ...]
+    num_past: int
+    num_future: int
+    voxel_factor: int
+
+
+def select_subset(sequence_ids: Sequence[str], fraction: float, mode: str) -> list[str]:
+    """Keep ``fraction`` of the (sorted) sequence ids: ``uniform`` keeps every k-th one,
+    k = round(1 / fraction), starting with the first; ``first`` keeps the leading ones."""
+    ids = list(sequence_ids)
+    if fraction >= 1.0 or not ids:
+        return ids
+    if mode == "uniform":
+        return ids[:: max(1, int(round(1.0 / fraction)))]
+    if mode == "first":
+        return ids[: max(1, int(round(len(ids) * fraction)))]
+    raise ValueError(f"subset mode must be 'uniform' or 'first', got {mode!r}")
+
+
+class OccupancyDataset(torch.utils.data.Dataset):
+    """Sequences of one split of a built root, as model inputs and targets.
+
+    ``train=True`` applies the configured augmentation (``DataConfig.augment``) and the
+    training subset (``DataConfig.subset_fraction``)."""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str,
+        task: int,
+        spec: InputSpec,
+        config: DataConfig | None = None,
+        train: bool = False,
+        sequence_ids: Sequence[str] | None = None,
+    ):
+        self.root = Path(root)
+        self.split, self.task, self.spec = split, int(task), spec
+        self.config = config or DataConfig()
+        self.train = train
+        self.index = io.read_index(self.root)
+        if task not in io.TASKS:
+            raise DataError(f"task must be one of {io.TASKS}, got {task}")
+        if task in (2, 3, 4) and not self.index.has_fine:
+            raise DataError(f"{self.root}: task {task} needs fine-grained labels, but the root was built without them")
+        if (self.index.num_past, self.index.num_future) != (spec.num_past, spec.num_future):
+            raise DataError(
+                f"{self.root}: built with Np={self.index.num_past}, Nf={self.index.num_future}, but the model "
+                f"expects Np={spec.num_past}, Nf={spec.num_future}"
+            )
+        self.grid = self.index.grid
+        self.model_grid = self.grid.coarsen(spec.voxel_factor)
+        self.dataroot = Path(self.config.dataroot or self.index.dataroot)
+        if not self.dataroot.is_absolute() and self.config.dataroot is None:
+            self.dataroot = self.root / self.dataroot  # a relative index dataroot is relative to the root
+        if sequence_ids is None:
+            sequence_ids = io.list_sequences(self.root, split)
+            if train:
+                sequence_ids = select_subset(sequence_ids, self.config.subset_fraction, self.config.subset_mode)
+            if self.config.max_sequences is not None:
+                sequence_ids = sequence_ids[: self.config.max_sequences]
+        self.sequence_ids = list(sequence_ids)
+
+    def __len__(self) -> int:
+        return len(self.sequence_ids)
+
+    # ----------------------------------------------------------------------- one item
+    def __getitem__(self, item: int) -> dict[str, Any]:
+        sequence_id = self.sequence_ids[item]
+        meta = io.read_meta(self.root, sequence_id)
+        frames = self._input_frames(meta)
+        rng = None
+        if self.train and self.config.augment:
+            # torch's RNG is seeded per worker and per epoch by the DataLoader, so draws differ
+            # between workers and epochs while a run stays reproducible under a fixed seed.
+            rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,)).item()))
+        images, intrinsics, lidar_from_camera = [], [], []
+        transforms = {}
+        for frame in frames:
+            cameras = self._cameras(frame, sequence_id)
+            frame_images, frame_k, frame_e = [], [], []
+            for camera in cameras:
+                if camera.channel not in transforms:
+                    transforms[camera.channel] = choose_transform(
+                        (camera.height, camera.width), self.spec.image_size, rng, self.config.resize_jitter
+                    )
+                transform = transforms[camera.channel]
+                image = load_image(self.dataroot / camera.path, (camera.height, camera.width))
+                frame_images.append(apply_transform(image, transform, self.config.mean, self.config.std))
+                frame_k.append(transform.intrinsic_matrix() @ np.asarray(camera.intrinsic, np.float64))
+                frame_e.append(np.asarray(camera.lidar_from_camera, np.float64))
+            images.append(torch.stack(frame_images))
+            intrinsics.append(np.stack(frame_k))
+            lidar_from_camera.append(np.stack(frame_e))
+        present_from_lidar = np.stack([np.asarray(f.present_from_lidar, np.float64) for f in frames])
+        relative = np.zeros((len(frames), 6))
+        for t in range(1, len(frames)):
+            previous_from_current = invert_transform(present_from_lidar[t - 1]) @ present_from_lidar[t]
+            relative[t] = transform_to_pose_vector(previous_from_current)
+        sample: dict[str, Any] = {
+            "sequence_id": sequence_id,
+            "images": torch.stack(images),
+            "intrinsics": torch.from_numpy(np.stack(intrinsics)).float(),
+            "lidar_from_camera": torch.from_numpy(np.stack(lidar_from_camera)).float(),
+            "present_from_lidar": torch.from_numpy(present_from_lidar).float(),
+            "relative_pose": torch.from_numpy(relative).float(),
+        }
+        if self.config.depth_targets:
+            sample["depth"] = self._depth(frames[-1], intrinsics[-1], lidar_from_camera[-1])
+        sample.update(self._targets(sequence_id))
+        return sample
+
+    def _input_frames(self, meta: io.SequenceMeta) -> list[io.FrameMeta]:
+        by_t = {frame.t: frame for frame in meta.frames}
+        wanted = range(-self.spec.num_past, 1)
+        missing = [t for t in wanted if t not in by_t]
+        if missing:
+            raise DataError(f"sequence {meta.sequence_id!r}: metadata has no input frame(s) t = {missing}")
+        return [by_t[t] for t in wanted]
+
+    def _cameras(self, frame: io.FrameMeta, sequence_id: str) -> list[io.CameraMeta]:
+        by_channel = {camera.channel: camera for camera in frame.cameras}
+        missing = [c for c in self.spec.cameras if c not in by_channel]
+        if missing:
+            raise DataError(
+                f"sequence {sequence_id!r} frame t={frame.t}: no camera(s) {missing} (has {sorted(by_channel)})"
+            )
+        return [by_channel[c] for c in self.spec.cameras]
+
+    def _depth(self, frame: io.FrameMeta, intrinsics: np.ndarray, lidar_from_camera: np.ndarray) -> torch.Tensor:
+        points = read_lidar_points(self.dataroot / frame.lidar_path)
+        maps = [
+            depth_image(points, extrinsic, intrinsic, self.spec.image_size, self.config.min_depth)
+            for intrinsic, extrinsic in zip(intrinsics, lidar_from_camera)
+        ]
+        return torch.from_numpy(np.stack(maps))
+
+    def _targets(self, sequence_id: str) -> dict[str, torch.Tensor]:
+        labels = io.SequenceLabels(self.root, sequence_id)
+        sparse = labels.sparse_labels(self.task)
+        factor = self.spec.voxel_factor
+        coarse = downsample_labels(sparse, self.grid, factor)
+        flow = downsample_flow(labels.flow(self.task), self.grid, factor)
+        targets = {
+            "labels": torch.from_numpy(coarse.astype(np.int64)),
+            "flow": torch.from_numpy(flow),
+            "flow_mask": torch.from_numpy(coarse == io.GMO),
+        }
+        if self.config.full_resolution_labels:
+            targets["labels_full"] = torch.from_numpy(sparse.to_dense("label", np.uint8, io.FREE))
+        return targets
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Items -> one batch. Tensors gain a leading batch dimension B; ``sequence_id`` becomes
+    a list of B strings. Keys and shapes (T_in = Np + 1, N cameras, model grid X' Y' Z')::
+
+        images             B x T_in x N x 3 x H x W    float32, normalised
+        intrinsics         B x T_in x N x 3 x 3        pixels, after resize/crop
+        lidar_from_camera  B x T_in x N x 4 x 4        that frame's LIDAR_TOP <- camera, metres
+        present_from_lidar B x T_in x 4 x 4            present LIDAR_TOP <- frame-t LIDAR_TOP
+        relative_pose      B x T_in x 6                frame t in frame t-1 (m, rad); 0 at t=-Np
+        depth              B x N x H x W               t = 0 LiDAR depth, metres, 0 = no point
+        labels             B x (Nf+1) x X' x Y' x Z'   int64 class ids, 255 ignore
+        flow               B x (Nf+1) x 3 x X' x Y' x Z'  model-voxel units
+        flow_mask          B x (Nf+1) x X' x Y' x Z'   bool
+        labels_full        B x (Nf+1) x X x Y x Z      uint8 (only when asked)
+    """
+    if not samples:
+        raise ValueError("collate: empty batch")
+    batch: dict[str, Any] = {"sequence_id": [s["sequence_id"] for s in samples]}
+    for key in samples[0]:
+        if key != "sequence_id":
+            batch[key] = torch.stack([s[key] for s in samples])
+    return batch

@@ -1,0 +1,138 @@
+"""Training targets at the model's resolution: block-mode labels, block-mean flow, LiDAR depth.
+
+Block-mode downsampling (``voxel_factor`` = f): each model voxel covers an f x f x f block of
+built voxels. Count the block's voxels per class (free, GMO, GSO) and the ignored ones. The
+block takes the most frequent class when its lead over the runner-up is larger than the
+number of ignored voxels; otherwise it is *ambiguous* and labelled IGNORE (255). So a tie is
+ambiguous, a block that is mostly ignore is ambiguous, and a block whose ignored voxels could
+have changed the winner is ambiguous; a block with no ignored voxel and a clear winner never is.
+
+Flow at model resolution: the mean of the 3D backward centripetal flow of the block's GMO
+voxels, divided by the model voxel size (model-voxel units); ``flow_mask`` is true where the
+block's label is GMO (so blocks with a few GMO voxels but another label carry no flow loss).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cam4docc.data.config import DataError
+from cam4docc.geometry import VoxelGrid, invert_transform, project_to_image, transform_points
+from cam4docc.io.labels import FREE, GMO, GSO, IGNORE
+from cam4docc.io.sparse import SparseFrames
+
+#: Class codes used for counting; position in this tuple = count column.
+_CODES = (FREE, GMO, GSO, IGNORE)
+
+
+def block_index(grid: VoxelGrid, flat: np.ndarray, factor: int) -> np.ndarray:
+    """Flat indices ``M`` of ``grid`` -> flat indices ``M`` of their block in ``grid.coarsen(factor)``."""
+    coarse = grid.coarsen(factor)
+    return coarse.flatten(grid.unflatten(flat) // factor)
+
+
+def block_counts(grid: VoxelGrid, flat: np.ndarray, label: np.ndarray, factor: int) -> np.ndarray:
+    """Per-block class counts ``X' * Y' * Z' x 4`` (int64; columns free, GMO, GSO, ignore)
+    of one frame given by its non-free voxels (flat indices ``M`` and labels ``M``)."""
+    coarse = grid.coarsen(factor)
+    code = np.full(len(label), -1, np.int64)
+    for column, value in enumerate(_CODES):
+        code[label == value] = column
+    if np.any(code < 0):
+        bad = sorted(set(np.unique(label).tolist()) - set(_CODES))
+        raise ValueError(f"labels contain unknown class ids {bad} (expected {_CODES})")
+    counts = np.bincount(block_index(grid, flat, factor) * 4 + code, minlength=coarse.num_voxels * 4)
+    counts = counts.reshape(coarse.num_voxels, 4)
+    counts[:, 0] += factor**3 - counts.sum(axis=1)  # unlisted voxels are free
+    return counts
+
+
+def mode_from_counts(counts: np.ndarray) -> np.ndarray:
+    """Block labels ``B`` (uint8) from counts ``B x 4`` (free, GMO, GSO, ignore) by the rule
+    in the module docstring."""
+    classes = counts[:, :3]
+    order = np.argsort(-classes, axis=1, kind="stable")
+    best = np.take_along_axis(classes, order[:, :1], axis=1)[:, 0]
+    second = np.take_along_axis(classes, order[:, 1:2], axis=1)[:, 0]
+    label = np.asarray(_CODES[:3], np.uint8)[order[:, 0]]
+    return np.where(best - second > counts[:, 3], label, np.uint8(IGNORE)).astype(np.uint8)
+
+
+def downsample_labels(labels: SparseFrames, grid: VoxelGrid, factor: int) -> np.ndarray:
+    """Sparse labels (payload ``label``) -> dense uint8 ``T x X' x Y' x Z'`` at ``factor``
+    times coarser voxels (block mode, ambiguous -> IGNORE)."""
+    coarse = grid.coarsen(factor)
+    frames = []
+    for t in range(labels.num_frames):
+        flat, values = labels.frame(t)
+        frames.append(mode_from_counts(block_counts(grid, flat, values["label"], factor)))
+    if not frames:
+        return np.zeros((0,) + coarse.shape, np.uint8)
+    return np.stack(frames).reshape((len(frames),) + coarse.shape)
+
+
+def downsample_flow(
+    flow: list[tuple[np.ndarray, np.ndarray]], grid: VoxelGrid, factor: int
+) -> np.ndarray:
+    """Per-frame GMO flows (flat indices ``M``, ``M x 3`` metres) -> float32
+    ``T x 3 x X' x Y' x Z'``: the block mean, in model-voxel units (metres / coarse voxel size);
+    zero in blocks without GMO voxels."""
+    coarse = grid.coarsen(factor)
+    result = np.zeros((len(flow), 3, coarse.num_voxels), np.float32)
+    for t, (flat, vectors) in enumerate(flow):
+        if len(flat) == 0:
+            continue
+        block = block_index(grid, flat, factor)
+        count = np.bincount(block, minlength=coarse.num_voxels)
+        occupied = count > 0
+        for axis in range(3):
+            total = np.bincount(block, weights=vectors[:, axis], minlength=coarse.num_voxels)
+            result[t, axis, occupied] = total[occupied] / count[occupied] / coarse.voxel_size
+    return result.reshape((len(flow), 3) + coarse.shape)
+
+
+def depth_image(
+    points_lidar: np.ndarray,
+    lidar_from_camera: np.ndarray,
+    intrinsic: np.ndarray,
+    size: tuple[int, int],
+    min_depth: float,
+) -> np.ndarray:
+    """LiDAR points ``P x 3`` (metres, LIDAR_TOP frame) -> depth image float32 ``H x W``
+    (metres along the camera's z axis, 0 where no point falls; the nearest point wins).
+
+    ``intrinsic`` is the 3 x 3 of the image *as the model sees it* (after resize/crop); pixel
+    (row v, column u) holds points whose projection rounds to it (pixel centres at integers)."""
+    height, width = size
+    depth_map = np.zeros((height, width), np.float32)
+    points_camera = transform_points(invert_transform(lidar_from_camera), np.asarray(points_lidar, np.float64))
+    pixels, depth = project_to_image(points_camera, intrinsic)
+    keep = np.isfinite(depth) & (depth >= min_depth)
+    pixels, depth = pixels[keep], depth[keep]
+    column = np.floor(pixels[:, 0] + 0.5).astype(np.int64)
+    row = np.floor(pixels[:, 1] + 0.5).astype(np.int64)
+    inside = (column >= 0) & (column < width) & (row >= 0) & (row < height)
+    column, row, depth = column[inside], row[inside], depth[inside]
+    if len(depth) == 0:
+        return depth_map
+    pixel = row * width + column
+    order = np.lexsort((depth, pixel))  # by pixel, then nearest first
+    first = np.ones(len(order), bool)
+    first[1:] = pixel[order][1:] != pixel[order][:-1]
+    chosen = order[first]
+    depth_map.reshape(-1)[pixel[chosen]] = depth[chosen]
+    return depth_map
+
+
+def read_lidar_points(path) -> np.ndarray:
+    """A nuScenes ``.pcd.bin`` (float32 x 5: x y z intensity ring) -> points ``P x 3`` metres."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        raw = np.fromfile(path, dtype=np.float32)
+    except FileNotFoundError:
+        raise DataError(f"{path}: LIDAR_TOP point cloud not found (is data.dataroot right?)") from None
+    if raw.size % 5:
+        raise DataError(f"{path}: {raw.size} floats is not a multiple of 5 (x y z intensity ring)")
+    return raw.reshape(-1, 5)[:, :3]

@@ -1,0 +1,54 @@
+"""``cam4docc eval``: score stored forecasts against a built root and print the paper's tables."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from cam4docc.cli import UserError
+from cam4docc.engine.evaluate import EvaluationError, evaluate, format_table
+from cam4docc.io.atomic import atomic_write_json
+from cam4docc.metrics import NORMALISATIONS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--gt", required=True, help="built label root (cam4docc build output, with index.json)")
+    parser.add_argument("--pred", required=True, help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction)")
+    parser.add_argument("--task", type=int, required=True, choices=(1, 2, 3, 4), help="evaluation task (paper: 1-4)")
+    parser.add_argument("--split", default=None, help="split of the built root to score (e.g. val); default: all")
+    parser.add_argument("--vpq", action="store_true", help="also compute 3D VPQ (predictions must store instance ids)")
+    parser.add_argument("--vpq-threshold", type=float, default=0.2, help="IoU above which a match is a TP (default 0.2)")
+    parser.add_argument(
+        "--vpq-normalisation", default="mean", choices=tuple(NORMALISATIONS),
+        help="how per-step VPQ_t combine: " + "; ".join(f"{k}: {v}" for k, v in NORMALISATIONS.items()),
+    )
+    parser.add_argument(
+        "--vpq-consistency", default="gt", choices=("gt", "both"),
+        help="gt: a GT instance must keep its predicted id (FIERY); both: a predicted id must also keep its GT instance",
+    )
+    parser.add_argument("--allow-missing", action="store_true", help="count sequences without a prediction as empty")
+    parser.add_argument("--json", default=None, metavar="FILE", help="write the result (percent) and its config here")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        result = evaluate(
+            args.gt,
+            args.pred,
+            args.task,
+            vpq=args.vpq,
+            split=args.split,
+            allow_missing=args.allow_missing,
+            iou_threshold=args.vpq_threshold,
+            vpq_normalisation=args.vpq_normalisation,
+            vpq_consistency=args.vpq_consistency,
+            progress=not args.no_progress,
+        )
+    except EvaluationError as error:
+        raise UserError(str(error)) from None
+    print(format_table(result))
+    if args.json:
+        atomic_write_json(args.json, result)
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,177 @@
+"""Evaluate stored forecasts against a built root: the paper's tables in one pass.
+
+``evaluate(gt_root, pred_dir, task)`` reads every sequence of the built root (one split or
+all), the prediction file of the same id (``cam4docc.io.write_prediction``), and feeds the
+metric objects of ``cam4docc.metrics``; ``format_table`` prints the result like the paper.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from cam4docc import io
+from cam4docc.io.labels import IGNORE, TASK_CLASSES
+from cam4docc.io.predictions import prediction_path
+from cam4docc.metrics import VPQ, MetricInputError, OccupancyIoU
+
+TASK_TITLES = {
+    1: "inflated GMO",
+    2: "fine-grained GMO",
+    3: "inflated GMO, fine-grained GSO, free space",
+    4: "fine-grained GMO, fine-grained GSO, free space",
+}
+
+
+class EvaluationError(ValueError):
+    """Ground truth and predictions cannot be evaluated together; the message names the sequence."""
+
+
+def empty_prediction(shape: tuple[int, int, int], num_frames: int, with_instances: bool) -> io.SparseFrames:
+    """An all-free forecast of ``num_frames`` frames over a grid of ``shape`` (X, Y, Z)."""
+    values = {"label": np.zeros(0, np.uint8)}
+    if with_instances:
+        values["instance"] = np.zeros(0, np.int32)
+    return io.SparseFrames.from_frames(shape, [(np.zeros(0, np.int64), values) for _ in range(num_frames)])
+
+
+def instances_of(pred: io.SparseFrames) -> io.SparseFrames:
+    """The predicted voxels that carry an instance id (> 0), payload ``instance``."""
+    frames = []
+    for t in range(pred.num_frames):
+        index, values = pred.frame(t)
+        keep = values["instance"] > 0
+        frames.append((index[keep], {"instance": values["instance"][keep]}))
+    return io.SparseFrames.from_frames(pred.shape, frames)
+
+
+def ignored_voxels(labels: io.SparseFrames) -> io.SparseFrames:
+    """The voxels the ground truth labels IGNORE (255), payload ``label``."""
+    frames = []
+    for t in range(labels.num_frames):
+        index, values = labels.frame(t)
+        keep = values["label"] == IGNORE
+        frames.append((index[keep], {"label": values["label"][keep]}))
+    return io.SparseFrames.from_frames(labels.shape, frames)
+
+
+def evaluate(
+    gt_root: str | os.PathLike,
+    pred_dir: str | os.PathLike,
+    task: int,
+    vpq: bool = False,
+    split: str | None = None,
+    allow_missing: bool = False,
+    iou_threshold: float = 0.2,
+    vpq_normalisation: str = "mean",
+    vpq_consistency: str = "gt",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score the forecasts in ``pred_dir`` against the built root ``gt_root``.
+
+    Every sequence of ``split`` (all splits when None) must have ``PRED/<id>.npz`` of the
+    same grid and Nf + 1 frames; with ``allow_missing`` a missing one counts as an all-free
+    forecast and is counted in ``missing``. Returns percentages: ``task``, ``IoU_c``,
+    ``IoU_f``, ``wIoU_f``, ``IoU_per_step`` (each {"GMO"/"GSO"/"mean": value, None =
+    undefined}), ``horizons_s`` (seconds of the per-step entries), ``sequences``, ``missing``,
+    ``undefined``, ``counts``, ``config``; and ``VPQ`` (+ ``VPQ_per_step``, counts) if ``vpq``.
+    """
+    if task not in TASK_CLASSES:
+        raise EvaluationError(f"task must be one of {tuple(TASK_CLASSES)}, got {task!r}")
+    index = io.read_index(gt_root)
+    if task != 1 and not index.has_fine:
+        raise EvaluationError(f"{gt_root}: task {task} needs fine-grained labels; this root was built without them")
+    pred_dir = Path(pred_dir)
+    if not pred_dir.is_dir():
+        raise EvaluationError(f"prediction folder {pred_dir} does not exist")
+    sequences = io.list_sequences(gt_root, split)
+    if not sequences:
+        raise EvaluationError(f"{gt_root}: no sequences{f' in split {split!r}' if split else ''}")
+    iou_metric = OccupancyIoU(task, index.num_future)
+    vpq_metric = VPQ(index.num_future, iou_threshold, vpq_normalisation, vpq_consistency) if vpq else None
+    missing: list[str] = []
+    for sequence_id in tqdm(sequences, desc=f"eval task {task}", unit="seq", disable=not progress):
+        labels = io.SequenceLabels(gt_root, sequence_id)
+        gt = labels.sparse_labels(task)
+        if prediction_path(pred_dir, sequence_id).is_file():
+            pred = io.read_sparse_prediction(pred_dir, sequence_id)
+        elif allow_missing:
+            missing.append(sequence_id)
+            pred = empty_prediction(gt.shape, gt.num_frames, with_instances=vpq)
+        else:
+            raise EvaluationError(
+                f"sequence {sequence_id!r}: no prediction {prediction_path(pred_dir, sequence_id)} "
+                "(use --allow-missing to count missing sequences as empty forecasts)"
+            )
+        try:
+            iou_metric.update(gt, pred)
+            if vpq_metric is not None:
+                if "instance" not in pred.values:
+                    raise MetricInputError("the prediction has no instance ids (write_prediction(instances=...))")
+                vpq_metric.update(labels.sparse_instances(task), instances_of(pred), ignored_voxels(gt))
+        except MetricInputError as error:
+            raise EvaluationError(f"sequence {sequence_id!r} ({prediction_path(pred_dir, sequence_id)}): {error}") from None
+    result = iou_metric.compute()
+    result["horizons_s"] = [round(index.frame_interval * t, 6) for t in range(1, index.num_future + 1)]
+    result["missing"] = len(missing)
+    result["missing_ids"] = missing
+    result["dataset"] = {"source": index.source, "version": index.version, "split": split}
+    result["config"] = {
+        "gt": str(gt_root),
+        "pred": str(pred_dir),
+        "task": task,
+        "split": split,
+        "vpq": vpq,
+        "allow_missing": allow_missing,
+        "iou_threshold": iou_threshold,
+        "vpq_normalisation": vpq_normalisation,
+        "vpq_consistency": vpq_consistency,
+    }
+    if vpq_metric is not None:
+        result.update(vpq_metric.compute())
+    return result
+
+
+def _cell(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The paper's tables of one ``evaluate`` result as text (values in percent, n/a = undefined)."""
+    horizons = result.get("horizons_s") or [float(t) for t in range(1, len(next(iter(result["IoU_per_step"].values()))) + 1)]
+    last = f"{horizons[-1]:g} s"
+    names = list(result["IoU_c"])
+    width = max(6, *(len(n) for n in names))
+    title = TASK_TITLES.get(result["task"], "")
+    lines = [f"Task {result['task']} ({title}): {result['sequences']} sequences"]
+    header = f"{'class':<{width}}  {'IoU_c':>8}  {'IoU_f (' + last + ')':>14}  {'IoU~_f':>8}"
+    lines += [header, "-" * len(header)]
+    for name in names:
+        lines.append(
+            f"{name:<{width}}  {_cell(result['IoU_c'][name]):>8}  {_cell(result['IoU_f'][name]):>14}  "
+            f"{_cell(result['wIoU_f'][name]):>8}"
+        )
+    lines.append("")
+    steps = "  ".join(f"{f'{h:g} s':>7}" for h in horizons)
+    header = f"{'IoU_f':<{width}}  {steps}"
+    lines += [header, "-" * len(header)]
+    for name in names:
+        lines.append(f"{name:<{width}}  " + "  ".join(f"{_cell(v):>7}" for v in result["IoU_per_step"][name]))
+    if "VPQ" in result:
+        options = result.get("VPQ_options", {})
+        lines += [
+            "",
+            f"VPQ (t = 0..{len(result['VPQ_per_step']) - 1}, IoU > {options.get('iou_threshold', 0.2):g}, "
+            f"normalisation {options.get('normalisation', 'mean')}): {_cell(result['VPQ'])}",
+            "VPQ_t  " + "  ".join(_cell(v) for v in result["VPQ_per_step"]),
+        ]
+    lines += [
+        "",
+        f"sequences: {result['sequences']} evaluated, {result.get('missing', 0)} missing (counted as empty); "
+        f"undefined per-class step IoUs (class absent in ground truth and prediction): {result.get('undefined', 0)}",
+    ]
+    return "\n".join(lines)

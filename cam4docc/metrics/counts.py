@@ -1,0 +1,142 @@
+"""Pure functions behind the metrics: sparse confusion counts and the paper's formulas.
+
+Everything here works on ``SparseFrames`` (flat voxel indices sorted inside each frame),
+never on dense 10 M-voxel grids: a label lookup is one ``np.searchsorted`` of the
+prediction's indices into the ground truth's. The formulas are written out in
+``docs/protocol.md``.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from cam4docc.io.labels import FREE, IGNORE
+from cam4docc.io.sparse import SparseFrames
+
+
+class MetricInputError(ValueError):
+    """Ground truth and prediction do not fit together (shape, frame count, bad indices)."""
+
+
+# --------------------------------------------------------------------------- validation
+def check_pair(gt: SparseFrames, pred: SparseFrames, num_frames: int | None = None) -> None:
+    """Raise MetricInputError unless ``gt`` and ``pred`` cover the same grid and frames."""
+    if tuple(gt.shape) != tuple(pred.shape):
+        raise MetricInputError(f"grid shape mismatch: ground truth {tuple(gt.shape)}, prediction {tuple(pred.shape)}")
+    if gt.num_frames != pred.num_frames:
+        raise MetricInputError(
+            f"frame count mismatch: ground truth has {gt.num_frames} frames (t = 0..Nf), prediction {pred.num_frames}"
+        )
+    if num_frames is not None and gt.num_frames != num_frames:
+        raise MetricInputError(f"expected {num_frames} frames (t = 0..Nf), got {gt.num_frames}")
+
+
+def check_frame_index(index: np.ndarray, num_voxels: int, what: str, t: int) -> None:
+    """Flat indices of one frame must be strictly increasing and inside the grid: duplicates
+    would count a voxel twice."""
+    if len(index) == 0:
+        return
+    if index[0] < 0 or index[-1] >= num_voxels:
+        raise MetricInputError(f"{what} frame {t}: voxel index outside the grid of {num_voxels} voxels")
+    if len(index) > 1 and not np.all(index[1:] > index[:-1]):
+        raise MetricInputError(f"{what} frame {t}: voxel indices must be strictly increasing (duplicate voxels?)")
+
+
+def values_at(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray, fill) -> np.ndarray:
+    """``values`` of the sparse frame (``sorted_index`` M, ``values`` M) at flat indices
+    ``query`` (Q,), ``fill`` where the frame has no voxel. Returns (Q,) of ``values.dtype``."""
+    out = np.full(len(query), fill, dtype=values.dtype)
+    if len(sorted_index) == 0 or len(query) == 0:
+        return out
+    position = np.searchsorted(sorted_index, query)
+    position[position == len(sorted_index)] = 0
+    hit = sorted_index[position] == query
+    out[hit] = values[position[hit]]
+    return out
+
+
+def remove_voxels(index: np.ndarray, values: np.ndarray, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the voxels of a sparse frame (``index`` M sorted, ``values`` M) that are in
+    ``removed`` (sorted flat indices)."""
+    if len(removed) == 0 or len(index) == 0:
+        return index, values
+    keep = values_at(removed, np.ones(len(removed), bool), index, False) == False  # noqa: E712
+    return index[keep], values[keep]
+
+
+# --------------------------------------------------------------------------- occupancy counts
+def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int]) -> np.ndarray:
+    """Confusion counts of one sequence.
+
+    gt: SparseFrames, payload ``label`` (uint8 class ids; IGNORE = 255; unlisted voxels FREE).
+    pred: SparseFrames, payload ``label`` (unlisted voxels FREE).
+    classes: the C class ids to score.
+    Returns int64 ``3 x C x T``: [intersection, predicted, ground truth] voxel counts per class
+    and frame, with the ground truth's IGNORE voxels removed from the prediction as well.
+    """
+    check_pair(gt, pred)
+    classes = np.asarray(classes, dtype=np.int64)
+    num_voxels = int(np.prod(gt.shape))
+    counts = np.zeros((3, len(classes), gt.num_frames), dtype=np.int64)
+    for t in range(gt.num_frames):
+        gt_index, gt_values = gt.frame(t)
+        pred_index, pred_values = pred.frame(t)
+        check_frame_index(pred_index, num_voxels, "prediction", t)
+        gt_label = np.asarray(gt_values["label"])
+        pred_label = np.asarray(pred_values["label"])
+        gt_at_pred = values_at(gt_index, gt_label, pred_index, FREE)
+        scored = gt_at_pred != IGNORE
+        predicted = np.bincount(pred_label[scored], minlength=256)
+        hit = scored & (pred_label == gt_at_pred)
+        intersection = np.bincount(pred_label[hit], minlength=256)
+        target = np.bincount(gt_label, minlength=256)
+        counts[0, :, t] = intersection[classes]
+        counts[1, :, t] = predicted[classes]
+        counts[2, :, t] = target[classes]
+    return counts
+
+
+def occupancy_counts_dense(gt: np.ndarray, pred: np.ndarray, classes: Sequence[int]) -> np.ndarray:
+    """Slow, obviously correct reference of ``occupancy_counts`` on dense ``T x X x Y x Z``
+    label arrays. Returns int64 ``3 x C x T``."""
+    counts = np.zeros((3, len(classes), gt.shape[0]), dtype=np.int64)
+    scored = gt != IGNORE
+    for c, cls in enumerate(classes):
+        for t in range(gt.shape[0]):
+            counts[0, c, t] = np.sum((pred[t] == cls) & (gt[t] == cls))
+            counts[1, c, t] = np.sum((pred[t] == cls) & scored[t])
+            counts[2, c, t] = np.sum(gt[t] == cls)
+    return counts
+
+
+# --------------------------------------------------------------------------- formulas
+def iou_from_counts(intersection: np.ndarray, predicted: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """IoU = I / (P + G - I) elementwise (fraction, float64); NaN where the union is 0
+    (the class is absent in both ground truth and prediction: undefined, not 0)."""
+    intersection = np.asarray(intersection, dtype=np.float64)
+    union = np.asarray(predicted, dtype=np.float64) + np.asarray(target, dtype=np.float64) - intersection
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, intersection / np.where(union > 0, union, 1.0), np.nan)
+
+
+def future_mean(per_step: np.ndarray) -> np.ndarray:
+    """IoU_f = (1/Nf) sum_{t=1..Nf} IoU_t over the last axis (t = 0..Nf); NaN if any term is."""
+    per_step = np.asarray(per_step, dtype=np.float64)
+    return per_step[..., 1:].mean(axis=-1)
+
+
+def weighted_future_mean(per_step: np.ndarray) -> np.ndarray:
+    """The paper's IoU~_f = (1/Nf) sum_{t=1..Nf} (1/t) sum_{k=1..t} IoU_k over the last axis
+    (t = 0..Nf); NaN if any term is."""
+    future = np.asarray(per_step, dtype=np.float64)[..., 1:]
+    steps = np.arange(1, future.shape[-1] + 1)
+    running_mean = np.cumsum(future, axis=-1) / steps
+    return running_mean.mean(axis=-1)
+
+
+def to_percent(value) -> float | None:
+    """Fraction -> percent as a plain float, None (JSON null) when undefined."""
+    value = float(value)
+    return None if not np.isfinite(value) else 100.0 * value

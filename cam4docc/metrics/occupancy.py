@@ -1,0 +1,105 @@
+"""``OccupancyIoU``: IoU_c, IoU_f, IoU~_f (``wIoU_f``) and per-step IoU, streaming and mergeable.
+
+The metric accumulates, per class and per step t = 0..Nf, the voxel counts
+(intersection, predicted, ground truth) over every sequence it sees; they are torch int64
+states summed across processes (torchmetrics ``dist_reduce_fx="sum"``), so the IoU of a
+distributed run is exactly the IoU of one process over the whole dataset. Percentages are
+formed only in ``compute`` (pooled over the dataset, as the reference implementation does).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torchmetrics import Metric
+
+from cam4docc.io.labels import CLASS_NAMES, TASK_CLASSES
+from cam4docc.io.sparse import SparseFrames
+from cam4docc.metrics.counts import (
+    check_pair,
+    future_mean,
+    iou_from_counts,
+    occupancy_counts,
+    to_percent,
+    weighted_future_mean,
+)
+
+MEAN = "mean"
+
+
+class OccupancyIoU(Metric):
+    """IoU metrics of one task (1-4) over ``num_future`` future steps.
+
+    ``update(gt, pred)``: gt SparseFrames with payload ``label`` (uint8: GMO 1, GSO 2,
+    IGNORE 255) and pred SparseFrames with payload ``label``, both over the same grid and
+    the Nf + 1 frames t = 0..Nf. ``compute()`` returns percentages (see ``summarise``).
+    """
+
+    full_state_update = False
+    is_differentiable = False
+    higher_is_better = True
+
+    def __init__(self, task: int, num_future: int, **kwargs: Any):
+        super().__init__(**kwargs)
+        if task not in TASK_CLASSES:
+            raise ValueError(f"task must be one of {tuple(TASK_CLASSES)}, got {task!r}")
+        if int(num_future) < 1:
+            raise ValueError(f"num_future must be >= 1, got {num_future!r}")
+        self.task = int(task)
+        self.num_future = int(num_future)
+        self.classes = TASK_CLASSES[self.task]
+        shape = (len(self.classes), self.num_future + 1)
+        for name in ("intersection", "predicted", "target"):
+            self.add_state(name, default=torch.zeros(shape, dtype=torch.int64), dist_reduce_fx="sum")
+        self.add_state("num_sequences", default=torch.zeros((), dtype=torch.int64), dist_reduce_fx="sum")
+
+    def update(self, gt: SparseFrames, pred: SparseFrames) -> None:  # type: ignore[override]
+        """Add one sequence (Nf + 1 frames)."""
+        check_pair(gt, pred, self.num_future + 1)
+        counts = torch.from_numpy(occupancy_counts(gt, pred, self.classes))
+        self.intersection += counts[0].to(self.intersection.device)
+        self.predicted += counts[1].to(self.predicted.device)
+        self.target += counts[2].to(self.target.device)
+        self.num_sequences += 1
+
+    def compute(self) -> dict[str, Any]:
+        return summarise(
+            self.classes,
+            self.intersection.cpu().numpy(),
+            self.predicted.cpu().numpy(),
+            self.target.cpu().numpy(),
+        ) | {"task": self.task, "sequences": int(self.num_sequences)}
+
+
+def summarise(classes, intersection: np.ndarray, predicted: np.ndarray, target: np.ndarray) -> dict[str, Any]:
+    """Pooled counts ``C x (Nf + 1)`` -> the result dictionary (percent, None = undefined).
+
+    Keys: ``IoU_c``, ``IoU_f``, ``wIoU_f`` ({class name or "mean": value}), ``IoU_per_step``
+    ({name: [IoU_t for t = 1..Nf]}), ``counts`` ({class: {intersection, predicted, gt}: lists
+    over t = 0..Nf}) and ``undefined`` (how many per-class, per-step IoUs are undefined).
+    The mean over classes is the mean of the per-class values (undefined if one is).
+    """
+    names = [CLASS_NAMES[c] for c in classes]
+    per_step = iou_from_counts(intersection, predicted, target)  # C x T, NaN = undefined
+    per_step_all = np.concatenate([per_step, per_step.mean(axis=0, keepdims=True)])
+    keys = names + [MEAN]
+    current = per_step_all[:, 0]
+    future = future_mean(per_step_all)
+    weighted = weighted_future_mean(per_step_all)
+    return {
+        "IoU_c": {k: to_percent(v) for k, v in zip(keys, current)},
+        "IoU_f": {k: to_percent(v) for k, v in zip(keys, future)},
+        "wIoU_f": {k: to_percent(v) for k, v in zip(keys, weighted)},
+        "IoU_per_step": {k: [to_percent(v) for v in row[1:]] for k, row in zip(keys, per_step_all)},
+        "counts": {
+            name: {
+                "intersection": intersection[c].tolist(),
+                "predicted": predicted[c].tolist(),
+                "gt": target[c].tolist(),
+            }
+            for c, name in enumerate(names)
+        },
+        "undefined": int(np.isnan(per_step).sum()),
+    }

@@ -1,0 +1,161 @@
+"""One sequence, from records to everything ``cam4docc.io.write_sequence`` stores.
+
+``SceneContext`` holds the per-scene work that the windows of a scene share (GMO tracks with
+gaps filled, nuScenes-Occupancy files already read); ``build_sequence`` turns one window into
+labels and metadata.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from cam4docc import geometry
+from cam4docc.build.config import BuildConfig
+from cam4docc.build.instances import scene_tracks, window_instances
+from cam4docc.build.sequences import Window
+from cam4docc.build.voxelise import (
+    OccupancyError,
+    assign_fine_instances,
+    gmo_labels,
+    load_occupancy,
+    occupancy_to_present,
+)
+from cam4docc.io.labels import IGNORE, CameraMeta, FrameMeta, InstanceMeta, SequenceMeta
+from cam4docc.io.sparse import SparseFrames
+from cam4docc.sources.records import KeyFrameRecord, SceneRecord
+
+OCC_CLASS_NAMES = {
+    1: "barrier", 2: "bicycle", 3: "bus", 4: "car", 5: "construction_vehicle", 6: "motorcycle",
+    7: "pedestrian", 8: "traffic_cone", 9: "trailer", 10: "truck", 11: "driveable_surface",
+    12: "other_flat", 13: "sidewalk", 14: "terrain", 15: "manmade", 16: "vegetation", IGNORE: "ignore",
+}
+
+
+class InputError(ValueError):
+    """An input file a sequence needs is missing or broken; the message names it."""
+
+
+@dataclasses.dataclass
+class BuiltSequence:
+    """Everything stored for one sequence, plus counts for the build summary."""
+
+    meta: SequenceMeta
+    gmo: SparseFrames
+    centres: np.ndarray  # float32 (Np + Nf + 1) x (K + 1) x 3, metres
+    fine: SparseFrames | None
+    stats: Counter
+
+
+class SceneContext:
+    """Per-scene state shared by its windows. ``dataroot``: where the records' relative paths
+    start; ``with_fine``: read nuScenes-Occupancy (each frame's ``occupancy_path``)."""
+
+    def __init__(self, scene: SceneRecord, config: BuildConfig, dataroot: str | os.PathLike, with_fine: bool):
+        if [frame.index for frame in scene.frames] != list(range(len(scene.frames))):
+            raise ValueError(f"scene {scene.name}: key frames must be in order with index 0..{len(scene.frames) - 1}")
+        self.scene = scene
+        self.config = config
+        self.dataroot = Path(dataroot)
+        self.with_fine = with_fine
+        self.grid = geometry.VoxelGrid.from_config(config.grid)
+        self.occupancy_grid = geometry.VoxelGrid.from_config(config.occupancy_grid)
+        self.tracks = scene_tracks(scene, config.include_emergency)
+        self._occupancy: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def check_inputs(self, window: Window) -> None:
+        """InputError naming the first camera, LiDAR or occupancy file of the window that is missing."""
+        for frame in (self.scene.frames[k] for k in window.frame_indices):
+            for path in [camera.path for camera in frame.cameras] + [frame.lidar_path]:
+                if not (self.dataroot / path).is_file():
+                    raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: missing file {self.dataroot / path}")
+            if self.with_fine and frame.index >= window.present:
+                if frame.occupancy_path is None or not Path(frame.occupancy_path).is_file():
+                    raise InputError(
+                        f"scene {self.scene.name}, sample {frame.sample_token}: missing occupancy file {frame.occupancy_path}"
+                    )
+
+    def occupancy(self, frame: KeyFrameRecord, window: Window) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's fine voxels (centres N x 3 float32 m in its LiDAR frame, classes N uint8),
+        read once per scene; frames before the window are forgotten (windows come in order)."""
+        for key in [k for k in self._occupancy if k < window.present]:
+            del self._occupancy[key]
+        if frame.index not in self._occupancy:
+            try:
+                self._occupancy[frame.index] = load_occupancy(frame.occupancy_path, self.occupancy_grid)
+            except OccupancyError as error:
+                raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: {error}") from None
+        return self._occupancy[frame.index]
+
+
+def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
+    """Labels and metadata of one window of ``context.scene`` (see ``cam4docc.io.labels``)."""
+    config, grid, scene = context.config, context.grid, context.scene
+    frames = [scene.frames[k] for k in window.frame_indices]
+    present = frames[window.num_past]
+    lidar_from_global = geometry.invert_transform(present.global_from_lidar)
+    instances, dropped = window_instances(context.tracks, window, lidar_from_global, config)
+    gmo, centres = gmo_labels(
+        grid, instances, window.num_past, window.num_future, config.box_mode, config.flow_centre
+    )
+    stats = Counter({"sequences": 1, "instances": len(instances), "voxels/gmo_inflated": len(gmo.index)})
+    stats.update({f"dropped_instances/{reason}": n for reason, n in dropped.items()})
+    stats.update(f"instances/{i.track.gmo_class}" for i in instances)
+
+    fine = None
+    if context.with_fine:
+        fine_frames = []
+        for t, frame in enumerate(frames[window.num_past:]):
+            points, cls = context.occupancy(frame, window)
+            present_from_lidar = lidar_from_global @ frame.global_from_lidar
+            flat, cls = occupancy_to_present(grid, points, cls, present_from_lidar)
+            cls, instance = assign_fine_instances(grid, flat, cls, instances, t, config.fine_instance_margin)
+            fine_frames.append((flat, {"cls": cls, "instance": instance}))
+        fine = SparseFrames.from_frames(grid.shape, fine_frames)
+        values, counts = np.unique(fine.values["cls"], return_counts=True)
+        stats.update({f"voxels/fine_{OCC_CLASS_NAMES[int(v)]}": int(n) for v, n in zip(values, counts)})
+        stats["voxels/fine_gmo_assigned"] += int(np.count_nonzero(fine.values["instance"]))
+
+    meta = SequenceMeta(
+        sequence_id=window.sequence_id,
+        split=scene.split,
+        scene_token=scene.token,
+        scene_name=scene.name,
+        frames=[_frame_meta(frame, t - window.num_past, lidar_from_global) for t, frame in enumerate(frames)],
+        instances=[
+            InstanceMeta(i.id, i.track.instance_token, i.track.category, i.track.gmo_class, i.first_t, i.last_t)
+            for i in instances
+        ],
+    )
+    return BuiltSequence(meta, gmo, centres, fine, stats)
+
+
+def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) -> FrameMeta:
+    global_from_lidar = frame.global_from_lidar
+    lidar_from_global = geometry.invert_transform(global_from_lidar)
+    cameras = [
+        CameraMeta(
+            channel=camera.channel,
+            path=camera.path,
+            width=int(camera.width),
+            height=int(camera.height),
+            intrinsic=np.asarray(camera.intrinsic, dtype=np.float64).tolist(),
+            # Through the camera's own ego pose: the car moves between the LiDAR sweep and the exposure.
+            lidar_from_camera=geometry.compose(lidar_from_global, camera.global_from_ego, camera.ego_from_camera).tolist(),
+        )
+        for camera in frame.cameras
+    ]
+    return FrameMeta(
+        t=t,
+        sample_token=frame.sample_token,
+        timestamp=int(frame.timestamp),
+        lidar_token=frame.lidar_token,
+        lidar_path=frame.lidar_path,
+        global_from_lidar=global_from_lidar.tolist(),
+        present_from_lidar=(present_from_global @ global_from_lidar).tolist(),
+        cameras=cameras,
+    )

@@ -1,0 +1,60 @@
+"""``cam4docc build``: build Cam4DOcc labels from nuScenes (+ nuScenes-Occupancy) or Lyft.
+
+Example::
+
+    cam4docc build --dataroot /data/nuscenes --version v1.0-trainval \\
+        --occ-root /data/nuScenes-Occupancy --out /data/cam4docc --workers 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from cam4docc.cli import UserError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataroot", required=True, help="dataset root (holds samples/, sweeps/, VERSION/)")
+    parser.add_argument("--version", required=True, help="dataset version folder, e.g. v1.0-trainval")
+    parser.add_argument("--occ-root", default=None, help="nuScenes-Occupancy root (scene_<token>/occupancy/*.npy); "
+                        "without it only inflated-GMO labels (task 1) are built")
+    parser.add_argument("--out", required=True, help="output folder of the built labels")
+    parser.add_argument("--source", default="nuscenes", help="dataset source: nuscenes | lyft")
+    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (over scenes)")
+    parser.add_argument("--shard", default="0/1", help="build only part i of n (i/n, 0-based) of the scenes")
+    parser.add_argument("--skip-bad", action="store_true",
+                        help="skip sequences with bad input (listed in the summary) instead of stopping")
+    parser.add_argument("--config", default=None, help="YAML file with a `build:` section (BuildConfig)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="build.KEY=VALUE",
+                        help="override a BuildConfig option, e.g. build.range_rule=frame (repeatable)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cam4docc.build.config import BuildConfig
+    from cam4docc.build.runner import BuildError, run_build
+    from cam4docc.build.sequences import parse_shard
+    from cam4docc.build.sources import UnknownSourceError, open_source
+    from cam4docc.config import load_section
+    from cam4docc.sources.nuscenes import SourceError
+
+    if args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
+    try:
+        shard = parse_shard(args.shard)
+        config = load_section(BuildConfig, args.config, "build", args.overrides)
+    except ValueError as error:
+        raise UserError(str(error)) from None
+    try:
+        source = open_source(args.source, args.dataroot, args.version, args.occ_root)
+        summary = run_build(source, args.out, config, workers=args.workers, shard=shard,
+                            skip_bad=args.skip_bad, progress=not args.no_progress)
+    except (SourceError, BuildError, UnknownSourceError) as error:
+        raise UserError(str(error)) from None
+    brief = {k: summary[k] for k in ("sequences", "sequences_written", "sequences_existing", "sequences_skipped",
+                                    "instances", "seconds", "sequences_per_second")}
+    print(json.dumps(brief))
+    for item in summary["skipped"]:
+        print(f"skipped {item['scene']} ({item['sequences']} sequences): {item['reason']}")
+    return 0

@@ -1,0 +1,66 @@
+"""``BuildConfig``: every choice the dataset builder makes, as named options.
+
+The defaults follow the paper where it is explicit and say what they chose where it is not
+(``docs/format.md`` lists each option beside the reference implementation's behaviour).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from cam4docc.config import GridConfig, SequenceConfig
+
+
+@dataclasses.dataclass
+class BuildConfig:
+    """Options of ``cam4docc build``; saved as ``OUT/build_config.yaml`` beside the labels.
+
+    - ``grid``: the label grid in the present LIDAR_TOP frame (metres).
+    - ``sequence``: Np past and Nf future key frames around the present one.
+    - ``box_mode``: inflated GMO voxels are those whose centres lie inside the ``oriented`` box,
+      or every voxel of the axis-aligned ``hull`` of its 8 corners (the reference's choice).
+    - ``range_rule``: an instance whose box centre leaves the grid in an output frame
+      (t = 0..Nf) is dropped as a whole (``instance``, the paper's rule 3) or only in the
+      frames where it is outside (``frame``, the reference's behaviour).
+    - ``min_visibility``: nuScenes visibility level (1: 0-40 %, 2: 40-60 %, ...). An instance
+      is dropped unless one of its annotations at t <= 0 reaches this level (rule 1: a
+      newcomer seen under 40 % only). Annotations of unknown visibility always pass.
+    - ``flow_centre``: the instance centre that backward centripetal flow points to: the
+      ``box`` centre, or ``voxel_mean``, the mean centre of its inflated voxels (the
+      reference's choice, there in coarse voxel units).
+    - ``fine_instance_margin``: metres added on every side of a valid box when assigning
+      movable-class nuScenes-Occupancy voxels to it (LiDAR-derived voxels stick out slightly).
+    - ``include_emergency``: count emergency vehicles (nuScenes ``vehicle.emergency.*``, Lyft
+      ``emergency_vehicle``) as GMO (police -> car, ambulance -> truck), as the reference did.
+    - ``occupancy_grid``: the grid of the nuScenes-Occupancy files, in each frame's LiDAR frame.
+    """
+
+    grid: GridConfig = dataclasses.field(default_factory=GridConfig)
+    sequence: SequenceConfig = dataclasses.field(default_factory=SequenceConfig)
+    box_mode: Literal["oriented", "hull"] = "oriented"
+    range_rule: Literal["instance", "frame"] = "instance"
+    min_visibility: int = 2
+    flow_centre: Literal["box", "voxel_mean"] = "box"
+    fine_instance_margin: float = 0.2
+    include_emergency: bool = True
+    occupancy_grid: GridConfig = dataclasses.field(default_factory=GridConfig)
+
+    def __post_init__(self) -> None:
+        if self.sequence.num_past < 0 or self.sequence.num_future < 0:
+            raise ValueError(f"sequence: num_past and num_future must be >= 0, got {self.sequence}")
+        if not 1 <= self.min_visibility <= 4:
+            raise ValueError(f"min_visibility must be a nuScenes visibility level 1..4, got {self.min_visibility}")
+        if self.fine_instance_margin < 0:
+            raise ValueError(f"fine_instance_margin must be >= 0 metres, got {self.fine_instance_margin}")
+
+    def label_options(self) -> dict:
+        """The options that change label content, for ``index.json``."""
+        return {
+            "box_mode": self.box_mode,
+            "range_rule": self.range_rule,
+            "min_visibility": self.min_visibility,
+            "flow_centre": self.flow_centre,
+            "fine_instance_margin": self.fine_instance_margin,
+            "include_emergency": self.include_emergency,
+        }

@@ -1,0 +1,193 @@
+"""The build run: every sequence of a source, in parallel over scenes, resumable, summarised.
+
+Resumable: a sequence whose two files exist (``io.sequence_exists``) is skipped; files are
+written atomically and deterministically, so a build killed and restarted ends with the same
+bytes as one that ran through. ``shard = (i, n)`` builds scenes i, i + n, i + 2n, ... of the
+name-sorted scene list, so n machines can share one output folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from cam4docc.build.assemble import InputError, SceneContext, build_sequence
+from cam4docc.build.config import BuildConfig
+from cam4docc.build.sequences import scene_windows, shard_of
+from cam4docc.config import save_config, to_dict
+from cam4docc.geometry import GeometryError, VoxelGrid
+from cam4docc.io.atomic import atomic_write_json
+from cam4docc.io.labels import DatasetIndex, LabelFormatError, read_index, sequence_exists, write_index, write_sequence
+
+
+class BuildError(ValueError):
+    """A build input is bad and ``skip_bad`` is off; the message names the file or record."""
+
+
+@dataclasses.dataclass
+class _State:
+    source: Any
+    out: Path
+    config: BuildConfig
+    skip_bad: bool
+
+
+_STATE: _State | None = None  # set in the parent before forking workers
+
+
+def run_build(
+    source,
+    out,
+    config: BuildConfig,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    skip_bad: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Build every sequence of ``source``'s scenes in ``shard`` into ``out``; returns the summary
+    (also written as ``out/build_summary.json``, with ``out/build_config.yaml``)."""
+    global _STATE
+    start = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_or_check_index(out, source, config)
+    save_config(config, out / "build_config.yaml")
+
+    infos = sorted(source.scenes(), key=lambda info: info.name)
+    skipped: list[dict[str, Any]] = []
+    todo, num_sequences = [], 0
+    for info in shard_of(infos, shard):
+        windows = scene_windows(info.name, info.num_frames, config.sequence.num_past, config.sequence.num_future)
+        if info.split is None:
+            skipped.append({"scene": info.name, "sequences": len(windows), "reason": "scene is in no split"})
+        elif not windows:
+            skipped.append({"scene": info.name, "sequences": 0, "reason": f"only {info.num_frames} key frames"})
+        else:
+            todo.append(info)
+            num_sequences += len(windows)
+
+    _STATE = _State(source, out, config, skip_bad)
+    stats: Counter = Counter()
+    existing = 0
+    bar = tqdm(total=num_sequences, unit="seq", desc="build", disable=not progress)
+    try:
+        if workers > 1 and len(todo) > 1 and "fork" in multiprocessing.get_all_start_methods():
+            # fork: workers share the parent's loaded devkit tables instead of re-reading them.
+            with multiprocessing.get_context("fork").Pool(min(workers, len(todo))) as pool:
+                for result in pool.imap_unordered(_build_scene, todo):
+                    existing += _collect(result, stats, skipped, bar)
+        else:
+            for info in todo:
+                existing += _collect(_build_scene(info), stats, skipped, bar)
+    finally:
+        bar.close()
+        _STATE = None
+
+    seconds = time.perf_counter() - start
+    written = stats.pop("sequences", 0)
+    summary = {
+        "source": source.name,
+        "version": source.version,
+        "dataroot": str(source.dataroot),
+        "out": str(out),
+        "shard": f"{shard[0]}/{shard[1]}",
+        "workers": workers,
+        "with_fine": bool(source.has_occupancy),
+        "scenes": len(todo),
+        "sequences": num_sequences,
+        "sequences_written": written,
+        "sequences_existing": existing,
+        "sequences_skipped": sum(item["sequences"] for item in skipped),
+        "instances": stats.pop("instances", 0),
+        "bytes_written": stats.pop("bytes", 0),
+        "instances_per_class": _group(stats, "instances/"),
+        "dropped_instances": _group(stats, "dropped_instances/"),
+        "voxels": _group(stats, "voxels/"),
+        "skipped": sorted(skipped, key=lambda item: item["scene"]),
+        "seconds": round(seconds, 3),
+        "sequences_per_second": round(written / seconds, 3) if seconds > 0 else None,
+        "config": to_dict(config),
+    }
+    name = "build_summary.json" if shard == (0, 1) else f"build_summary_shard{shard[0]}of{shard[1]}.json"
+    atomic_write_json(out / name, summary)
+    return summary
+
+
+def _group(stats: Counter, prefix: str) -> dict[str, int]:
+    return {key[len(prefix):]: int(value) for key, value in sorted(stats.items()) if key.startswith(prefix)}
+
+
+def _collect(result: dict[str, Any], stats: Counter, skipped: list, bar) -> int:
+    stats.update(result["stats"])
+    skipped.extend(result["skipped"])
+    bar.update(result["windows"])
+    return result["existing"]
+
+
+def _write_or_check_index(out: Path, source, config: BuildConfig) -> None:
+    index = DatasetIndex(
+        grid=VoxelGrid.from_config(config.grid),
+        num_past=config.sequence.num_past,
+        num_future=config.sequence.num_future,
+        source=source.name,
+        version=source.version,
+        dataroot=str(Path(source.dataroot).resolve()),
+        has_fine=bool(source.has_occupancy),
+        frame_interval=float(source.frame_interval),
+        options={**config.label_options(), "splits": source.splits},
+    )
+    if (out / "index.json").exists():
+        try:
+            old = read_index(out).to_json()
+        except LabelFormatError as error:
+            raise BuildError(f"{out}: holds a broken or foreign index.json ({error}); use a new --out") from None
+        if old != index.to_json():
+            keys = sorted(k for k in index.to_json() if old.get(k) != index.to_json()[k])
+            raise BuildError(
+                f"{out}/index.json: this folder holds a build with different {', '.join(keys)}; "
+                "use a new --out (or the same options) to resume"
+            )
+    write_index(out, index)
+
+
+def _bad(state: _State, result: dict, scene: str, sequences: list[str], error: Exception) -> None:
+    if not state.skip_bad:
+        raise BuildError(str(error)) from None
+    result["skipped"].append({"scene": scene, "sequences": len(sequences), "ids": sequences, "reason": str(error)})
+
+
+def _build_scene(info) -> dict[str, Any]:
+    """Worker: build the unfinished windows of one scene."""
+    state = _STATE
+    config = state.config
+    windows = scene_windows(info.name, info.num_frames, config.sequence.num_past, config.sequence.num_future)
+    todo = [w for w in windows if not sequence_exists(state.out, info.split, w.sequence_id)]
+    result = {"windows": len(windows), "existing": len(windows) - len(todo), "stats": Counter(), "skipped": []}
+    if not todo:
+        return result
+    from cam4docc.sources.nuscenes import SourceError
+
+    try:
+        scene = state.source.scene(info.token)
+        context = SceneContext(scene, config, state.source.dataroot, bool(state.source.has_occupancy))
+    except (SourceError, GeometryError, ValueError) as error:
+        _bad(state, result, info.name, [w.sequence_id for w in todo], error)
+        return result
+    for window in todo:
+        try:
+            context.check_inputs(window)
+            built = build_sequence(context, window)
+        except (InputError, GeometryError) as error:
+            _bad(state, result, info.name, [window.sequence_id], error)
+            continue
+        write_sequence(state.out, built.meta, built.gmo, built.centres, built.fine)
+        base = state.out / info.split / window.sequence_id
+        built.stats["bytes"] = base.with_suffix(".npz").stat().st_size + base.with_suffix(".json").stat().st_size
+        result["stats"].update(built.stats)
+    return result

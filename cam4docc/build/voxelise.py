@@ -1,0 +1,178 @@
+"""Voxel labels of one sequence: inflated GMO from boxes, instance centres, and fine-grained
+nuScenes-Occupancy labels moved into the present frame.
+
+Every function works on sparse flat indices (``cam4docc.geometry.VoxelGrid`` order); no dense
+10 M-voxel array is made. Boxes are voxelised one at a time by ``VoxelGrid.voxels_in_box``,
+whose cost grows with the box, not the grid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cam4docc import geometry
+from cam4docc.build.instances import WindowInstance
+from cam4docc.io.labels import IGNORE, OCC_MOVABLE, OCC_STATIC
+from cam4docc.io.sparse import SparseFrames
+
+#: Collision priority of fine classes when votes tie: movable > static > ignore (thin moving
+#: objects would otherwise vanish under the ground they stand on).
+FINE_PRIORITY = np.zeros(256, dtype=np.int64)
+FINE_PRIORITY[list(OCC_STATIC)] = 1
+FINE_PRIORITY[list(OCC_MOVABLE)] = 2
+_VALID_FINE = np.zeros(256, dtype=bool)
+_VALID_FINE[list(OCC_STATIC) + list(OCC_MOVABLE) + [0, IGNORE]] = True
+
+
+class OccupancyError(ValueError):
+    """A nuScenes-Occupancy file is missing or malformed; the message names the file."""
+
+
+# --------------------------------------------------------------------------- inflated GMO
+def voxelise_boxes(
+    grid: geometry.VoxelGrid, boxes: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]], mode: str = "oriented"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Voxels covered by boxes ``(id, centre (3,) m, size (w, l, h) m, rotation 3 x 3)``.
+
+    Returns sorted unique flat indices M (int64) and their ids M (uint16). A voxel covered by
+    several boxes goes to the box whose centre is nearest to the voxel centre (ties: lower id)."""
+    parts = [(grid.voxels_in_box(centre, size, rotation, mode), ident, centre) for ident, centre, size, rotation in boxes]
+    parts = [p for p in parts if len(p[0])]
+    if not parts:
+        return np.zeros(0, np.int64), np.zeros(0, np.uint16)
+    flat = np.concatenate([p[0] for p in parts])
+    ids = np.concatenate([np.full(len(p[0]), p[1], np.int64) for p in parts])
+    order = np.argsort(flat, kind="stable")
+    flat, ids = flat[order], ids[order]
+    repeated = flat[1:] == flat[:-1]
+    if repeated.any():
+        shared = np.zeros(len(flat), bool)
+        shared[1:] |= repeated
+        shared[:-1] |= repeated
+        centre_of = {p[1]: p[2] for p in parts}
+        distance = np.zeros(len(flat))
+        where = np.flatnonzero(shared)
+        box_centres = np.stack([centre_of[i] for i in ids[where]])
+        distance[where] = np.linalg.norm(grid.flat_to_centre(flat[where]) - box_centres, axis=1)
+        order = np.lexsort((ids, distance, flat))
+        flat, ids = flat[order], ids[order]
+        first = np.concatenate([[True], flat[1:] != flat[:-1]])
+        flat, ids = flat[first], ids[first]
+    return flat, ids.astype(np.uint16)
+
+
+def gmo_labels(
+    grid: geometry.VoxelGrid,
+    instances: list[WindowInstance],
+    num_past: int,
+    num_future: int,
+    box_mode: str = "oriented",
+    flow_centre: str = "box",
+) -> tuple[SparseFrames, np.ndarray]:
+    """Inflated GMO labels of frames t = 0..Nf and instance centres of t = -Np..Nf.
+
+    Returns ``SparseFrames`` (Nf + 1 frames, payload ``instance`` uint16) and ``centres``
+    float32 (Np + Nf + 1) x (K + 1) x 3 in metres, NaN where an instance has no box (row 0
+    unused). ``flow_centre="box"``: the box centre (also where the box is outside the grid);
+    ``"voxel_mean"``: the mean centre of the voxels inside its box (NaN if none)."""
+    if flow_centre not in ("box", "voxel_mean"):
+        raise ValueError(f"flow_centre must be 'box' or 'voxel_mean', got {flow_centre!r}")
+    centres = np.full((num_past + num_future + 1, len(instances) + 1, 3), np.nan, np.float32)
+    frames = []
+    for t in range(-num_past, num_future + 1):
+        for instance in instances:
+            box = instance.boxes.get(t)
+            if box is None:
+                continue
+            if flow_centre == "box":
+                centres[t + num_past, instance.id] = box.centre
+            else:
+                voxels = grid.voxels_in_box(box.centre, box.size, box.rotation, box_mode)
+                if len(voxels):
+                    centres[t + num_past, instance.id] = grid.flat_to_centre(voxels).mean(axis=0)
+        if t >= 0:
+            labelled = [i for i in instances if t in i.labelled]
+            boxes = [(i.id, i.boxes[t].centre, i.boxes[t].size, i.boxes[t].rotation) for i in labelled]
+            flat, ids = voxelise_boxes(grid, boxes, box_mode)
+            frames.append((flat, {"instance": ids}))
+    return SparseFrames.from_frames(grid.shape, frames), centres
+
+
+# --------------------------------------------------------------------------- fine labels
+def load_occupancy(path, occupancy_grid: geometry.VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Read one nuScenes-Occupancy file: rows [z, y, x, cls] (or [z, y, x, vx, vy, vz, cls]) of
+    voxel indices in ``occupancy_grid`` (that frame's LiDAR frame).
+
+    Returns voxel centres N x 3 float32 (metres, LiDAR frame) and classes N uint8, with noise
+    (class 0) already mapped to ``IGNORE``. Raises OccupancyError naming the file."""
+    try:
+        array = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise OccupancyError(f"occupancy file {path}: not found") from None
+    except (OSError, ValueError) as error:
+        raise OccupancyError(f"occupancy file {path}: cannot read: {error}") from None
+    if array.ndim != 2 or array.shape[1] not in (4, 7):
+        raise OccupancyError(f"occupancy file {path}: expected N x 4 or N x 7 rows, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise OccupancyError(f"occupancy file {path}: non-finite values")
+    zyx = array[:, :3].astype(np.int64)
+    cls = array[:, -1].astype(np.int64)
+    index = zyx[:, ::-1]
+    if len(index) and not occupancy_grid.in_range(index).all():
+        raise OccupancyError(f"occupancy file {path}: voxel indices outside the {occupancy_grid.shape} grid")
+    if len(cls) and (cls.min() < 0 or cls.max() > 255 or not _VALID_FINE[cls].all()):
+        raise OccupancyError(f"occupancy file {path}: class ids outside 0..16 (and 255)")
+    cls = cls.astype(np.uint8)
+    cls[cls == 0] = IGNORE
+    return occupancy_grid.index_to_centre(index).astype(np.float32), cls
+
+
+def occupancy_to_present(
+    grid: geometry.VoxelGrid, points: np.ndarray, cls: np.ndarray, present_from_lidar: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move fine voxels (centres N x 3 metres in their LiDAR frame, classes N uint8) into the
+    present frame and re-voxelise them on ``grid``.
+
+    Returns sorted unique flat indices M and classes M. When several voxels land in one,
+    the most frequent class wins; ties go to ``FINE_PRIORITY`` (movable > static > ignore)."""
+    index = grid.point_to_index(geometry.transform_points(present_from_lidar, points))
+    keep = grid.in_range(index)
+    flat = grid.flatten(index[keep])
+    key, counts = np.unique(flat * 256 + cls[keep], return_counts=True)
+    flat, cls = key >> 8, (key & 255).astype(np.uint8)
+    if len(flat) and np.any(flat[1:] == flat[:-1]):
+        order = np.lexsort((FINE_PRIORITY[cls], counts, flat))
+        flat, cls = flat[order], cls[order]
+        last = np.concatenate([flat[1:] != flat[:-1], [True]])
+        flat, cls = flat[last], cls[last]
+    return flat, cls
+
+
+def assign_fine_instances(
+    grid: geometry.VoxelGrid, flat: np.ndarray, cls: np.ndarray, instances: list[WindowInstance], t: int, margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Give each movable-class fine voxel of frame t the valid instance whose box (grown by
+    ``margin`` metres on every side) contains its centre, the nearest box centre when several
+    do. Movable voxels of no valid instance become ``IGNORE``.
+
+    ``flat`` M sorted flat indices, ``cls`` M uint8 -> (cls M uint8, instance M uint16)."""
+    cls = cls.copy()
+    movable = np.flatnonzero(np.isin(cls, OCC_MOVABLE))
+    movable_flat = flat[movable]
+    owner = np.zeros(len(movable), np.uint16)
+    best = np.full(len(movable), np.inf)
+    for instance in instances:
+        if t not in instance.labelled or not len(movable):
+            continue
+        box = instance.boxes[t]
+        covered = grid.voxels_in_box(box.centre, box.size + 2 * margin, box.rotation, "oriented")
+        position = np.minimum(np.searchsorted(movable_flat, covered), len(movable_flat) - 1)
+        hits = position[movable_flat[position] == covered]
+        distance = np.linalg.norm(grid.flat_to_centre(movable_flat[hits]) - box.centre, axis=1)
+        closer = distance < best[hits]
+        best[hits[closer]] = distance[closer]
+        owner[hits[closer]] = instance.id
+    instance_ids = np.zeros(len(flat), np.uint16)
+    instance_ids[movable] = owner
+    cls[movable[owner == 0]] = IGNORE
+    return cls, instance_ids

@@ -15,6 +15,7 @@ import sys
 #: name -> (module, one-line help). Order is the order of ``--help``.
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cam4docc.synthetic.cli", "write a synthetic world in the exact nuScenes (or Lyft) format"),
+    "build": ("cam4docc.build.cli", "build Cam4DOcc labels (GMO/GSO voxels, instances, flow) from a dataset"),
     "eval": ("cam4docc.engine.eval_cli", "score forecasts against built labels: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ"),
     "viz": ("cam4docc.viz.cli", "draw BEV / 3D pictures and GIFs of labels and forecasts"),
 }

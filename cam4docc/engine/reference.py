@@ -1,0 +1,174 @@
+"""Reference forecasters with no learning: upper bounds for camera methods, and a cross-check
+of the evaluation (``cam4docc predict --reference static-oracle|constant-velocity``).
+
+- ``static-oracle``: the ground-truth present (t = 0) copied to every future step; each
+  instance stays where it is.
+- ``constant-velocity``: the ground-truth present at t = 0; for t >= 1 every instance present
+  at t = 0 moves on at its last velocity (box centre at t = 0 minus at t = -1, per key frame;
+  zero for an instance first seen at t = 0), heading and size held. Inflated GMO (tasks 1, 3)
+  is voxelised from the moved box exactly like the labels (``build.voxelise.voxelise_boxes``,
+  the root's ``box_mode``), which needs the present-frame boxes in the metadata
+  (``InstanceMeta.boxes``); without them, and for fine-grained GMO (tasks 2, 4), the instance's
+  t = 0 voxels are shifted by the motion rounded to whole voxels.
+
+GSO (tasks 3, 4) is the present GSO copied to every step; moving GMO voxels win where they
+overlap it. Voxels the ground truth ignores at t = 0 are left free. Both forecasters write
+instance ids and the 3D backward centripetal flow (metres) of what they forecast.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from cam4docc import io
+from cam4docc.build.voxelise import voxelise_boxes
+from cam4docc.geometry import VoxelGrid, quaternion_to_matrix
+from cam4docc.io.atomic import atomic_write_json
+from cam4docc.io.labels import GMO, GSO, IGNORE, TASK_CLASSES
+
+KINDS = ("static-oracle", "constant-velocity")
+
+
+class ReferenceError(ValueError):
+    """A reference forecast cannot be made (unknown kind or task, labels it needs are missing)."""
+
+
+def _present(labels: io.SequenceLabels, task: int):
+    """Present-frame (t = 0) ground truth: non-ignored labels, and GMO instances with flow."""
+    index, values = labels.sparse_labels(task).frame(0)
+    keep = values["label"] != IGNORE
+    gmo_index, gmo_values = labels.sparse_instances(task).frame(0)
+    flow_index, flow = labels.flow(task)[0]
+    if not np.array_equal(flow_index, gmo_index):  # both come from sparse_instances(task)
+        raise ReferenceError(f"sequence {labels.sequence_id!r}: flow and instances of t = 0 disagree")
+    return index[keep], values["label"][keep], gmo_index, gmo_values["instance"].astype(np.int64), flow
+
+
+def _merge(grid: VoxelGrid, gmo: list[tuple[np.ndarray, np.ndarray, np.ndarray]], gso: np.ndarray):
+    """One frame from GMO parts (flat index, ids, flow M x 3) and GSO flat indices: GMO voxels
+    win over GSO, and the first part wins where GMO parts overlap. Returns (flat, payloads)."""
+    flat = np.concatenate([p[0] for p in gmo] + [np.zeros(0, np.int64)])
+    ids = np.concatenate([p[1] for p in gmo] + [np.zeros(0, np.int64)])
+    flow = np.concatenate([p[2] for p in gmo] + [np.zeros((0, 3), np.float32)])
+    flat, first = np.unique(flat, return_index=True)  # first occurrence per voxel
+    ids, flow = ids[first], flow[first]
+    gso = np.setdiff1d(gso, flat, assume_unique=True)
+    index = np.concatenate([flat, gso])
+    label = np.concatenate([np.full(len(flat), GMO, np.uint8), np.full(len(gso), GSO, np.uint8)])
+    instance = np.concatenate([ids, np.zeros(len(gso), np.int64)]).astype(np.int32)
+    flow = np.concatenate([flow, np.zeros((len(gso), 3), np.float32)]).astype(np.float32)
+    return index, {"label": label, "instance": instance, "flow": flow}
+
+
+def _shift(grid: VoxelGrid, flat: np.ndarray, metres: np.ndarray) -> np.ndarray:
+    """Flat indices moved by ``metres`` (3,) rounded to whole voxels; out-of-range ones dropped."""
+    index = grid.unflatten(flat) + np.round(np.asarray(metres) / grid.voxel_size).astype(np.int64)
+    return np.sort(grid.flatten(index[grid.in_range(index)]))
+
+
+def _box_of(instance: io.InstanceMeta, t: int) -> dict[str, Any] | None:
+    return next((b for b in instance.boxes if b.get("t") == t), None)
+
+
+def reference_forecast(labels: io.SequenceLabels, meta: io.SequenceMeta, kind: str, task: int) -> io.SparseFrames:
+    """The forecast of one sequence: SparseFrames over t = 0..Nf with payloads ``label``
+    (uint8 GMO/GSO), ``instance`` (int32, 0 = none) and ``flow`` (float32 M x 3, metres)."""
+    if kind not in KINDS:
+        raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(KINDS)})")
+    grid, num_past, num_future = labels.index.grid, labels.index.num_past, labels.index.num_future
+    index, label, gmo_index, gmo_ids, gmo_flow = _present(labels, task)
+    gso = index[label == GSO] if GSO in TASK_CLASSES[task] else np.zeros(0, np.int64)
+    centres = labels.centres.astype(np.float64)  # (Np + Nf + 1) x (K + 1) x 3, what flow points to
+    centre_now = centres[num_past]
+    velocity = centres[num_past] - centres[num_past - 1] if num_past >= 1 else np.zeros_like(centre_now)
+    velocity = np.where(np.isfinite(velocity), velocity, 0.0)
+    if kind == "static-oracle":
+        velocity = np.zeros_like(velocity)
+
+    by_id = {i.id: i for i in meta.instances}
+    box_mode = labels.index.options.get("box_mode", "oriented")
+    frames = [_merge(grid, [(gmo_index, gmo_ids, gmo_flow)], gso)]
+    for t in range(1, num_future + 1):
+        parts = []
+        for k in np.unique(gmo_ids).tolist():
+            box_now = _box_of(by_id[k], 0) if k in by_id else None
+            if kind == "constant-velocity" and task in (1, 3) and box_now is not None:
+                box_before = _box_of(by_id[k], -1)
+                box_velocity = (
+                    np.subtract(box_now["centre"], box_before["centre"]) if box_before is not None else np.zeros(3)
+                )
+                centre = np.asarray(box_now["centre"], np.float64) + t * box_velocity
+                rotation = quaternion_to_matrix(box_now["rotation"])
+                flat, _ = voxelise_boxes(grid, [(k, centre, np.asarray(box_now["size"]), rotation)], box_mode)
+            else:
+                flat = _shift(grid, gmo_index[gmo_ids == k], t * velocity[k])
+            previous_centre = centre_now[k] + (t - 1) * velocity[k]
+            flow = (previous_centre - grid.flat_to_centre(flat)).astype(np.float32)
+            parts.append((flat, np.full(len(flat), k, np.int64), flow))
+        frames.append(_merge(grid, parts, gso))
+    return io.SparseFrames.from_frames(grid.shape, frames)
+
+
+def _dense(forecast: io.SparseFrames, with_flow: bool) -> dict[str, np.ndarray]:
+    """Dense arrays for ``io.write_prediction``: occupancy, instances, flow T x 3 x X x Y x Z."""
+    arrays = {
+        "occupancy": forecast.to_dense("label", np.uint8, 0),
+        "instances": forecast.to_dense("instance", np.int32, 0),
+    }
+    if with_flow:
+        frames, voxels = forecast.num_frames, int(np.prod(forecast.shape))
+        flow = np.zeros((frames, 3, voxels), np.float32)
+        frame_of = np.repeat(np.arange(frames), np.diff(forecast.offsets))
+        for axis in range(3):
+            flow[frame_of, axis, forecast.index] = forecast.values["flow"][:, axis]
+        arrays["flow"] = flow.reshape((frames, 3) + tuple(forecast.shape))
+    return arrays
+
+
+def predict_reference(
+    gt_root: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    kind: str,
+    task: int,
+    split: str | None = None,
+    with_flow: bool = True,
+    progress: bool = True,
+) -> list[str]:
+    """Write the ``kind`` reference forecast of every sequence of ``gt_root`` (one split or
+    all) to ``out_dir`` via ``io.write_prediction`` (occupancy of the task's classes,
+    instances, and flow unless ``with_flow`` is False), plus ``out_dir/reference.json``
+    (what was run, how many sequences, seconds). Returns the sequence ids written."""
+    if kind not in KINDS:
+        raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(KINDS)})")
+    if task not in TASK_CLASSES:
+        raise ReferenceError(f"task must be one of {tuple(TASK_CLASSES)}, got {task!r}")
+    index = io.read_index(gt_root)
+    if task != 1 and not index.has_fine:
+        raise ReferenceError(f"{gt_root}: task {task} needs fine-grained labels; this root was built without them")
+    sequences = io.list_sequences(gt_root, split)
+    if not sequences:
+        raise ReferenceError(f"{gt_root}: no sequences{f' in split {split!r}' if split else ''}")
+    start = time.perf_counter()
+    for sequence_id in tqdm(sequences, desc=kind, unit="seq", disable=not progress):
+        labels = io.SequenceLabels(gt_root, sequence_id)
+        forecast = reference_forecast(labels, io.read_meta(gt_root, sequence_id), kind, task)
+        io.write_prediction(out_dir, sequence_id, **_dense(forecast, with_flow))
+    atomic_write_json(
+        Path(out_dir) / "reference.json",
+        {
+            "reference": kind,
+            "task": task,
+            "gt_root": str(gt_root),
+            "split": split,
+            "with_flow": with_flow,
+            "sequences": len(sequences),
+            "seconds": round(time.perf_counter() - start, 3),
+        },
+    )
+    return sequences

@@ -136,6 +136,11 @@ def evaluate(
     return result
 
 
+def _seconds(value: float) -> str:
+    text = f"{value:g}"
+    return f"{text}.0 s" if "." not in text and "e" not in text else f"{text} s"
+
+
 def _cell(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
@@ -143,7 +148,7 @@ def _cell(value: float | None) -> str:
 def format_table(result: dict[str, Any]) -> str:
     """The paper's tables of one ``evaluate`` result as text (values in percent, n/a = undefined)."""
     horizons = result.get("horizons_s") or [float(t) for t in range(1, len(next(iter(result["IoU_per_step"].values()))) + 1)]
-    last = f"{horizons[-1]:g} s"
+    last = _seconds(horizons[-1])
     names = list(result["IoU_c"])
     width = max(6, *(len(n) for n in names))
     title = TASK_TITLES.get(result["task"], "")
@@ -156,7 +161,7 @@ def format_table(result: dict[str, Any]) -> str:
             f"{_cell(result['wIoU_f'][name]):>8}"
         )
     lines.append("")
-    steps = "  ".join(f"{f'{h:g} s':>7}" for h in horizons)
+    steps = "  ".join(f"{_seconds(h):>7}" for h in horizons)
     header = f"{'IoU_f':<{width}}  {steps}"
     lines += [header, "-" * len(header)]
     for name in names:

@@ -10,7 +10,7 @@ from cam4docc.cli import main
 from cam4docc.geometry import VoxelGrid, yaw_to_matrix
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.viz import VizConfig, load_ground_truth, load_prediction, render_sequence
-from cam4docc.viz.bev import bev_raster, footprint, motion_arrows, time_colours, top_height, voxel_pixel
+from cam4docc.viz.bev import bev_raster, footprint, motion_arrows, time_colours, top_height, trend_arrows, voxel_pixel
 from cam4docc.viz.scene import CAMERA_LAYOUT
 
 GRID = VoxelGrid((-12.8, -12.8, -2.0), (12.8, 12.8, 2.0), 0.2)  # 128 x 128 x 20
@@ -117,6 +117,10 @@ def test_ground_truth_layers_and_arrows_follow_the_moving_car(tmp_path):
         # tail at the moving car's centre at t-1, one metre along +x (voxel quantisation aside)
         np.testing.assert_allclose(arrows[0, :2], centres[NP + t - 1, 1, :2], atol=0.15)
         np.testing.assert_allclose(arrows[0, 2:], [1.0, 0.0], atol=0.15)
+    trend = trend_arrows(gt, list(range(1, NF + 1)))  # one arrow: centre at t=0 -> centre at t=Nf
+    assert trend.shape == (1, 4)
+    np.testing.assert_allclose(trend[0, :2], centres[NP, 1, :2], atol=0.15)
+    np.testing.assert_allclose(trend[0, 2:], [NF, 0.0], atol=0.15)
     gt3 = load_ground_truth(tmp_path, SEQ, task=3)
     assert not gt3.gso_is_context and all(len(g) for g in gt3.gso)
 
@@ -167,10 +171,16 @@ def test_forecast_without_instances_groups_by_bev_components(tmp_path):
     write_forecast(pred_dir, root, with_instances=False)
     pred = load_prediction(pred_dir, SEQ, GRID)
     assert pred.instance[1] is None
+    assert len(trend_arrows(pred, list(range(1, NF + 1)))) == NF  # per-frame without ids
     for t in range(1, NF + 1):
         arrows = motion_arrows(pred, t)
         assert len(arrows) == 1
         np.testing.assert_allclose(arrows[0, 2:], [1.0, 0.0], atol=0.15)
+    occupancy = io.read_labels(root, SEQ, 1)
+    flow = np.full((NF + 1, 3) + GRID.shape, np.nan, np.float32)  # a broken forecast: NaN flow
+    io.write_prediction(pred_dir, SEQ, occupancy, flow=flow)
+    broken = load_prediction(pred_dir, SEQ, GRID)
+    assert all(np.isfinite(f).all() for f in broken.flow) and len(motion_arrows(broken, 1)) == 0
     write_forecast(pred_dir, root, with_flow=False)
     assert len(motion_arrows(load_prediction(pred_dir, SEQ, GRID), 2)) == 0
 

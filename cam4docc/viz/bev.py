@@ -15,7 +15,8 @@ from cam4docc.viz.scene import OccupancyLayers
 
 BACKGROUND = np.array([255, 255, 255], np.uint8)
 #: GSO is drawn in greys by the height of its top voxel: ground light, tall structures dark.
-GSO_GREY_LOW, GSO_GREY_HIGH = 215, 120
+GSO_GREY_LOW, GSO_GREY_HIGH = 230, 110
+GSO_GREY_SPAN = 3.0  # metres above the ground at which GSO reaches the darkest grey
 #: The sequential colour map of time: t = 1 dark .. t = Nf light.
 TIME_COLORMAP = "viridis"
 
@@ -75,7 +76,11 @@ def bev_raster(layers: OccupancyLayers, frames: list[int], colours: np.ndarray) 
     if gso:
         height = top_height(np.concatenate(gso), grid)
         occupied = height >= 0
-        fraction = height[occupied] / max(nz - 1, 1)
+        # Grey by height above the ground (the 10th percentile of column tops), over GSO_GREY_SPAN
+        # metres: the road stays light, kerbs and buildings darken.
+        ground = np.percentile(height[occupied], 10) if occupied.any() else 0
+        span = max(GSO_GREY_SPAN / grid.voxel_size, 1.0)
+        fraction = np.clip((height[occupied] - ground) / span, 0.0, 1.0)
         grey = np.round(GSO_GREY_LOW + (GSO_GREY_HIGH - GSO_GREY_LOW) * fraction).astype(np.uint8)
         image[occupied] = grey[:, None]
     for i in reversed(range(len(frames))):
@@ -95,26 +100,46 @@ def instance_groups(layers: OccupancyLayers, t: int) -> np.ndarray:
     return labelled.reshape(-1)[columns(layers.gmo[t], grid)].astype(np.int64)
 
 
-def motion_arrows(layers: OccupancyLayers, t: int, min_motion: float = 0.3) -> np.ndarray:
+def motion_arrows(layers: OccupancyLayers, t: int, min_motion: float = 0.3, with_groups: bool = False):
     """The motion of each object from t-1 to t, as float ``K x 4`` rows (tail x, tail y,
     dx, dy) in metres: tail = its centre at t-1 (mean voxel centre + mean backward flow),
     head = its centre at t (mean voxel centre). Objects moving less than ``min_motion``
-    metres in BEV, and layers without flow, give no arrow."""
+    metres in BEV, and layers without flow, give no arrow. With ``with_groups`` also returns
+    the ``K`` group ids (instance ids, or per-frame BEV components; see ``instance_groups``)."""
     flow = layers.flow[t]
+    empty = (np.zeros((0, 4)), np.zeros(0, np.int64))
     if flow is None or len(layers.gmo[t]) == 0:
-        return np.zeros((0, 4))
+        return empty if with_groups else empty[0]
     groups = instance_groups(layers, t)
     keep = groups > 0
     groups, centres, flow = groups[keep], layers.grid.flat_to_centre(layers.gmo[t][keep])[:, :2], flow[keep, :2]
-    if len(groups) == 0:
-        return np.zeros((0, 4))
     unique, inverse, counts = np.unique(groups, return_inverse=True, return_counts=True)
     mean_centre = np.zeros((len(unique), 2))
     mean_flow = np.zeros((len(unique), 2))
     np.add.at(mean_centre, inverse, centres)
     np.add.at(mean_flow, inverse, flow)
-    mean_centre /= counts[:, None]
-    mean_flow /= counts[:, None]
+    mean_centre /= np.maximum(counts, 1)[:, None]
+    mean_flow /= np.maximum(counts, 1)[:, None]
     moving = np.linalg.norm(mean_flow, axis=1) >= min_motion
     tail = mean_centre[moving] + mean_flow[moving]
-    return np.concatenate([tail, -mean_flow[moving]], axis=1)
+    arrows = np.concatenate([tail, -mean_flow[moving]], axis=1)
+    return (arrows, unique[moving]) if with_groups else arrows
+
+
+def trend_arrows(layers: OccupancyLayers, frames: list[int], min_motion: float = 0.3) -> np.ndarray:
+    """One arrow per moving object over ``frames``, float ``K x 4`` (tail x, tail y, dx, dy)
+    metres: from its centre before the first frame it moves in to its centre at the last.
+    Needs instance ids to follow an object across frames; without them (BEV components are
+    per frame) it returns the per-frame arrows of ``motion_arrows``."""
+    per_frame = [motion_arrows(layers, t, min_motion, with_groups=True) for t in frames]
+    if not per_frame:
+        return np.zeros((0, 4))
+    if any(layers.instance[t] is None for t in frames):
+        return np.concatenate([arrows for arrows, _ in per_frame])
+    tails, heads = {}, {}
+    for arrows, groups in per_frame:  # frames in time order: keep the first tail, the last head
+        for arrow, group in zip(arrows, groups.tolist()):
+            tails.setdefault(group, arrow[:2])
+            heads[group] = arrow[:2] + arrow[2:]
+    rows = [np.concatenate([tails[g], heads[g] - tails[g]]) for g in sorted(tails)]
+    return np.array(rows).reshape(-1, 4)

@@ -15,8 +15,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Polygon
+from matplotlib.ticker import MaxNLocator
 
-from cam4docc.viz.bev import bev_raster, motion_arrows, time_colours
+from cam4docc.viz.bev import bev_raster, time_colours, trend_arrows
 from cam4docc.viz.scene import CAMERA_LAYOUT, OccupancyLayers
 
 ARROW_COLOUR = "#e41a1c"
@@ -69,15 +70,14 @@ def draw_bev(ax, layers: OccupancyLayers, frames: list[int], colours: np.ndarray
     image = bev_raster(layers, frames, colours)
     extent = (grid.lower[0], grid.upper[0], grid.lower[1], grid.upper[1])
     ax.imshow(image, extent=extent, interpolation="nearest", origin="upper")
-    arrows = [motion_arrows(layers, t, config.min_motion) for t in frames]
-    arrows = np.concatenate(arrows) if arrows else np.zeros((0, 4))
+    arrows = trend_arrows(layers, frames, config.min_motion)
     if len(arrows):
         ax.quiver(arrows[:, 0], arrows[:, 1], arrows[:, 2], arrows[:, 3], color=ARROW_COLOUR,
-                  angles="xy", scale_units="xy", scale=1.0, width=0.004, headwidth=4, headlength=4.5,
-                  headaxislength=4, zorder=3)
+                  angles="xy", scale_units="xy", scale=1.0, width=0.006, headwidth=3.5, headlength=4,
+                  headaxislength=3.5, zorder=3)
     ax.add_patch(Polygon(ego_outline(forward_xy), closed=True, color="black", zorder=4))
-    ax.set_xlim(-config.bev_range, config.bev_range)
-    ax.set_ylim(-config.bev_range, config.bev_range)
+    ax.set_xlim(max(-config.bev_range, grid.lower[0]), min(config.bev_range, grid.upper[0]))
+    ax.set_ylim(max(-config.bev_range, grid.lower[1]), min(config.bev_range, grid.upper[1]))
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -92,7 +92,7 @@ def draw_3d(ax, layers: OccupancyLayers, frames: list[int], colours: np.ndarray,
     rng = np.random.default_rng(seed)
     crop = config.crop_3d
 
-    def cropped(flat: np.ndarray, limit: int) -> np.ndarray:
+    def cropped(flat: np.ndarray, limit: int) -> np.ndarray:  # centres N x 3 within the crop
         centres = grid.flat_to_centre(flat) if len(flat) else np.zeros((0, 3))
         centres = centres[(np.abs(centres[:, 0]) < crop) & (np.abs(centres[:, 1]) < crop)]
         if len(centres) > limit:
@@ -104,14 +104,23 @@ def draw_3d(ax, layers: OccupancyLayers, frames: list[int], colours: np.ndarray,
         points = cropped(np.unique(np.concatenate(gso)), config.max_gso_points_3d)
         ax.scatter(points[:, 0], points[:, 1], points[:, 2], s=0.3, c=[GSO_POINT_COLOUR], depthshade=False,
                    alpha=0.5, linewidths=0)
-    for i in reversed(range(len(frames))):
-        points = cropped(layers.gmo[frames[i]], config.max_points_3d)
-        if len(points):
-            ax.scatter(points[:, 0], points[:, 1], points[:, 2], s=1.5, c=[colours[i]], depthshade=False,
-                       linewidths=0)
+    # One point per voxel, in the colour of the earliest frame that occupies it (as in the BEV),
+    # all in one collection so matplotlib depth-sorts the points rather than whole frames.
+    flat = np.concatenate([layers.gmo[t] for t in frames]) if frames else np.zeros(0, np.int64)
+    frame_of = np.repeat(np.arange(len(frames)), [len(layers.gmo[t]) for t in frames])
+    flat, first = np.unique(flat, return_index=True)
+    frame_of = frame_of[first]
+    if len(flat):
+        centres = grid.flat_to_centre(flat)
+        inside = np.flatnonzero((np.abs(centres[:, 0]) < crop) & (np.abs(centres[:, 1]) < crop))
+        limit = config.max_points_3d * max(len(frames), 1)
+        if len(inside) > limit:
+            inside = np.sort(rng.choice(inside, limit, replace=False))
+        ax.scatter(centres[inside, 0], centres[inside, 1], centres[inside, 2], s=1.5,
+                   c=np.asarray(colours)[frame_of[inside]], depthshade=False, linewidths=0)
     ax.scatter([0.0], [0.0], [0.0], s=25, c="black", marker="^")
-    ax.set_xlim(-crop, crop)
-    ax.set_ylim(-crop, crop)
+    ax.set_xlim(max(-crop, grid.lower[0]), min(crop, grid.upper[0]))
+    ax.set_ylim(max(-crop, grid.lower[1]), min(crop, grid.upper[1]))
     ax.set_zlim(grid.lower[2], grid.upper[2])
     ax.set_box_aspect((2 * crop, 2 * crop, 2.0 * (grid.upper[2] - grid.lower[2])))
     ax.view_init(elev=38, azim=-110)
@@ -119,6 +128,7 @@ def draw_3d(ax, layers: OccupancyLayers, frames: list[int], colours: np.ndarray,
     ax.set_ylabel("y (m)", fontsize=8)
     ax.set_zlabel("z (m)", fontsize=8)
     ax.tick_params(labelsize=7)
+    ax.zaxis.set_major_locator(MaxNLocator(3))
     ax.set_title(title, fontsize=11)
 
 
@@ -152,10 +162,13 @@ def sequence_figure(
     camera_rows = 2 if images else 0
     layers = [gt] + ([pred] if pred is not None else [])
     rows = camera_rows + (2 if pred is not None else 1)
-    heights = [1.0] * camera_rows + [3.4] * (rows - camera_rows)
-    figure = Figure(figsize=(15, sum(heights) * 1.45 + 0.6), dpi=config.dpi)
+    # inches: a camera spans a third of the 15-inch width at 16:9; BEV and 3D rows near square
+    heights = [2.5] * camera_rows + ([7.0, 6.0] if pred is not None else [7.0])
+    total = sum(heights) + 1.0
+    figure = Figure(figsize=(15, total), dpi=config.dpi)
     FigureCanvasAgg(figure)
-    spec = figure.add_gridspec(rows, 6, height_ratios=heights, hspace=0.28, wspace=0.35)
+    spec = figure.add_gridspec(rows, 6, height_ratios=heights, hspace=0.3, wspace=0.4,
+                               top=1 - 0.8 / total, bottom=0.3 / total, left=0.05, right=0.97)
     if images:
         draw_cameras(figure, spec, images, 0)
     with_gso = any(len(g) for layer in layers for g in layer.gso)
@@ -172,7 +185,7 @@ def sequence_figure(
         if i == 0:
             bev_ax.legend(handles=time_legend(len(frames), frame_interval, colours, with_gso), loc="upper right",
                           fontsize=7, framealpha=0.85)
-    figure.suptitle(title, fontsize=13)
+    figure.suptitle(title, fontsize=13, y=1 - 0.25 / total)
     return figure
 
 

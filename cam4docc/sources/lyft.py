@@ -1,0 +1,333 @@
+"""Lyft Level 5 source: read a Lyft download through ``lyft_dataset_sdk.LyftDataset`` into the
+plain records of ``cam4docc.sources.records`` (the same records the nuScenes adapter yields), so
+the builder runs unchanged with ``--source lyft``.
+
+What differs from nuScenes, and what this adapter does about it (``docs/lyft.md``):
+
+- Key frames are 5 Hz (``FRAME_INTERVAL`` = 0.2 s): a 7-frame sequence spans 0.8 s of future.
+- Categories are flat names (``car``, ``other_vehicle``, ...), passed on as they are; the
+  builder's ``cam4docc.build.classes.gmo_class`` maps them to GMO (``animal`` is not GMO).
+- There is no camera-visibility annotation. ``BoxRecord.visibility`` is filled by a named
+  substitute rule (``LyftOptions.visibility``), on the nuScenes scale 1..4 (1 = under 40 %), so
+  the builder's "first seen in the past with visibility < 40 %" rule applies as written:
+  ``image_fraction`` (default): the fraction of a lattice of points filling the box that
+  projects, in front of the camera, into at least one of the six surround images (no
+  occlusion reasoning; the lidar has none either for a box that is merely out of view);
+  ``lidar_points``: level 4 when the box holds >= ``min_lidar_points`` lidar points, else 1;
+  ``none``: unknown (None), every box counts as visible.
+- There is no official train/val split. ``split_scenes`` gives the paper's 130 / 50 scenes by a
+  seeded permutation of the sorted scene names (or any list of names from a file).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import os
+from pathlib import Path
+from typing import Iterator, Literal, Mapping, Sequence
+
+import numpy as np
+import yaml
+
+from cam4docc.geometry import (
+    GeometryError,
+    box_sample_points,
+    invert_transform,
+    pose_record_to_transform,
+    project_to_image,
+    quaternion_to_matrix,
+    transform_points,
+)
+from cam4docc.sources.records import BoxRecord, CameraRecord, KeyFrameRecord, SceneRecord
+
+NAME = "lyft"
+#: Seconds between Lyft key frames (5 Hz).
+FRAME_INTERVAL = 0.2
+#: The six surround cameras (CAM_FRONT_ZOOMED is not used), in nuScenes' usual order.
+CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+LIDAR = "LIDAR_TOP"
+#: Lyft's nine annotated categories. Which are GMO (all but ``animal``), and as which of the
+#: paper's eight classes, is decided by the builder (``cam4docc.build.classes.gmo_class``).
+CATEGORIES = (
+    "car", "truck", "bus", "other_vehicle", "emergency_vehicle", "motorcycle", "bicycle", "pedestrian", "animal",
+)
+#: The paper's split of Lyft's 180 annotated scenes.
+PAPER_SPLIT = {"train": 130, "val": 50}
+VisibilityRule = Literal["image_fraction", "lidar_points", "none"]
+VISIBILITY_RULES = ("image_fraction", "lidar_points", "none")
+
+
+class LyftSourceError(ValueError):
+    """The Lyft download, a table record or an option is not usable; the message names it."""
+
+
+@dataclasses.dataclass
+class LyftOptions:
+    """How to read a Lyft download (all named options of ``cam4docc build --source lyft``)."""
+
+    json_dir: str | None = None  # folder of the JSON tables; default <data_path>/<version>, else <data_path>/data
+    split_file: str | None = None  # JSON/YAML {split: [scene names]}; default: the seeded 130 / 50 split
+    split_seed: int = 0  # permutation seed of the default split
+    visibility: VisibilityRule = "image_fraction"
+    visibility_points_per_axis: int = 5  # lattice of 5^3 = 125 points per box for image_fraction
+    min_lidar_points: int = 1  # for visibility = lidar_points
+    frame_interval: float = FRAME_INTERVAL  # expected key-frame spacing (s), checked per scene
+    cameras: tuple[str, ...] = CAMERAS
+
+    def __post_init__(self) -> None:
+        if self.visibility not in VISIBILITY_RULES:
+            raise LyftSourceError(f"lyft option visibility={self.visibility!r}: expected one of {VISIBILITY_RULES}")
+        if self.visibility_points_per_axis < 1 or self.min_lidar_points < 0 or self.frame_interval <= 0:
+            raise LyftSourceError(f"lyft options: bad value in {self}")
+
+
+# --------------------------------------------------------------------------- split
+def split_scenes(
+    names: Sequence[str], split_file: str | os.PathLike | None = None, seed: int = 0
+) -> dict[str, str]:
+    """Scene name -> split (``train`` / ``val`` / whatever the file names).
+
+    Without ``split_file``: the sorted names are permuted with ``numpy.random.default_rng(seed)``
+    and the first ``round(n * 130 / 180)`` are ``train``, the rest ``val``: exactly 130 / 50 on
+    the full 180-scene release, the same proportion on a subset. With ``split_file`` (JSON or
+    YAML ``{split: [scene names]}``): exactly those; a name that is not in the dataset is an error,
+    and scenes the file does not list are left out.
+    """
+    names = sorted(names)
+    if split_file is None:
+        order = np.random.default_rng(seed).permutation(len(names))
+        num_train = int(round(len(names) * PAPER_SPLIT["train"] / sum(PAPER_SPLIT.values())))
+        return {names[i]: ("train" if rank < num_train else "val") for rank, i in enumerate(order)}
+    path = Path(split_file)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as error:
+        raise LyftSourceError(f"lyft split file {path}: cannot read: {error}") from None
+    if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
+        raise LyftSourceError(f"lyft split file {path}: expected a mapping {{split: [scene names]}}")
+    known, result = set(names), {}
+    for split, members in data.items():
+        for name in members:
+            if name not in known:
+                raise LyftSourceError(f"lyft split file {path}: scene {name!r} ({split}) is not in the dataset")
+            if name in result:
+                raise LyftSourceError(f"lyft split file {path}: scene {name!r} is in both {result[name]} and {split}")
+            result[name] = str(split)
+    return result
+
+
+# --------------------------------------------------------------------------- visibility
+def image_fraction(
+    boxes: Sequence[Mapping], cameras: Sequence[CameraRecord], points_per_axis: int = 5, min_depth: float = 0.1
+) -> np.ndarray:
+    """Fraction (N,) in [0, 1] of each box that is seen by at least one camera.
+
+    boxes: N records with ``translation`` (3,) m, ``size`` (w, l, h) m, ``rotation`` (w, x, y, z),
+    all in the global frame. Each box is filled with ``points_per_axis**3`` points; a point counts
+    when, in some camera, it is at least ``min_depth`` m in front and projects inside the image.
+    """
+    if not boxes:
+        return np.zeros(0)
+    points = np.stack(
+        [
+            box_sample_points(b["translation"], b["size"], quaternion_to_matrix(b["rotation"]), points_per_axis)
+            for b in boxes
+        ]
+    )  # N x P x 3, global
+    flat = points.reshape(-1, 3)
+    seen = np.zeros(len(flat), dtype=bool)
+    for camera in cameras:
+        camera_from_global = invert_transform(camera.global_from_ego @ camera.ego_from_camera)
+        pixels, depth = project_to_image(transform_points(camera_from_global, flat), camera.intrinsic)
+        with np.errstate(invalid="ignore"):
+            inside = (
+                (depth >= min_depth)
+                & (pixels[:, 0] >= 0) & (pixels[:, 0] < camera.width)
+                & (pixels[:, 1] >= 0) & (pixels[:, 1] < camera.height)
+            )
+        seen |= inside
+    return seen.reshape(points.shape[:2]).mean(axis=1)
+
+
+def fraction_to_visibility_level(fraction: np.ndarray) -> np.ndarray:
+    """Visible fraction(s) in [0, 1] -> nuScenes visibility levels 1..4 (0-40 %, 40-60 %,
+    60-80 %, 80-100 %), int64 of the same shape."""
+    return 1 + np.searchsorted(np.array([0.4, 0.6, 0.8]), np.asarray(fraction), side="right")
+
+
+# --------------------------------------------------------------------------- the source
+def resolve_json_dir(data_path: str | os.PathLike, version: str | None, json_dir: str | None) -> Path:
+    """Where the JSON tables are: ``json_dir`` (relative to ``data_path`` unless absolute), else
+    ``<data_path>/<version>`` (the official ``v1.01-train`` layout), else ``<data_path>/data``."""
+    data_path = Path(data_path)
+    if json_dir is not None:
+        path = Path(json_dir)
+        return path if path.is_absolute() else data_path / path
+    candidates = ([data_path / version] if version else []) + [data_path / "data"]
+    for candidate in candidates:
+        if (candidate / "scene.json").is_file():
+            return candidate
+    tried = ", ".join(str(c) for c in candidates)
+    raise LyftSourceError(f"lyft {data_path}: no scene.json in {tried}; pass the table folder with json_dir")
+
+
+class LyftSource:
+    """A Lyft Level 5 download, read with the official ``LyftDataset``.
+
+    ``data_path``: the folder holding ``images/``, ``lidar/``, ``maps/`` (sample_data and map
+    filenames are relative to it); the JSON tables are found by ``resolve_json_dir``.
+    """
+
+    name = NAME
+    has_fine = False  # no occupancy labels: task 1 only
+    frame_interval = FRAME_INTERVAL
+
+    def __init__(self, data_path: str | os.PathLike, version: str | None = None, options: LyftOptions | None = None):
+        self.options = options or LyftOptions()
+        self.frame_interval = self.options.frame_interval
+        self.data_path = Path(data_path)
+        self.version = version or "lyft"
+        if not self.data_path.is_dir():
+            raise LyftSourceError(f"lyft data_path {self.data_path}: not a folder")
+        self.json_path = resolve_json_dir(self.data_path, version, self.options.json_dir)
+        self.lyft = open_lyft(self.data_path, self.json_path)
+        self._splits = split_scenes(
+            [s["name"] for s in self.lyft.scene], self.options.split_file, self.options.split_seed
+        )
+
+    @property
+    def dataroot(self) -> str:
+        return str(self.data_path)
+
+    def scene_names(self, split: str | None = None) -> list[str]:
+        """Sorted names of the scenes of ``split`` (all assigned scenes when None)."""
+        return sorted(n for n, s in self._splits.items() if split is None or s == split)
+
+    def scenes(self, split: str | None = None) -> Iterator[SceneRecord]:
+        """The scenes of ``split`` (``train`` / ``val`` / all when None), by name, as records."""
+        by_name = {scene["name"]: scene for scene in self.lyft.scene}
+        for name in self.scene_names(split):
+            yield self.read_scene(by_name[name])
+
+    def read_scene(self, scene: Mapping) -> SceneRecord:
+        """One ``scene`` table record -> SceneRecord with all its key frames in time order."""
+        frames, token, index = [], scene["first_sample_token"], 0
+        while token:
+            sample = self._get("sample", token, f"scene {scene['name']}")
+            frames.append(self.read_key_frame(sample, index))
+            token, index = sample["next"], index + 1
+        self._check_interval(scene, frames)
+        return SceneRecord(scene["token"], scene["name"], self._splits.get(scene["name"], ""), tuple(frames))
+
+    def read_key_frame(self, sample: Mapping, index: int) -> KeyFrameRecord:
+        what = f"lyft sample {sample['token']}"
+        missing = [c for c in (LIDAR, *self.options.cameras) if c not in sample["data"]]
+        if missing:
+            raise LyftSourceError(f"{what}: no key-frame sample_data for {', '.join(missing)}")
+        lidar = self._get("sample_data", sample["data"][LIDAR], what)
+        cameras = tuple(self.read_camera(sample["data"][c], what) for c in self.options.cameras)
+        annotations = [self._get("sample_annotation", t, what) for t in sample["anns"]]
+        return KeyFrameRecord(
+            sample_token=sample["token"],
+            index=index,
+            timestamp=int(round(float(sample["timestamp"]))),
+            lidar_token=lidar["token"],
+            lidar_path=lidar["filename"],
+            global_from_ego=self._pose("ego_pose", lidar["ego_pose_token"], what),
+            ego_from_lidar=self._pose("calibrated_sensor", lidar["calibrated_sensor_token"], what),
+            cameras=cameras,
+            boxes=self.read_boxes(annotations, cameras, what),
+        )
+
+    def read_camera(self, token: str, what: str) -> CameraRecord:
+        record = self._get("sample_data", token, what)
+        calibration = self._get("calibrated_sensor", record["calibrated_sensor_token"], what)
+        intrinsic = np.asarray(calibration.get("camera_intrinsic") or [], dtype=np.float64)
+        if intrinsic.shape != (3, 3) or not np.all(np.isfinite(intrinsic)):
+            raise LyftSourceError(f"{what}: calibrated_sensor {calibration['token']} has no 3 x 3 camera_intrinsic")
+        return CameraRecord(
+            token=record["token"],
+            channel=record["channel"],
+            path=record["filename"],
+            width=int(record["width"]),
+            height=int(record["height"]),
+            timestamp=int(round(float(record["timestamp"]))),
+            intrinsic=intrinsic,
+            ego_from_camera=self._pose("calibrated_sensor", calibration["token"], what),
+            global_from_ego=self._pose("ego_pose", record["ego_pose_token"], what),
+        )
+
+    def read_boxes(self, annotations: list[Mapping], cameras: Sequence[CameraRecord], what: str) -> tuple[BoxRecord, ...]:
+        rule = self.options.visibility
+        if rule == "image_fraction":
+            levels = fraction_to_visibility_level(
+                image_fraction(annotations, cameras, self.options.visibility_points_per_axis)
+            ).tolist()
+        elif rule == "lidar_points":
+            levels = [4 if int(a.get("num_lidar_pts", 0)) >= self.options.min_lidar_points else 1 for a in annotations]
+        else:
+            levels = [None] * len(annotations)
+        boxes = []
+        for annotation, level in zip(annotations, levels):
+            translation, size = (np.asarray(annotation[k], dtype=np.float64) for k in ("translation", "size"))
+            rotation = np.asarray(annotation["rotation"], dtype=np.float64)
+            if translation.shape != (3,) or size.shape != (3,) or rotation.shape != (4,) or not (
+                np.all(np.isfinite(translation)) and np.all(np.isfinite(size)) and np.all(size > 0)
+            ):
+                raise LyftSourceError(f"{what}: sample_annotation {annotation['token']} has a malformed box")
+            boxes.append(
+                BoxRecord(
+                    annotation_token=annotation["token"],
+                    instance_token=annotation["instance_token"],
+                    category=annotation["category_name"],
+                    visibility=level,
+                    translation=translation,
+                    size=size,
+                    rotation=rotation,
+                    num_lidar_pts=int(annotation.get("num_lidar_pts", 0)),
+                )
+            )
+        return tuple(boxes)
+
+    # ------------------------------------------------------------------ helpers
+    def _get(self, table: str, token: str, what: str) -> dict:
+        try:
+            return self.lyft.get(table, token)
+        except KeyError:
+            raise LyftSourceError(f"{what}: {table} token {token!r} not found in {self.json_path}") from None
+
+    def _pose(self, table: str, token: str, what: str) -> np.ndarray:
+        try:
+            return pose_record_to_transform(self._get(table, token, what), table)
+        except GeometryError as error:
+            raise LyftSourceError(f"{what}: {error}") from None
+
+    def _check_interval(self, scene: Mapping, frames: list[KeyFrameRecord]) -> None:
+        if len(frames) < 2:
+            return
+        measured = float(np.median(np.diff([f.timestamp for f in frames]))) * 1e-6
+        if abs(measured - self.frame_interval) > 0.25 * self.frame_interval:
+            raise LyftSourceError(
+                f"lyft scene {scene['name']}: key frames are {measured:.3f} s apart, not the expected "
+                f"{self.frame_interval:.3f} s (5 Hz); set the frame_interval option if this is intended"
+            )
+
+
+def open_lyft(data_path: str | os.PathLike, json_path: str | os.PathLike):
+    """``LyftDataset(data_path, json_path)``, quietly, with its failures as LyftSourceError."""
+    from lyft_dataset_sdk.lyftdataset import LyftDataset
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            return LyftDataset(data_path=str(data_path), json_path=str(json_path), verbose=False)
+    except FileNotFoundError as error:
+        raise LyftSourceError(f"lyft tables in {json_path}: {error.strerror}: {error.filename}") from None
+    except json.JSONDecodeError as error:
+        raise LyftSourceError(f"lyft tables in {json_path}: broken JSON: {error}") from None
+    except AssertionError as error:  # the SDK asserts that each map file exists
+        raise LyftSourceError(f"lyft {data_path}: {error}") from None
+    except (KeyError, IndexError) as error:  # a dangling token in the reverse index
+        raise LyftSourceError(f"lyft tables in {json_path}: a record refers to a missing token {error}") from None

@@ -127,11 +127,24 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
         scene_name=scene.name,
         frames=[_frame_meta(frame, t - window.num_past, lidar_from_global) for t, frame in enumerate(frames)],
         instances=[
-            InstanceMeta(i.id, i.track.instance_token, i.track.category, i.track.gmo_class, i.first_t, i.last_t)
+            InstanceMeta(
+                i.id, i.track.instance_token, i.track.category, i.track.gmo_class, i.first_t, i.last_t,
+                boxes=[_box_meta(t, box) for t, box in sorted(i.boxes.items())],
+            )
             for i in instances
         ],
     )
     return BuiltSequence(meta, gmo, centres, fine, stats)
+
+
+def _box_meta(t: int, box) -> dict:
+    """A present-frame box as InstanceMeta stores it (0.1 mm / 1e-6 precision keeps the JSON small)."""
+    return {
+        "t": t,
+        "centre": np.round(box.centre, 4).tolist(),
+        "size": np.round(box.size, 4).tolist(),
+        "rotation": np.round(geometry.matrix_to_quaternion(box.rotation), 6).tolist(),
+    }
 
 
 def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) -> FrameMeta:

@@ -14,11 +14,12 @@ Bad input raises ``cam4docc.sources.nuscenes.SourceError`` naming the file or re
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 
-#: name -> "module:class". The Lyft adapter is written against the same contract.
+#: name -> "module:callable(dataroot, version, occ_root=None)" returning a source.
 SOURCES = {
     "nuscenes": "cam4docc.sources.nuscenes:NuScenesSource",
-    "lyft": "cam4docc.sources.lyft:LyftSource",
+    "lyft": "cam4docc.build.sources:open_lyft_source",
 }
 
 
@@ -38,3 +39,57 @@ def open_source(name: str, dataroot, version: str, occ_root=None):
             raise
         raise UnknownSourceError(f"source {name!r}: module {module_name} is not available in this install") from None
     return getattr(module, class_name)(dataroot, version, occ_root=occ_root)
+
+
+class LyftBuildSource:
+    """``cam4docc.sources.lyft.LyftSource`` seen through the contract above (it lists scenes as
+    records; the builder wants a cheap list first and one scene per worker)."""
+
+    name = "lyft"
+    has_occupancy = False
+
+    def __init__(self, lyft_source):
+        self.lyft_source = lyft_source
+        self.version = lyft_source.version
+        self.dataroot = Path(lyft_source.dataroot)
+        self.frame_interval = float(lyft_source.frame_interval)
+        splits: dict[str, list[str]] = {}
+        for scene_name in lyft_source.scene_names():
+            split = self._split_of(scene_name)
+            splits.setdefault(split, []).append(scene_name)
+        self.splits = {split: sorted(names) for split, names in splits.items()}
+
+    def _split_of(self, scene_name: str) -> str | None:
+        return self.lyft_source._splits.get(scene_name) or None
+
+    def scenes(self):
+        from cam4docc.sources.nuscenes import SceneInfo
+
+        return [
+            SceneInfo(s["token"], s["name"], self._split_of(s["name"]), int(s["nbr_samples"]))
+            for s in self.lyft_source.lyft.scene
+        ]
+
+    def scene(self, token: str):
+        from cam4docc.sources.nuscenes import SourceError
+
+        try:
+            return self.lyft_source.read_scene(self.lyft_source.lyft.get("scene", token))
+        except ValueError as error:  # LyftSourceError and geometry errors, named by the adapter
+            raise SourceError(str(error)) from None
+
+
+def open_lyft_source(dataroot, version: str, occ_root=None) -> LyftBuildSource:
+    """The Lyft source for the builder; Lyft has boxes only (task 1), so no ``occ_root``."""
+    from cam4docc.sources.nuscenes import SourceError
+
+    if occ_root is not None:
+        raise UnknownSourceError("source 'lyft': has no occupancy labels; drop --occ-root (task 1 only)")
+    try:
+        from cam4docc.sources.lyft import LyftSource
+    except ModuleNotFoundError:
+        raise UnknownSourceError("source 'lyft': cam4docc.sources.lyft is not available in this install") from None
+    try:
+        return LyftBuildSource(LyftSource(dataroot, version))
+    except ValueError as error:
+        raise SourceError(str(error)) from None

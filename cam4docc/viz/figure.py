@@ -122,7 +122,7 @@ def draw_3d(ax, layers: OccupancyLayers, frames: list[int], colours: np.ndarray,
     ax.set_xlim(max(-crop, grid.lower[0]), min(crop, grid.upper[0]))
     ax.set_ylim(max(-crop, grid.lower[1]), min(crop, grid.upper[1]))
     ax.set_zlim(grid.lower[2], grid.upper[2])
-    ax.set_box_aspect((2 * crop, 2 * crop, 2.0 * (grid.upper[2] - grid.lower[2])))
+    ax.set_box_aspect((2 * crop, 2 * crop, 2.0 * (grid.upper[2] - grid.lower[2])), zoom=1.25)
     ax.view_init(elev=38, azim=-110)
     ax.set_xlabel("x (m)", fontsize=8)
     ax.set_ylabel("y (m)", fontsize=8)
@@ -163,7 +163,7 @@ def sequence_figure(
     layers = [gt] + ([pred] if pred is not None else [])
     rows = camera_rows + (2 if pred is not None else 1)
     # inches: a camera spans a third of the 15-inch width at 16:9; BEV and 3D rows near square
-    heights = [2.5] * camera_rows + ([7.0, 6.0] if pred is not None else [7.0])
+    heights = [2.5] * camera_rows + ([7.0, 5.2] if pred is not None else [7.0])
     total = sum(heights) + 1.0
     figure = Figure(figsize=(15, total), dpi=config.dpi)
     FigureCanvasAgg(figure)
@@ -228,5 +228,5 @@ def figure_to_array(figure: Figure) -> np.ndarray:
 
 def figure_to_png(figure: Figure) -> bytes:
     buffer = _io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=figure.dpi)
+    figure.savefig(buffer, format="png", dpi=figure.dpi, pil_kwargs={"compress_level": 4})
     return buffer.getvalue()

@@ -168,7 +168,7 @@ def sequence_figure(
     figure = Figure(figsize=(15, total), dpi=config.dpi)
     FigureCanvasAgg(figure)
     spec = figure.add_gridspec(rows, 6, height_ratios=heights, hspace=0.3, wspace=0.4,
-                               top=1 - 0.8 / total, bottom=0.3 / total, left=0.05, right=0.97)
+                               top=1 - 0.8 / total, bottom=0.6 / total, left=0.05, right=0.97)
     if images:
         draw_cameras(figure, spec, images, 0)
     with_gso = any(len(g) for layer in layers for g in layer.gso)
@@ -181,7 +181,8 @@ def sequence_figure(
             bev_ax = figure.add_subplot(spec[camera_rows, 0:3])
             ax3d = figure.add_subplot(spec[camera_rows, 3:6], projection="3d")
         draw_bev(bev_ax, layer, frames, colours, config, forward_xy, f"{label}: BEV, t = 1..{len(frames)}")
-        draw_3d(ax3d, layer, frames, colours, config, f"{label}: 3D, |x|, |y| < {config.crop_3d:g} m")
+        crop = min(config.crop_3d, *np.abs(layer.grid.lower[:2]), *np.abs(layer.grid.upper[:2]))
+        draw_3d(ax3d, layer, frames, colours, config, f"{label}: 3D, |x|, |y| < {crop:g} m")
         if i == 0:
             bev_ax.legend(handles=time_legend(len(frames), frame_interval, colours, with_gso), loc="upper right",
                           fontsize=7, framealpha=0.85)

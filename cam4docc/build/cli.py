@@ -25,9 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shard", default="0/1", help="build only part i of n (i/n, 0-based) of the scenes")
     parser.add_argument("--skip-bad", action="store_true",
                         help="skip sequences with bad input (listed in the summary) instead of stopping")
-    parser.add_argument("--config", default=None, help="YAML file with a `build:` section (BuildConfig)")
+    parser.add_argument("--config", default=None, help="YAML file with a `build:` section (BuildConfig) and, for "
+                        "--source lyft, a `lyft:` section (LyftOptions, docs/lyft.md)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="build.KEY=VALUE",
-                        help="override a BuildConfig option, e.g. build.range_rule=frame (repeatable)")
+                        help="override a BuildConfig option, e.g. build.range_rule=frame, or a "
+                        "Lyft option, e.g. lyft.visibility=lidar_points (repeatable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -35,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from cam4docc.build.config import BuildConfig
     from cam4docc.build.runner import BuildError, run_build
     from cam4docc.build.sequences import parse_shard
-    from cam4docc.build.sources import UnknownSourceError, open_source
+    from cam4docc.build.sources import UnknownSourceError, open_source, source_options
     from cam4docc.config import load_section
     from cam4docc.sources.nuscenes import SourceError
 
@@ -47,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UserError(str(error)) from None
     try:
-        source = open_source(args.source, args.dataroot, args.version, args.occ_root)
+        options = source_options(args.source, args.config, args.overrides)
+        source = open_source(args.source, args.dataroot, args.version, args.occ_root, options)
         summary = run_build(source, args.out, config, workers=args.workers, shard=shard,
                             skip_bad=args.skip_bad, progress=not args.no_progress)
     except (SourceError, BuildError, UnknownSourceError) as error:

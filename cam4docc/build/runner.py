@@ -130,6 +130,12 @@ def _collect(result: dict[str, Any], stats: Counter, skipped: list, bar) -> int:
     return result["existing"]
 
 
+def _source_options(source) -> dict:
+    """A source's own resolved options (Lyft's visibility rule, ...), for index.json."""
+    options = getattr(source, "options", None)
+    return {"source_options": options} if options else {}
+
+
 def _write_or_check_index(out: Path, source, config: BuildConfig) -> None:
     index = DatasetIndex(
         grid=VoxelGrid.from_config(config.grid),
@@ -140,7 +146,7 @@ def _write_or_check_index(out: Path, source, config: BuildConfig) -> None:
         dataroot=str(Path(source.dataroot).resolve()),
         has_fine=bool(source.has_occupancy),
         frame_interval=float(source.frame_interval),
-        options={**config.label_options(), "splits": source.splits},
+        options={**config.label_options(), "splits": source.splits, **_source_options(source)},
     )
     if (out / "index.json").exists():
         try:

@@ -27,8 +27,18 @@ class UnknownSourceError(ValueError):
     """No source of that name, or its module is not installed."""
 
 
-def open_source(name: str, dataroot, version: str, occ_root=None):
-    """Open source ``name`` on ``dataroot``/``version`` (nuScenes-Occupancy under ``occ_root``)."""
+def source_options(name: str, config_path=None, overrides=None) -> dict:
+    """The source's own named options: the ``<name>:`` section of the ``--config`` YAML, updated
+    by ``--set <name>.KEY=VALUE`` (e.g. ``--set lyft.visibility=lidar_points``)."""
+    from cam4docc.config import merge_dicts, parse_overrides, read_yaml, resolve_config_path
+
+    data = read_yaml(resolve_config_path(config_path)).get(name, {}) if config_path is not None else {}
+    return merge_dicts(data or {}, parse_overrides(overrides).get(name, {}))
+
+
+def open_source(name: str, dataroot, version: str, occ_root=None, options: dict | None = None):
+    """Open source ``name`` on ``dataroot``/``version`` (nuScenes-Occupancy under ``occ_root``);
+    ``options``: the source's named options (only sources that take them, e.g. lyft)."""
     if name not in SOURCES:
         raise UnknownSourceError(f"unknown source {name!r} (known: {', '.join(sorted(SOURCES))})")
     module_name, class_name = SOURCES[name].split(":")
@@ -38,7 +48,10 @@ def open_source(name: str, dataroot, version: str, occ_root=None):
         if error.name != module_name:
             raise
         raise UnknownSourceError(f"source {name!r}: module {module_name} is not available in this install") from None
-    return getattr(module, class_name)(dataroot, version, occ_root=occ_root)
+    if options and name != "lyft":
+        raise UnknownSourceError(f"source {name!r} takes no options (got {', '.join(sorted(options))})")
+    extra = {"options": options} if options else {}
+    return getattr(module, class_name)(dataroot, version, occ_root=occ_root, **extra)
 
 
 class LyftBuildSource:
@@ -53,6 +66,7 @@ class LyftBuildSource:
         self.version = lyft_source.version
         self.dataroot = Path(lyft_source.dataroot)
         self.frame_interval = float(lyft_source.frame_interval)
+        self.options = lyft_source.resolved_options()  # recorded in index.json
         splits: dict[str, list[str]] = {}
         for scene_name in lyft_source.scene_names():
             split = self._split_of(scene_name)
@@ -79,8 +93,9 @@ class LyftBuildSource:
             raise SourceError(str(error)) from None
 
 
-def open_lyft_source(dataroot, version: str, occ_root=None) -> LyftBuildSource:
-    """The Lyft source for the builder; Lyft has boxes only (task 1), so no ``occ_root``."""
+def open_lyft_source(dataroot, version: str, occ_root=None, options: dict | None = None) -> LyftBuildSource:
+    """The Lyft source for the builder; Lyft has boxes only (task 1), so no ``occ_root``.
+    ``options``: ``cam4docc.sources.lyft.LyftOptions`` fields (visibility rule, split file, ...)."""
     from cam4docc.sources.nuscenes import SourceError
 
     if occ_root is not None:
@@ -90,6 +105,9 @@ def open_lyft_source(dataroot, version: str, occ_root=None) -> LyftBuildSource:
     except ModuleNotFoundError:
         raise UnknownSourceError("source 'lyft': cam4docc.sources.lyft is not available in this install") from None
     try:
-        return LyftBuildSource(LyftSource(dataroot, version))
+        from cam4docc.config import from_dict
+        from cam4docc.sources.lyft import LyftOptions
+
+        return LyftBuildSource(LyftSource(dataroot, version, from_dict(LyftOptions, options or {}, "lyft.")))
     except ValueError as error:
         raise SourceError(str(error)) from None

@@ -198,6 +198,10 @@ class LyftSource:
             [s["name"] for s in self.lyft.scene], self.options.split_file, self.options.split_seed
         )
 
+    def resolved_options(self) -> dict:
+        """The options in effect (JSON-able), with the table folder actually used."""
+        return {**dataclasses.asdict(self.options), "cameras": list(self.options.cameras), "json_dir": str(self.json_path)}
+
     @property
     def dataroot(self) -> str:
         return str(self.data_path)

@@ -331,6 +331,64 @@ class VoxelGrid:
             raise GeometryError(f"voxels_in_box: unknown mode {mode!r} (oriented | hull)")
         return self.flatten(index)  # meshgrid 'ij' order is already C order, hence sorted
 
+    def voxels_in_boxes(
+        self, centres: np.ndarray, sizes: np.ndarray, rotations: np.ndarray, mode: str = "oriented"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``voxels_in_box`` for K boxes at once, vectorised over vertical voxel columns.
+
+        ``centres`` K x 3 and ``sizes`` K x 3 (w, l, h) metres, ``rotations`` K x 3 x 3 (box ->
+        grid). Returns flat indices M (int64) and the box of each, M (int64), sorted by
+        (box, flat index); a voxel inside two boxes is listed twice. A convex box cuts each
+        vertical line in one interval, so each column's covered z range is solved in closed
+        form instead of testing every voxel: cost grows with the boxes' footprint."""
+        centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+        sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 3)
+        rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+        if mode not in ("oriented", "hull"):
+            raise GeometryError(f"voxels_in_boxes: unknown mode {mode!r} (oriented | hull)")
+        empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        if not len(centres):
+            return empty
+        half = sizes[:, [1, 0, 2]] / 2  # half extents along the box's x (length), y (width), z
+        signs = np.array([[sx, sy, sz] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)], dtype=np.float64)
+        corners = np.einsum("kcj,kij->kci", signs[None] * half[:, None], rotations) + centres[:, None]
+        shape = np.asarray(self.shape)
+        lo = np.maximum(self.point_to_index(corners.min(axis=1)), 0)
+        hi = np.minimum(self.point_to_index(corners.max(axis=1)), shape - 1)
+        count = np.where(np.all(hi >= lo, axis=1), (hi[:, 0] - lo[:, 0] + 1) * (hi[:, 1] - lo[:, 1] + 1), 0)
+        if count.sum() == 0:
+            return empty
+        # every candidate column (box k, ix, iy), boxes in order, columns in C order
+        box = np.repeat(np.arange(len(centres)), count)
+        local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        ny = hi[box, 1] - lo[box, 1] + 1
+        ix, iy = lo[box, 0] + local // ny, lo[box, 1] + local % ny
+        z_lo, z_hi = lo[box, 2], hi[box, 2]
+        if mode == "oriented":
+            dx = self.lower[0] + (ix + 0.5) * self.voxel_size - centres[box, 0]
+            dy = self.lower[1] + (iy + 0.5) * self.voxel_size - centres[box, 1]
+            low, high = np.full(len(box), -np.inf), np.full(len(box), np.inf)
+            for axis in range(3):  # |u . (p - c)| <= h along each box axis u, linear in z
+                u = rotations[box, :, axis]
+                offset, slope, h = u[:, 0] * dx + u[:, 1] * dy, u[:, 2], half[box, axis]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    a, b = (-h - offset) / slope, (h - offset) / slope
+                flat_axis, inside = slope == 0, np.abs(offset) <= h  # axis horizontal: all z or none
+                a_lo = np.where(flat_axis, np.where(inside, -np.inf, np.inf), np.minimum(a, b))
+                a_hi = np.where(flat_axis, np.where(inside, np.inf, -np.inf), np.maximum(a, b))
+                low, high = np.maximum(low, a_lo), np.minimum(high, a_hi)
+            base = (centres[box, 2] - self.lower[2]) / self.voxel_size - 0.5
+            with np.errstate(invalid="ignore"):
+                first = np.ceil(base + low / self.voxel_size)
+                last = np.floor(base + high / self.voxel_size)
+            z_lo = np.maximum(z_lo, np.nan_to_num(first, neginf=-1, posinf=shape[2])).astype(np.int64)
+            z_hi = np.minimum(z_hi, np.nan_to_num(last, neginf=-1, posinf=shape[2])).astype(np.int64)
+        run = np.maximum(z_hi - z_lo + 1, 0)
+        column = np.repeat(np.arange(len(box)), run)
+        iz = z_lo[column] + np.arange(run.sum()) - np.repeat(np.cumsum(run) - run, run)
+        flat = (ix[column] * shape[1] + iy[column]) * shape[2] + iz
+        return flat.astype(np.int64), box[column]
+
 
 # --------------------------------------------------------------------------- boxes
 def box_corners(centre: ArrayLike, size: ArrayLike, rotation: np.ndarray) -> np.ndarray:
@@ -440,3 +498,42 @@ def boxes_overlap_bev(
         )
         separated |= np.abs(np.sum(offset * axis, -1)) > radius_a + radius_b
     return ~separated
+
+
+def voxels_in_upright_box(
+    grid: VoxelGrid, centre: ArrayLike, size: ArrayLike, yaw: float, shell: float | None = None
+) -> np.ndarray:
+    """Sorted flat indices of the voxels of ``grid`` whose centres lie inside an upright box
+    (rotated by ``yaw`` radians about the grid's z axis only): the same set as
+    ``grid.voxels_in_box(centre, size, yaw_to_matrix(yaw))`` at a cost that grows with the box's
+    footprint, not its volume. ``centre`` (3,) and ``size`` (w, l, h) in metres. With ``shell``
+    (metres), only voxels within ``shell`` of the box surface are kept (a hollow box).
+    """
+    centre = np.asarray(centre, dtype=np.float64)
+    w, l, h = np.asarray(size, dtype=np.float64)
+    nx, ny, nz = grid.shape
+    lower, step = np.asarray(grid.lower), grid.voxel_size
+    reach = np.hypot(w, l) / 2
+    lo = np.maximum(grid.point_to_index(centre - reach)[:2], 0)
+    hi = np.minimum(grid.point_to_index(centre + reach)[:2], np.array([nx, ny]) - 1)
+    z_lo = max(int(np.ceil((centre[2] - h / 2 - lower[2]) / step - 0.5)), 0)
+    z_hi = min(int(np.floor((centre[2] + h / 2 - lower[2]) / step - 0.5)), nz - 1)
+    if np.any(hi < lo) or z_hi < z_lo:
+        return np.zeros(0, dtype=np.int64)
+    ix, iy = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
+    ix, iy = ix.ravel(), iy.ravel()
+    dx = lower[0] + (ix + 0.5) * step - centre[0]
+    dy = lower[1] + (iy + 0.5) * step - centre[1]
+    c, s = np.cos(yaw), np.sin(yaw)
+    along, across = np.abs(dx * c + dy * s), np.abs(-dx * s + dy * c)
+    inside = (along <= l / 2) & (across <= w / 2)
+    ix, iy, along, across = ix[inside], iy[inside], along[inside], across[inside]
+    iz = np.arange(z_lo, z_hi + 1)
+    keep = np.ones((len(ix), len(iz)), dtype=bool)
+    if shell is not None:
+        z = lower[2] + (iz + 0.5) * step - centre[2]
+        core_xy = (along < l / 2 - shell) & (across < w / 2 - shell)
+        core_z = np.abs(z) < h / 2 - shell
+        keep = ~(core_xy[:, None] & core_z[None, :])
+    flat = ((ix * ny + iy) * nz)[:, None] + iz[None, :]
+    return flat[keep]

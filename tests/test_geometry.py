@@ -198,3 +198,36 @@ def test_torch_unproject_inverts_projection_and_voxel_coordinates_floor_to_index
     world = np.array([[-51.2, -51.2, -5.0], [0.05, -0.01, 2.99], [51.19, 10.3, 0.0]])
     coords = geo.torch_voxel_coordinates(grid, torch.from_numpy(world))
     np.testing.assert_array_equal(torch.floor(coords).long().numpy(), grid.point_to_index(world))
+
+
+def test_voxels_in_boxes_equals_voxels_in_box_per_box():
+    from cam4docc import geometry as g
+
+    grid = g.VoxelGrid((-6.0, -6.0, -2.0), (6.0, 6.0, 2.0), 0.2)
+    rng = np.random.default_rng(7)
+    count = 30
+    centres = np.column_stack([rng.uniform(-7, 7, count), rng.uniform(-7, 7, count), rng.uniform(-2.5, 2.5, count)])
+    sizes = rng.uniform(0.1, 5.0, (count, 3))
+    rotations = np.stack([g.quaternion_to_matrix(q) for q in rng.normal(size=(count, 4))])
+    rotations[:10] = g.yaw_to_matrix(rng.uniform(-3, 3, 10))  # upright: horizontal box axes
+    rotations[10] = np.eye(3)
+    for mode in ("oriented", "hull"):
+        flat, box = grid.voxels_in_boxes(centres, sizes, rotations, mode)
+        for k in range(count):
+            np.testing.assert_array_equal(flat[box == k], grid.voxels_in_box(centres[k], sizes[k], rotations[k], mode))
+    flat, box = grid.voxels_in_boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    assert flat.shape == box.shape == (0,)
+
+
+def test_voxels_in_upright_box_matches_voxels_in_box():
+    rng = np.random.default_rng(2)
+    grid = geo.VoxelGrid((-6.0, -6.0, -2.0), (6.0, 6.0, 2.0), 0.2)
+    for _ in range(40):
+        centre = rng.uniform(-6, 6, 3)
+        size = rng.uniform(0.1, 5, 3)
+        yaw = rng.uniform(-np.pi, np.pi)
+        fast = geo.voxels_in_upright_box(grid, centre, size, yaw)
+        np.testing.assert_array_equal(fast, grid.voxels_in_box(centre, size, geo.yaw_to_matrix(yaw)))
+        hollow = geo.voxels_in_upright_box(grid, centre, size, yaw, shell=0.4)
+        core = grid.voxels_in_box(centre, size - 0.8 - 1e-9, geo.yaw_to_matrix(yaw)) if np.all(size > 0.8) else []
+        np.testing.assert_array_equal(hollow, np.setdiff1d(fast, core))

@@ -16,6 +16,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cam4docc.synthetic.cli", "write a synthetic world in the exact nuScenes (or Lyft) format"),
     "build": ("cam4docc.build.cli", "build Cam4DOcc labels (GMO/GSO voxels, instances, flow) from a dataset"),
+    "train": ("cam4docc.engine.train", "train OCFNet on a built root (Lightning: DDP, mixed precision, checkpoints, --resume)"),
+    "predict": ("cam4docc.engine.predict", "forecast occupancy and flow with a trained checkpoint, in the prediction format"),
     "eval": ("cam4docc.engine.eval_cli", "score forecasts against built labels: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ"),
     "viz": ("cam4docc.viz.cli", "draw BEV / 3D pictures and GIFs of labels and forecasts"),
 }

@@ -33,7 +33,8 @@ SPEED = 0.4  # metres per frame of the one moving box
 
 def make_built_root(
     root: Path, num_sequences: int = 1, num_past: int = 1, num_future: int = 2, empty: bool = False,
-    grid: VoxelGrid = GRID, seed: int = 0,
+    grid: VoxelGrid = GRID, seed: int = 0, box_size: tuple[float, float, float] = (1.0, 1.2, 1.0),
+    source_hw: tuple[int, int] = SOURCE_HW,
 ) -> list[str]:
     """Write a built root with ``num_sequences`` train sequences (and one val sequence): two
     cameras, PNG images that show where the box is, a LiDAR sweep, one box moving along +x while
@@ -55,11 +56,11 @@ def make_built_root(
             for channel in CAMERAS:
                 path = f"samples/{channel}/{sequence_id}_{t + num_past}.png"
                 if t <= 0:
-                    image = rng.integers(0, 255, SOURCE_HW + (3,), dtype=np.uint8)
+                    image = rng.integers(0, 255, tuple(source_hw) + (3,), dtype=np.uint8)
                     image[:, : 4 + 4 * (t + num_past)] = 255  # a bright band that grows with time
                     (root / "raw" / path).parent.mkdir(parents=True, exist_ok=True)
                     iio.imwrite(root / "raw" / path, image)
-                cameras.append(io.CameraMeta(channel=channel, path=path, width=SOURCE_HW[1], height=SOURCE_HW[0],
+                cameras.append(io.CameraMeta(channel=channel, path=path, width=source_hw[1], height=source_hw[0],
                                              intrinsic=INTRINSIC.tolist(),
                                              lidar_from_camera=make_transform(CAMERA_ROTATIONS[channel],
                                                                               [0.1, 0, 0]).tolist()))
@@ -78,7 +79,7 @@ def make_built_root(
             centre = np.array([-0.8 + SPEED * (t - num_past), 0.1 * number, 0.0])
             centres[t, 1] = centre
             if t >= num_past:
-                flat = np.zeros(0, np.int64) if empty else grid.voxels_in_box(centre, (1.0, 1.2, 1.0), np.eye(3))
+                flat = np.zeros(0, np.int64) if empty else grid.voxels_in_box(centre, box_size, np.eye(3))
                 gmo_frames.append((flat, {"instance": np.ones(len(flat), np.uint16)}))
         if empty:
             centres[:] = np.nan

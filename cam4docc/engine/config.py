@@ -1,0 +1,138 @@
+"""``ExperimentConfig``: everything one training run needs (``configs/ocfnet/*.yaml``).
+
+A preset ``base:``-s a model preset (``configs/models/*.yaml``, top-level ``model:``) and adds
+``task``, ``data:``, ``optim:`` and ``trainer:``. ``model.num_classes`` is derived from the
+task (2 for tasks 1/2, 3 for tasks 3/4); writing another value is an error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Literal
+
+from cam4docc.config import ConfigError
+from cam4docc.data.config import DataConfig
+from cam4docc.data.dataset import InputSpec
+from cam4docc.models.config import ModelConfig
+
+#: Classes the model predicts per task: free/other + GMO (+ GSO).
+TASK_NUM_CLASSES = {1: 2, 2: 2, 3: 3, 4: 3}
+
+
+@dataclasses.dataclass
+class OptimConfig:
+    """AdamW with a linear warm-up then a cosine decay to ``min_lr_ratio`` x lr (per step)."""
+
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.999)
+    backbone_lr_multiplier: float = 0.1  # the image encoder's trunk learns 10 x slower
+    backbone_prefix: str = "image_encoder.trunk"  # parameter-name prefix of that trunk
+    warmup_steps: int = 500
+    warmup_start_ratio: float = 1e-3  # lr at step 0, relative
+    min_lr_ratio: float = 1e-3  # lr at the end of the cosine, relative
+    grad_clip: float | None = 35.0  # max global gradient norm; None: no clipping
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0 or self.weight_decay < 0 or self.backbone_lr_multiplier < 0:
+            raise ConfigError("optim: lr must be > 0, weight_decay and backbone_lr_multiplier >= 0")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"optim.warmup_steps: must be >= 0, got {self.warmup_steps}")
+        if self.grad_clip is not None and self.grad_clip <= 0:
+            raise ConfigError(f"optim.grad_clip: must be > 0 or null, got {self.grad_clip}")
+
+
+@dataclasses.dataclass
+class TrainerConfig:
+    """The Lightning Trainer and the run's bookkeeping."""
+
+    max_epochs: int = 15
+    max_steps: int = -1  # -1: no step limit
+    max_minutes: float | None = None  # wall-clock budget; training stops cleanly after it
+    precision: Literal["32", "bf16-mixed", "16-mixed", "64"] = "32"
+    accelerator: str = "auto"  # "cpu", "gpu", "auto"
+    devices: int | str = "auto"  # GPUs per node (or "auto")
+    num_nodes: int = 1
+    strategy: str = "auto"  # "ddp" across GPUs / nodes; "auto" picks it when devices > 1
+    accumulate: int = 1  # gradient accumulation (batches per optimizer step)
+    logger: Literal["tensorboard", "csv"] = "csv"
+    log_every_n_steps: int = 10
+    val_every_n_epochs: int = 1
+    limit_val_batches: int | float = 1.0  # int: that many batches; float: that fraction
+    nonfinite: Literal["stop", "skip"] = "stop"  # a NaN / inf loss stops the run, or skips the batch
+    seed: int = 0
+    deterministic: bool = False
+    progress_bar: bool = True
+
+    def __post_init__(self) -> None:
+        if self.max_minutes is not None and self.max_minutes <= 0:
+            raise ConfigError(f"trainer.max_minutes: must be > 0, got {self.max_minutes}")
+        if self.accumulate < 1 or self.num_nodes < 1:
+            raise ConfigError("trainer.accumulate and trainer.num_nodes must be >= 1")
+        if self.nonfinite == "skip" and self.precision == "16-mixed":
+            raise ConfigError(
+                "trainer.nonfinite=skip needs precision 32 or bf16-mixed: with 16-mixed, the gradient "
+                "scaler already skips steps whose gradients are not finite"
+            )
+
+
+@dataclasses.dataclass
+class ExperimentConfig:
+    task: int = 1
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    trainer: TrainerConfig = dataclasses.field(default_factory=TrainerConfig)
+
+    def __post_init__(self) -> None:
+        if self.task not in TASK_NUM_CLASSES:
+            raise ConfigError(f"task: must be one of {sorted(TASK_NUM_CLASSES)}, got {self.task}")
+
+    def input_spec(self) -> InputSpec:
+        """What the data loader must produce for this model."""
+        m = self.model
+        return InputSpec(tuple(m.image_size), tuple(m.cameras), m.num_past, m.num_future, m.voxel_factor)
+
+
+def load_experiment(path: str | os.PathLike | None, overrides: list[str] | None = None) -> ExperimentConfig:
+    """Defaults <- preset / YAML <- ``key.sub=value`` overrides, with ``model.num_classes``
+    derived from the task."""
+    from cam4docc.config import merge_dicts, parse_overrides, read_yaml, resolve_config_path
+
+    data = read_yaml(resolve_config_path(path)) if path is not None else {}
+    override = parse_overrides(overrides)
+    task = override.get("task", data.get("task", 1))
+    asked = (override.get("model") or {}).get("num_classes")
+    if asked is not None and task in TASK_NUM_CLASSES and asked != TASK_NUM_CLASSES[task]:
+        raise ConfigError(
+            f"model.num_classes: task {task} has {TASK_NUM_CLASSES[task]} classes, got {asked} "
+            "(leave it out: it follows the task)"
+        )
+    data = merge_dicts(data, override)
+    (data.setdefault("model", {}) or {}).pop("num_classes", None)  # presets' value is a default
+    return from_mapping(data)
+
+
+def from_mapping(data: dict) -> ExperimentConfig:
+    """An ExperimentConfig from a nested mapping (a YAML file's or a checkpoint's)."""
+    from cam4docc.config import from_dict
+
+    data = dict(data)
+    task = data.get("task", 1)
+    if task not in TASK_NUM_CLASSES:
+        raise ConfigError(f"task: must be one of {sorted(TASK_NUM_CLASSES)}, got {task!r}")
+    model = dict(data.get("model") or {})
+    expected = TASK_NUM_CLASSES[task]
+    if model.get("num_classes", expected) != expected:
+        raise ConfigError(
+            f"model.num_classes: task {task} has {expected} classes, got {model['num_classes']} "
+            "(leave it out: it follows the task)"
+        )
+    model["num_classes"] = expected
+    data["model"] = model
+    trainer = dict(data.get("trainer") or {})
+    if isinstance(trainer.get("precision"), int):  # YAML reads `precision: 32` as a number
+        trainer["precision"] = str(trainer["precision"])
+    data["trainer"] = trainer
+    return from_dict(ExperimentConfig, data)

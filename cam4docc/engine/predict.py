@@ -1,0 +1,124 @@
+"""``cam4docc predict --ckpt CKPT --data BUILT --out PRED [--split val]``.
+
+Runs a trained checkpoint over a split and writes one prediction file per sequence through
+``cam4docc.io.write_prediction``: occupancy on the full grid (trilinear upsampling of the
+logits, then argmax, as the paper does) and 3D backward centripetal flow in metres (the
+trilinearly upsampled model-voxel flow x the model voxel size), kept only on voxels predicted
+GMO so the files stay small. Writes ``PRED/config.yaml`` and ``PRED/result.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from cam4docc import io
+from cam4docc.config import save_config
+from cam4docc.data import OccupancyDataset, make_loader
+from cam4docc.engine.config import ExperimentConfig
+from cam4docc.engine.module import load_checkpoint
+from cam4docc.io.atomic import atomic_write_json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ckpt", required=True, help="training checkpoint (.ckpt)")
+    parser.add_argument("--data", required=True, help="built root (cam4docc build)")
+    parser.add_argument("--out", required=True, help="folder for the prediction files")
+    parser.add_argument("--split", default="val", help="split to forecast (default: val)")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--dataroot", default=None, help="where the camera images are, if not the index's")
+    parser.add_argument("--no-flow", action="store_true", help="store occupancy only")
+    parser.add_argument("--max-sequences", type=int, default=None, help="forecast only the first N sequences")
+    parser.add_argument("--chunk-size", type=int, default=32, help="x-slab size of the full-grid upsampling")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cam4docc.cli import UserError
+
+    try:
+        result = predict(
+            args.ckpt, args.data, args.out, split=args.split, device=args.device, batch_size=args.batch_size,
+            workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
+            max_sequences=args.max_sequences, chunk_size=args.chunk_size,
+        )
+    except ValueError as error:  # DataError and friends from the data layer
+        raise UserError(str(error)) from None
+    print(f"wrote {result['sequences']} predictions to {args.out} ({result['seconds_per_sequence']:.3f} s/sequence)")
+    return 0
+
+
+def forecast_to_grid(
+    occupancy_logits: torch.Tensor, flow: torch.Tensor | None, config: ExperimentConfig,
+    full_shape: tuple[int, int, int], chunk_size: int = 32,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """One sequence's outputs -> full-grid arrays for ``write_prediction``.
+
+    occupancy_logits ``(Nf+1) x C x X' x Y' x Z'``, flow ``(Nf+1) x 3 x X' x Y' x Z'`` (model-voxel
+    units) -> occupancy uint8 ``(Nf+1) x X x Y x Z`` (class ids 0 free, 1 GMO, 2 GSO) and flow
+    float32 ``(Nf+1) x 3 x X x Y x Z`` in metres, zero outside predicted GMO voxels."""
+    from cam4docc.models import upsample_to_grid
+
+    upsampled = upsample_to_grid(occupancy_logits, full_shape, chunk_size=chunk_size, flow=flow)
+    occupancy = upsampled.classes.cpu().numpy()
+    if upsampled.flow is None:
+        return occupancy, None
+    metres = upsampled.flow.cpu().numpy() * np.float32(config.model.voxel_grid().voxel_size)
+    metres *= (occupancy == io.GMO)[:, None]
+    return occupancy, metres
+
+
+@torch.no_grad()
+def predict(
+    ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
+    workers: int = 2, dataroot: str | None = None, with_flow: bool = True, max_sequences: int | None = None,
+    chunk_size: int = 32,
+) -> dict[str, Any]:
+    """Forecast every sequence of ``split``; returns (and writes to OUT/result.json) a summary."""
+    from cam4docc.models import build_model
+
+    config, state, _ = load_checkpoint(ckpt)
+    config.data.batch_size, config.data.workers = batch_size, workers
+    config.data.max_sequences = max_sequences
+    if dataroot is not None:
+        config.data.dataroot = dataroot
+    config.data.full_resolution_labels = False
+    model = build_model(config.model)
+    model.load_state_dict(state)
+    model.to(device).eval()
+    index = io.read_index(data_root)
+    dataset = OccupancyDataset(data_root, split, config.task, config.input_spec(), config.data, train=False)
+    model_grid = (tuple(config.model.grid.lower), tuple(config.model.grid.upper), config.model.grid.voxel_size)
+    if (tuple(index.grid.lower), tuple(index.grid.upper), index.grid.voxel_size) != model_grid:
+        raise ValueError(
+            f"{data_root}: grid {index.grid} differs from the checkpoint's model grid {config.model.grid}"
+        )
+    out_path = Path(out)
+    out_path.mkdir(parents=True, exist_ok=True)
+    save_config(config, out_path / "config.yaml")
+    started = time.time()
+    count = 0
+    for batch in tqdm(make_loader(dataset, config.data, shuffle=False), desc="predict", unit="batch"):
+        inputs = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        outputs = model(inputs)
+        for b, sequence_id in enumerate(batch["sequence_id"]):
+            occupancy, flow = forecast_to_grid(
+                outputs["occupancy_logits"][b].float(), outputs["flow"][b].float() if with_flow else None,
+                config, index.grid.shape, chunk_size,
+            )
+            io.write_prediction(out_path, sequence_id, occupancy, flow=flow)
+            count += 1
+    elapsed = time.time() - started
+    result = {
+        "checkpoint": str(ckpt), "data": str(data_root), "split": split, "task": config.task, "sequences": count,
+        "seconds": round(elapsed, 3), "seconds_per_sequence": elapsed / max(count, 1), "flow": with_flow,
+    }
+    atomic_write_json(out_path / "result.json", result)
+    return result

@@ -1,0 +1,176 @@
+"""``cam4docc train --config CFG --data BUILT [--out DIR] [--resume [CKPT]] [key=value ...]``.
+
+Trains OCFNet with PyTorch Lightning: checkpoints every epoch (``OUT/checkpoints/``, plus
+``last.ckpt``), CSV or TensorBoard logs (``OUT/logs/``), a progress bar, DDP across GPUs and
+nodes (``trainer.devices``, ``trainer.num_nodes``; under ``torchrun`` each process runs this
+command), a wall-clock budget (``trainer.max_minutes``). Writes ``OUT/config.yaml`` (the
+resolved config) and ``OUT/result.json``. See docs/training.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import lightning as L
+import torch
+from torch import nn
+
+from cam4docc import io
+from cam4docc.config import GridConfig, save_config
+from cam4docc.engine.config import ExperimentConfig, load_experiment
+from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule
+from cam4docc.io.atomic import atomic_write_json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="tiny", help="experiment preset (paper, tiny, efficient) or YAML path")
+    parser.add_argument("--data", required=True, help="built root (cam4docc build)")
+    parser.add_argument("--out", default=None, help="run folder (default: runs/<config>-<time>)")
+    parser.add_argument("--resume", nargs="?", const="last", default=None, metavar="CKPT",
+                        help="continue from a checkpoint (no value: OUT/checkpoints/last.ckpt)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. trainer.max_minutes=5")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cam4docc.cli import UserError
+
+    config = load_experiment(args.config, args.overrides)
+    out = Path(args.out) if args.out else Path("runs") / f"{Path(str(args.config)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        result = train(config, args.data, out, resume=args.resume)
+    except NonFiniteLossError as error:
+        raise UserError(str(error)) from None
+    except ValueError as error:  # DataError, LabelFormatError, ... from the data layer
+        raise UserError(str(error)) from None
+    print(f"{result['status']}: {result['global_step']} steps, {result['epochs']} epochs; "
+          f"checkpoint {result['checkpoint']}; result {out / 'result.json'}")
+    return 0
+
+
+def is_global_zero() -> bool:
+    """True in the process that writes files (rank 0 under torchrun / SLURM, else always)."""
+    return int(os.environ.get("RANK", os.environ.get("SLURM_PROCID", "0"))) == 0
+
+
+def adopt_built_grid(config: ExperimentConfig, root: str | os.PathLike) -> ExperimentConfig:
+    """The model's grid follows the built root (like num_classes follows the task); the
+    built root's Np / Nf must equal the model's."""
+    from cam4docc.config import ConfigError
+
+    index = io.read_index(root)
+    if (index.num_past, index.num_future) != (config.model.num_past, config.model.num_future):
+        raise ConfigError(
+            f"{root}: built with Np={index.num_past}, Nf={index.num_future}; the model has "
+            f"model.num_past={config.model.num_past}, model.num_future={config.model.num_future}"
+        )
+    grid = GridConfig(tuple(index.grid.lower), tuple(index.grid.upper), float(index.grid.voxel_size))
+    if (tuple(config.model.grid.lower), tuple(config.model.grid.upper), config.model.grid.voxel_size) != (
+        grid.lower, grid.upper, grid.voxel_size
+    ):
+        if is_global_zero():
+            print(f"note: model.grid set to the built root's grid {grid}")
+        config.model.grid = grid
+        config.model.__post_init__()  # re-check voxel_factor against the new grid
+    return config
+
+
+def train(
+    config: ExperimentConfig,
+    data_root: str | os.PathLike,
+    out: str | os.PathLike,
+    resume: str | None = None,
+    callbacks: Sequence[L.Callback] = (),
+    model: nn.Module | None = None,
+    loss: Callable | None = None,
+) -> dict[str, Any]:
+    """Train; returns (and writes to ``OUT/result.json``) status, steps, epochs, last losses
+    and validation IoU. ``resume``: a checkpoint path or ``"last"`` (OUT/checkpoints/last.ckpt)."""
+    from cam4docc.cli import UserError
+
+    out = Path(out)
+    config = adopt_built_grid(config, data_root)
+    checkpoint_dir = out / "checkpoints"
+    ckpt_path = None
+    if resume is not None:
+        ckpt_path = checkpoint_dir / "last.ckpt" if resume == "last" else Path(resume)
+        if not ckpt_path.is_file():
+            raise UserError(f"--resume: no checkpoint {ckpt_path}")
+    if is_global_zero():
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(config, out / "config.yaml")
+    L.seed_everything(config.trainer.seed, workers=True, verbose=False)
+    data = OccupancyDataModule(config, data_root)
+    if len(data.dataset(config.data.train_split, train=True)) == 0:
+        raise UserError(f"{data_root}: no sequences in split {config.data.train_split!r}")
+    has_val = data.has_split(config.data.val_split) and config.trainer.limit_val_batches != 0
+    module = OCFNetModule(config, model=model, loss=loss)
+    tc = config.trainer
+    checkpoint = L.pytorch.callbacks.ModelCheckpoint(
+        dirpath=checkpoint_dir, filename="epoch{epoch:03d}", auto_insert_metric_name=False,
+        save_top_k=-1, every_n_epochs=1, save_last=True, save_on_train_epoch_end=True,
+    )
+    if tc.logger == "tensorboard":
+        logger = L.pytorch.loggers.TensorBoardLogger(out, name="logs")  # logs/version_N: a resume adds one
+    else:
+        logger = L.pytorch.loggers.CSVLogger(out, name="logs")
+    trainer = L.Trainer(
+        accelerator=tc.accelerator,
+        devices=tc.devices,
+        num_nodes=tc.num_nodes,
+        strategy=tc.strategy,
+        precision=tc.precision,
+        max_epochs=tc.max_epochs,
+        max_steps=tc.max_steps,
+        max_time=datetime.timedelta(minutes=tc.max_minutes) if tc.max_minutes else None,
+        gradient_clip_val=config.optim.grad_clip,
+        gradient_clip_algorithm="norm",
+        accumulate_grad_batches=tc.accumulate,
+        log_every_n_steps=tc.log_every_n_steps,
+        check_val_every_n_epoch=tc.val_every_n_epochs,
+        limit_val_batches=tc.limit_val_batches if has_val else 0,
+        num_sanity_val_steps=0,
+        deterministic=tc.deterministic,
+        enable_progress_bar=tc.progress_bar,
+        enable_model_summary=False,
+        default_root_dir=out,
+        logger=logger,
+        callbacks=[checkpoint, L.pytorch.callbacks.LearningRateMonitor("step"), *callbacks],
+    )
+    started = time.time()
+    status = "finished"
+    try:
+        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path)
+    except NonFiniteLossError as error:
+        _write_result(trainer, module, out, "nonfinite", started, message=str(error))
+        raise
+    if trainer.interrupted:
+        status = "interrupted"
+    elif tc.max_minutes and (time.time() - started) >= tc.max_minutes * 60 * 0.999:
+        status = "time_limit"
+    last = checkpoint_dir / "last.ckpt"
+    trainer.save_checkpoint(last)  # the newest state, also after a time-limited stop mid-epoch
+    return _write_result(trainer, module, out, status, started, checkpoint=str(last))
+
+
+def _write_result(trainer: L.Trainer, module: OCFNetModule, out: Path, status: str, started: float,
+                  **extra: Any) -> dict[str, Any]:
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
+    result = {
+        "status": status,
+        "global_step": int(trainer.global_step),
+        "epochs": int(trainer.current_epoch),
+        "skipped_batches": int(module.skipped_batches),
+        "elapsed_s": round(time.time() - started, 3),
+        "world_size": int(trainer.world_size),
+        "metrics": metrics,
+        **extra,
+    }
+    if trainer.is_global_zero:
+        atomic_write_json(out / "result.json", result)
+    return result

@@ -165,3 +165,33 @@ def convert_to_lyft(nuscenes_root: str | os.PathLike, version: str, out_dir: str
         shutil.rmtree(work, ignore_errors=True)
         raise
     return info
+
+
+def generate_lyft(
+    out_dir: str | os.PathLike,
+    preset: str = "mini",
+    seed: int = 0,
+    num_scenes: int | None = None,
+    overwrite: bool = False,
+    **options: Any,
+) -> LyftWorldInfo:
+    """The synthetic world (``cam4docc.synthetic.generate``, same preset / seed / options) at
+    Lyft's 5 Hz, in the Lyft layout under ``out_dir``: ``LyftDataset(out_dir, out_dir/data)``."""
+    from cam4docc.synthetic import generate
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"{out_dir}: exists and is not empty (use overwrite / --overwrite)")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    options.setdefault("key_frame_interval", LYFT_FRAME_INTERVAL)
+    with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.nuscenes.", dir=out_dir.parent) as scratch:
+        synth = generate(Path(scratch) / "world", preset=preset, seed=seed, num_scenes=num_scenes, **options)
+        staged = Path(scratch) / "lyft"
+        info = convert_to_lyft(synth.out_dir, synth.version, staged)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(staged, out_dir)
+    info = dataclasses.replace(info, out_dir=str(out_dir.resolve()), json_dir=str((out_dir / LYFT_JSON_DIR).resolve()))
+    atomic_write_json(out_dir / "synth.json", {**info.to_json(), "preset": preset, "seed": seed, "options": options})
+    return info

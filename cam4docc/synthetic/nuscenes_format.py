@@ -1,0 +1,215 @@
+"""Render one synthetic scene and describe it in nuScenes v1.0 records.
+
+``render_scene`` writes the scene's sensor files (camera JPEGs, LIDAR_TOP ``.pcd.bin``,
+nuScenes-Occupancy ``.npy``, the map PNG) under the dataroot and returns its rows of the 13
+nuScenes tables; ``generate`` merges the scenes' rows and writes the JSON tables.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import io
+
+import numpy as np
+from PIL import Image
+
+from cam4docc import geometry as geo
+from cam4docc.io.atomic import atomic_path, atomic_write_bytes
+from cam4docc.synthetic import catalog as cat
+from cam4docc.synthetic import sensors
+from cam4docc.synthetic.occupancy import voxelise_frame
+from cam4docc.synthetic.render import render_camera, render_lidar
+from cam4docc.synthetic.world import SceneWorld
+
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
+          "scene", "sample", "sample_data", "sample_annotation", "map")
+OCCUPANCY_DIR = "nuScenes-Occupancy"
+
+
+def token(*parts) -> str:
+    """A deterministic 32-hex-digit token from its parts."""
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def static_tables() -> dict[str, list[dict]]:
+    """The scene-independent tables: category, attribute, visibility, sensor."""
+    return {
+        "category": [{"token": token("category", name), "name": name, "description": text}
+                     for name, text in cat.CATEGORIES],
+        "attribute": [{"token": token("attribute", name), "name": name, "description": text}
+                      for name, text in cat.ATTRIBUTES],
+        "visibility": [{"token": t, "level": level, "description": text} for t, level, text in cat.VISIBILITY_LEVELS],
+        "sensor": [{"token": token("sensor", channel), "channel": channel, "modality": "camera"}
+                   for channel in sensors.CAMERA_CHANNELS]
+        + [{"token": token("sensor", sensors.LIDAR_CHANNEL), "channel": sensors.LIDAR_CHANNEL, "modality": "lidar"}],
+    }
+
+
+def occupancy_path(scene_token: str, lidar_token: str) -> str:
+    """Path of a key frame's nuScenes-Occupancy file, relative to the dataroot."""
+    return f"{OCCUPANCY_DIR}/scene_{scene_token}/occupancy/{lidar_token}.npy"
+
+
+def _pose_record(record_token: str, transform: np.ndarray, timestamp: int) -> dict:
+    return {"token": record_token, "timestamp": timestamp, "rotation": geo.matrix_to_quaternion(transform[:3, :3]).tolist(),
+            "translation": transform[:3, 3].tolist()}
+
+
+def _write_jpeg(path, image: np.ndarray, quality: int) -> None:
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="JPEG", quality=quality, subsampling=0)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _write_map(path, world: SceneWorld) -> None:
+    """Bird's-eye driveable-area mask of the scene (2 m per pixel, north up)."""
+    x0, y0, x1, y1 = world.road.focus
+    gx, gy = np.arange(x0, x1, 2.0), np.arange(y1, y0, -2.0)
+    nodes = np.stack(np.meshgrid(gx, gy, indexing="xy"), -1).reshape(-1, 2)
+    mask = (world.road.classify(nodes) == cat.DRIVEABLE).reshape(len(gy), len(gx))
+    buffer = io.BytesIO()
+    Image.fromarray((mask * 255).astype(np.uint8)).save(buffer, format="PNG")
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _attribute(world: SceneWorld, agent_index: int, t: float) -> list[str]:
+    agent = world.agents[agent_index]
+    kind = cat.KINDS[agent.kind]
+    moving = np.linalg.norm(agent.trajectory.velocity(t)) > 0.3
+    if moving:
+        name = kind.moving_attribute
+    elif kind.still_attribute == "vehicle.parked" and agent.motion != "parked":
+        name = "vehicle.stopped"
+    else:
+        name = kind.still_attribute
+    return [token("attribute", name)] if name else []
+
+
+def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | None = None) -> dict:
+    """Render ``world`` into ``dataroot`` and return ``{"tables": {name: rows}, "stats": {...}}``."""
+    from pathlib import Path
+
+    dataroot = Path(dataroot)
+    opts = world.options
+    grid = grid or geo.VoxelGrid()
+    rng = np.random.default_rng([seed, world.index, 0xCA3])
+    tables: dict[str, list[dict]] = {name: [] for name in TABLES}
+    scene_token = token(seed, "scene", world.name)
+    log_token, map_token = token(seed, "log", world.name), token(seed, "map", world.name)
+    start = datetime.datetime.fromtimestamp(world.start_timestamp / 1e6, datetime.timezone.utc)
+    logfile = f"n008-{start:%Y-%m-%d-%H-%M-%S}-0400"
+    tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "n008",
+                          "date_captured": f"{start:%Y-%m-%d}", "location": world.location})
+    map_file = f"maps/{map_token}.png"
+    _write_map(dataroot / map_file, world)
+    tables["map"].append({"token": map_token, "log_tokens": [log_token], "category": "semantic_prior",
+                          "filename": map_file})
+    ego_from_lidar = sensors.ego_from_lidar()
+    calib = {}
+    for camera in sensors.CAMERAS:
+        calib[camera.channel] = token(seed, "calibrated_sensor", world.name, camera.channel)
+        transform = camera.ego_from_camera()
+        tables["calibrated_sensor"].append({
+            "token": calib[camera.channel], "sensor_token": token("sensor", camera.channel),
+            "translation": transform[:3, 3].tolist(), "rotation": geo.matrix_to_quaternion(transform[:3, :3]).tolist(),
+            "camera_intrinsic": camera.intrinsic(opts.image_size).tolist()})
+    calib[sensors.LIDAR_CHANNEL] = token(seed, "calibrated_sensor", world.name, sensors.LIDAR_CHANNEL)
+    tables["calibrated_sensor"].append({
+        "token": calib[sensors.LIDAR_CHANNEL], "sensor_token": token("sensor", sensors.LIDAR_CHANNEL),
+        "translation": ego_from_lidar[:3, 3].tolist(), "rotation": geo.matrix_to_quaternion(ego_from_lidar[:3, :3]).tolist(),
+        "camera_intrinsic": []})
+    directions, rings = sensors.lidar_directions(opts.lidar_azimuth_steps)
+    annotated = [i for i, kind in enumerate(world.static_kinds) if cat.KINDS[kind].category]
+    annotated += [world.num_static + a for a in range(len(world.agents))]
+    kinds = world.static_kinds + [agent.kind for agent in world.agents]
+    tracks: dict[int, list[dict]] = {}
+    sample_tokens = [token(seed, "sample", world.name, k) for k in range(opts.frames_per_scene)]
+    previous_data: dict[str, dict] = {}
+    objects_per_frame = []
+    for k in range(opts.frames_per_scene):
+        t_key = 0.5 * k + (rng.uniform(-0.004, 0.004) if k else 0.0)
+        timestamp = world.start_timestamp + int(round(t_key * 1e6))
+        tables["sample"].append({"token": sample_tokens[k], "timestamp": timestamp, "scene_token": scene_token,
+                                 "prev": sample_tokens[k - 1] if k else "",
+                                 "next": sample_tokens[k + 1] if k + 1 < opts.frames_per_scene else ""})
+        records = []
+        # LiDAR and occupancy, at the key frame's instant.
+        boxes = world.boxes_at(t_key)
+        global_from_ego = world.ego_transform(t_key)
+        global_from_lidar = global_from_ego @ ego_from_lidar
+        points, hit = render_lidar(boxes, world.road, global_from_lidar, directions, rings, opts.lidar_range, rng)
+        lidar_points = np.bincount(hit[hit >= 0], minlength=len(boxes))
+        lidar_file = f"samples/{sensors.LIDAR_CHANNEL}/{logfile}__{sensors.LIDAR_CHANNEL}__{timestamp}.pcd.bin"
+        atomic_write_bytes(dataroot / lidar_file, points.astype(np.float32).tobytes())
+        lidar_token = token(seed, "sample_data", world.name, k, sensors.LIDAR_CHANNEL)
+        records.append((sensors.LIDAR_CHANNEL, lidar_token, lidar_file, "pcd", 0, 0, timestamp, global_from_ego))
+        rows = voxelise_frame(boxes, world.num_static, world.road, global_from_lidar, grid, rng, opts.noise_voxels)
+        with atomic_path(dataroot / occupancy_path(scene_token, lidar_token)) as tmp:
+            with open(tmp, "wb") as handle:
+                np.save(handle, rows)
+        # Cameras, each at its own capture time and ego pose.
+        own, seen = np.zeros(len(boxes)), np.zeros(len(boxes))
+        height, width = opts.image_size
+        for camera in sensors.CAMERAS:
+            t_camera = t_key + camera.time_offset_us * 1e-6
+            camera_timestamp = timestamp + camera.time_offset_us
+            camera_ego = world.ego_transform(t_camera)
+            result = render_camera(world.boxes_at(t_camera), world.road, camera_ego @ camera.ego_from_camera(),
+                                   camera.intrinsic(opts.image_size), opts.image_size, opts.camera_far)
+            own += result.own_pixels
+            seen += np.bincount(result.box_index[result.box_index >= 0], minlength=len(boxes))
+            image_file = f"samples/{camera.channel}/{logfile}__{camera.channel}__{camera_timestamp}.jpg"
+            _write_jpeg(dataroot / image_file, result.image, opts.jpeg_quality)
+            records.append((camera.channel, token(seed, "sample_data", world.name, k, camera.channel), image_file,
+                            "jpg", width, height, camera_timestamp, camera_ego))
+        for channel, data_token, filename, fileformat, w, h, data_timestamp, ego in records:
+            ego_token = token(seed, "ego_pose", world.name, k, channel)
+            tables["ego_pose"].append(_pose_record(ego_token, ego, data_timestamp))
+            row = {"token": data_token, "sample_token": sample_tokens[k], "ego_pose_token": ego_token,
+                   "calibrated_sensor_token": calib[channel], "timestamp": data_timestamp, "fileformat": fileformat,
+                   "is_key_frame": True, "height": h, "width": w, "filename": filename,
+                   "prev": previous_data[channel]["token"] if channel in previous_data else "", "next": ""}
+            if channel in previous_data:
+                previous_data[channel]["next"] = data_token
+            previous_data[channel] = row
+            tables["sample_data"].append(row)
+        # Annotations of the objects near the ego at the key frame.
+        distance = np.linalg.norm(boxes.centres[:, :2] - global_from_lidar[:2, 3], axis=1)
+        count = 0
+        for i in annotated:
+            if distance[i] > opts.annotation_radius:
+                continue
+            fraction = seen[i] / own[i] if own[i] > 0 else 0.0
+            attributes = _attribute(world, i - world.num_static, t_key) if i >= world.num_static else []
+            tracks.setdefault(i, []).append({
+                "sample_token": sample_tokens[k], "instance_token": token(seed, "instance", world.name, i),
+                "visibility_token": cat.visibility_token(fraction), "attribute_tokens": attributes,
+                "translation": boxes.centres[i].tolist(), "size": boxes.sizes[i].tolist(),
+                "rotation": geo.yaw_to_quaternion(float(boxes.yaws[i])).tolist(),
+                "num_lidar_pts": int(lidar_points[i]), "num_radar_pts": 0, "_frame": k})
+            count += 1
+        objects_per_frame.append(count)
+    gaps = 0
+    for i, annotations in tracks.items():
+        if len(annotations) >= 3 and rng.random() < opts.gap_fraction:
+            del annotations[int(rng.integers(1, len(annotations) - 1))]  # never the first or the last
+            gaps += 1
+        for n, annotation in enumerate(annotations):
+            annotation["token"] = token(seed, "sample_annotation", world.name, i, annotation.pop("_frame"))
+        for n, annotation in enumerate(annotations):
+            annotation["prev"] = annotations[n - 1]["token"] if n else ""
+            annotation["next"] = annotations[n + 1]["token"] if n + 1 < len(annotations) else ""
+        tables["sample_annotation"].extend(annotations)
+        tables["instance"].append({"token": token(seed, "instance", world.name, i),
+                                   "category_token": token("category", cat.KINDS[kinds[i]].category),
+                                   "nbr_annotations": len(annotations), "first_annotation_token": annotations[0]["token"],
+                                   "last_annotation_token": annotations[-1]["token"]})
+    tables["scene"].append({"token": scene_token, "name": world.name, "log_token": log_token,
+                            "description": f"synthetic scene {world.index} (cam4docc synth)",
+                            "nbr_samples": opts.frames_per_scene, "first_sample_token": sample_tokens[0],
+                            "last_sample_token": sample_tokens[-1]})
+    stats = {"scene": world.name, "key_frames": opts.frames_per_scene, "agents": len(world.agents),
+             "static_structures": world.num_static, "tracks": len(tracks), "tracks_with_gap": gaps,
+             "objects_per_key_frame": objects_per_frame}
+    return {"tables": tables, "stats": stats}

@@ -68,6 +68,18 @@ def matrix_to_quaternion(rotation: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def matrices_to_quaternions(rotations: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``N x 3 x 3`` -> unit quaternions ``N x 4`` (w, x, y, z) with w >= 0;
+    the vectorised ``matrix_to_quaternion`` (scipy's, which also re-orthonormalises)."""
+    from scipy.spatial.transform import Rotation
+
+    rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    if not len(rotations):
+        return np.zeros((0, 4))
+    q = Rotation.from_matrix(rotations).as_quat()[:, [3, 0, 1, 2]]
+    return np.where(q[:, :1] < 0, -q, q)
+
+
 def yaw_to_quaternion(yaw: float) -> np.ndarray:
     """Rotation of ``yaw`` radians about +z -> quaternion (w, x, y, z)."""
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])

@@ -231,3 +231,15 @@ def test_voxels_in_upright_box_matches_voxels_in_box():
         hollow = geo.voxels_in_upright_box(grid, centre, size, yaw, shell=0.4)
         core = grid.voxels_in_box(centre, size - 0.8 - 1e-9, geo.yaw_to_matrix(yaw)) if np.all(size > 0.8) else []
         np.testing.assert_array_equal(hollow, np.setdiff1d(fast, core))
+
+
+def test_matrices_to_quaternions_matches_matrix_to_quaternion():
+    from cam4docc import geometry as g
+
+    rng = np.random.default_rng(3)
+    rotations = np.stack([g.quaternion_to_matrix(q) for q in rng.normal(size=(20, 4))] + [np.eye(3), g.yaw_to_matrix(np.pi)])
+    batched = g.matrices_to_quaternions(rotations)
+    for rotation, q in zip(rotations, batched):
+        expected = g.matrix_to_quaternion(rotation)
+        assert np.allclose(q, expected, atol=1e-9) or np.allclose(q, -expected, atol=1e-9) and abs(q[0]) < 1e-9
+    assert g.matrices_to_quaternions(np.zeros((0, 3, 3))).shape == (0, 4)

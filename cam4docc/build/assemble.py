@@ -129,7 +129,7 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
         instances=[
             InstanceMeta(
                 i.id, i.track.instance_token, i.track.category, i.track.gmo_class, i.first_t, i.last_t,
-                boxes=[_box_meta(t, box) for t, box in sorted(i.boxes.items())],
+                boxes=_boxes_meta(i.boxes),
             )
             for i in instances
         ],
@@ -137,14 +137,13 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
     return BuiltSequence(meta, gmo, centres, fine, stats)
 
 
-def _box_meta(t: int, box) -> dict:
-    """A present-frame box as InstanceMeta stores it (0.1 mm / 1e-6 precision keeps the JSON small)."""
-    return {
-        "t": t,
-        "centre": np.round(box.centre, 4).tolist(),
-        "size": np.round(box.size, 4).tolist(),
-        "rotation": np.round(geometry.matrix_to_quaternion(box.rotation), 6).tolist(),
-    }
+def _boxes_meta(boxes: dict) -> list[dict]:
+    """Present-frame boxes as InstanceMeta stores them (0.1 mm / 1e-6 precision keeps the JSON small)."""
+    ts = sorted(boxes)
+    centres = np.round(np.stack([boxes[t].centre for t in ts]), 4).tolist()
+    sizes = np.round(np.stack([boxes[t].size for t in ts]), 4).tolist()
+    rotations = np.round(geometry.matrices_to_quaternions(np.stack([boxes[t].rotation for t in ts])), 6).tolist()
+    return [{"t": t, "centre": c, "size": s, "rotation": r} for t, c, s, r in zip(ts, centres, sizes, rotations)]
 
 
 def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) -> FrameMeta:

@@ -36,24 +36,22 @@ def voxelise_boxes(
 
     Returns sorted unique flat indices M (int64) and their ids M (uint16). A voxel covered by
     several boxes goes to the box whose centre is nearest to the voxel centre (ties: lower id)."""
-    parts = [(grid.voxels_in_box(centre, size, rotation, mode), ident, centre) for ident, centre, size, rotation in boxes]
-    parts = [p for p in parts if len(p[0])]
-    if not parts:
+    if not boxes:
         return np.zeros(0, np.int64), np.zeros(0, np.uint16)
-    flat = np.concatenate([p[0] for p in parts])
-    ids = np.concatenate([np.full(len(p[0]), p[1], np.int64) for p in parts])
+    ident = np.array([b[0] for b in boxes], np.int64)
+    centres = np.stack([b[1] for b in boxes])
+    flat, which = grid.voxels_in_boxes(centres, np.stack([b[2] for b in boxes]), np.stack([b[3] for b in boxes]), mode)
+    ids = ident[which]
     order = np.argsort(flat, kind="stable")
-    flat, ids = flat[order], ids[order]
+    flat, ids, which = flat[order], ids[order], which[order]
     repeated = flat[1:] == flat[:-1]
     if repeated.any():
         shared = np.zeros(len(flat), bool)
         shared[1:] |= repeated
         shared[:-1] |= repeated
-        centre_of = {p[1]: p[2] for p in parts}
         distance = np.zeros(len(flat))
         where = np.flatnonzero(shared)
-        box_centres = np.stack([centre_of[i] for i in ids[where]])
-        distance[where] = np.linalg.norm(grid.flat_to_centre(flat[where]) - box_centres, axis=1)
+        distance[where] = np.linalg.norm(grid.flat_to_centre(flat[where]) - centres[which[where]], axis=1)
         order = np.lexsort((ids, distance, flat))
         flat, ids = flat[order], ids[order]
         first = np.concatenate([[True], flat[1:] != flat[:-1]])
@@ -80,16 +78,20 @@ def gmo_labels(
     centres = np.full((num_past + num_future + 1, len(instances) + 1, 3), np.nan, np.float32)
     frames = []
     for t in range(-num_past, num_future + 1):
-        for instance in instances:
-            box = instance.boxes.get(t)
-            if box is None:
-                continue
-            if flow_centre == "box":
-                centres[t + num_past, instance.id] = box.centre
-            else:
-                voxels = grid.voxels_in_box(box.centre, box.size, box.rotation, box_mode)
-                if len(voxels):
-                    centres[t + num_past, instance.id] = grid.flat_to_centre(voxels).mean(axis=0)
+        present = [(i.id, i.boxes[t]) for i in instances if t in i.boxes]
+        if flow_centre == "box":
+            for ident, box in present:
+                centres[t + num_past, ident] = box.centre
+        elif present:
+            flat, which = grid.voxels_in_boxes(
+                np.stack([b.centre for _, b in present]), np.stack([b.size for _, b in present]),
+                np.stack([b.rotation for _, b in present]), box_mode,
+            )
+            sums = np.zeros((len(present), 3))
+            np.add.at(sums, which, grid.flat_to_centre(flat))
+            counts = np.bincount(which, minlength=len(present))
+            ids = np.array([ident for ident, _ in present])
+            centres[t + num_past, ids[counts > 0]] = sums[counts > 0] / counts[counts > 0, None]
         if t >= 0:
             labelled = [i for i in instances if t in i.labelled]
             boxes = [(i.id, i.boxes[t].centre, i.boxes[t].size, i.boxes[t].rotation) for i in labelled]
@@ -160,18 +162,22 @@ def assign_fine_instances(
     movable = np.flatnonzero(np.isin(cls, OCC_MOVABLE))
     movable_flat = flat[movable]
     owner = np.zeros(len(movable), np.uint16)
-    best = np.full(len(movable), np.inf)
-    for instance in instances:
-        if t not in instance.labelled or not len(movable):
-            continue
-        box = instance.boxes[t]
-        covered = grid.voxels_in_box(box.centre, box.size + 2 * margin, box.rotation, "oriented")
+    boxes = [(i.id, i.boxes[t]) for i in instances if t in i.labelled]
+    if boxes and len(movable):
+        box_centres = np.stack([b.centre for _, b in boxes])
+        covered, which = grid.voxels_in_boxes(
+            box_centres, np.stack([b.size + 2 * margin for _, b in boxes]), np.stack([b.rotation for _, b in boxes])
+        )
         position = np.minimum(np.searchsorted(movable_flat, covered), len(movable_flat) - 1)
-        hits = position[movable_flat[position] == covered]
-        distance = np.linalg.norm(grid.flat_to_centre(movable_flat[hits]) - box.centre, axis=1)
-        closer = distance < best[hits]
-        best[hits[closer]] = distance[closer]
-        owner[hits[closer]] = instance.id
+        hit = movable_flat[position] == covered
+        position, which = position[hit], which[hit]
+        distance = np.linalg.norm(grid.flat_to_centre(movable_flat[position]) - box_centres[which], axis=1)
+        # nearest box per voxel: sort by (voxel, distance, id), keep the first of each voxel
+        ids = np.array([ident for ident, _ in boxes])[which]
+        order = np.lexsort((ids, distance, position))
+        position, ids = position[order], ids[order]
+        first = np.concatenate([[True], position[1:] != position[:-1]]) if len(position) else np.zeros(0, bool)
+        owner[position[first]] = ids[first]
     instance_ids = np.zeros(len(flat), np.uint16)
     instance_ids[movable] = owner
     cls[movable[owner == 0]] = IGNORE

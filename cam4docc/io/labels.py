@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from cam4docc.geometry import VoxelGrid
-from cam4docc.io.atomic import atomic_path, atomic_write_json
+from cam4docc.io.atomic import atomic_path, atomic_write_json, atomic_write_text
 from cam4docc.io.sparse import SparseFrames
 
 FORMAT_NAME = "cam4docc-labels"
@@ -198,7 +198,17 @@ def write_sequence(
         arrays.update(fine.encode("fine"))
     with atomic_path(base.with_suffix(".npz")) as tmp:
         write_npz_deterministic(tmp, arrays)
-    atomic_write_json(base.with_suffix(".json"), dataclasses.asdict(meta))
+    # compact JSON: only then does json use its C encoder (indent forces the pure-Python one)
+    atomic_write_text(base.with_suffix(".json"), json.dumps(_plain(meta), separators=(",", ":")) + "\n")
+
+
+def _plain(value: Any) -> Any:
+    """``dataclasses.asdict`` without its deep copy of every list of numbers."""
+    if dataclasses.is_dataclass(value):
+        return {field.name: _plain(getattr(value, field.name)) for field in dataclasses.fields(value)}
+    if isinstance(value, list) and value and dataclasses.is_dataclass(value[0]):
+        return [_plain(item) for item in value]
+    return value
 
 
 def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:

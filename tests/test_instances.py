@@ -136,7 +136,7 @@ def test_dense_path_equals_sparse_path_and_batches():
         flow[t].reshape(3, -1)[:, flat] = (w / GRID.voxel_size).T
     probability[:, 0, 0, 0] = 0.3  # below the threshold: background
     dense = predict_instances(torch.from_numpy(np.stack([probability, probability])), torch.from_numpy(np.stack([flow, flow])))
-    assert dense.shape == (2, 5) + GRID.shape and dense.dtype == torch.long
+    assert dense.shape == (2, 5) + GRID.shape and dense.dtype == torch.int32
     np.testing.assert_array_equal(dense[0].numpy(), sparse)
     np.testing.assert_array_equal(dense[1].numpy(), sparse)
     with pytest.raises(ValueError, match="does not match"):

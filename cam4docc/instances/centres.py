@@ -46,7 +46,7 @@ class InstanceConfig:
 
     foreground_threshold: float = 0.5
     heatmap: str = "flow"
-    window: int = 3
+    window: int = 5
     min_mass: float = 1.0
     nms_radius: float = 3.0
     max_instances: int = 256

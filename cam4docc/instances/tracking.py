@@ -103,7 +103,7 @@ def predict_instances(
 
     gmo_probability: float ``B x (Nf+1) x X x Y x Z`` (any grid, e.g. the coarse model grid).
     flow: float ``B x (Nf+1) x 3 x X x Y x Z``, backward centripetal flow in voxel units of
-    that grid. Returns int64 ``B x (Nf+1) x X x Y x Z`` instance ids (0 = none), on the
+    that grid. Returns int32 ``B x (Nf+1) x X x Y x Z`` instance ids (0 = none), on the
     inputs' device.
     """
     config = config or InstanceConfig()
@@ -114,15 +114,26 @@ def predict_instances(
         )
     if flow.shape[:2] + flow.shape[3:] != gmo_probability.shape:
         raise ValueError(f"instances: flow {tuple(flow.shape)} does not match probability {tuple(gmo_probability.shape)}")
-    output = torch.zeros(gmo_probability.shape, dtype=torch.long, device=gmo_probability.device)
-    for b in range(gmo_probability.shape[0]):
-        masks = [gmo_probability[b, t] >= config.foreground_threshold for t in range(gmo_probability.shape[1])]
-        coords = [torch.nonzero(mask) for mask in masks]
-        probability = [gmo_probability[b, t][mask] for t, mask in enumerate(masks)]
-        flows = [flow[b, t][:, mask].T for t, mask in enumerate(masks)]
-        for t, ids in enumerate(track_instances(coords, probability, flows, config)):
-            output[b, t][masks[t]] = ids
-    return output
+    batch, frames = gmo_probability.shape[:2]
+    nx, ny, nz = gmo_probability.shape[2:]
+    voxels = nx * ny * nz
+    # One pass over the dense block: GMO voxels are few, everything after works on them only.
+    probability = gmo_probability.reshape(batch * frames, voxels)
+    found = torch.nonzero(probability.reshape(-1) >= config.foreground_threshold).squeeze(1)
+    frame_of, voxel = found // voxels, found % voxels
+    coords = torch.stack([voxel // (ny * nz), (voxel // nz) % ny, voxel % nz], dim=1)
+    values = probability[frame_of, voxel]
+    flows = flow.reshape(batch * frames, 3, voxels)[frame_of, :, voxel]
+    counts = torch.bincount(frame_of, minlength=batch * frames).tolist()
+    coords, values, flows = coords.split(counts), values.split(counts), flows.split(counts)
+    ids = []
+    for b in range(batch):
+        frame_range = slice(b * frames, (b + 1) * frames)
+        ids += track_instances(list(coords[frame_range]), list(values[frame_range]), list(flows[frame_range]), config)
+    output = torch.zeros(batch * frames * voxels, dtype=torch.int32, device=gmo_probability.device)
+    if len(found):
+        output[found] = torch.cat(ids).to(torch.int32)
+    return output.reshape(gmo_probability.shape)
 
 
 def track_flat(

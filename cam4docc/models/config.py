@@ -1,0 +1,163 @@
+"""``ModelConfig`` and ``LossConfig``: the typed settings of OCFNet, including the input spec the
+data loader follows. Presets live in ``configs/models/{paper,tiny,efficient}.yaml`` under the
+top-level key ``model:``; load one with ``load_model_config("paper", overrides)``."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+from cam4docc.config import ConfigError, GridConfig, load_section, resolve_config_path
+from cam4docc.geometry import GeometryError, VoxelGrid
+
+#: The six nuScenes surround cameras, in the reference implementation's order.
+NUSCENES_CAMERAS: tuple[str, ...] = (
+    "CAM_FRONT_LEFT",
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_RIGHT",
+)
+
+
+@dataclasses.dataclass
+class LossConfig:
+    """Eq. 4 of the paper: mean over t of (occupancy_weight CE + flow_weight smooth-L1) plus
+    depth_weight x the depth loss at t = 0."""
+
+    occupancy_weight: float = 0.5
+    flow_weight: float = 0.05
+    depth_weight: float = 0.5
+    #: Cross-entropy weight of class id k (0 free/other, 1 GMO, 2 GSO); the first num_classes are
+    #: used. The reference weights GMO 5 x in the two-class tasks.
+    class_weights: tuple[float, ...] = (1.0, 5.0, 1.0)
+    ignore_index: int = 255
+    #: Smooth-L1 transition point, in model-voxel units.
+    flow_beta: float = 1.0
+    #: "bce": BEVDepth's binary cross-entropy on the softmaxed depth distribution;
+    #: "ce": categorical cross-entropy on the depth logits.
+    depth_loss: str = "bce"
+
+    def __post_init__(self) -> None:
+        for name in ("occupancy_weight", "flow_weight", "depth_weight"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
+        if any(w < 0 for w in self.class_weights):
+            raise ConfigError(f"model.loss.class_weights: must be >= 0, got {list(self.class_weights)}")
+        if self.flow_beta <= 0:
+            raise ConfigError(f"model.loss.flow_beta: must be > 0, got {self.flow_beta}")
+        if self.depth_loss not in ("bce", "ce"):
+            raise ConfigError(f"model.loss.depth_loss: {self.depth_loss!r} is not one of ['bce', 'ce']")
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """OCFNet. Defaults are the paper's configuration (configs/models/paper.yaml)."""
+
+    name: str = "ocfnet"
+    # ---- input spec (the data loader follows it)
+    image_size: tuple[int, int] = (896, 1600)  # H, W after resize / crop, pixels
+    cameras: tuple[str, ...] = NUSCENES_CAMERAS
+    num_past: int = 2
+    num_future: int = 4
+    num_classes: int = 2  # 2 for tasks 1/2, 3 for tasks 3/4 (the engine sets it from the task)
+    grid: GridConfig = dataclasses.field(default_factory=GridConfig)  # the full 0.2 m grid
+    voxel_factor: int = 4  # model voxel = voxel_factor x grid.voxel_size (paper: 128 x 128 x 10)
+    depth_bins: tuple[float, float, float] = (2.0, 58.0, 0.5)  # min, max, step, metres
+    feature_stride: int = 16  # image feature stride, pixels
+    # ---- image encoder
+    image_encoder: str = "resnet50_fpn"
+    fpn_channels: int = 128  # per FPN level; the 4 levels are concatenated at feature_stride
+    pretrained_path: str | None = None  # a local torchvision ResNet state dict (.pth)
+    # ---- lifting (LSS)
+    depth_net: str = "bevdepth"
+    depth_net_channels: int = 512
+    depth_net_blocks: int = 3
+    context_channels: int = 64  # c: voxel feature channels per frame
+    # ---- multi-frame aggregation
+    warp_past: bool = True  # resample past volumes into the present frame
+    pose_channels: bool = True  # concatenate the 6-DoF relative pose per frame
+    # ---- future state prediction (one stream each for occupancy and flow)
+    voxel_encoder: str = "resnet18_3d"
+    voxel_channels_per_frame: tuple[int, int, int, int] = (32, 64, 128, 256)  # c_i
+    voxel_encoder_strides: tuple[int, int, int, int] = (1, 2, 2, 2)
+    predictor: str = "residual_3d"
+    predictor_blocks: tuple[int, int, int] = (2, 1, 2)
+    predictor_kernel: tuple[int, int, int] = (3, 3, 1)
+    decoder: str = "fpn_3d"
+    decoder_channels_per_frame: int = 32
+    separate_flow_stream: bool = True
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        def fail(key: str, problem: str) -> None:
+            raise ConfigError(f"model.{key}: {problem}")
+
+        height, width = self.image_size
+        if self.feature_stride not in (4, 8, 16, 32):
+            fail("feature_stride", f"must be 4, 8, 16 or 32, got {self.feature_stride}")
+        if height <= 0 or width <= 0 or height % self.feature_stride or width % self.feature_stride:
+            fail("image_size", f"{list(self.image_size)} must be positive multiples of feature_stride {self.feature_stride}")
+        if not self.cameras:
+            fail("cameras", "at least one camera is needed")
+        if self.num_past < 0 or self.num_future < 0:
+            fail("num_past", f"num_past and num_future must be >= 0, got {self.num_past}, {self.num_future}")
+        if self.num_classes < 2:
+            fail("num_classes", f"must be >= 2, got {self.num_classes}")
+        if len(self.loss.class_weights) < self.num_classes:
+            fail("loss.class_weights", f"{len(self.loss.class_weights)} weights for {self.num_classes} classes")
+        low, high, step = self.depth_bins
+        if not (0 < low < high) or step <= 0 or self.num_depth_bins < 1:
+            fail("depth_bins", f"need 0 < min < max and step > 0, got {list(self.depth_bins)}")
+        try:
+            self.voxel_grid()
+        except GeometryError as error:
+            fail("voxel_factor", str(error))
+        for key in ("fpn_channels", "depth_net_channels", "context_channels", "decoder_channels_per_frame"):
+            if getattr(self, key) <= 0:
+                fail(key, f"must be > 0, got {getattr(self, key)}")
+        if min(self.voxel_channels_per_frame) <= 0 or any(s not in (1, 2) for s in self.voxel_encoder_strides):
+            fail("voxel_channels_per_frame", "channels must be > 0 and strides 1 or 2")
+        if min(self.predictor_blocks) < 0 or self.predictor_blocks[1] < 1:
+            fail("predictor_blocks", f"need >= 0 blocks and >= 1 expanding block, got {list(self.predictor_blocks)}")
+        if any(k % 2 == 0 for k in self.predictor_kernel):
+            fail("predictor_kernel", f"sizes must be odd, got {list(self.predictor_kernel)}")
+
+    # ---- derived sizes
+    @property
+    def num_input_frames(self) -> int:
+        """T_in = num_past + 1 (frames t = -Np..0)."""
+        return self.num_past + 1
+
+    @property
+    def num_output_frames(self) -> int:
+        """Nf + 1 (frames t = 0..Nf)."""
+        return self.num_future + 1
+
+    @property
+    def num_depth_bins(self) -> int:
+        low, high, step = self.depth_bins
+        return int(round((high - low) / step))
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        """h, w of the image features (pixels / feature_stride)."""
+        return self.image_size[0] // self.feature_stride, self.image_size[1] // self.feature_stride
+
+    def voxel_grid(self) -> VoxelGrid:
+        """The model's voxel grid X' x Y' x Z' (present LIDAR_TOP frame)."""
+        return VoxelGrid.from_config(self.grid).coarsen(self.voxel_factor)
+
+
+def model_preset_path(name_or_path: str | os.PathLike) -> os.PathLike:
+    """``paper`` / ``tiny`` / ``efficient`` (configs/models/) or any YAML path with a ``model:``."""
+    try:
+        return resolve_config_path(f"models/{name_or_path}")
+    except ConfigError:
+        return resolve_config_path(name_or_path)
+
+
+def load_model_config(name_or_path: str | os.PathLike, overrides: list[str] | None = None) -> ModelConfig:
+    """The ``model:`` section of a preset or YAML file, with ``model.key=value`` overrides."""
+    return load_section(ModelConfig, model_preset_path(name_or_path), "model", overrides)

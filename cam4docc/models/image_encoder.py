@@ -1,0 +1,122 @@
+"""Image encoder: a torchvision trunk (ResNet, or MobileNetV3 for tiny models) + torchvision's
+FeaturePyramidNetwork, its four levels (strides 4..32) resampled to one feature stride and
+concatenated (the reference's 4 x 128 = 512 channels at stride 16)."""
+
+from __future__ import annotations
+
+import collections
+import os
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+from torchvision.ops import FeaturePyramidNetwork
+
+from cam4docc.models.config import ModelConfig
+from cam4docc.models.registry import IMAGE_ENCODERS
+
+#: torchvision constructor and the channels of the stride-4, 8, 16, 32 levels of each trunk.
+_TRUNKS = {
+    "resnet18": (torchvision.models.resnet18, (64, 128, 256, 512)),
+    "resnet34": (torchvision.models.resnet34, (64, 128, 256, 512)),
+    "resnet50": (torchvision.models.resnet50, (256, 512, 1024, 2048)),
+    "resnet101": (torchvision.models.resnet101, (256, 512, 1024, 2048)),
+    "mobilenet_v3_small": (torchvision.models.mobilenet_v3_small, (16, 24, 48, 576)),
+}
+#: MobileNetV3-small ``features`` indices that end the stride-4, 8, 16, 32 levels.
+_MOBILENET_LEVEL_ENDS = (2, 4, 9, 13)
+
+
+class PretrainedWeightsError(ValueError):
+    """A pretrained weights file is missing, unreadable or does not fit the trunk."""
+
+
+def load_trunk_weights(trunk: nn.Module, path: str | os.PathLike) -> None:
+    """Load a torchvision state dict (e.g. ``resnet50-11ad3fa6.pth``) into ``trunk``.
+
+    The classifier (``fc.*``, ``classifier.*``) is ignored; any other missing or extra key is an error naming the
+    file. Nothing is ever downloaded."""
+    path = Path(path)
+    if not path.is_file():
+        raise PretrainedWeightsError(f"pretrained_path {path}: no such file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many kinds (pickle, zip, ...): name the file
+        raise PretrainedWeightsError(f"pretrained_path {path}: cannot read a state dict: {error}") from error
+    for wrapper in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
+            state = state[wrapper]
+    if not isinstance(state, dict):
+        raise PretrainedWeightsError(f"pretrained_path {path}: expected a state dict, got {type(state).__name__}")
+    heads = ("fc.", "classifier.")
+    state = {k.removeprefix("module."): v for k, v in state.items() if not k.removeprefix("module.").startswith(heads)}
+    result = trunk.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith(heads)]
+    if missing or result.unexpected_keys:
+        raise PretrainedWeightsError(
+            f"pretrained_path {path}: does not fit the trunk (missing {missing[:3]}..., "
+            f"unexpected {result.unexpected_keys[:3]}...)"
+        )
+
+
+class TrunkFPNEncoder(nn.Module):
+    """Images ``B x 3 x H x W`` (ImageNet-normalised) -> features ``B x 4*fpn_channels x H/s x W/s``
+    (``s`` = feature_stride): torchvision trunk levels at strides 4..32 -> FPN -> each level
+    resampled to stride s (area average when finer, bilinear when coarser) -> concatenated."""
+
+    def __init__(self, trunk_name: str, fpn_channels: int, feature_stride: int, pretrained_path: str | None = None):
+        super().__init__()
+        constructor, in_channels = _TRUNKS[trunk_name]
+        self.trunk = constructor(weights=None)
+        if pretrained_path:
+            load_trunk_weights(self.trunk, pretrained_path)
+        # classification heads: unused
+        if trunk_name.startswith("resnet"):
+            del self.trunk.fc, self.trunk.avgpool
+        else:
+            del self.trunk.classifier, self.trunk.avgpool
+        self.fpn = FeaturePyramidNetwork(list(in_channels), fpn_channels)
+        self.feature_stride = feature_stride
+        self.out_channels = 4 * fpn_channels
+
+    def levels(self, images: torch.Tensor) -> "collections.OrderedDict[str, torch.Tensor]":
+        """The trunk's stride-4, 8, 16, 32 feature maps."""
+        t, levels = self.trunk, collections.OrderedDict()
+        if hasattr(t, "layer1"):
+            x = t.maxpool(t.relu(t.bn1(t.conv1(images))))
+            for name in ("layer1", "layer2", "layer3", "layer4"):
+                x = levels[name] = getattr(t, name)(x)
+        else:
+            x, start = images, 0
+            for level, end in enumerate(_MOBILENET_LEVEL_ENDS):
+                x = levels[str(level)] = t.features[start:end](x)
+                start = end
+        return levels
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        size = (images.shape[-2] // self.feature_stride, images.shape[-1] // self.feature_stride)
+        resampled = []
+        for feature, stride in zip(self.fpn(self.levels(images)).values(), (4, 8, 16, 32)):
+            if stride < self.feature_stride:
+                feature = F.adaptive_avg_pool2d(feature, size)
+            elif stride > self.feature_stride or feature.shape[-2:] != size:
+                feature = F.interpolate(feature, size=size, mode="bilinear", align_corners=False)
+            resampled.append(feature)
+        return torch.cat(resampled, dim=1)
+
+
+def _register(trunk_name: str) -> None:
+    @IMAGE_ENCODERS.register(f"{trunk_name}_fpn")
+    def build(cfg: ModelConfig) -> TrunkFPNEncoder:
+        return TrunkFPNEncoder(trunk_name, cfg.fpn_channels, cfg.feature_stride, cfg.pretrained_path)
+
+
+for _name in _TRUNKS:
+    _register(_name)
+
+
+def build_image_encoder(cfg: ModelConfig) -> nn.Module:
+    """The image encoder named by ``cfg.image_encoder`` (ValueError naming the choices if unknown)."""
+    return IMAGE_ENCODERS.get(cfg.image_encoder)(cfg)

@@ -1,0 +1,126 @@
+"""OCFNet, assembled by name from a ``ModelConfig``: image encoder -> LSS lifting -> warp of the
+past volumes into the present frame -> pose channels -> per stream (occupancy, flow): 3D ResNet-18
+voxel encoder -> residual prediction module -> 3D FPN decoder -> head."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cam4docc.models import prediction, voxel_encoder  # noqa: F401  (register their parts)
+from cam4docc.models.config import ModelConfig
+from cam4docc.models.decoder import FrameHead
+from cam4docc.models.image_encoder import build_image_encoder
+from cam4docc.models.lifting import LiftSplat, full_precision
+from cam4docc.models.registry import DECODERS, MODELS, PREDICTORS, VOXEL_ENCODERS
+from cam4docc.models.warp import grid_sample_flops, warp_to_present
+
+POSE_CHANNELS = 6
+
+
+def expected_input_shapes(cfg: ModelConfig, batch_size: int) -> dict[str, tuple[int, ...]]:
+    """The model's input tensors and their shapes (the data contract; see ``cam4docc.models``)."""
+    t_in, n = cfg.num_input_frames, len(cfg.cameras)
+    height, width = cfg.image_size
+    return {
+        "images": (batch_size, t_in, n, 3, height, width),
+        "intrinsics": (batch_size, t_in, n, 3, 3),
+        "lidar_from_camera": (batch_size, t_in, n, 4, 4),
+        "present_from_lidar": (batch_size, t_in, 4, 4),
+        "relative_pose": (batch_size, t_in, POSE_CHANNELS),
+    }
+
+
+def check_batch(cfg: ModelConfig, batch: dict) -> int:
+    """Raise ValueError naming the first missing or misshapen input; return the batch size."""
+    if "images" not in batch:
+        raise ValueError("model input: batch has no 'images'")
+    batch_size = batch["images"].shape[0]
+    for key, shape in expected_input_shapes(cfg, batch_size).items():
+        if key not in batch:
+            raise ValueError(f"model input: batch has no {key!r} (expected {shape})")
+        if tuple(batch[key].shape) != shape:
+            raise ValueError(f"model input {key!r}: shape {tuple(batch[key].shape)}, expected {shape} from the model config")
+    return batch_size
+
+
+class PredictionStream(nn.Module):
+    """``F_pm`` ``B x T_in (c + 6) x X' x Y' x Z'`` -> decoded ``B x (Nf + 1) c_dec x X' x Y' x Z'``:
+    voxel encoder -> prediction module -> voxel decoder."""
+
+    def __init__(self, cfg: ModelConfig, in_channels: int):
+        super().__init__()
+        self.encoder = VOXEL_ENCODERS.get(cfg.voxel_encoder)(cfg, in_channels)
+        self.predictor = PREDICTORS.get(cfg.predictor)(cfg)
+        self.decoder = DECODERS.get(cfg.decoder)(cfg, self.predictor.out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self.predictor(self.encoder(x)))
+
+
+class OCFNet(nn.Module):
+    """``forward(batch) -> outputs``; shapes in the ``cam4docc.models`` docstring."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.grid = cfg.voxel_grid()
+        self.image_encoder = build_image_encoder(cfg)
+        self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
+        per_frame = cfg.context_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
+        in_channels = cfg.num_input_frames * per_frame
+        self.occupancy_stream = PredictionStream(cfg, in_channels)
+        self.flow_stream = PredictionStream(cfg, in_channels) if cfg.separate_flow_stream else None
+        frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
+        self.occupancy_head = FrameHead(frames, channels, cfg.num_classes)
+        self.flow_head = FrameHead(frames, channels, 3)
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        batch_size = check_batch(cfg, batch)
+        images = batch["images"]
+        t_in, n = images.shape[1], images.shape[2]
+        features = self.image_encoder(images.flatten(0, 2))
+        volumes, depth_logits = self.lifting(
+            features, batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), batch_size * t_in
+        )
+        volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
+        with full_precision(images.device):
+            if cfg.warp_past and t_in > 1:
+                past = warp_to_present(
+                    volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid
+                )
+                volumes = torch.cat([past.view(batch_size, t_in - 1, *past.shape[1:]), volumes[:, -1:]], dim=1)
+        if cfg.pose_channels:
+            pose = batch["relative_pose"].to(volumes.dtype)[..., None, None, None]
+            volumes = torch.cat([volumes, pose.expand(-1, -1, -1, *volumes.shape[3:])], dim=2)
+        motion_aware = volumes.flatten(1, 2)  # F_pm: B x T_in (c + 6) x X' x Y' x Z'
+        occupancy = self.occupancy_stream(motion_aware)
+        flow = self.flow_stream(motion_aware) if self.flow_stream is not None else occupancy
+        depth_logits = depth_logits.view(batch_size, t_in, n, *depth_logits.shape[1:])[:, -1]
+        return {
+            "occupancy_logits": self.occupancy_head(occupancy),
+            "flow": self.flow_head(flow),
+            "depth_logits": depth_logits,
+        }
+
+    def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
+        """Analytic FLOPs of the work torch's FLOP counter does not see (element-wise lifting,
+        scatter-add voxel pooling, the grid_sample warp), for one forward of ``batch_size``."""
+        cfg = self.cfg
+        images = batch_size * cfg.num_input_frames * len(cfg.cameras)
+        flops = self.lifting.analytic_flops(images)
+        if cfg.warp_past and cfg.num_past > 0:
+            shape = (batch_size * cfg.num_past, cfg.context_channels, *self.grid.shape)
+            flops["warp_grid_sample"] = grid_sample_flops(shape)
+        return flops
+
+
+@MODELS.register("ocfnet")
+def _ocfnet(cfg: ModelConfig) -> nn.Module:
+    return OCFNet(cfg)
+
+
+def build_model(cfg: ModelConfig) -> nn.Module:
+    """The model named by ``cfg.name`` (ValueError naming the choices if unknown)."""
+    return MODELS.get(cfg.name)(cfg)

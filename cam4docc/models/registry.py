@@ -1,0 +1,42 @@
+"""Name -> constructor registries, so that every model part is chosen by name in the config."""
+
+from __future__ import annotations
+
+from typing import Callable, Generic, TypeVar
+
+T = TypeVar("T", bound=Callable)
+
+
+class Registry(Generic[T]):
+    """A named set of constructors. ``REG.register("name")`` decorates one; ``REG.get("name")``
+    returns it, or raises ValueError naming the known choices."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self._entries: dict[str, T] = {}
+
+    def register(self, name: str) -> Callable[[T], T]:
+        def decorate(constructor: T) -> T:
+            if name in self._entries:
+                raise ValueError(f"{self.kind} {name!r} is registered twice")
+            self._entries[name] = constructor
+            return constructor
+
+        return decorate
+
+    def get(self, name: str) -> T:
+        try:
+            return self._entries[name]
+        except KeyError:
+            raise ValueError(f"unknown {self.kind} {name!r} (choices: {', '.join(sorted(self._entries))})") from None
+
+    def names(self) -> list[str]:
+        return sorted(self._entries)
+
+
+IMAGE_ENCODERS: Registry = Registry("image encoder")
+DEPTH_NETS: Registry = Registry("depth net")
+VOXEL_ENCODERS: Registry = Registry("voxel encoder")
+PREDICTORS: Registry = Registry("predictor")
+DECODERS: Registry = Registry("decoder")
+MODELS: Registry = Registry("model")

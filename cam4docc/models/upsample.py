@@ -1,0 +1,79 @@
+"""Trilinear upsampling of the coarse forecast to the full grid (512 x 512 x 40) at prediction
+time, in slabs along x so that peak memory is bounded by the slab, not the volume. The result is
+the same as one ``F.interpolate(..., mode="trilinear", align_corners=False)`` (up to float
+rounding) and bit-identical for every chunk size."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+
+class UpsampledPrediction(NamedTuple):
+    classes: torch.Tensor  # ... x X x Y x Z uint8 (argmax class)
+    flow: torch.Tensor | None  # ... x 3 x X x Y x Z float32, the units of the input flow
+
+
+def _source_positions(out_size: int, in_size: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """torch's align_corners=False linear mapping: for each output index, the two input indices
+    ``i0, i1`` (int64) and the weight ``lam`` of ``i1`` (float32)."""
+    scale = in_size / out_size
+    source = ((torch.arange(out_size, device=device, dtype=torch.float64) + 0.5) * scale - 0.5).clamp_min(0)
+    i0 = source.floor().long().clamp_max(in_size - 1)
+    i1 = (i0 + 1).clamp_max(in_size - 1)
+    return i0, i1, (source - i0).float()
+
+
+def _upsample_slab(volume: torch.Tensor, x0: int, x1: int, full_shape: tuple[int, int, int]) -> torch.Tensor:
+    """Output x-slab [x0, x1) of the trilinear upsampling of ``volume`` ``... x C x X' x Y' x Z'``
+    -> ``... x (x1 - x0) x C x Y x Z`` float32: bilinear in (y, z) of the source x-slices the slab
+    needs, then linear in x with global (chunk-independent) weights."""
+    nx, ny, nz = full_shape
+    i0, i1, lam = _source_positions(nx, volume.shape[-3], volume.device)
+    i0, i1, lam = i0[x0:x1], i1[x0:x1], lam[x0:x1]
+    first, last = int(i0.min()), int(i1.max())
+    slab = volume[..., first : last + 1, :, :].movedim(-3, -4).float()  # ... x n_src x C x Y' x Z'
+    lead = slab.shape[:-3]
+    planes = F.interpolate(slab.reshape(-1, *slab.shape[-3:]), size=(ny, nz), mode="bilinear", align_corners=False)
+    planes = planes.view(*lead, *planes.shape[-3:])
+    lam = lam.view(-1, 1, 1, 1)
+    return (1 - lam) * planes[..., i0 - first, :, :, :] + lam * planes[..., i1 - first, :, :, :]
+
+
+def upsample_to_grid(
+    logits: torch.Tensor,
+    full_shape: tuple[int, int, int] = (512, 512, 40),
+    chunk_size: int = 32,
+    flow: torch.Tensor | None = None,
+) -> UpsampledPrediction:
+    """Coarse logits ``... x C x X' x Y' x Z'`` -> argmax classes ``... x X x Y x Z`` (uint8) on the
+    full grid, and, when ``flow`` ``... x 3 x X' x Y' x Z'`` is given, the trilinear flow
+    ``... x 3 x X x Y x Z`` (float32, same units as given: model-voxel units from OCFNet).
+
+    Work proceeds in slabs of ``chunk_size`` output x-indices: the float buffers never exceed
+    about ``(chunk_size + chunk_size * X' / X + 2) x C x Y x Z`` per leading element."""
+    full_shape = tuple(int(v) for v in full_shape)
+    if len(full_shape) != 3 or min(full_shape) < 1:
+        raise ValueError(f"upsample_to_grid: full_shape must be 3 positive sizes, got {full_shape}")
+    if chunk_size < 1:
+        raise ValueError(f"upsample_to_grid: chunk_size must be >= 1, got {chunk_size}")
+    if logits.dim() < 4:
+        raise ValueError(f"upsample_to_grid: logits must be ... x C x X x Y x Z, got {tuple(logits.shape)}")
+    if logits.shape[-4] > 256:
+        raise ValueError(f"upsample_to_grid: {logits.shape[-4]} classes do not fit uint8")
+    if flow is not None and (flow.shape[-4] != 3 or flow.shape[:-4] != logits.shape[:-4] or flow.shape[-3:] != logits.shape[-3:]):
+        raise ValueError(f"upsample_to_grid: flow {tuple(flow.shape)} does not match logits {tuple(logits.shape)}")
+    lead = logits.shape[:-4]
+    classes = torch.empty(*lead, *full_shape, dtype=torch.uint8, device=logits.device)
+    flow_full = None if flow is None else torch.empty(*lead, 3, *full_shape, dtype=torch.float32, device=flow.device)
+    with torch.no_grad():
+        for x0 in range(0, full_shape[0], chunk_size):
+            x1 = min(x0 + chunk_size, full_shape[0])
+            scores = _upsample_slab(logits, x0, x1, full_shape)  # ... x n x C x Y x Z
+            classes[..., x0:x1, :, :] = scores.argmax(dim=-3).to(torch.uint8)
+            del scores
+            if flow is not None:
+                flow_full[..., x0:x1, :, :] = _upsample_slab(flow, x0, x1, full_shape).transpose(-4, -3)
+    return UpsampledPrediction(classes, flow_full)

@@ -1,0 +1,70 @@
+"""Voxel encoder: a 3D ResNet-18 (a 3 x 3 x 3 stem, four stages of two basic blocks) that turns
+the motion-aware feature ``F_pm`` into four scales ``F_pm^i``."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cam4docc.models.config import ModelConfig
+from cam4docc.models.registry import VOXEL_ENCODERS
+
+
+def conv_bn_relu_3d(in_channels: int, out_channels: int, kernel=3, stride=1, relu: bool = True) -> nn.Sequential:
+    """Conv3d (same padding, no bias) + BatchNorm3d (+ ReLU)."""
+    kernel = (kernel,) * 3 if isinstance(kernel, int) else tuple(kernel)
+    layers = [
+        nn.Conv3d(in_channels, out_channels, kernel, stride=stride, padding=tuple(k // 2 for k in kernel), bias=False),
+        nn.BatchNorm3d(out_channels),
+    ]
+    if relu:
+        layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class BasicBlock3d(nn.Module):
+    """ResNet basic block in 3D: ``B x Cin x X x Y x Z`` -> ``B x Cout x X/s x Y/s x Z/s``
+    (sizes rounded up), two convs of ``kernel`` with an identity or 1 x 1 x 1 projection shortcut."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1, kernel=3):
+        super().__init__()
+        self.conv1 = conv_bn_relu_3d(in_channels, out_channels, kernel, stride)
+        self.conv2 = conv_bn_relu_3d(out_channels, out_channels, kernel, relu=False)
+        self.shortcut = (
+            nn.Identity()
+            if stride == 1 and in_channels == out_channels
+            else conv_bn_relu_3d(in_channels, out_channels, 1, stride, relu=False)
+        )
+        self.relu = nn.ReLU(inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.relu(self.conv2(self.conv1(x)) + self.shortcut(x))
+
+
+class ResNet18Encoder3d(nn.Module):
+    """``B x Cin x X x Y x Z`` -> four scales ``B x C_i x X_i x Y_i x Z_i`` (C_i = ``channels[i]``,
+    each stage's first block has stride ``strides[i]``)."""
+
+    def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...]):
+        super().__init__()
+        self.stem = conv_bn_relu_3d(in_channels, channels[0])
+        stages, previous = [], channels[0]
+        for width, stride in zip(channels, strides):
+            stages.append(nn.Sequential(BasicBlock3d(previous, width, stride), BasicBlock3d(width, width)))
+            previous = width
+        self.stages = nn.ModuleList(stages)
+        self.out_channels = tuple(channels)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(x)
+        scales = []
+        for stage in self.stages:
+            x = stage(x)
+            scales.append(x)
+        return scales
+
+
+@VOXEL_ENCODERS.register("resnet18_3d")
+def _resnet18_3d(cfg: ModelConfig, in_channels: int) -> nn.Module:
+    channels = tuple(cfg.num_input_frames * c for c in cfg.voxel_channels_per_frame)  # (Np + 1) c_i
+    return ResNet18Encoder3d(in_channels, channels, tuple(cfg.voxel_encoder_strides))

@@ -23,7 +23,8 @@ rendered cameras, ``num_lidar_pts`` from the rendered LiDAR. Options (``WorldOpt
 ``keep_in_range``.
 """
 
-from cam4docc.synthetic.generate import PRESETS, SynthInfo, generate, split_scenes
+from cam4docc.synthetic.generate import PRESETS, SynthInfo, generate, split_scenes, write_worlds
+from cam4docc.synthetic.layout import custom_world
 from cam4docc.synthetic.world import WorldOptions
 
-__all__ = ["PRESETS", "SynthInfo", "WorldOptions", "generate", "split_scenes"]
+__all__ = ["PRESETS", "SynthInfo", "WorldOptions", "custom_world", "generate", "split_scenes", "write_worlds"]

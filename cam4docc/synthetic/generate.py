@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from cam4docc.config import ConfigError, from_dict
 from cam4docc.io.atomic import atomic_write_json, atomic_write_text
 from cam4docc.synthetic.layout import build_world
 from cam4docc.synthetic.nuscenes_format import OCCUPANCY_DIR, TABLES, render_scene, static_tables
@@ -59,6 +60,27 @@ def split_scenes(names: list[str]) -> dict[str, list[str]]:
     return {"train": names[:-num_val], "val": names[-num_val:]}
 
 
+def _write_tables(out: Path, version: str, results: list[dict], splits: dict[str, list[str]]) -> None:
+    tables = static_tables()
+    for name in TABLES:
+        tables.setdefault(name, [])
+        for result in results:
+            tables[name].extend(result["tables"].get(name, []))
+    for name in TABLES:
+        atomic_write_json(out / version / f"{name}.json", tables[name])
+    atomic_write_json(out / version / "splits.json", splits)
+
+
+def write_worlds(out_dir, worlds: list[SceneWorld], seed: int = 0, version: str = "v1.0-mini",
+                 splits: dict[str, list[str]] | None = None) -> list[dict]:
+    """Render hand-made ``worlds`` (e.g. ``layout.custom_world``) as one nuScenes dataset in
+    ``out_dir``; returns each scene's stats. ``splits`` defaults to ``split_scenes``."""
+    out = Path(out_dir)
+    results = [render_scene(world, seed, out) for world in worlds]
+    _write_tables(out, version, results, splits or split_scenes([world.name for world in worlds]))
+    return [result["stats"] for result in results]
+
+
 def _render_one(args):
     seed, index, options, name, dataroot = args
     world = build_world(seed, index, options, name)
@@ -82,9 +104,12 @@ def generate(out_dir, preset: str = "mini", seed: int = 0, num_scenes: int | Non
     unknown = sorted(set(options) - known)
     if unknown:
         raise ValueError(f"unknown synthetic world option(s): {', '.join(unknown)} (known: {', '.join(sorted(known))})")
-    if "image_size" in options:
-        options["image_size"] = tuple(int(v) for v in options["image_size"])
-    opts = dataclasses.replace(base, **options).check()
+    merged = dataclasses.asdict(base)
+    merged.update(options)
+    try:
+        opts = from_dict(WorldOptions, merged).check()  # type-checks every option, naming it
+    except ConfigError as error:
+        raise ValueError(f"invalid synthetic world option: {error}") from error
     num_scenes = default_scenes if num_scenes is None else num_scenes
     if not isinstance(num_scenes, int) or not 1 <= num_scenes <= 10000:
         raise ValueError(f"num_scenes must be an integer in 1..10000, got {num_scenes!r}")
@@ -114,15 +139,8 @@ def generate(out_dir, preset: str = "mini", seed: int = 0, num_scenes: int | Non
             results = list(tqdm(pool.map(_render_one, jobs), total=len(jobs), desc="synth scenes", disable=not progress))
     else:
         results = [_render_one(job) for job in tqdm(jobs, desc="synth scenes", disable=not progress)]
-    tables = static_tables()
-    for name in TABLES:
-        tables.setdefault(name, [])
-        for result in results:
-            tables[name].extend(result["tables"].get(name, []))
-    for name in TABLES:
-        atomic_write_json(out / version / f"{name}.json", tables[name])
     splits = split_scenes(names)
-    atomic_write_json(out / version / "splits.json", splits)
+    _write_tables(out, version, results, splits)
     elapsed = time.perf_counter() - started
     config = {"preset": preset, "seed": seed, "num_scenes": num_scenes, "version": version,
               "options": dataclasses.asdict(opts)}

@@ -311,3 +311,33 @@ def build_world(seed: int, index: int, opts: WorldOptions, name: str) -> SceneWo
         road=road, ego=ego, static_kinds=static_kinds, static_centres=static_centres, static_sizes=static_sizes,
         static_yaws=static_yaws, agents=agents,
     )
+
+
+def custom_world(name: str, index: int, opts: WorldOptions, ego_speed: float = 0.0,
+                 statics: list[tuple[str, tuple[float, float], tuple[float, float, float], float]] = (),
+                 agents: list[tuple[str, tuple[float, float], float, tuple[float, float, float], float]] = (),
+                 start_xy: tuple[float, float] = (500.0, 500.0)) -> SceneWorld:
+    """A hand-made scene on a straight road along +x (for tests and examples).
+
+    The ego starts at ``start_xy`` (global, m) heading +x at ``ego_speed`` m/s. ``statics``:
+    (kind, (x, y) ego-start-relative m, (w, l, h) m, yaw rad); ``agents``: (kind, (x, y) at t = 0
+    relative to the ego start, yaw rad, (w, l, h) m, speed m/s along the yaw, constant)."""
+    times = np.arange(-2.0, opts.duration + 2.0 + DT / 2, DT)
+    s = np.arange(-400.0, 400.0 + 0.25, 0.5)
+    origin = np.asarray(start_xy, dtype=np.float64)
+    path = np.stack([s, s + origin[0], np.full_like(s, origin[1] - EGO_LATERAL), np.zeros_like(s)], 1)
+    road = RoadLayout(path, 0.5, ROAD_HALF_WIDTH, SIDEWALK_WIDTH, np.zeros((0, 5)),
+                      focus=(origin[0] - 150, origin[1] - 150, origin[0] + 150 + ego_speed * opts.duration,
+                             origin[1] + 150))
+    ego = _straight(times, origin, 0.0, np.full_like(times, float(ego_speed)))
+    kinds = [kind for kind, *_ in statics]
+    centres = np.array([[origin[0] + x, origin[1] + y, size[2] / 2] for _, (x, y), size, _ in statics]).reshape(-1, 3)
+    sizes = np.array([size for _, _, size, _ in statics], dtype=np.float64).reshape(-1, 3)
+    yaws = np.array([yaw for *_, yaw in statics], dtype=np.float64)
+    moving = [Agent(kind, np.asarray(size, dtype=np.float64),
+                    _straight(times, origin + np.asarray(xy), float(yaw), np.full_like(times, float(speed))),
+                    "straight" if speed else "parked")
+              for kind, xy, yaw, size, speed in agents]
+    return SceneWorld(name=name, index=index, location=LOCATIONS[0], start_timestamp=1533151603547590 + index * 10**9,
+                      options=opts, road=road, ego=ego, static_kinds=kinds, static_centres=centres, static_sizes=sizes,
+                      static_yaws=yaws, agents=moving)

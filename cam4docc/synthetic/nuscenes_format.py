@@ -128,7 +128,10 @@ def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | N
     previous_data: dict[str, dict] = {}
     objects_per_frame = []
     for k in range(opts.frames_per_scene):
-        t_key = 0.5 * k + (rng.uniform(-0.004, 0.004) if k else 0.0)
+        # Real key frames are ~0.5 s apart with a few ms of jitter; none for constant-velocity
+        # worlds, so that a constant-velocity forecast over key frames is exact there.
+        jitter = 0.0 if (k == 0 or opts.constant_velocity) else rng.uniform(-0.004, 0.004)
+        t_key = 0.5 * k + jitter
         timestamp = world.start_timestamp + int(round(t_key * 1e6))
         tables["sample"].append({"token": sample_tokens[k], "timestamp": timestamp, "scene_token": scene_token,
                                  "prev": sample_tokens[k - 1] if k else "",

@@ -16,6 +16,7 @@ from cam4docc import geometry as geo
 from cam4docc.synthetic import catalog as cat
 from cam4docc.synthetic.world import BoxSet, RoadLayout
 
+EMPTY = 255
 SHELL_MIN_SIZE = 2.0  # metres: static boxes wider than this are voxelised as a shell
 
 
@@ -25,7 +26,7 @@ def voxelise_frame(boxes: BoxSet, num_static: int, road: RoadLayout, global_from
     world ``boxes`` (the first ``num_static`` are static structures) seen from ``global_from_lidar``."""
     lidar_from_global = geo.invert_transform(global_from_lidar)
     nx, ny, nz = grid.shape
-    flat_parts, class_parts = [], []
+    flat_parts, labels = [], []
 
     # Ground: the layer containing the plane z = 0 (global) in each column.
     ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
@@ -53,33 +54,30 @@ def voxelise_frame(boxes: BoxSet, num_static: int, road: RoadLayout, global_from
             yaw = yaw_offset + boxes.yaws[i]
             voxels = geo.voxels_in_upright_box(grid, centres[i], boxes.sizes[i], yaw)
             if static and len(voxels):
-                covered[np.unique(voxels // nz)] = True
+                covered[voxels // nz] = True
             if hollow:
                 voxels = geo.voxels_in_upright_box(grid, centres[i], boxes.sizes[i], yaw, shell=grid.voxel_size)
         else:
             rotation = rotation_offset @ geo.yaw_to_matrix(boxes.yaws[i])
             voxels = grid.voxels_in_box(centres[i], boxes.sizes[i], rotation)
             if static and len(voxels):
-                covered[np.unique(voxels // nz)] = True
+                covered[voxels // nz] = True
             if hollow:
                 inner = grid.voxels_in_box(centres[i], boxes.sizes[i] - 2 * grid.voxel_size, rotation)
                 voxels = np.setdiff1d(voxels, inner, assume_unique=True)
         if len(voxels) == 0:
             continue
         flat_parts.append(voxels)
-        class_parts.append(np.full(len(voxels), boxes.classes[i], dtype=np.int64))
+        labels.append(boxes.classes[i])
 
-    keep_ground = ~covered[ground_flat // nz]
-    occupied = np.concatenate([ground_flat[keep_ground]] + flat_parts)
+    # Paint in priority order (later wins): noise < ground < statics and agents in box order.
+    volume = np.full(grid.num_voxels, EMPTY, dtype=np.uint8)
     if noise_voxels:
-        noise = rng.integers(0, grid.num_voxels, size=noise_voxels * 2)
-        noise = np.setdiff1d(noise, occupied)[:noise_voxels]
-    else:
-        noise = np.zeros(0, dtype=np.int64)
-    # Later parts win where they overlap: ground < statics and agents in box order.
-    flat = np.concatenate([noise, ground_flat[keep_ground]] + flat_parts)
-    classes = np.concatenate([np.full(len(noise), cat.NOISE), ground_class[keep_ground]] + class_parts)
-    unique, last = np.unique(flat[::-1], return_index=True)
-    classes = classes[::-1][last]
-    index = grid.unflatten(unique)
-    return np.stack([index[:, 2], index[:, 1], index[:, 0], classes], 1).astype(np.int32)
+        volume[rng.integers(0, grid.num_voxels, size=noise_voxels)] = cat.NOISE
+    keep_ground = ~covered[ground_flat // nz]
+    volume[ground_flat[keep_ground]] = ground_class[keep_ground]
+    for voxels, label in zip(flat_parts, labels):
+        volume[voxels] = label
+    flat = np.flatnonzero(volume != EMPTY)
+    index = grid.unflatten(flat)
+    return np.stack([index[:, 2], index[:, 1], index[:, 0], volume[flat]], 1).astype(np.int32)

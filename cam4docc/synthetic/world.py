@@ -131,11 +131,12 @@ class RoadLayout:
         xy = np.stack([x - lateral * np.sin(heading), y + lateral * np.cos(heading)], -1)
         return xy, heading
 
-    def road_coordinates(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def road_coordinates(self, xy: np.ndarray, need_s: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
         """Global points ``N x 2`` -> (arc length s, signed lateral offset) w.r.t. the main road, m.
 
         Inside ``focus`` they are interpolated bilinearly from a 1 m raster of exact values (the
-        fields are smooth near the road: error < 1 cm for curve radii >= 25 m); elsewhere exact."""
+        fields are smooth near the road: error < 1 cm for curve radii >= 25 m); elsewhere exact.
+        With ``need_s=False`` only the lateral offset is computed (s is None)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if self.focus is None:
             return self._exact_coordinates(xy)
@@ -155,10 +156,10 @@ class RoadLayout:
             s[~inside], lateral[~inside] = self._exact_coordinates(xy[~inside])
         i, j = np.floor(u[inside]).astype(np.int64), np.floor(v[inside]).astype(np.int64)
         fu, fv = u[inside] - i, v[inside] - j
-        for out, grid in ((s, s_grid), (lateral, lateral_grid)):
+        for out, grid in ((s, s_grid), (lateral, lateral_grid))[0 if need_s else 1:]:
             out[inside] = (grid[i, j] * (1 - fu) * (1 - fv) + grid[i + 1, j] * fu * (1 - fv)
                            + grid[i, j + 1] * (1 - fu) * fv + grid[i + 1, j + 1] * fu * fv)
-        return s, lateral
+        return (s if need_s else None), lateral
 
     def cross_coordinates(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``N x 2`` -> coordinates (C x N along, C x N across) in each cross road's frame."""
@@ -173,7 +174,7 @@ class RoadLayout:
         """Ground class (DRIVEABLE / SIDEWALK / TERRAIN) of global points ``N x 2``; with
         ``return_coordinates`` also their main-road (s, lateral) coordinates (N each, metres)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        s, lateral = self.road_coordinates(xy)
+        s, lateral = self.road_coordinates(xy, need_s=return_coordinates)
         distance = np.abs(lateral)
         classes = np.full(len(xy), TERRAIN, dtype=np.int64)
         classes[distance < self.road_half_width + self.sidewalk_width] = SIDEWALK

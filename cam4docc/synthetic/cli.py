@@ -1,0 +1,62 @@
+"""``cam4docc synth``: write a synthetic world in the exact nuScenes (or Lyft) format."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import yaml
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="output folder (the dataroot); must be empty or absent")
+    parser.add_argument("--preset", default="mini", choices=["mini", "full"],
+                        help="mini: 4 scenes x 12 key frames, small images; full: nuScenes-like density, 1600 x 900")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (the output is deterministic for a seed)")
+    parser.add_argument("--scenes", type=int, default=None, help="number of scenes (default: the preset's)")
+    parser.add_argument("--frames", type=int, default=None, help="key frames per scene (default: the preset's)")
+    parser.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None, help="image size")
+    parser.add_argument("--version", dest="dataset_version", default=None,
+                        help="nuScenes version folder (default v1.0-mini for mini, v1.0-trainval for full)")
+    parser.add_argument("--format", default="nuscenes", choices=["nuscenes", "lyft"], help="dataset format")
+    parser.add_argument("--workers", type=int, default=1, help="processes rendering scenes in parallel")
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="any world option, e.g. constant_velocity=true, num_pedestrians=5 (repeatable)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a synthetic world already in --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cam4docc.cli import UserError
+
+    options = {}
+    for item in args.option:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"--option {item!r}: expected KEY=VALUE")
+        try:
+            options[key.strip()] = yaml.safe_load(text)
+        except yaml.YAMLError as error:
+            raise UserError(f"--option {item!r}: cannot parse the value: {error}") from error
+    if args.frames is not None:
+        options["frames_per_scene"] = args.frames
+    if args.image_size is not None:
+        options["image_size"] = tuple(args.image_size)
+    if args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
+    try:
+        if args.format == "lyft":
+            from cam4docc.synthetic.lyft_format import generate_lyft
+
+            info = generate_lyft(args.out, preset=args.preset, seed=args.seed, num_scenes=args.scenes,
+                                 overwrite=args.overwrite, workers=args.workers, **options)
+        else:
+            from cam4docc.synthetic import generate
+
+            info = generate(args.out, preset=args.preset, seed=args.seed, num_scenes=args.scenes,
+                            overwrite=args.overwrite, version=args.dataset_version, workers=args.workers, **options)
+    except (ValueError, TypeError) as error:
+        raise UserError(str(error)) from error
+    result = json.loads((info.dataroot / "synth_result.json").read_text())
+    print(f"wrote {result['scenes']} scenes, {result['key_frames']} key frames ({info.version}) to {info.dataroot} "
+          f"in {result['seconds']:.1f} s; splits: {info.version}/splits.json")
+    return 0

@@ -3,7 +3,7 @@ import pytest
 
 from cam4docc.io import FREE, GMO, GSO, IGNORE, SparseFrames
 from cam4docc.metrics import MetricInputError, OccupancyIoU, future_mean, occupancy_counts, weighted_future_mean
-from cam4docc.metrics.counts import occupancy_counts_dense
+from cam4docc.metrics.counts import occupancy_counts_dense, values_at
 
 SHAPE = (6, 5, 4)  # 120 voxels
 
@@ -143,3 +143,20 @@ def test_mismatched_inputs_are_clear_errors():
         OccupancyIoU(5, 2)
     with pytest.raises(ValueError, match="num_future"):
         OccupancyIoU(1, 0)
+
+
+def test_values_at_scratch_and_binary_search_agree():
+    rng = np.random.default_rng(5)
+    num_voxels = 4000
+    for trial in range(5):
+        index = np.sort(rng.choice(num_voxels, rng.integers(0, 600), replace=False))
+        query = np.sort(rng.choice(num_voxels, rng.integers(0, 600), replace=False))
+        values = rng.integers(1, 256, len(index)).astype(np.uint8)
+        dense = np.zeros(num_voxels, np.uint8)
+        dense[index] = values
+        scratch = values_at(index, values, query, 0, num_voxels)  # scratch-grid path
+        search = values_at(index, values, query, 0)  # binary-search path
+        np.testing.assert_array_equal(scratch, dense[query])
+        np.testing.assert_array_equal(search, dense[query])
+        wide = values_at(index, values.astype(np.int64), query, -1, num_voxels)
+        np.testing.assert_array_equal(wide, np.where(np.isin(query, index), dense[query], -1))

@@ -148,8 +148,11 @@ def test_sparse_matching_matches_dense_reference():
         threshold = 0.2 if trial % 2 else 0.5
         gt_index, pred_index = np.flatnonzero(gt), np.flatnonzero(pred)
         matched_gt, matched_pred, iou, num_gt, num_pred = match_frame(
-            gt_index, gt[gt_index], pred_index, pred[pred_index], threshold
+            gt_index, gt[gt_index], pred_index, pred[pred_index] * (10**7 if trial == 7 else 1), threshold,
+            num_voxels=320 if trial % 3 else None,  # scratch-grid and binary-search lookups
         )
+        if trial == 7:  # huge predicted ids take the np.unique path
+            matched_pred = matched_pred // 10**7
         reference = dense_match(gt, pred, threshold)
         assert num_gt == len(set(gt[gt > 0])) and num_pred == len(set(pred[pred > 0]))
         assert sum(iou) == pytest.approx(sum(reference.values()))

@@ -8,6 +8,7 @@ prediction's indices into the ground truth's. The formulas are written out in
 
 from __future__ import annotations
 
+import threading
 from typing import Sequence
 
 import numpy as np
@@ -44,12 +45,42 @@ def check_frame_index(index: np.ndarray, num_voxels: int, what: str, t: int) -> 
         raise MetricInputError(f"{what} frame {t}: voxel indices must be strictly increasing (duplicate voxels?)")
 
 
-def values_at(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray, fill) -> np.ndarray:
+class _ScratchGrid(threading.local):
+    """One zeroed uint8 array per grid size and thread, reused by ``values_at``: writing M
+    values, reading Q and zeroing the M again costs O(M + Q), with no per-call allocation."""
+
+    def __init__(self) -> None:
+        self.buffers: dict[int, np.ndarray] = {}
+
+    def get(self, num_voxels: int) -> np.ndarray:
+        if num_voxels not in self.buffers:
+            self.buffers = {num_voxels: np.zeros(num_voxels, np.uint8)}  # keep only the latest size
+        return self.buffers[num_voxels]
+
+
+_SCRATCH = _ScratchGrid()
+#: Use the scratch grid once the frames hold at least this fraction of the grid's voxels.
+SCRATCH_MIN_FRACTION = 1 / 256
+
+
+def values_at(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray, fill, num_voxels: int | None = None) -> np.ndarray:
     """``values`` of the sparse frame (``sorted_index`` M, ``values`` M) at flat indices
-    ``query`` (Q,), ``fill`` where the frame has no voxel. Returns (Q,) of ``values.dtype``."""
-    out = np.full(len(query), fill, dtype=values.dtype)
+    ``query`` (Q,), ``fill`` where the frame has no voxel. Returns (Q,) of ``values.dtype``.
+
+    Binary search (O(Q log M)) in general; with ``num_voxels`` (the grid size), one-byte
+    values, ``fill == 0`` and large frames, a scatter/gather through a reused scratch grid."""
+    values = np.asarray(values)
     if len(sorted_index) == 0 or len(query) == 0:
-        return out
+        return np.full(len(query), fill, dtype=values.dtype)
+    large = num_voxels is not None and len(sorted_index) + len(query) >= num_voxels * SCRATCH_MIN_FRACTION
+    if large and values.dtype.itemsize == 1 and fill == 0:
+        scratch = _SCRATCH.get(int(num_voxels)).view(values.dtype)
+        try:
+            scratch[sorted_index] = values
+            return scratch[query]
+        finally:
+            scratch[sorted_index] = 0
+    out = np.full(len(query), fill, dtype=values.dtype)
     position = np.searchsorted(sorted_index, query)
     position[position == len(sorted_index)] = 0
     hit = sorted_index[position] == query
@@ -57,16 +88,28 @@ def values_at(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray, f
     return out
 
 
-def remove_voxels(index: np.ndarray, values: np.ndarray, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def remove_voxels(
+    index: np.ndarray, values: np.ndarray, removed: np.ndarray, num_voxels: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Drop the voxels of a sparse frame (``index`` M sorted, ``values`` M) that are in
     ``removed`` (sorted flat indices)."""
     if len(removed) == 0 or len(index) == 0:
         return index, values
-    keep = values_at(removed, np.ones(len(removed), bool), index, False) == False  # noqa: E712
+    keep = ~values_at(removed, np.ones(len(removed), bool), index, False, num_voxels)
     return index[keep], values[keep]
 
 
 # --------------------------------------------------------------------------- occupancy counts
+def _as_labels(labels: np.ndarray, what: str, t: int) -> np.ndarray:
+    """Class ids as uint8 (ids are 0..255 by the format); anything else is an input error."""
+    labels = np.asarray(labels)
+    if labels.dtype == np.uint8:
+        return labels
+    if labels.dtype.kind not in "iub" or (len(labels) and (labels.min() < 0 or labels.max() > 255)):
+        raise MetricInputError(f"{what} frame {t}: class ids must be integers in 0..255, got dtype {labels.dtype}")
+    return labels.astype(np.uint8)
+
+
 def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int]) -> np.ndarray:
     """Confusion counts of one sequence.
 
@@ -84,16 +127,14 @@ def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int
         gt_index, gt_values = gt.frame(t)
         pred_index, pred_values = pred.frame(t)
         check_frame_index(pred_index, num_voxels, "prediction", t)
-        gt_label = np.asarray(gt_values["label"])
-        pred_label = np.asarray(pred_values["label"])
-        gt_at_pred = values_at(gt_index, gt_label, pred_index, FREE)
-        scored = gt_at_pred != IGNORE
-        predicted = np.bincount(pred_label[scored], minlength=256)
-        hit = scored & (pred_label == gt_at_pred)
-        intersection = np.bincount(pred_label[hit], minlength=256)
+        gt_label = _as_labels(gt_values["label"], "ground truth", t)
+        pred_label = _as_labels(pred_values["label"], "prediction", t)
+        gt_at_pred = values_at(gt_index, gt_label, pred_index, FREE, num_voxels)
+        # one joint histogram of (predicted class, ground-truth class) over predicted voxels
+        joint = np.bincount((pred_label.astype(np.intp) << 8) | gt_at_pred, minlength=65536).reshape(256, 256)
         target = np.bincount(gt_label, minlength=256)
-        counts[0, :, t] = intersection[classes]
-        counts[1, :, t] = predicted[classes]
+        counts[0, :, t] = joint[classes, classes]
+        counts[1, :, t] = joint[classes].sum(axis=1) - joint[classes, IGNORE]
         counts[2, :, t] = target[classes]
     return counts
 

@@ -37,10 +37,28 @@ NORMALISATIONS = {
 CONSISTENCY = ("gt", "both")
 
 
-def frame_instances(index: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Instance ids present in one frame (sorted, > 0) and their voxel counts."""
+#: Instance ids below this are counted with ``np.bincount`` (a table of this size); larger
+#: ids (allowed: any int32) go through ``np.unique``.
+BINCOUNT_MAX_ID = 1 << 20
+
+
+def rank_ids(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Instance ids (M,) -> (present ids K sorted, > 0; their voxel counts K; rank M into
+    the K ids, -1 for id 0 = none)."""
     ids = np.asarray(ids, dtype=np.int64)
-    return np.unique(ids[ids > 0], return_counts=True)
+    if len(ids) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if ids.max() < BINCOUNT_MAX_ID:
+        sizes = np.bincount(ids)
+        sizes[0] = 0
+        present = np.flatnonzero(sizes)
+        table = np.full(len(sizes), -1, np.int64)
+        table[present] = np.arange(len(present))
+        return present, sizes[present], table[ids]
+    present, rank, sizes = np.unique(ids, return_inverse=True, return_counts=True)
+    if present[0] == 0:
+        return present[1:], sizes[1:], rank - 1
+    return present, sizes, rank
 
 
 def match_frame(
@@ -49,6 +67,7 @@ def match_frame(
     pred_index: np.ndarray,
     pred_ids: np.ndarray,
     iou_threshold: float,
+    num_voxels: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """One-to-one matching of one frame's instances.
 
@@ -56,21 +75,21 @@ def match_frame(
     instance ids (0 = none). Returns (matched gt ids K, matched predicted ids K, their IoUs K
     as fractions, number of gt instances present, number of predicted instances present).
     """
-    gt_ids = np.asarray(gt_ids, dtype=np.int64)
-    pred_ids = np.asarray(pred_ids, dtype=np.int64)
-    gt_unique, gt_size = frame_instances(gt_index, gt_ids)
-    pred_unique, pred_size = frame_instances(pred_index, pred_ids)
+    gt_unique, gt_size, gt_rank = rank_ids(gt_ids)
+    pred_unique, pred_size, pred_rank = rank_ids(pred_ids)
     empty = np.zeros(0, np.int64)
     if len(gt_unique) == 0 or len(pred_unique) == 0:
         return empty, empty, np.zeros(0), len(gt_unique), len(pred_unique)
-    gt_at_pred = values_at(gt_index, gt_ids, pred_index, 0)
-    both = (gt_at_pred > 0) & (pred_ids > 0)
-    stride = int(pred_unique[-1]) + 1
-    pairs, intersection = np.unique(gt_at_pred[both] * stride + pred_ids[both], return_counts=True)
-    pair_gt, pair_pred = pairs // stride, pairs % stride
-    gt_row = np.searchsorted(gt_unique, pair_gt)
-    pred_col = np.searchsorted(pred_unique, pair_pred)
-    iou = intersection / (gt_size[gt_row] + pred_size[pred_col] - intersection)
+    # rank + 1 of the gt instance under every predicted voxel (0: no gt instance there)
+    # one-byte ranks go through the scratch grid of values_at, the fast path for large frames
+    rank_type = np.uint8 if len(gt_unique) < 255 else np.int64
+    gt_at_pred = values_at(gt_index, (gt_rank + 1).astype(rank_type), pred_index, 0, num_voxels).astype(np.int64)
+    both = (gt_at_pred > 0) & (pred_rank >= 0)
+    pair = (gt_at_pred[both] - 1) * len(pred_unique) + pred_rank[both]
+    intersection = np.bincount(pair, minlength=len(gt_unique) * len(pred_unique)).reshape(len(gt_unique), -1)
+    gt_row, pred_col = np.nonzero(intersection)
+    overlap = intersection[gt_row, pred_col]
+    iou = overlap / (gt_size[gt_row] + pred_size[pred_col] - overlap)
     candidate = iou > iou_threshold
     gt_row, pred_col, iou = gt_row[candidate], pred_col[candidate], iou[candidate]
     if len(np.unique(gt_row)) < len(gt_row) or len(np.unique(pred_col)) < len(pred_col):
@@ -119,9 +138,9 @@ def sequence_panoptic_counts(
         check_frame_index(pred_index, num_voxels, "prediction", t)
         pred_ids = pred_values["instance"]
         if ignore is not None:
-            pred_index, pred_ids = remove_voxels(pred_index, pred_ids, ignore.frame(t)[0])
+            pred_index, pred_ids = remove_voxels(pred_index, pred_ids, ignore.frame(t)[0], num_voxels)
         matched_gt, matched_pred, iou, num_gt, num_pred = match_frame(
-            gt_index, gt_values["instance"], pred_index, pred_ids, iou_threshold
+            gt_index, gt_values["instance"], pred_index, pred_ids, iou_threshold, num_voxels
         )
         for g, p, value in zip(matched_gt.tolist(), matched_pred.tolist(), iou.tolist()):
             inconsistent = last_pred_of_gt.get(g, p) != p

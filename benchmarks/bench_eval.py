@@ -1,0 +1,170 @@
+"""Evaluation speed on full-size grids: milliseconds per sequence for each task and for VPQ.
+
+A synthetic sequence on the Cam4DOcc grid (512 x 512 x 40, Nf = 4 -> 5 frames) with ~40 GMO
+boxes per frame (inflated labels with instance ids) and ~300k fine-grained voxels per frame
+(GSO, fine GMO inside the boxes, a few percent ignored); the forecast shifts every box by a
+voxel or two per step and perturbs a fifth of the fine voxels. Timed:
+
+- ``metric``: ``OccupancyIoU.update`` per task and ``VPQ.update`` on in-memory SparseFrames;
+- ``end-to-end``: ``cam4docc.engine.evaluate.evaluate`` over a written root (file decoding,
+  task label assembly and metrics), per sequence.
+
+The last line is the headline: the CPU time of the four tasks' IoU + task-1 VPQ for one sequence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cam4docc import io
+from cam4docc.engine.evaluate import evaluate
+from cam4docc.geometry import VoxelGrid, yaw_to_matrix
+from cam4docc.io.labels import OCC_STATIC
+from cam4docc.io.sparse import SparseFrames
+from cam4docc.metrics import VPQ, OccupancyIoU
+
+GRID = VoxelGrid()
+NUM_FUTURE = 4
+
+
+def _boxes(rng, count):
+    centres = np.column_stack([rng.uniform(-45, 45, count), rng.uniform(-45, 45, count), rng.uniform(-1.5, 0, count)])
+    sizes = np.column_stack([rng.uniform(1.8, 2.5, count), rng.uniform(4.0, 6.0, count), rng.uniform(1.5, 2.2, count)])
+    yaws = rng.uniform(-np.pi, np.pi, count)
+    velocity = rng.normal(0, 2.0, (count, 2))  # metres per step
+    return centres, sizes, yaws, velocity
+
+
+def _frame_boxes(boxes, t, shift=0.0):
+    centres, sizes, yaws, velocity = boxes
+    index, ids = [], []
+    for k in range(len(centres)):
+        centre = centres[k] + np.r_[velocity[k] * t + shift, 0.0]
+        voxels = GRID.voxels_in_box(centre, sizes[k], yaw_to_matrix(yaws[k]))
+        index.append(voxels)
+        ids.append(np.full(len(voxels), k + 1, np.uint16))
+    index, ids = np.concatenate(index), np.concatenate(ids)
+    index, first = np.unique(index, return_index=True)  # overlapping boxes: keep one id
+    return index, ids[first]
+
+
+def make_sequence(rng, num_boxes=40, num_fine=300_000):
+    """Ground truth (gmo, fine SparseFrames) and a forecast (dense-free SparseFrames per task)."""
+    boxes = _boxes(rng, num_boxes)
+    gmo_frames, fine_frames, pred_gmo_frames, pred_fine_frames = [], [], [], []
+    for t in range(NUM_FUTURE + 1):
+        gmo_index, gmo_ids = _frame_boxes(boxes, t)
+        gmo_frames.append((gmo_index, {"instance": gmo_ids}))
+        static = rng.choice(GRID.num_voxels, num_fine, replace=False)
+        static = static[~np.isin(static, gmo_index)]
+        fine_gmo = gmo_index[::3]  # the fine structure inside the boxes
+        cls = rng.choice(np.array(OCC_STATIC + (0,), np.uint8), len(static), p=[0.97 / 8] * 8 + [0.03])
+        cls[cls == 0] = 255
+        fine_index = np.concatenate([static, fine_gmo])
+        fine_cls = np.concatenate([cls, np.full(len(fine_gmo), 4, np.uint8)])
+        fine_instance = np.concatenate([np.zeros(len(static), np.uint16), gmo_ids[::3]])
+        fine_frames.append((fine_index, {"cls": fine_cls, "instance": fine_instance}))
+        # forecast: boxes drift by up to 0.4 m per step, a fifth of the fine voxels replaced
+        pred_index, pred_ids = _frame_boxes(boxes, t, shift=0.2 * t * rng.uniform(-1, 1))
+        pred_gmo_frames.append((pred_index, pred_ids))
+        keep = rng.random(len(static)) < 0.8
+        noise = rng.choice(GRID.num_voxels, int((~keep).sum()), replace=False)
+        pred_fine_frames.append(np.unique(np.concatenate([static[keep], noise])))
+    gmo = SparseFrames.from_frames(GRID.shape, gmo_frames)
+    fine = SparseFrames.from_frames(GRID.shape, fine_frames)
+    return gmo, fine, pred_gmo_frames, pred_fine_frames
+
+
+def prediction_for(task, pred_gmo_frames, pred_fine_frames) -> SparseFrames:
+    """The forecast of one task: GMO boxes (tasks 1, 3) or their fine third (2, 4), GSO for 3, 4."""
+    frames = []
+    for (gmo_index, gmo_ids), static in zip(pred_gmo_frames, pred_fine_frames):
+        if task in (2, 4):
+            gmo_index, gmo_ids = gmo_index[::3], gmo_ids[::3]
+        label = np.full(len(gmo_index), io.GMO, np.uint8)
+        instance = gmo_ids.astype(np.int32)
+        if task in (3, 4):
+            static = static[~np.isin(static, gmo_index, assume_unique=True)]
+            gmo_index = np.concatenate([gmo_index, static])
+            label = np.concatenate([label, np.full(len(static), io.GSO, np.uint8)])
+            instance = np.concatenate([instance, np.zeros(len(static), np.int32)])
+        frames.append((gmo_index, {"label": label, "instance": instance}))
+    return SparseFrames.from_frames(GRID.shape, frames)
+
+
+class _Labels(io.SequenceLabels):
+    """SequenceLabels over in-memory arrays (no file), to time the metrics alone."""
+
+    def __init__(self, gmo, fine):  # noqa: D107 - deliberately skips the file read
+        self.gmo, self.fine, self.sequence_id = gmo, fine, "bench"
+
+
+def time_call(function, repeats):
+    """Median (wall ms, CPU ms) of ``repeats`` calls. CPU time is this process's own: on a
+    shared, loaded machine it is the fairer figure (wall time includes waiting for a core)."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        function()
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return 1000 * float(np.median(wall)), 1000 * float(np.median(cpu))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", type=int, default=3, help="synthetic sequences (each ~2 s to make)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sequence (median)")
+    parser.add_argument("--json", default=None, metavar="FILE", help="write the figures here")
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    data = [make_sequence(rng) for _ in range(args.sequences)]
+    figures: dict[str, float] = {}
+    voxels = {"gmo_voxels_per_frame": float(np.mean([len(g.index) / g.num_frames for g, *_ in data])),
+              "fine_voxels_per_frame": float(np.mean([len(f.index) / f.num_frames for _, f, *_ in data]))}
+    for task in (1, 2, 3, 4):
+        times, vpq_times = [], []
+        for gmo, fine, pred_gmo, pred_fine in data:
+            labels = _Labels(gmo, fine)
+            gt = labels.sparse_labels(task)
+            pred = prediction_for(task, pred_gmo, pred_fine)
+            times.append(time_call(lambda: OccupancyIoU(task, NUM_FUTURE).update(gt, pred), args.repeats))
+            if task in (1, 2):
+                gt_instances = labels.sparse_instances(task)
+                pred_instances = SparseFrames(pred.shape, pred.offsets, pred.index, {"instance": pred.values["instance"]})
+                vpq_times.append(time_call(lambda: VPQ(NUM_FUTURE).update(gt_instances, pred_instances), args.repeats))
+        for name, measured in ((f"task{task}_iou", times), (f"task{task}_vpq", vpq_times)):
+            if measured:
+                figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = np.mean(measured, axis=0).tolist()
+    # end-to-end over files, task 1 + VPQ and task 4
+    with tempfile.TemporaryDirectory() as tmp:
+        root, pred_dir = Path(tmp) / "gt", Path(tmp) / "pred"
+        io.write_index(root, io.DatasetIndex(GRID, 2, NUM_FUTURE, "bench", "v", ".", True, 0.5))
+        for k, (gmo, fine, pred_gmo, pred_fine) in enumerate(data):
+            meta = io.SequenceMeta(f"seq{k}", "val", "tok", "scene", [], [])
+            io.write_sequence(root, meta, gmo, np.zeros((NUM_FUTURE + 3, 41, 3), np.float32), fine)
+            pred = prediction_for(3, pred_gmo, pred_fine)  # inflated GMO + GSO: valid for every task
+            path = pred_dir / f"seq{k}.npz"
+            pred_dir.mkdir(exist_ok=True)
+            np.savez_compressed(path, shape=np.asarray(GRID.shape), **pred.encode("pred"))
+        for task, vpq in ((1, True), (4, False)):
+            wall, cpu = time_call(lambda: evaluate(root, pred_dir, task, vpq=vpq, progress=False), 1)
+            name = f"end_to_end_task{task}{'_vpq' if vpq else ''}"
+            figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(data), cpu / len(data)
+    headline = sum(figures[f"task{t}_iou_cpu_ms"] for t in (1, 2, 3, 4)) + figures["task1_vpq_cpu_ms"]
+    for name, value in {**voxels, **figures}.items():
+        print(f"{name}: {value:.1f}{'' if 'voxels' in name else ' ms/sequence'}")
+    if args.json:
+        result = {**voxels, **figures, "four_tasks_plus_vpq_cpu_ms": headline}
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"eval_four_tasks_plus_vpq_cpu: {headline:.1f} ms/sequence")
+
+
+if __name__ == "__main__":
+    main()

@@ -263,3 +263,40 @@ def test_ground_truth_through_pipeline_scores_vpq_100():
     metric = VPQ(num_future=4)
     metric.update(gt, swapped)
     assert metric.compute()["VPQ"] < 90.0
+
+
+def test_instances_from_stored_forecast_matches_sparse_path():
+    from cam4docc.instances import instances_from_forecast
+
+    frames = gt_scene({1: moving_car((-5.0, -2.0, 0.0), (2.0, 0.0, 0.0)), 2: moving_car((4.0, 3.0, 0.0), (0.0, -1.0, 0.0))})
+    occupancy = np.zeros((5,) + GRID.shape, np.uint8)
+    flow = np.zeros((5, 3) + GRID.shape, np.float32)
+    for t, (flat, _, w) in enumerate(frames):
+        occupancy[t].reshape(-1)[flat] = 1
+        flow[t].reshape(3, -1)[:, flat] = w.T
+    occupancy[:, :, :, 0] = 2  # GSO ground: never an instance
+    ids = instances_from_forecast(occupancy, flow, GRID)
+    np.testing.assert_array_equal(ids, run_gt(frames).to_dense("instance", np.int32, 0))
+    assert not np.any(ids[:, :, :, 0])
+    with pytest.raises(ValueError, match="do not match"):
+        instances_from_forecast(occupancy, flow[:, :2], GRID)
+
+
+def test_vpq_100_on_built_synthetic_world(mini_world, tmp_path):
+    """Built labels of the synthetic nuScenes world (all eight GMO classes, track gaps): their
+    occupancy and flow through the pipeline reproduce their instances."""
+    from cam4docc import io
+    from cam4docc.build.config import BuildConfig
+    from cam4docc.build.runner import run_build
+    from cam4docc.metrics import VPQ
+    from cam4docc.sources.nuscenes import NuScenesSource
+
+    run_build(NuScenesSource(mini_world.dataroot, mini_world.version), tmp_path / "built", BuildConfig(), progress=False)
+    metric = VPQ(num_future=4)
+    for sequence_id in io.list_sequences(tmp_path / "built"):
+        labels = io.SequenceLabels(tmp_path / "built", sequence_id)
+        flow = labels.flow(1)
+        metric.update(labels.sparse_instances(1), track_flat([f for f, _ in flow], [w for _, w in flow], labels.index.grid))
+    result = metric.compute()
+    assert sum(result["VPQ_counts"]["TP"]) > 0
+    assert result["VPQ"] == pytest.approx(100.0)

@@ -138,3 +138,41 @@ def test_bad_requests_are_named(tmp_path):
         predict_reference(tmp_path / "gt", tmp_path / "pred", "static-oracle", 7)
     with pytest.raises(ReferenceError, match="no sequences"):
         predict_reference(tmp_path / "gt", tmp_path / "pred", "static-oracle", 1, split="train")
+
+
+def test_cli_predict_reference_then_eval(tmp_path, capsys):
+    from cam4docc.cli import main
+
+    write_root(tmp_path / "gt", AGENTS)
+    argv = ["predict", "--reference", "constant-velocity", "--data", str(tmp_path / "gt"), "--out", str(tmp_path / "pred"),
+            "--split", "val", "--task", "1"]
+    assert main(argv) == 0
+    assert "1 constant-velocity predictions" in capsys.readouterr().out
+    assert main(["eval", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1", "--vpq",
+                 "--json", str(tmp_path / "result.json"), "--no-progress"]) == 0
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["IoU_f"]["GMO"] == pytest.approx(100.0) and result["VPQ"] == pytest.approx(100.0)
+    # Errors are one line, not a traceback.
+    assert main(["predict", "--data", str(tmp_path / "gt"), "--out", str(tmp_path / "p2")]) == 2
+    assert "--ckpt" in capsys.readouterr().err
+    assert main(argv[:-1] + ["2", "--split", "train"]) == 2
+    assert "no sequences" in capsys.readouterr().err
+
+
+def test_end_to_end_synthetic_constant_velocity_world(constant_velocity_world, tmp_path):
+    """Synthetic nuScenes world -> cam4docc build -> reference forecasts -> evaluation."""
+    from cam4docc.build.config import BuildConfig
+    from cam4docc.build.runner import run_build
+    from cam4docc.sources.nuscenes import NuScenesSource
+
+    info = constant_velocity_world
+    run_build(NuScenesSource(info.dataroot, info.version), tmp_path / "built", BuildConfig(), progress=False)
+    sequences = io.list_sequences(tmp_path / "built", "val")
+    assert sequences and any(io.read_meta(tmp_path / "built", s).instances for s in sequences)
+    predict_reference(tmp_path / "built", tmp_path / "cv", "constant-velocity", 1, split="val", progress=False)
+    result = evaluate(tmp_path / "built", tmp_path / "cv", 1, vpq=True, split="val", progress=False)
+    assert result["IoU_f"]["GMO"] == pytest.approx(100.0)
+    assert result["VPQ"] == pytest.approx(100.0)
+    predict_reference(tmp_path / "built", tmp_path / "static", "static-oracle", 1, split="val", progress=False)
+    static = evaluate(tmp_path / "built", tmp_path / "static", 1, split="val", progress=False)
+    assert static["IoU_c"]["GMO"] == pytest.approx(100.0) and static["IoU_f"]["GMO"] < 90.0

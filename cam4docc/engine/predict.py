@@ -23,11 +23,15 @@ from cam4docc.config import save_config
 from cam4docc.data import OccupancyDataset, make_loader
 from cam4docc.engine.config import ExperimentConfig
 from cam4docc.engine.module import load_checkpoint
+from cam4docc.instances import instances_from_forecast
 from cam4docc.io.atomic import atomic_write_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--ckpt", required=True, help="training checkpoint (.ckpt)")
+    parser.add_argument("--ckpt", help="training checkpoint (.ckpt); not with --reference")
+    parser.add_argument("--reference", choices=("static-oracle", "constant-velocity"),
+                        help="write a no-learning reference forecast of the ground truth instead (engine/reference.py)")
+    parser.add_argument("--task", type=int, default=1, help="task (1-4) of the --reference forecast")
     parser.add_argument("--data", required=True, help="built root (cam4docc build)")
     parser.add_argument("--out", required=True, help="folder for the prediction files")
     parser.add_argument("--split", default="val", help="split to forecast (default: val)")
@@ -43,6 +47,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from cam4docc.cli import UserError
 
+    if args.reference:
+        from cam4docc.engine.reference import predict_reference
+
+        try:
+            written = predict_reference(args.data, args.out, args.reference, args.task, split=args.split,
+                                        with_flow=not args.no_flow)
+        except ValueError as error:
+            raise UserError(str(error)) from None
+        print(f"wrote {len(written)} {args.reference} predictions (task {args.task}) to {args.out}")
+        return 0
+    if not args.ckpt:
+        raise UserError("give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity")
     try:
         result = predict(
             args.ckpt, args.data, args.out, split=args.split, device=args.device, batch_size=args.batch_size,
@@ -113,7 +129,9 @@ def predict(
                 outputs["occupancy_logits"][b].float(), outputs["flow"][b].float() if with_flow else None,
                 config, index.grid.shape, chunk_size,
             )
-            io.write_prediction(out_path, sequence_id, occupancy, flow=flow)
+            # 3D instance prediction from the forecast flow (cam4docc.instances), at the full grid.
+            instances = None if flow is None else instances_from_forecast(occupancy, flow, index.grid, device=device)
+            io.write_prediction(out_path, sequence_id, occupancy, instances=instances, flow=flow)
             count += 1
     elapsed = time.time() - started
     result = {

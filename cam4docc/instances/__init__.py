@@ -2,6 +2,9 @@
 predicted 3D backward centripetal flow (see ``tracking`` for the pipeline)."""
 
 from cam4docc.instances.centres import InstanceConfig, assign_nearest, find_centres
-from cam4docc.instances.tracking import predict_instances, track_flat, track_instances
+from cam4docc.instances.tracking import instances_from_forecast, predict_instances, track_flat, track_instances
 
-__all__ = ["InstanceConfig", "assign_nearest", "find_centres", "predict_instances", "track_flat", "track_instances"]
+__all__ = [
+    "InstanceConfig", "assign_nearest", "find_centres", "instances_from_forecast", "predict_instances", "track_flat",
+    "track_instances",
+]

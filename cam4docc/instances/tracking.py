@@ -160,3 +160,27 @@ def track_flat(
     ids = track_instances(coords, probs, flows, config)
     frames = [(np.asarray(f, np.int64), {"instance": i.cpu().numpy().astype(np.int32)}) for f, i in zip(flat_indices, ids)]
     return SparseFrames.from_frames(grid.shape, frames)
+
+
+def instances_from_forecast(
+    occupancy: np.ndarray,
+    flow_metres: np.ndarray,
+    grid: VoxelGrid,
+    gmo_label: int = 1,
+    config: InstanceConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> np.ndarray:
+    """Instance ids of a stored-format forecast (what ``io.write_prediction`` takes).
+
+    occupancy: uint8 ``(Nf+1) x X x Y x Z`` class ids (``gmo_label`` = GMO); flow_metres: float
+    ``(Nf+1) x 3 x X x Y x Z`` backward centripetal flow in metres. Returns int32
+    ``(Nf+1) x X x Y x Z`` ids (0 = none); every GMO voxel counts as certain.
+    """
+    occupancy = np.asarray(occupancy)
+    if occupancy.ndim != 4 or flow_metres.shape != (occupancy.shape[0], 3) + occupancy.shape[1:]:
+        raise ValueError(f"instances: occupancy {occupancy.shape} and flow {flow_metres.shape} do not match")
+    flat_occupancy = occupancy.reshape(occupancy.shape[0], -1)
+    flat_flow = flow_metres.reshape(occupancy.shape[0], 3, -1)
+    flats = [np.flatnonzero(frame == gmo_label) for frame in flat_occupancy]
+    flows = [flat_flow[t][:, flat].T for t, flat in enumerate(flats)]
+    return track_flat(flats, flows, grid, config=config, device=device).to_dense("instance", np.int32, 0)

@@ -25,7 +25,7 @@ def test_mini_world_builds_and_reads_back(mini_world, built_mini):
     assert summary["sequences_written"] == 2 * per_scene and not summary["skipped"]
     assert io.list_sequences(out, "train") == [f"{mini_world.splits['train'][0]}_{p:04d}" for p in range(2, 2 + per_scene)]
     assert json.loads((out / "build_summary.json").read_text())["instances"] == summary["instances"] > 0
-    for sequence_id in io.list_sequences(out):
+    for n, sequence_id in enumerate(io.list_sequences(out)):
         meta = io.read_meta(out, sequence_id)
         labels = io.SequenceLabels(out, sequence_id)
         ids = {i.id for i in meta.instances}
@@ -35,6 +35,8 @@ def test_mini_world_builds_and_reads_back(mini_world, built_mini):
         for frame in meta.frames:
             assert len(frame.cameras) == 6
             assert all((mini_world.dataroot / camera.path).is_file() for camera in frame.cameras)
+        if n:
+            continue  # dense checks on one sequence: 4 tasks x 5 x 10.5 M voxels each
         dense = {task: io.read_labels(out, sequence_id, task) for task in io.TASKS}
         assert all(d.shape == (5, 512, 512, 40) for d in dense.values())
         assert (dense[1] == io.GMO).sum() == len(labels.gmo.index) > 0

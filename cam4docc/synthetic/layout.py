@@ -301,10 +301,16 @@ def build_world(seed: int, index: int, opts: WorldOptions, name: str) -> SceneWo
         cross_agent(["car", "car", "car", "truck", "motorcycle", "bus"][rng.integers(6)])
     agents = placer.agents
     if opts.keep_in_range:
-        key_times = np.arange(opts.frames_per_scene) * 0.5
-        ego_xy, _ = ego.at(key_times)
-        agents = [a for a in agents
-                  if np.abs(a.trajectory.at(key_times)[0] - ego_xy).max() < opts.range_margin]
+        key_times = np.arange(opts.frames_per_scene) * opts.key_frame_interval
+        ego_xy, ego_yaw = ego.at(key_times)
+
+        def in_range(agent: Agent) -> bool:  # |x|, |y| in the ego frame at every key frame
+            offset = agent.trajectory.at(key_times)[0] - ego_xy
+            c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+            local = np.stack([c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]], 1)
+            return bool(np.abs(local).max() < opts.range_margin)
+
+        agents = [agent for agent in agents if in_range(agent)]
     start = 1533151603547590 + index * 3_600_000_000 + int(rng.integers(0, 1_000_000))
     return SceneWorld(
         name=name, index=index, location=LOCATIONS[index % len(LOCATIONS)], start_timestamp=start, options=opts,

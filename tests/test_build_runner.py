@@ -100,7 +100,7 @@ def test_missing_camera_and_occupancy_files(tiny, tmp_path):
     (tiny / "samples" / "CAM_BACK" / "scene-0001-s7.jpg").unlink()
     (tiny / "occ" / "scene_tok-scene-0003" / "occupancy" / "scene-0003-s4-LIDAR_TOP.npy").write_bytes(b"junk")
     with pytest.raises(BuildError, match="scene-0001-s7.jpg"):
-        run_build(NuScenesSource(tiny, VERSION), tmp_path / "a", BuildConfig(), progress=False)
+        run_build(NuScenesSource(tiny, VERSION), tmp_path / "a", BuildConfig(), workers=2, progress=False)
     out = tmp_path / "b"
     summary = run_build(NuScenesSource(tiny, VERSION, tiny / "occ"), out, BuildConfig(), skip_bad=True, progress=False)
     reasons = {item["ids"][0]: item["reason"] for item in summary["skipped"] if "ids" in item}

@@ -105,3 +105,14 @@ def test_prediction_round_trip(tmp_path):
         io.write_prediction(tmp_path, "bad", np.full((3, 20, 20, 10), 255, np.uint8))
     with pytest.raises(ValueError, match="shape"):
         io.write_prediction(tmp_path, "bad", occupancy, flow=flow[:, :2])
+
+
+def test_write_sequence_is_byte_identical_when_repeated(tmp_path, monkeypatch):
+    import time
+
+    gmo, fine, centres = _write_root(tmp_path / "a", np.random.default_rng(4))
+    first = {p.name: p.read_bytes() for p in (tmp_path / "a" / "train").iterdir()}
+    later = time.time() + 3600  # a rebuild an hour later: zip members must not carry the clock
+    monkeypatch.setattr(time, "time", lambda: later)
+    io.write_sequence(tmp_path / "a", _meta(), gmo, centres, fine)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "a" / "train").iterdir()} == first

@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime
 import hashlib
 import io
+import time
 
 import numpy as np
 from PIL import Image
@@ -86,6 +87,12 @@ def _attribute(world: SceneWorld, agent_index: int, t: float) -> list[str]:
     return [token("attribute", name)] if name else []
 
 
+def _tick(seconds: dict[str, float], stage: str, since: float) -> float:
+    now = time.perf_counter()
+    seconds[stage] += now - since
+    return now
+
+
 def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | None = None) -> dict:
     """Render ``world`` into ``dataroot`` and return ``{"tables": {name: rows}, "stats": {...}}``."""
     from pathlib import Path
@@ -127,16 +134,18 @@ def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | N
     sample_tokens = [token(seed, "sample", world.name, k) for k in range(opts.frames_per_scene)]
     previous_data: dict[str, dict] = {}
     objects_per_frame = []
+    seconds = {"lidar": 0.0, "occupancy": 0.0, "cameras": 0.0}
     for k in range(opts.frames_per_scene):
         # Real key frames are ~0.5 s apart with a few ms of jitter; none for constant-velocity
         # worlds, so that a constant-velocity forecast over key frames is exact there.
         jitter = 0.0 if (k == 0 or opts.constant_velocity) else rng.uniform(-0.004, 0.004)
-        t_key = 0.5 * k + jitter
+        t_key = opts.key_frame_interval * k + jitter
         timestamp = world.start_timestamp + int(round(t_key * 1e6))
         tables["sample"].append({"token": sample_tokens[k], "timestamp": timestamp, "scene_token": scene_token,
                                  "prev": sample_tokens[k - 1] if k else "",
                                  "next": sample_tokens[k + 1] if k + 1 < opts.frames_per_scene else ""})
         records = []
+        clock = time.perf_counter()
         # LiDAR and occupancy, at the key frame's instant.
         boxes = world.boxes_at(t_key)
         global_from_ego = world.ego_transform(t_key)
@@ -146,11 +155,13 @@ def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | N
         lidar_file = f"samples/{sensors.LIDAR_CHANNEL}/{logfile}__{sensors.LIDAR_CHANNEL}__{timestamp}.pcd.bin"
         atomic_write_bytes(dataroot / lidar_file, points.astype(np.float32).tobytes())
         lidar_token = token(seed, "sample_data", world.name, k, sensors.LIDAR_CHANNEL)
+        clock = _tick(seconds, "lidar", clock)
         records.append((sensors.LIDAR_CHANNEL, lidar_token, lidar_file, "pcd", 0, 0, timestamp, global_from_ego))
         rows = voxelise_frame(boxes, world.num_static, world.road, global_from_lidar, grid, rng, opts.noise_voxels)
         with atomic_path(dataroot / occupancy_path(scene_token, lidar_token)) as tmp:
             with open(tmp, "wb") as handle:
                 np.save(handle, rows)
+        clock = _tick(seconds, "occupancy", clock)
         # Cameras, each at its own capture time and ego pose.
         own, seen = np.zeros(len(boxes)), np.zeros(len(boxes))
         height, width = opts.image_size
@@ -166,6 +177,7 @@ def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | N
             _write_jpeg(dataroot / image_file, result.image, opts.jpeg_quality)
             records.append((camera.channel, token(seed, "sample_data", world.name, k, camera.channel), image_file,
                             "jpg", width, height, camera_timestamp, camera_ego))
+        clock = _tick(seconds, "cameras", clock)
         for channel, data_token, filename, fileformat, w, h, data_timestamp, ego in records:
             ego_token = token(seed, "ego_pose", world.name, k, channel)
             tables["ego_pose"].append(_pose_record(ego_token, ego, data_timestamp))
@@ -214,5 +226,5 @@ def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | N
                             "last_sample_token": sample_tokens[-1]})
     stats = {"scene": world.name, "key_frames": opts.frames_per_scene, "agents": len(world.agents),
              "static_structures": world.num_static, "tracks": len(tracks), "tracks_with_gap": gaps,
-             "objects_per_key_frame": objects_per_frame}
+             "objects_per_key_frame": objects_per_frame, "seconds": {k: round(v, 3) for k, v in seconds.items()}}
     return {"tables": tables, "stats": stats}

@@ -1,17 +1,20 @@
 """Time 3D instance prediction (centres + flow association) per sequence on the full grid.
 
 A made-up street on the 512 x 512 x 40 grid, t = 0..4: 20 parked cars, 14 moving cars and
-10 walking pedestrians (never overlapping), with their ground-truth GMO voxels and 3D backward centripetal flow
-(optionally with Gaussian noise, in voxels, as a model's flow would have). Times
+10 walking pedestrians (never overlapping), with their ground-truth GMO voxels and 3D backward
+centripetal flow (optionally with Gaussian noise, ``--flow-noise`` voxels, or scaled by
+``--flow-scale``, as a model's flow would be). Times
 
 - the dense path, ``predict_instances`` on 1 x 5 x 512 x 512 x 40 probability and
   1 x 5 x 3 x 512 x 512 x 40 flow tensors (what a model gives; includes gathering the GMO
   voxels), the headline;
 - the sparse path, ``track_flat`` on the GMO voxels' flat indices and flow in metres;
 
-and checks that the ids recovered are the true ones (a bijection, constant over time).
+and checks that the ids recovered are the true ones (a bijection, constant over time). Wall
+and CPU milliseconds are both reported: on a shared machine CPU time is the steadier figure
+(use ``--threads 1`` there; oversubscribed torch threads spin).
 
-    python benchmarks/bench_instances.py [--device cuda] [--flow-noise 0.5] [--json FILE]
+    python benchmarks/bench_instances.py [--device cuda] [--threads 1] [--flow-noise 0.5] [--json FILE]
 """
 
 from __future__ import annotations
@@ -71,19 +74,21 @@ def ids_correct(frames, predicted_per_frame) -> bool:
     return len(set(mapping.values())) == len(mapping)
 
 
-def timed(function, repeat: int, device: str) -> tuple[float, object]:
-    """Median milliseconds of ``function()`` over ``repeat`` runs after one warm-up."""
+def timed(function, repeat: int, device: str) -> tuple[float, float, object]:
+    """Median wall-clock and CPU (this process, all threads) milliseconds of ``function()`` over
+    ``repeat`` runs after one warm-up; CPU time is the steadier figure on a shared machine."""
     result = function()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeat):
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = function()
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        times.append((time.perf_counter() - start) * 1e3)
-    return float(np.median(times)), result
+        wall.append((time.perf_counter() - start) * 1e3)
+        cpu.append((time.process_time() - start_cpu) * 1e3)
+    return float(np.median(wall)), float(np.median(cpu)), result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--flow-noise", type=float, default=0.0, help="Gaussian flow noise, voxels (std)")
+    parser.add_argument("--flow-scale", type=float, default=1.0, help="flow multiplied by this (a shrunk flow)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--json", help="write the figures as JSON here")
     args = parser.parse_args(argv)
@@ -99,10 +105,10 @@ def main(argv: list[str] | None = None) -> int:
     grid, config = VoxelGrid(), InstanceConfig()
     frames = make_street(grid)
     rng = np.random.default_rng(1)
-    flows = [f + rng.normal(scale=args.flow_noise * grid.voxel_size, size=f.shape).astype(np.float32) for _, _, f in frames]
+    flows = [args.flow_scale * f + rng.normal(scale=args.flow_noise * grid.voxel_size, size=f.shape).astype(np.float32) for _, _, f in frames]
     flats = [f for f, _, _ in frames]
 
-    sparse_ms, sparse = timed(lambda: track_flat(flats, flows, grid, config=config, device=args.device), args.repeat, args.device)
+    sparse_ms, sparse_cpu_ms, sparse = timed(lambda: track_flat(flats, flows, grid, config=config, device=args.device), args.repeat, args.device)
     sparse_ok = ids_correct(frames, [sparse.frame(t)[1]["instance"] for t in range(sparse.num_frames)])
 
     probability = torch.zeros((1, NUM_FUTURE + 1, grid.num_voxels), device=args.device)
@@ -113,13 +119,15 @@ def main(argv: list[str] | None = None) -> int:
         flow[0, t, :, index] = torch.as_tensor(flow_t.T / grid.voxel_size, device=args.device)
     probability = probability.reshape((1, NUM_FUTURE + 1) + grid.shape)
     flow = flow.reshape((1, NUM_FUTURE + 1, 3) + grid.shape)
-    dense_ms, dense = timed(lambda: predict_instances(probability, flow, config), args.repeat, args.device)
+    dense_ms, dense_cpu_ms, dense = timed(lambda: predict_instances(probability, flow, config), args.repeat, args.device)
     dense_flat = dense[0].reshape(NUM_FUTURE + 1, -1).cpu()
     dense_ok = ids_correct(frames, [dense_flat[t, torch.as_tensor(f)].numpy() for t, f in enumerate(flats)])
 
     result = {
         "instances_dense_ms_per_sequence": dense_ms,
         "instances_sparse_ms_per_sequence": sparse_ms,
+        "instances_dense_cpu_ms_per_sequence": dense_cpu_ms,
+        "instances_sparse_cpu_ms_per_sequence": sparse_cpu_ms,
         "ids_correct_dense": dense_ok,
         "ids_correct_sparse": sparse_ok,
         "gmo_voxels_per_frame": int(np.mean([len(f) for f in flats])),
@@ -127,12 +135,14 @@ def main(argv: list[str] | None = None) -> int:
         "grid": list(grid.shape),
         "frames": NUM_FUTURE + 1,
         "flow_noise_voxels": args.flow_noise,
+        "flow_scale": args.flow_scale,
         "device": args.device,
         "torch_threads": torch.get_num_threads(),
     }
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"sparse path: {sparse_ms:.1f} ms per sequence (ids correct: {sparse_ok})")
+    print(f"sparse path: {sparse_ms:.1f} ms per sequence, {sparse_cpu_ms:.1f} ms CPU (ids correct: {sparse_ok})")
+    print(f"dense path: {dense_cpu_ms:.1f} ms CPU per sequence")
     print(f"instances and GMO voxels per frame: {result['instances']}, {result['gmo_voxels_per_frame']}")
     print(f"dense path ids correct: {dense_ok}")
     print(f"instances_ms_per_sequence: {dense_ms:.1f} ms")

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "predict": ("cam4docc.engine.predict", "forecast occupancy and flow with a trained checkpoint, in the prediction format"),
     "eval": ("cam4docc.engine.eval_cli", "score forecasts against built labels: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ"),
     "viz": ("cam4docc.viz.cli", "draw BEV / 3D pictures and GIFs of labels and forecasts"),
+    "profile": ("cam4docc.engine.profile", "count a model preset's parameters and FLOPs (vs the paper); time a training step"),
 }
 
 

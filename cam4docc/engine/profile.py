@@ -1,0 +1,229 @@
+"""``cam4docc profile``: parameters and FLOPs of a model preset, counted (not guessed) with torch's
+FLOP counter on the meta device (no real memory), beside the paper's 370 M parameters and 6434
+GFLOPs; for small presets also the time and peak memory of one real training step.
+
+Units: torch's FlopCounterMode counts 2 FLOPs per multiply-accumulate; the paper's "GFLOPs" most
+likely count multiply-accumulates (the mmcv convention), so both are reported, labelled. The
+counter sees convolutions and matrix products only; the element-wise lifting (depth x context
+outer product), the scatter-add voxel pooling and the grid_sample warp are counted analytically
+and reported beside (they are well under 0.1 % of the total)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import resource
+import time
+from typing import Any
+
+PAPER_PARAMETERS = 370e6
+PAPER_GFLOPS = 6434.0  # as printed in the paper; most likely multiply-accumulates (mmcv)
+#: Presets cheaper than this (torch GFLOPs per forward) get a real training step by default.
+AUTO_STEP_GFLOPS = 50.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="model preset (paper | tiny | efficient) or a YAML with model:")
+    parser.add_argument("--json", metavar="FILE", help="also write the result (and the resolved config) as JSON")
+    parser.add_argument("--batch-size", type=int, default=1, help="samples per forward (default 1, as the paper)")
+    step = parser.add_mutually_exclusive_group()
+    step.add_argument("--train-step", dest="train_step", action="store_true", default=None,
+                      help="time one real training step (default: only for presets under 50 GFLOPs)")
+    step.add_argument("--no-train-step", dest="train_step", action="store_false")
+    parser.add_argument("--device", default="cpu", help="device of the training step (cpu, cuda, cuda:1, ...)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads for the training step (default: torch's)")
+    parser.add_argument("--steps", type=int, default=1, help="timed training steps after one warm-up (default 1)")
+    parser.add_argument("overrides", nargs="*", metavar="model.KEY=VALUE", help="config overrides")
+
+
+def synthetic_batch(cfg, batch_size: int, device: Any = "cpu", seed: int = 0) -> dict:
+    """Random inputs and targets of the model's contract shapes: six cameras around the car at
+    1.5 m height looking outwards, small ego motion, random labels / flow / LiDAR depth."""
+    import numpy as np
+    import torch
+
+    from cam4docc import geometry as geo
+    from cam4docc.models import expected_input_shapes
+
+    generator = torch.Generator().manual_seed(seed)
+    shapes = expected_input_shapes(cfg, batch_size)
+    height, width = cfg.image_size
+    n = len(cfg.cameras)
+    intrinsic = torch.tensor([[width / 2, 0.0, width / 2], [0.0, width / 2, height / 2], [0.0, 0.0, 1.0]])
+    camera_axes = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # x fwd <- z, y left <- -x, z up <- -y
+    cameras = [geo.make_transform(geo.yaw_to_matrix(2 * np.pi * i / n) @ camera_axes, [0.0, 0.0, 1.5]) for i in range(n)]
+    ego = [geo.make_transform(geo.yaw_to_matrix(0.02 * t), [2.0 * t, 0.0, 0.0]) for t in range(-cfg.num_past, 1)]
+    relative = [np.zeros(6)] + [geo.transform_to_pose_vector(geo.invert_transform(a) @ b) for a, b in zip(ego, ego[1:])]
+    grid = cfg.voxel_grid().shape
+    frames = cfg.num_output_frames
+    labels = torch.randint(0, cfg.num_classes, (batch_size, frames, *grid), generator=generator)
+    batch = {
+        "images": torch.randn(shapes["images"], generator=generator),
+        "intrinsics": intrinsic.expand(shapes["intrinsics"]).clone(),
+        "lidar_from_camera": torch.tensor(np.stack(cameras), dtype=torch.float32).expand(shapes["lidar_from_camera"]).clone(),
+        "present_from_lidar": torch.tensor(np.stack(ego), dtype=torch.float32).expand(shapes["present_from_lidar"]).clone(),
+        "relative_pose": torch.tensor(np.stack(relative), dtype=torch.float32).expand(shapes["relative_pose"]).clone(),
+        "depth": torch.rand(batch_size, n, height, width, generator=generator) * 60,  # metres
+        "labels": labels,
+        "flow": torch.randn(batch_size, frames, 3, *grid, generator=generator),
+        "flow_mask": labels == 1,
+    }
+    batch["depth"] *= torch.rand(batch["depth"].shape, generator=generator) < 0.05  # sparse, as LiDAR
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def count_model(cfg, batch_size: int = 1) -> dict[str, Any]:
+    """Parameters and FLOPs of one forward of ``cfg``'s model, on the meta device."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from cam4docc.models import build_model, expected_input_shapes
+
+    cfg = dataclasses.replace(cfg, pretrained_path=None)  # counting needs no weights
+    with torch.device("meta"):
+        model = build_model(cfg)
+        batch = {k: torch.empty(s) for k, s in expected_input_shapes(cfg, batch_size).items()}
+    counter = FlopCounterMode(display=False)
+    with counter, torch.no_grad():
+        model(batch)
+    per_module = counter.get_flop_counts()
+    total = counter.get_total_flops()
+    prefix = type(model).__name__
+    part_flops = {name: sum(per_module.get(f"{prefix}.{name}", {}).values()) for name, _ in model.named_children()}
+    parts = {
+        name: {"parameters": sum(p.numel() for p in child.parameters()), "gflops_torch": part_flops[name] / 1e9}
+        for name, child in model.named_children()
+    }
+    # work of the top-level module itself (the warp's pose and voxel-centre transforms)
+    parts["top_level"] = {"parameters": 0, "gflops_torch": (total - sum(part_flops.values())) / 1e9}
+    uncounted = model.uncounted_flops(batch_size) if hasattr(model, "uncounted_flops") else {}
+    return {
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "gflops_torch": total / 1e9,
+        "gmacs": total / 2e9,
+        "parts": parts,
+        "uncounted_gflops_analytic": {k: v / 1e9 for k, v in uncounted.items()},
+    }
+
+
+def _rss_mib() -> float:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def measure_train_step(cfg, batch_size: int = 1, device: str = "cpu", threads: int | None = None, steps: int = 1) -> dict[str, Any]:
+    """Wall and CPU time and peak memory of real training steps (forward, Eq. 4 loss, backward,
+    AdamW) on random inputs, after one warm-up step. CPU memory is the process's peak resident
+    set (``ru_maxrss``); on CUDA it is ``torch.cuda.max_memory_allocated``."""
+    import torch
+
+    from cam4docc.models import build_loss, build_model
+
+    if threads:
+        torch.set_num_threads(threads)
+    device = torch.device(device)
+    torch.manual_seed(0)
+    model = build_model(dataclasses.replace(cfg, pretrained_path=None)).to(device).train()
+    loss_fn = build_loss(cfg).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=0.01)
+    batch = synthetic_batch(cfg, batch_size, device)
+
+    def step() -> float:
+        losses = loss_fn(model(batch), batch)
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimizer.step()
+        return float(losses["total"].detach())
+
+    rss_before = _rss_mib()
+    step()  # warm-up: allocator, lazy inits, optimizer state
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        loss = step()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    wall, cpu = (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
+    result = {
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "batch_size": batch_size,
+        "seconds_wall": wall,
+        "seconds_cpu": cpu,
+        "loss": loss,
+        "rss_before_mib": rss_before,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    if device.type == "cuda":
+        result["peak_gpu_allocated_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
+    return result
+
+
+def profile(cfg, batch_size: int = 1, train_step: bool | None = None, **step_options) -> dict[str, Any]:
+    """The full report: counts, ratios to the paper (and to the paper preset), the training step."""
+    from cam4docc.models import load_model_config
+
+    report: dict[str, Any] = {"batch_size": batch_size}
+    counts = count_model(cfg, batch_size)
+    if train_step is None:
+        train_step = counts["gflops_torch"] < AUTO_STEP_GFLOPS
+    if train_step:  # measured before anything else grows the process's peak memory
+        report["train_step"] = measure_train_step(cfg, batch_size, **step_options)
+    report.update(counts)
+    report["paper"] = {"parameters": PAPER_PARAMETERS, "gflops": PAPER_GFLOPS, "gflops_unit": "most likely multiply-accumulates (mmcv)"}
+    report["parameters_vs_paper"] = counts["parameters"] / PAPER_PARAMETERS
+    report["gmacs_vs_paper_gflops"] = counts["gmacs"] / (PAPER_GFLOPS * batch_size)
+    paper_cfg = load_model_config("paper")
+    same = dataclasses.replace(cfg, pretrained_path=None) == dataclasses.replace(paper_cfg, pretrained_path=None)
+    paper_preset = counts if same else count_model(paper_cfg, batch_size)
+    report["gflops_vs_paper_preset"] = counts["gflops_torch"] / paper_preset["gflops_torch"]
+    return report
+
+
+def format_report(name: str, report: dict[str, Any]) -> str:
+    lines = [f"model {name}: batch {report['batch_size']}"]
+    lines.append(f"parameters                      {report['parameters'] / 1e6:10.2f} M      "
+                 f"(paper 370 M: x{report['parameters_vs_paper']:.3g})")
+    lines.append(f"FLOPs, torch counter (2 / MAC)  {report['gflops_torch']:10.2f} GFLOPs")
+    lines.append(f"multiply-accumulates            {report['gmacs']:10.2f} GMACs  "
+                 f"(paper 6434 \"GFLOPs\", most likely MACs: x{report['gmacs_vs_paper_gflops']:.3g})")
+    lines.append(f"vs the paper preset's FLOPs     {100 * report['gflops_vs_paper_preset']:10.3g} %")
+    for part, values in report["parts"].items():
+        lines.append(f"  {part:28s}  {values['parameters'] / 1e6:9.2f} M  {values['gflops_torch']:10.2f} GFLOPs")
+    uncounted = ", ".join(f"{k} {v:.3g}" for k, v in report["uncounted_gflops_analytic"].items())
+    lines.append(f"not seen by the counter (analytic GFLOPs, not in the totals): {uncounted or 'none'}")
+    step = report.get("train_step")
+    if step:
+        memory = f"peak RSS {step['peak_rss_mib']:.0f} MiB (RSS before the step {step['rss_before_mib']:.0f} MiB)"
+        if "peak_gpu_allocated_mib" in step:
+            memory = f"peak GPU memory {step['peak_gpu_allocated_mib']:.0f} MiB"
+        lines.append(f"training step ({step['device']}, {step['threads']} threads): {step['seconds_wall']:.3f} s wall, "
+                     f"{step['seconds_cpu']:.3f} s CPU, {memory}")
+    lines.append(f"{name}_gflops_torch: {report['gflops_torch']:.2f} GFLOPs")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from cam4docc.cli import UserError
+    from cam4docc.config import to_dict
+    from cam4docc.io.atomic import atomic_write_json
+    from cam4docc.models import load_model_config, model_preset_path
+
+    if args.batch_size < 1 or args.steps < 1:
+        raise UserError("--batch-size and --steps must be >= 1")
+    overrides = [o if o.startswith("model.") else f"model.{o}" for o in args.overrides]
+    cfg = load_model_config(args.config, overrides)
+    options = {"device": args.device, "threads": args.threads, "steps": args.steps}
+    try:
+        report = profile(cfg, args.batch_size, args.train_step, **options)
+    except (RuntimeError, ValueError) as error:  # e.g. an unknown part name, or no such device
+        raise UserError(str(error)) from error
+    name = os.path.splitext(os.path.basename(str(model_preset_path(args.config))))[0]
+    report = {"config_name": name, **report, "config": to_dict(cfg)}
+    if args.json:
+        atomic_write_json(args.json, report)
+    print(format_report(name, report))
+    return 0

@@ -21,6 +21,7 @@ class WorldOptions:
     """Named generation options (``generate(..., **options)``). Counts are per scene."""
 
     frames_per_scene: int = 40  # 2 Hz key frames
+    key_frame_interval: float = 0.5  # seconds between key frames: 0.5 nuScenes (2 Hz), 0.2 Lyft (5 Hz)
     image_size: tuple[int, int] = (900, 1600)  # (H, W) pixels; intrinsics scale with it
     lidar_azimuth_steps: int = 1084  # LiDAR columns per sweep (32 rings each)
     num_lane_agents: int = 40  # vehicles driving along the main road
@@ -57,7 +58,7 @@ class WorldOptions:
             problems.append(f"static_density must be in [0, 10], got {self.static_density}")
         if not 1 <= self.jpeg_quality <= 100:
             problems.append(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
-        for name in ("annotation_radius", "camera_far", "lidar_range", "range_margin"):
+        for name in ("annotation_radius", "camera_far", "lidar_range", "range_margin", "key_frame_interval"):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
         if problems:
@@ -67,7 +68,7 @@ class WorldOptions:
     @property
     def duration(self) -> float:
         """Seconds from the first to the last key frame."""
-        return 0.5 * (self.frames_per_scene - 1)
+        return self.key_frame_interval * (self.frames_per_scene - 1)
 
 
 @dataclasses.dataclass

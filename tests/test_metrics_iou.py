@@ -145,18 +145,25 @@ def test_mismatched_inputs_are_clear_errors():
         OccupancyIoU(1, 0)
 
 
-def test_values_at_scratch_and_binary_search_agree():
+@pytest.mark.parametrize("block", [64, 1 << 18])
+def test_values_at_blocked_and_binary_search_agree(monkeypatch, block):
+    from cam4docc.metrics import counts
+
+    monkeypatch.setattr(counts, "SCRATCH_BLOCK", block)
+    monkeypatch.setattr(counts, "_SCRATCH", __import__("threading").local())  # a scratch of this block size
     rng = np.random.default_rng(5)
     num_voxels = 4000
-    for trial in range(5):
+    for trial in range(6):  # one scratch across trials: a lookup that left values behind would fail the next
         index = np.sort(rng.choice(num_voxels, rng.integers(0, 600), replace=False))
         query = np.sort(rng.choice(num_voxels, rng.integers(0, 600), replace=False))
         values = rng.integers(1, 256, len(index)).astype(np.uint8)
         dense = np.zeros(num_voxels, np.uint8)
         dense[index] = values
-        scratch = values_at(index, values, query, 0, num_voxels)  # scratch-grid path
-        search = values_at(index, values, query, 0)  # binary-search path
-        np.testing.assert_array_equal(scratch, dense[query])
+        monkeypatch.setattr(counts, "SCRATCH_MIN_QUERY", 0)
+        blocked = values_at(index, values, query, 0)
+        monkeypatch.setattr(counts, "SCRATCH_MIN_QUERY", 10**9)
+        search = values_at(index, values, query, 0)
+        np.testing.assert_array_equal(blocked, dense[query])
         np.testing.assert_array_equal(search, dense[query])
-        wide = values_at(index, values.astype(np.int64), query, -1, num_voxels)
+        wide = values_at(index, values.astype(np.int64), query, -1)
         np.testing.assert_array_equal(wide, np.where(np.isin(query, index), dense[query], -1))

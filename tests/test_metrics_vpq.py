@@ -136,7 +136,11 @@ def dense_match(gt_ids: np.ndarray, pred_ids: np.ndarray, threshold: float):
     return {(gts[r], preds[c]): weight[r, c] for r, c in zip(rows[keep], cols[keep])}
 
 
-def test_sparse_matching_matches_dense_reference():
+@pytest.mark.parametrize("min_query", [0, 10**9])  # blocked lookup / binary search
+def test_sparse_matching_matches_dense_reference(monkeypatch, min_query):
+    from cam4docc.metrics import counts
+
+    monkeypatch.setattr(counts, "SCRATCH_MIN_QUERY", min_query)
     rng = np.random.default_rng(3)
     for trial in range(8):
         gt = np.zeros(320, np.int64)
@@ -148,8 +152,7 @@ def test_sparse_matching_matches_dense_reference():
         threshold = 0.2 if trial % 2 else 0.5
         gt_index, pred_index = np.flatnonzero(gt), np.flatnonzero(pred)
         matched_gt, matched_pred, iou, num_gt, num_pred = match_frame(
-            gt_index, gt[gt_index], pred_index, pred[pred_index] * (10**7 if trial == 7 else 1), threshold,
-            num_voxels=320 if trial % 3 else None,  # scratch-grid and binary-search lookups
+            gt_index, gt[gt_index], pred_index, pred[pred_index] * (10**7 if trial == 7 else 1), threshold
         )
         if trial == 7:  # huge predicted ids take the np.unique path
             matched_pred = matched_pred // 10**7

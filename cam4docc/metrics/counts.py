@@ -45,41 +45,50 @@ def check_frame_index(index: np.ndarray, num_voxels: int, what: str, t: int) -> 
         raise MetricInputError(f"{what} frame {t}: voxel indices must be strictly increasing (duplicate voxels?)")
 
 
-class _ScratchGrid(threading.local):
-    """One zeroed uint8 array per grid size and thread, reused by ``values_at``: writing M
-    values, reading Q and zeroing the M again costs O(M + Q), with no per-call allocation."""
-
-    def __init__(self) -> None:
-        self.buffers: dict[int, np.ndarray] = {}
-
-    def get(self, num_voxels: int) -> np.ndarray:
-        if num_voxels not in self.buffers:
-            self.buffers = {num_voxels: np.zeros(num_voxels, np.uint8)}  # keep only the latest size
-        return self.buffers[num_voxels]
+#: Voxels per block of the blocked lookup: its 256 KiB scratch array stays in the L2 cache.
+SCRATCH_BLOCK = 1 << 18
+#: Queries from which the blocked lookup beats binary search.
+SCRATCH_MIN_QUERY = 4096
+_SCRATCH = threading.local()
 
 
-_SCRATCH = _ScratchGrid()
-#: Use the scratch grid once the frames hold at least this fraction of the grid's voxels.
-SCRATCH_MIN_FRACTION = 1 / 256
+def _values_at_blocked(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """``values_at`` for one-byte values, fill 0 and sorted ``query``: block by block of the
+    flat range, scatter the frame's values into a small zeroed scratch array, gather at the
+    queries, zero it again. O(M + Q) with no binary search and no grid-sized array."""
+    scratch = getattr(_SCRATCH, "array", None)
+    if scratch is None:
+        scratch = _SCRATCH.array = np.zeros(SCRATCH_BLOCK, np.uint8)
+    scratch = scratch.view(values.dtype)
+    out = np.zeros(len(query), values.dtype)
+    end = max(int(sorted_index[-1]), int(query[-1])) + 1
+    bounds = np.arange(0, end + SCRATCH_BLOCK, SCRATCH_BLOCK)
+    index_at = np.searchsorted(sorted_index, bounds)
+    query_at = np.searchsorted(query, bounds)
+    for block in range(len(bounds) - 1):
+        i0, i1, q0, q1 = index_at[block], index_at[block + 1], query_at[block], query_at[block + 1]
+        if q0 == q1 or i0 == i1:
+            continue
+        local = sorted_index[i0:i1] - bounds[block]
+        try:
+            scratch[local] = values[i0:i1]
+            out[q0:q1] = scratch[query[q0:q1] - bounds[block]]
+        finally:
+            scratch[local] = 0
+    return out
 
 
-def values_at(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray, fill, num_voxels: int | None = None) -> np.ndarray:
-    """``values`` of the sparse frame (``sorted_index`` M, ``values`` M) at flat indices
-    ``query`` (Q,), ``fill`` where the frame has no voxel. Returns (Q,) of ``values.dtype``.
+def values_at(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray, fill) -> np.ndarray:
+    """``values`` of the sparse frame (``sorted_index`` M, ``values`` M) at the sorted flat
+    indices ``query`` (Q,), ``fill`` where the frame has no voxel. Returns (Q,) of ``values.dtype``.
 
-    Binary search (O(Q log M)) in general; with ``num_voxels`` (the grid size), one-byte
-    values, ``fill == 0`` and large frames, a scatter/gather through a reused scratch grid."""
+    One-byte values with ``fill == 0`` and many queries use the blocked scatter/gather
+    (O(M + Q)); anything else binary search (O(Q log M))."""
     values = np.asarray(values)
     if len(sorted_index) == 0 or len(query) == 0:
         return np.full(len(query), fill, dtype=values.dtype)
-    large = num_voxels is not None and len(sorted_index) + len(query) >= num_voxels * SCRATCH_MIN_FRACTION
-    if large and values.dtype.itemsize == 1 and fill == 0:
-        scratch = _SCRATCH.get(int(num_voxels)).view(values.dtype)
-        try:
-            scratch[sorted_index] = values
-            return scratch[query]
-        finally:
-            scratch[sorted_index] = 0
+    if values.dtype.itemsize == 1 and fill == 0 and len(query) >= SCRATCH_MIN_QUERY:
+        return _values_at_blocked(sorted_index, values, query)
     out = np.full(len(query), fill, dtype=values.dtype)
     position = np.searchsorted(sorted_index, query)
     position[position == len(sorted_index)] = 0
@@ -88,14 +97,12 @@ def values_at(sorted_index: np.ndarray, values: np.ndarray, query: np.ndarray, f
     return out
 
 
-def remove_voxels(
-    index: np.ndarray, values: np.ndarray, removed: np.ndarray, num_voxels: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
+def remove_voxels(index: np.ndarray, values: np.ndarray, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Drop the voxels of a sparse frame (``index`` M sorted, ``values`` M) that are in
     ``removed`` (sorted flat indices)."""
     if len(removed) == 0 or len(index) == 0:
         return index, values
-    keep = ~values_at(removed, np.ones(len(removed), bool), index, False, num_voxels)
+    keep = ~values_at(removed, np.ones(len(removed), bool), index, False)
     return index[keep], values[keep]
 
 
@@ -120,7 +127,7 @@ def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int
     and frame, with the ground truth's IGNORE voxels removed from the prediction as well.
     """
     check_pair(gt, pred)
-    classes = np.asarray(classes, dtype=np.int64)
+    classes = [int(c) for c in classes]
     num_voxels = int(np.prod(gt.shape))
     counts = np.zeros((3, len(classes), gt.num_frames), dtype=np.int64)
     for t in range(gt.num_frames):
@@ -129,13 +136,13 @@ def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int
         check_frame_index(pred_index, num_voxels, "prediction", t)
         gt_label = _as_labels(gt_values["label"], "ground truth", t)
         pred_label = _as_labels(pred_values["label"], "prediction", t)
-        gt_at_pred = values_at(gt_index, gt_label, pred_index, FREE, num_voxels)
-        # one joint histogram of (predicted class, ground-truth class) over predicted voxels
-        joint = np.bincount((pred_label.astype(np.intp) << 8) | gt_at_pred, minlength=65536).reshape(256, 256)
-        target = np.bincount(gt_label, minlength=256)
-        counts[0, :, t] = joint[classes, classes]
-        counts[1, :, t] = joint[classes].sum(axis=1) - joint[classes, IGNORE]
-        counts[2, :, t] = target[classes]
+        gt_at_pred = values_at(gt_index, gt_label, pred_index, FREE)
+        ignored = gt_at_pred == IGNORE
+        for c, cls in enumerate(classes):  # byte masks + count_nonzero: faster than histograms
+            predicted = pred_label == cls
+            counts[0, c, t] = np.count_nonzero(predicted & (gt_at_pred == cls))
+            counts[1, c, t] = np.count_nonzero(predicted) - np.count_nonzero(predicted & ignored)
+            counts[2, c, t] = np.count_nonzero(gt_label == cls)
     return counts
 
 

@@ -67,7 +67,6 @@ def match_frame(
     pred_index: np.ndarray,
     pred_ids: np.ndarray,
     iou_threshold: float,
-    num_voxels: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """One-to-one matching of one frame's instances.
 
@@ -81,9 +80,9 @@ def match_frame(
     if len(gt_unique) == 0 or len(pred_unique) == 0:
         return empty, empty, np.zeros(0), len(gt_unique), len(pred_unique)
     # rank + 1 of the gt instance under every predicted voxel (0: no gt instance there)
-    # one-byte ranks go through the scratch grid of values_at, the fast path for large frames
+    # one-byte ranks take the blocked lookup of values_at, the fast path for large frames
     rank_type = np.uint8 if len(gt_unique) < 255 else np.int64
-    gt_at_pred = values_at(gt_index, (gt_rank + 1).astype(rank_type), pred_index, 0, num_voxels).astype(np.int64)
+    gt_at_pred = values_at(gt_index, (gt_rank + 1).astype(rank_type), pred_index, 0).astype(np.int64)
     both = (gt_at_pred > 0) & (pred_rank >= 0)
     pair = (gt_at_pred[both] - 1) * len(pred_unique) + pred_rank[both]
     intersection = np.bincount(pair, minlength=len(gt_unique) * len(pred_unique)).reshape(len(gt_unique), -1)
@@ -138,9 +137,9 @@ def sequence_panoptic_counts(
         check_frame_index(pred_index, num_voxels, "prediction", t)
         pred_ids = pred_values["instance"]
         if ignore is not None:
-            pred_index, pred_ids = remove_voxels(pred_index, pred_ids, ignore.frame(t)[0], num_voxels)
+            pred_index, pred_ids = remove_voxels(pred_index, pred_ids, ignore.frame(t)[0])
         matched_gt, matched_pred, iou, num_gt, num_pred = match_frame(
-            gt_index, gt_values["instance"], pred_index, pred_ids, iou_threshold, num_voxels
+            gt_index, gt_values["instance"], pred_index, pred_ids, iou_threshold
         )
         for g, p, value in zip(matched_gt.tolist(), matched_pred.tolist(), iou.tolist()):
             inconsistent = last_pred_of_gt.get(g, p) != p

@@ -126,8 +126,10 @@ def main() -> None:
     rng = np.random.default_rng(0)
     data = [make_sequence(rng) for _ in range(args.sequences)]
     figures: dict[str, float] = {}
-    voxels = {"gmo_voxels_per_frame": float(np.mean([len(g.index) / g.num_frames for g, *_ in data])),
-              "fine_voxels_per_frame": float(np.mean([len(f.index) / f.num_frames for _, f, *_ in data]))}
+    voxels = {
+        "gmo_voxels_per_frame": float(np.mean([len(g.index) / g.num_frames for g, *_ in data])),
+        "fine_voxels_per_frame": float(np.mean([len(f.index) / f.num_frames for _, f, *_ in data])),
+    }
     for task in (1, 2, 3, 4):
         times, vpq_times = [], []
         for gmo, fine, pred_gmo, pred_fine in data:
@@ -137,7 +139,9 @@ def main() -> None:
             times.append(time_call(lambda: OccupancyIoU(task, NUM_FUTURE).update(gt, pred), args.repeats))
             if task in (1, 2):
                 gt_instances = labels.sparse_instances(task)
-                pred_instances = SparseFrames(pred.shape, pred.offsets, pred.index, {"instance": pred.values["instance"]})
+                pred_instances = SparseFrames(
+                    pred.shape, pred.offsets, pred.index, {"instance": pred.values["instance"]}
+                )
                 vpq_times.append(time_call(lambda: VPQ(NUM_FUTURE).update(gt_instances, pred_instances), args.repeats))
         for name, measured in ((f"task{task}_iou", times), (f"task{task}_vpq", vpq_times)):
             if measured:

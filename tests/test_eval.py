@@ -14,10 +14,19 @@ NUM_FUTURE = 2
 
 
 def _meta(sequence_id, split):
-    frame = io.FrameMeta(t=0, sample_token="s", timestamp=0, lidar_token="l", lidar_path="p",
-                         global_from_lidar=np.eye(4).tolist(), present_from_lidar=np.eye(4).tolist(), cameras=[])
-    return io.SequenceMeta(sequence_id=sequence_id, split=split, scene_token="tok", scene_name="scene",
-                           frames=[frame], instances=[])
+    frame = io.FrameMeta(
+        t=0,
+        sample_token="s",
+        timestamp=0,
+        lidar_token="l",
+        lidar_path="p",
+        global_from_lidar=np.eye(4).tolist(),
+        present_from_lidar=np.eye(4).tolist(),
+        cameras=[],
+    )
+    return io.SequenceMeta(
+        sequence_id=sequence_id, split=split, scene_token="tok", scene_name="scene", frames=[frame], instances=[]
+    )
 
 
 def _box(lo, hi):
@@ -29,8 +38,19 @@ def _box(lo, hi):
 def write_root(root, frame_interval=0.5, sequences=(("seq_a", "val"), ("seq_b", "val"), ("seq_c", "train"))):
     """Each sequence: instance 1 = a 4 x 4 x 2 box moving +1 voxel in x per step; instance 2 static;
     fine labels: a GSO floor with one ignored voxel, GMO voxels inside instance 1's box."""
-    io.write_index(root, io.DatasetIndex(grid=GRID, num_past=1, num_future=NUM_FUTURE, source="test", version="v",
-                                         dataroot=".", has_fine=True, frame_interval=frame_interval))
+    io.write_index(
+        root,
+        io.DatasetIndex(
+            grid=GRID,
+            num_past=1,
+            num_future=NUM_FUTURE,
+            source="test",
+            version="v",
+            dataroot=".",
+            has_fine=True,
+            frame_interval=frame_interval,
+        ),
+    )
     floor = _box((0, 0, 0), (20, 20, 1))
     for sequence_id, split in sequences:
         gmo_frames, fine_frames = [], []
@@ -46,8 +66,13 @@ def write_root(root, frame_interval=0.5, sequences=(("seq_a", "val"), ("seq_b", 
             instance = np.concatenate([np.zeros(len(floor)), np.ones(len(fine_gmo))]).astype(np.uint16)
             fine_frames.append((np.concatenate([floor, fine_gmo]), {"cls": cls, "instance": instance}))
         centres = np.full((NUM_FUTURE + 2, 3, 3), np.nan, np.float32)
-        io.write_sequence(root, _meta(sequence_id, split), SparseFrames.from_frames(GRID.shape, gmo_frames), centres,
-                          SparseFrames.from_frames(GRID.shape, fine_frames))
+        io.write_sequence(
+            root,
+            _meta(sequence_id, split),
+            SparseFrames.from_frames(GRID.shape, gmo_frames),
+            centres,
+            SparseFrames.from_frames(GRID.shape, fine_frames),
+        )
 
 
 def write_perfect(root, pred_dir, task, sequence_ids):
@@ -80,8 +105,20 @@ def test_static_world_baseline_has_known_iou_and_cli_writes_json(tmp_path):
         present = io.read_labels(tmp_path / "gt", sequence_id, 1)[0]
         io.write_prediction(tmp_path / "pred", sequence_id, np.repeat(present[None], NUM_FUTURE + 1, axis=0))
     out = tmp_path / "result.json"
-    code = main(["eval", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1",
-                 "--json", str(out), "--no-progress"])
+    code = main(
+        [
+            "eval",
+            "--gt",
+            str(tmp_path / "gt"),
+            "--pred",
+            str(tmp_path / "pred"),
+            "--task",
+            "1",
+            "--json",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     result = json.loads(out.read_text())
     step = [(24 + 18) / (40 + 18), (16 + 18) / (48 + 18)]  # intersection / union at t = 1, 2
@@ -102,8 +139,20 @@ def test_missing_prediction_names_the_sequence_or_counts_as_empty(tmp_path, caps
     assert result["missing"] == 1 and result["missing_ids"] == ["seq_b"] and result["sequences"] == 2
     assert result["IoU_c"]["GMO"] == pytest.approx(50.0)  # same GT in both, one empty
     assert "1 missing" in format_table(result)
-    code = main(["eval", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1",
-                 "--split", "val", "--no-progress"])
+    code = main(
+        [
+            "eval",
+            "--gt",
+            str(tmp_path / "gt"),
+            "--pred",
+            str(tmp_path / "pred"),
+            "--task",
+            "1",
+            "--split",
+            "val",
+            "--no-progress",
+        ]
+    )
     assert code == 2 and "seq_b" in capsys.readouterr().err
 
 
@@ -132,8 +181,9 @@ def test_absent_class_is_reported_undefined(tmp_path):
     empty_root = tmp_path / "gt2"
     io.write_index(empty_root, io.read_index(tmp_path / "gt"))
     gmo = SparseFrames.from_frames(GRID.shape, [(np.array([5]), {"instance": np.array([1], np.uint16)})] * 3)
-    fine = SparseFrames.from_frames(GRID.shape, [(np.zeros(0, np.int64), {"cls": np.zeros(0, np.uint8),
-                                                                          "instance": np.zeros(0, np.uint16)})] * 3)
+    fine = SparseFrames.from_frames(
+        GRID.shape, [(np.zeros(0, np.int64), {"cls": np.zeros(0, np.uint8), "instance": np.zeros(0, np.uint16)})] * 3
+    )
     io.write_sequence(empty_root, _meta("seq_e", "val"), gmo, np.full((4, 2, 3), np.nan, np.float32), fine)
     io.write_prediction(tmp_path / "pred2", "seq_e", io.read_labels(empty_root, "seq_e", 3))
     result = evaluate(empty_root, tmp_path / "pred2", 3, progress=False)

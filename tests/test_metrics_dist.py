@@ -24,7 +24,9 @@ def make_sequences():
     sequences = []
     for _ in range(NUM_SEQUENCES):
         gt = rng.choice(np.array([0, 1, 2, 255], np.uint8), size=(NUM_FUTURE + 1,) + SHAPE, p=[0.5, 0.2, 0.2, 0.1])
-        pred = np.where(rng.random(gt.shape) < 0.7, np.where(gt == 255, 0, gt), rng.integers(0, 3, gt.shape)).astype(np.uint8)
+        pred = np.where(rng.random(gt.shape) < 0.7, np.where(gt == 255, 0, gt), rng.integers(0, 3, gt.shape)).astype(
+            np.uint8
+        )
         gt_inst = np.zeros(gt.shape, np.int64)
         pred_inst = np.zeros(gt.shape, np.int64)
         gt_inst[:, :4] = 1

@@ -117,7 +117,9 @@ def test_empty_scene_is_undefined_and_errors_are_clear():
     assert result["VPQ"] is None and result["VPQ_per_step"] == [None] * 3
     assert vpq_of([{}] * 3, [{1: A}] * 3)["VPQ"] == 0.0  # only false positives
     with pytest.raises(MetricInputError, match="instance"):
-        VPQ(1).update(instances([{1: A}] * 2), SparseFrames.from_frames(SHAPE, [(np.array([1]), {"label": np.ones(1)})] * 2))
+        VPQ(1).update(
+            instances([{1: A}] * 2), SparseFrames.from_frames(SHAPE, [(np.array([1]), {"label": np.ones(1)})] * 2)
+        )
     with pytest.raises(MetricInputError, match="frames"):
         VPQ(2).update(instances([{1: A}] * 2), instances([{1: A}] * 2))
 
@@ -148,7 +150,7 @@ def test_sparse_matching_matches_dense_reference(monkeypatch, min_query):
         for ids, array in ((rng.permutation(9)[:4] + 1, gt), (rng.permutation(50)[:5] + 1, pred)):
             for i in ids:
                 start = rng.integers(0, 300)
-                array[start:start + rng.integers(3, 20)] = i
+                array[start : start + rng.integers(3, 20)] = i
         threshold = 0.2 if trial % 2 else 0.5
         gt_index, pred_index = np.flatnonzero(gt), np.flatnonzero(pred)
         matched_gt, matched_pred, iou, num_gt, num_pred = match_frame(

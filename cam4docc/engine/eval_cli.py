@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from cam4docc.cli import UserError
 from cam4docc.engine.evaluate import EvaluationError, evaluate, format_table
@@ -13,17 +12,25 @@ from cam4docc.metrics import NORMALISATIONS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gt", required=True, help="built label root (cam4docc build output, with index.json)")
-    parser.add_argument("--pred", required=True, help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction)")
+    parser.add_argument(
+        "--pred", required=True, help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction)"
+    )
     parser.add_argument("--task", type=int, required=True, choices=(1, 2, 3, 4), help="evaluation task (paper: 1-4)")
     parser.add_argument("--split", default=None, help="split of the built root to score (e.g. val); default: all")
     parser.add_argument("--vpq", action="store_true", help="also compute 3D VPQ (predictions must store instance ids)")
-    parser.add_argument("--vpq-threshold", type=float, default=0.2, help="IoU above which a match is a TP (default 0.2)")
     parser.add_argument(
-        "--vpq-normalisation", default="mean", choices=tuple(NORMALISATIONS),
+        "--vpq-threshold", type=float, default=0.2, help="IoU above which a match is a TP (default 0.2)"
+    )
+    parser.add_argument(
+        "--vpq-normalisation",
+        default="mean",
+        choices=tuple(NORMALISATIONS),
         help="how per-step VPQ_t combine: " + "; ".join(f"{k}: {v}" for k, v in NORMALISATIONS.items()),
     )
     parser.add_argument(
-        "--vpq-consistency", default="gt", choices=("gt", "both"),
+        "--vpq-consistency",
+        default="gt",
+        choices=("gt", "both"),
         help="gt: a GT instance must keep its predicted id (FIERY); both: a predicted id must also keep its GT instance",
     )
     parser.add_argument("--allow-missing", action="store_true", help="count sequences without a prediction as empty")

@@ -114,7 +114,9 @@ def evaluate(
                     raise MetricInputError("the prediction has no instance ids (write_prediction(instances=...))")
                 vpq_metric.update(labels.sparse_instances(task), instances_of(pred), ignored_voxels(gt))
         except MetricInputError as error:
-            raise EvaluationError(f"sequence {sequence_id!r} ({prediction_path(pred_dir, sequence_id)}): {error}") from None
+            raise EvaluationError(
+                f"sequence {sequence_id!r} ({prediction_path(pred_dir, sequence_id)}): {error}"
+            ) from None
     result = iou_metric.compute()
     result["horizons_s"] = [round(index.frame_interval * t, 6) for t in range(1, index.num_future + 1)]
     result["missing"] = len(missing)
@@ -147,7 +149,9 @@ def _cell(value: float | None) -> str:
 
 def format_table(result: dict[str, Any]) -> str:
     """The paper's tables of one ``evaluate`` result as text (values in percent, n/a = undefined)."""
-    horizons = result.get("horizons_s") or [float(t) for t in range(1, len(next(iter(result["IoU_per_step"].values()))) + 1)]
+    horizons = result.get("horizons_s") or [
+        float(t) for t in range(1, len(next(iter(result["IoU_per_step"].values()))) + 1)
+    ]
     last = _seconds(horizons[-1])
     names = list(result["IoU_c"])
     width = max(6, *(len(n) for n in names))

@@ -26,7 +26,14 @@ from scipy.optimize import linear_sum_assignment
 from torchmetrics import Metric
 
 from cam4docc.io.sparse import SparseFrames
-from cam4docc.metrics.counts import MetricInputError, check_frame_index, check_pair, remove_voxels, to_percent, values_at
+from cam4docc.metrics.counts import (
+    MetricInputError,
+    check_frame_index,
+    check_pair,
+    remove_voxels,
+    to_percent,
+    values_at,
+)
 
 #: How the per-step VPQ_t (t = 0..Nf) become one number.
 NORMALISATIONS = {
@@ -158,7 +165,9 @@ def sequence_panoptic_counts(
     return counts
 
 
-def combine_steps(iou_sum: np.ndarray, tp: np.ndarray, fp: np.ndarray, fn: np.ndarray, normalisation: str) -> tuple[float, np.ndarray]:
+def combine_steps(
+    iou_sum: np.ndarray, tp: np.ndarray, fp: np.ndarray, fn: np.ndarray, normalisation: str
+) -> tuple[float, np.ndarray]:
     """Pooled per-step counts (T,) -> (VPQ fraction, VPQ_t fractions (T,)); NaN = undefined
     (no instance in ground truth or prediction at that step)."""
     if normalisation not in NORMALISATIONS:

@@ -140,7 +140,11 @@ def test_missing_dataset_folders_name_the_path(tmp_path):
         lyft.LyftSource(tmp_path / "nothing")
     with pytest.raises(lyft.LyftSourceError, match="scene.json"):
         lyft.LyftSource(tmp_path, "v1.01-train")
-    (tmp_path / "data").mkdir()
-    (tmp_path / "data" / "scene.json").write_text("[]")
+    (tmp_path / "v1.01-train").mkdir()
+    (tmp_path / "v1.01-train" / "scene.json").write_text("[]")
     with pytest.raises(lyft.LyftSourceError, match="category.json"):
-        lyft.LyftSource(tmp_path)
+        lyft.LyftSource(tmp_path)  # the default version is the official release's folder
+    (tmp_path / "tables").mkdir()
+    (tmp_path / "tables" / "scene.json").write_text("[")
+    with pytest.raises(lyft.LyftSourceError, match="tables"):
+        lyft.LyftSource(tmp_path, options=lyft.LyftOptions(json_dir="tables"))

@@ -15,7 +15,7 @@ from cam4docc.build.runner import run_build
 from cam4docc.build.sources import open_source
 from cam4docc.cli import main
 from cam4docc.sources import lyft
-from cam4docc.synthetic.lyft import LYFT_JSON_DIR, convert_to_lyft
+from cam4docc.synthetic.lyft import LYFT_VERSION, convert_to_lyft
 from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes
 
 SMALL_GRID = {"lower": (-25.6, -25.6, -2.0), "upper": (25.6, 25.6, 2.0), "voxel_size": 0.4}
@@ -53,7 +53,7 @@ def test_the_real_sdk_loads_the_lyft_layout(world):
     out, info = world
     assert info.num_scenes == 3 and info.frame_interval == pytest.approx(0.2)
     assert info.dropped_annotations == 9 + 8 + 7  # the barrier of every frame
-    sdk = LyftDataset(data_path=str(out), json_path=str(out / LYFT_JSON_DIR), verbose=False)
+    sdk = LyftDataset(data_path=str(out), json_path=str(out / LYFT_VERSION), verbose=False)
     assert {c["name"] for c in sdk.category} == {"car", "pedestrian", "bus"}
     assert sdk.visibility == [] and all("visibility_token" not in a for a in sdk.sample_annotation)
     sample = sdk.sample[0]
@@ -66,8 +66,8 @@ def test_the_real_sdk_loads_the_lyft_layout(world):
 
 def test_adapter_yields_records_at_5hz(world):
     out, _ = world
-    source = lyft.LyftSource(out, "lyft", lyft.LyftOptions(visibility="lidar_points"))
-    assert source.json_path == out / LYFT_JSON_DIR  # found as <data_path>/data
+    source = lyft.LyftSource(out, LYFT_VERSION)
+    assert source.json_path == out / LYFT_VERSION and source.options.visibility == "lidar_points"
     assert len(source.scene_names()) == 3
     assert source.scene_names("train") == ["scene-0000", "scene-0002"]  # round(3 * 130/180) = 2, seeded
     assert source.scene_names("val") == ["scene-0001"]
@@ -86,7 +86,7 @@ def test_adapter_yields_records_at_5hz(world):
 
 def test_visibility_rules_change_which_boxes_count(world):
     out, _ = world
-    image = lyft.LyftSource(out).scenes("val").__next__().frames[0]
+    image = next(lyft.LyftSource(out, options=lyft.LyftOptions(visibility="image_fraction")).scenes("val")).frames[0]
     # the tiny cameras see 7 degrees each: the car beside the ego is in none of them, the bus
     # behind the ego is partly in CAM_BACK's view
     levels = {b.category: b.visibility for b in image.boxes}
@@ -104,7 +104,7 @@ def test_wrong_frame_rate_is_an_error(world, tmp_path):
 
 def test_build_and_eval_give_5hz_horizons(world, tmp_path, capsys):
     out, _ = world
-    source = open_source("lyft", out, "lyft", options={"visibility": "lidar_points"})
+    source = open_source("lyft", out, LYFT_VERSION, options={"visibility": "lidar_points"})
     assert source.frame_interval == pytest.approx(0.2) and not source.has_occupancy
     config = BuildConfig()
     config.grid.lower, config.grid.upper, config.grid.voxel_size = SMALL_GRID.values()
@@ -137,13 +137,13 @@ def test_build_cli_passes_lyft_options(world, tmp_path, capsys):
     out, _ = world
     built = tmp_path / "built"
     grid = [f"--set=build.grid.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_GRID.items()]
-    code = main(["build", "--source", "lyft", "--dataroot", str(out), "--version", "lyft", "--out", str(built),
+    code = main(["build", "--source", "lyft", "--dataroot", str(out), "--version", LYFT_VERSION, "--out", str(built),
                  "--no-progress", "--set", "lyft.visibility=none", *grid])
     assert code == 0, capsys.readouterr().err
     assert io.read_index(built).options["source_options"]["visibility"] == "none"
-    assert main(["build", "--source", "lyft", "--dataroot", str(out), "--version", "lyft", "--out",
+    assert main(["build", "--source", "lyft", "--dataroot", str(out), "--version", LYFT_VERSION, "--out",
                  str(tmp_path / "x"), "--set", "lyft.visibility=camera"]) == 2
     assert "visibility" in capsys.readouterr().err
-    assert main(["build", "--source", "nuscenes", "--dataroot", str(out), "--version", "lyft", "--out",
+    assert main(["build", "--source", "nuscenes", "--dataroot", str(out), "--version", LYFT_VERSION, "--out",
                  str(tmp_path / "y"), "--set", "nuscenes.foo=1"]) == 2
     assert "takes no options" in capsys.readouterr().err

@@ -10,11 +10,15 @@ What differs from nuScenes, and what this adapter does about it (``docs/lyft.md`
 - There is no camera-visibility annotation. ``BoxRecord.visibility`` is filled by a named
   substitute rule (``LyftOptions.visibility``), on the nuScenes scale 1..4 (1 = under 40 %), so
   the builder's "first seen in the past with visibility < 40 %" rule applies as written:
-  ``image_fraction`` (default): the fraction of a lattice of points filling the box that
-  projects, in front of the camera, into at least one of the six surround images (no
-  occlusion reasoning; the lidar has none either for a box that is merely out of view);
-  ``lidar_points``: level 4 when the box holds >= ``min_lidar_points`` lidar points, else 1;
+  ``lidar_points`` (default): level 4 when the box holds >= ``min_lidar_points`` lidar points,
+  else 1 (the roof lidar is occluded much like the cameras are);
+  ``image_fraction``: the fraction of a lattice of points filling the box that projects, in
+  front of a camera, into one of the six surround images (no occlusion: with 360 degree camera
+  coverage nearly every annotated box counts as visible);
   ``none``: unknown (None), every box counts as visible.
+  On the synthetic world, whose nuScenes-format twin has rendered (occlusion-aware) visibility,
+  ``lidar_points`` agrees with "visibility >= 40 %" on 88 % of GMO boxes, ``image_fraction``
+  on 65 % (docs/lyft.md).
 - There is no official train/val split. ``split_scenes`` gives the paper's 130 / 50 scenes by a
   seeded permutation of the sorted scene names (or any list of names from a file).
 """
@@ -44,6 +48,8 @@ from cam4docc.geometry import (
 from cam4docc.sources.records import BoxRecord, CameraRecord, KeyFrameRecord, SceneRecord
 
 NAME = "lyft"
+#: The official release's name, and the folder of its JSON tables.
+DEFAULT_VERSION = "v1.01-train"
 #: Seconds between Lyft key frames (5 Hz).
 FRAME_INTERVAL = 0.2
 #: The six surround cameras (CAM_FRONT_ZOOMED is not used), in nuScenes' usual order.
@@ -68,12 +74,12 @@ class LyftSourceError(ValueError):
 class LyftOptions:
     """How to read a Lyft download (all named options of ``cam4docc build --source lyft``)."""
 
-    json_dir: str | None = None  # folder of the JSON tables; default <data_path>/<version>, else <data_path>/data
+    json_dir: str | None = None  # folder of the JSON tables; default <data_path>/<version>
     split_file: str | None = None  # JSON/YAML {split: [scene names]}; default: the seeded 130 / 50 split
     split_seed: int = 0  # permutation seed of the default split
-    visibility: VisibilityRule = "image_fraction"
+    visibility: VisibilityRule = "lidar_points"
     visibility_points_per_axis: int = 5  # lattice of 5^3 = 125 points per box for image_fraction
-    min_lidar_points: int = 1  # for visibility = lidar_points
+    min_lidar_points: int = 1  # for visibility = lidar_points (the default rule)
     frame_interval: float = FRAME_INTERVAL  # expected key-frame spacing (s), checked per scene
     cameras: tuple[str, ...] = CAMERAS
 
@@ -159,37 +165,38 @@ def fraction_to_visibility_level(fraction: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- the source
-def resolve_json_dir(data_path: str | os.PathLike, version: str | None, json_dir: str | None) -> Path:
+def resolve_json_dir(data_path: str | os.PathLike, version: str, json_dir: str | None) -> Path:
     """Where the JSON tables are: ``json_dir`` (relative to ``data_path`` unless absolute), else
-    ``<data_path>/<version>`` (the official ``v1.01-train`` layout), else ``<data_path>/data``."""
+    ``<data_path>/<version>``, as for nuScenes (the official release keeps its tables in a folder
+    named like the release, ``v1.01-train``; Kaggle's copy calls it ``train_data``)."""
     data_path = Path(data_path)
-    if json_dir is not None:
-        path = Path(json_dir)
-        return path if path.is_absolute() else data_path / path
-    candidates = ([data_path / version] if version else []) + [data_path / "data"]
-    for candidate in candidates:
-        if (candidate / "scene.json").is_file():
-            return candidate
-    tried = ", ".join(str(c) for c in candidates)
-    raise LyftSourceError(f"lyft {data_path}: no scene.json in {tried}; pass the table folder with json_dir")
+    path = Path(json_dir) if json_dir is not None else Path(version)
+    path = path if path.is_absolute() else data_path / path
+    if not (path / "scene.json").is_file():
+        raise LyftSourceError(
+            f"lyft {data_path}: no scene.json in {path}; --version names the folder of the JSON tables "
+            "under --dataroot (or set the json_dir option)"
+        )
+    return path
 
 
 class LyftSource:
     """A Lyft Level 5 download, read with the official ``LyftDataset``.
 
     ``data_path``: the folder holding ``images/``, ``lidar/``, ``maps/`` (sample_data and map
-    filenames are relative to it); the JSON tables are found by ``resolve_json_dir``.
+    filenames are relative to it); the JSON tables are in ``<data_path>/<version>`` unless the
+    ``json_dir`` option says otherwise.
     """
 
     name = NAME
     has_fine = False  # no occupancy labels: task 1 only
     frame_interval = FRAME_INTERVAL
 
-    def __init__(self, data_path: str | os.PathLike, version: str | None = None, options: LyftOptions | None = None):
+    def __init__(self, data_path: str | os.PathLike, version: str = DEFAULT_VERSION, options: LyftOptions | None = None):
         self.options = options or LyftOptions()
         self.frame_interval = self.options.frame_interval
         self.data_path = Path(data_path)
-        self.version = version or "lyft"
+        self.version = version
         if not self.data_path.is_dir():
             raise LyftSourceError(f"lyft data_path {self.data_path}: not a folder")
         self.json_path = resolve_json_dir(self.data_path, version, self.options.json_dir)

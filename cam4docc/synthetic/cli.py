@@ -45,10 +45,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     try:
         if args.format == "lyft":
-            from cam4docc.synthetic.lyft_format import generate_lyft
+            from cam4docc.synthetic.lyft import generate_lyft
 
             info = generate_lyft(args.out, preset=args.preset, seed=args.seed, num_scenes=args.scenes,
-                                 overwrite=args.overwrite, workers=args.workers, **options)
+                                 overwrite=args.overwrite, version=args.dataset_version, workers=args.workers,
+                                 **options)
         else:
             from cam4docc.synthetic import generate
 
@@ -57,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, TypeError) as error:
         raise UserError(str(error)) from error
     result = json.loads((info.dataroot / "synth_result.json").read_text())
+    where = (f"Lyft layout, tables in {info.version}/ (cam4docc build --source lyft --version {info.version})"
+             if args.format == "lyft" else f"splits: {info.version}/splits.json")
     print(f"wrote {result['scenes']} scenes, {result['key_frames']} key frames ({info.version}) to {info.dataroot} "
-          f"in {result['seconds']:.1f} s; splits: {info.version}/splits.json")
+          f"in {result['seconds']:.1f} s; {where}")
     return 0

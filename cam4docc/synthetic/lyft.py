@@ -4,14 +4,14 @@ The world is the nuScenes-format synthetic world (``cam4docc.synthetic.generate`
 Lyft's 5 Hz key-frame rate, then rewritten the way a Lyft download looks, so that the official
 ``lyft_dataset_sdk.LyftDataset(data_path, json_path)`` loads it unmodified::
 
-    OUT/data/<table>.json     the 13 tables (category names are Lyft's: car, other_vehicle, ...)
+    OUT/v1.01-train/*.json    the 13 tables (category names are Lyft's: car, other_vehicle, ...)
     OUT/images/<token>.jpeg   camera images
     OUT/lidar/<token>.bin     LIDAR_TOP point clouds, float32 x 5 (x, y, z, intensity, ring)
     OUT/maps/<name>.png       map rasters (the SDK only checks that they exist)
-    OUT/synth.json            what was written (seed, preset, counts)
+    OUT/synth_config.json     the generator's settings; synth_result.json: counts and timings
 
 What changes against the nuScenes tables: categories are renamed to Lyft's flat names
-(``NUSCENES_TO_LYFT``); annotations of classes Lyft does not label (barriers, cones, ...) are
+(``nuscenes_to_lyft_category``); annotations of classes Lyft does not label (barriers, cones, ...) are
 dropped with their instances; Lyft has no visibility annotation, so ``visibility_token`` is removed
 and the visibility table is empty; sample_data files move to Lyft's folders.
 """
@@ -23,12 +23,14 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 from cam4docc.io.atomic import atomic_write_json
 
-LYFT_JSON_DIR = "data"
+#: Folder of the JSON tables, named like the official release's (``--version`` of the builder).
+LYFT_VERSION = "v1.01-train"
 #: Key-frame spacing of the Lyft-format world (s): Lyft annotates at 5 Hz.
 LYFT_FRAME_INTERVAL = 0.2
 
@@ -52,18 +54,23 @@ def nuscenes_to_lyft_category(name: str) -> str | None:
 
 @dataclasses.dataclass
 class LyftWorldInfo:
-    """What ``convert_to_lyft`` wrote."""
+    """What ``convert_to_lyft`` / ``generate_lyft`` wrote: load it with
+    ``LyftDataset(data_path=info.dataroot, json_path=info.dataroot / info.version)``."""
 
-    out_dir: str
-    json_dir: str  # absolute path of the tables: LyftDataset(data_path=out_dir, json_path=json_dir)
+    version: str  # the tables' folder under dataroot (``cam4docc build --version``)
+    dataroot: Path
     num_scenes: int
     num_samples: int
     num_annotations: int
     dropped_annotations: int  # of categories Lyft does not annotate
     frame_interval: float  # median key-frame spacing found, seconds
 
+    @property
+    def json_dir(self) -> Path:
+        return self.dataroot / self.version
+
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return {**dataclasses.asdict(self), "dataroot": str(self.dataroot)}
 
 
 def _read_tables(table_dir: Path) -> dict[str, list[dict]]:
@@ -90,9 +97,12 @@ def _place(source: Path, target: Path) -> None:
         shutil.copyfile(source, target)
 
 
-def convert_to_lyft(nuscenes_root: str | os.PathLike, version: str, out_dir: str | os.PathLike) -> LyftWorldInfo:
+def convert_to_lyft(
+    nuscenes_root: str | os.PathLike, version: str, out_dir: str | os.PathLike, lyft_version: str = LYFT_VERSION
+) -> LyftWorldInfo:
     """Rewrite a nuScenes-format world (``<nuscenes_root>/<version>/*.json`` + its files) in the
-    Lyft layout under ``out_dir`` (which must not exist yet; it appears complete or not at all)."""
+    Lyft layout under ``out_dir``, tables in ``out_dir/<lyft_version>/`` (``out_dir`` must not
+    exist yet or be empty; it appears complete or not at all)."""
     source_root, out_dir = Path(nuscenes_root), Path(out_dir)
     tables = _read_tables(source_root / version)
     work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -142,7 +152,7 @@ def convert_to_lyft(nuscenes_root: str | os.PathLike, version: str, out_dir: str
             "sample_data": sample_data,
             "map": maps,
         }
-        json_dir = work / LYFT_JSON_DIR
+        json_dir = work / lyft_version
         json_dir.mkdir()
         for name, records in lyft_tables.items():
             (json_dir / f"{name}.json").write_text(json.dumps(records))
@@ -151,20 +161,26 @@ def convert_to_lyft(nuscenes_root: str | os.PathLike, version: str, out_dir: str
             timestamps.setdefault(record["scene_token"], []).append(record["timestamp"])
         gaps = sorted(b - a for ts in timestamps.values() for a, b in zip(ts, ts[1:]))
         info = LyftWorldInfo(
-            out_dir=str(out_dir.resolve()),
-            json_dir=str((out_dir / LYFT_JSON_DIR).resolve()),
+            version=lyft_version,
+            dataroot=out_dir.resolve(),
             num_scenes=len(tables["scene"]),
             num_samples=len(tables["sample"]),
             num_annotations=len(annotations),
             dropped_annotations=len(tables["sample_annotation"]) - len(annotations),
             frame_interval=(gaps[len(gaps) // 2] * 1e-6) if gaps else 0.0,
         )
-        atomic_write_json(work / "synth.json", info.to_json())
         os.replace(work, out_dir)  # fails if out_dir exists and is not empty
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
     return info
+
+
+def _is_lyft_world(path: Path) -> bool:
+    try:
+        return json.loads((path / "synth_config.json").read_text()).get("format") == "lyft"
+    except (OSError, ValueError):
+        return False
 
 
 def generate_lyft(
@@ -173,25 +189,43 @@ def generate_lyft(
     seed: int = 0,
     num_scenes: int | None = None,
     overwrite: bool = False,
+    version: str | None = None,
+    workers: int = 1,
+    progress: bool = True,
     **options: Any,
 ) -> LyftWorldInfo:
     """The synthetic world (``cam4docc.synthetic.generate``, same preset / seed / options) at
-    Lyft's 5 Hz, in the Lyft layout under ``out_dir``: ``LyftDataset(out_dir, out_dir/data)``."""
+    Lyft's 5 Hz (``key_frame_interval`` = 0.2 s unless given), in the Lyft layout under
+    ``out_dir``, tables in ``out_dir/<version>`` (default ``v1.01-train``). Also writes
+    ``synth_config.json`` and ``synth_result.json`` (counts, timings) there."""
     from cam4docc.synthetic import generate
 
+    started = time.perf_counter()
     out_dir = Path(out_dir)
+    version = version or LYFT_VERSION
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir}: exists and is not a directory")
     if out_dir.exists() and any(out_dir.iterdir()):
         if not overwrite:
-            raise FileExistsError(f"{out_dir}: exists and is not empty (use overwrite / --overwrite)")
+            raise FileExistsError(f"{out_dir}: directory is not empty (pass --overwrite to replace a synthetic world there)")
+        if not _is_lyft_world(out_dir):  # never delete a folder we did not write
+            raise FileExistsError(f"{out_dir}: not empty and not a Lyft-format synthetic world; will not overwrite it")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     options.setdefault("key_frame_interval", LYFT_FRAME_INTERVAL)
     with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.nuscenes.", dir=out_dir.parent) as scratch:
-        synth = generate(Path(scratch) / "world", preset=preset, seed=seed, num_scenes=num_scenes, **options)
+        synth = generate(Path(scratch) / "world", preset=preset, seed=seed, num_scenes=num_scenes,
+                         workers=workers, progress=progress, **options)
         staged = Path(scratch) / "lyft"
-        info = convert_to_lyft(synth.out_dir, synth.version, staged)
+        info = convert_to_lyft(synth.dataroot, synth.version, staged, version)
+        nuscenes_result = json.loads((synth.dataroot / "synth_result.json").read_text())
+        config = {"format": "lyft", "preset": preset, "seed": seed, "num_scenes": len(synth.scene_names),
+                  "version": version, "options": dataclasses.asdict(synth.options)}
+        atomic_write_json(staged / "synth_config.json", config)
+        atomic_write_json(staged / "synth_result.json", {
+            **info.to_json(), "dataroot": str(out_dir.resolve()), "scenes": info.num_scenes,
+            "key_frames": info.num_samples, "seconds": round(time.perf_counter() - started, 3),
+            "annotated_objects_per_key_frame": nuscenes_result.get("annotated_objects_per_key_frame")})
         if out_dir.exists():
-            shutil.rmtree(out_dir)
+            shutil.rmtree(out_dir)  # only reached with overwrite
         os.replace(staged, out_dir)
-    info = dataclasses.replace(info, out_dir=str(out_dir.resolve()), json_dir=str((out_dir / LYFT_JSON_DIR).resolve()))
-    atomic_write_json(out_dir / "synth.json", {**info.to_json(), "preset": preset, "seed": seed, "options": options})
-    return info
+    return dataclasses.replace(info, dataroot=out_dir.resolve())

@@ -167,3 +167,20 @@ def test_values_at_blocked_and_binary_search_agree(monkeypatch, block):
         np.testing.assert_array_equal(search, dense[query])
         wide = values_at(index, values.astype(np.int64), query, -1)
         np.testing.assert_array_equal(wide, np.where(np.isin(query, index), dense[query], -1))
+
+
+def test_dense_batches_numpy_or_torch_match_sparse_updates():
+    import torch
+
+    rng = np.random.default_rng(9)
+    gt = rng.choice(np.array([0, 1, 2, 255], np.uint8), size=(2, 3) + SHAPE)
+    pred = rng.choice(np.array([0, 1, 2], np.uint8), size=(2, 3) + SHAPE)
+    sparse_metric, dense_metric = OccupancyIoU(4, 2), OccupancyIoU(4, 2)
+    for b in range(2):
+        sparse_metric.update(sparse(gt[b]), sparse(pred[b]))
+    dense_metric.update_dense(torch.from_numpy(gt), torch.from_numpy(pred))
+    assert dense_metric.compute() == sparse_metric.compute()
+    with pytest.raises(MetricInputError, match="batch"):
+        OccupancyIoU(4, 2).update_dense(gt, pred[:1])
+    with pytest.raises(MetricInputError, match="T x X x Y x Z"):
+        OccupancyIoU(4, 2).update_dense(gt[0, 0], pred[0, 0])

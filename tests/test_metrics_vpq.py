@@ -171,3 +171,15 @@ def test_counts_function_and_bad_ids():
     negative = SparseFrames.from_frames(SHAPE, [(np.array([1]), {"instance": np.array([-1])})] * 2)
     with pytest.raises(MetricInputError, match="negative"):
         sequence_panoptic_counts(instances([{1: A}] * 2), negative)
+
+
+def test_dense_update_with_ignore_labels():
+    gt = np.zeros((2,) + SHAPE, np.int64)
+    gt.reshape(2, -1)[:, :16] = 1
+    pred = np.zeros_like(gt)
+    pred.reshape(2, -1)[:, :40] = 4
+    labels = np.zeros_like(gt, dtype=np.uint8)
+    labels.reshape(2, -1)[:, 16:40] = 255
+    metric = VPQ(num_future=1, iou_threshold=0.5)
+    metric.update_dense(gt, pred, gt_labels=labels)
+    assert metric.compute()["VPQ"] == pytest.approx(100.0)

@@ -21,6 +21,20 @@ class MetricInputError(ValueError):
     """Ground truth and prediction do not fit together (shape, frame count, bad indices)."""
 
 
+# --------------------------------------------------------------------------- inputs
+def dense_batch_to_sparse(array, name: str) -> list[SparseFrames]:
+    """Dense ids, numpy or torch, ``T x X x Y x Z`` or ``B x T x X x Y x Z`` (e.g. a model's
+    argmax in validation) -> one SparseFrames per sample with payload ``name`` (0 not stored)."""
+    if hasattr(array, "detach"):
+        array = array.detach().cpu().numpy()
+    array = np.asarray(array)
+    if array.ndim == 4:
+        array = array[None]
+    if array.ndim != 5:
+        raise MetricInputError(f"dense {name} must be T x X x Y x Z or B x T x X x Y x Z, got shape {array.shape}")
+    return [SparseFrames.from_dense(sample, name, 0) for sample in array]
+
+
 # --------------------------------------------------------------------------- validation
 def check_pair(gt: SparseFrames, pred: SparseFrames, num_frames: int | None = None) -> None:
     """Raise MetricInputError unless ``gt`` and ``pred`` cover the same grid and frames."""

@@ -18,7 +18,9 @@ from torchmetrics import Metric
 from cam4docc.io.labels import CLASS_NAMES, TASK_CLASSES
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.metrics.counts import (
+    MetricInputError,
     check_pair,
+    dense_batch_to_sparse,
     future_mean,
     iou_from_counts,
     occupancy_counts,
@@ -63,6 +65,14 @@ class OccupancyIoU(Metric):
         self.predicted += counts[1].to(self.predicted.device)
         self.target += counts[2].to(self.target.device)
         self.num_sequences += 1
+
+    def update_dense(self, gt, pred) -> None:
+        """Add dense labels, numpy or torch, ``(B x) T x X x Y x Z`` class ids (gt may hold 255)."""
+        gt_list, pred_list = dense_batch_to_sparse(gt, "label"), dense_batch_to_sparse(pred, "label")
+        if len(gt_list) != len(pred_list):
+            raise MetricInputError(f"batch size mismatch: ground truth {len(gt_list)}, prediction {len(pred_list)}")
+        for gt_sample, pred_sample in zip(gt_list, pred_list):
+            self.update(gt_sample, pred_sample)
 
     def compute(self) -> dict[str, Any]:
         return summarise(

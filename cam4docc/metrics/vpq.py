@@ -25,11 +25,13 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torchmetrics import Metric
 
+from cam4docc.io.labels import IGNORE
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.metrics.counts import (
     MetricInputError,
     check_frame_index,
     check_pair,
+    dense_batch_to_sparse,
     remove_voxels,
     to_percent,
     values_at,
@@ -231,6 +233,22 @@ class VPQ(Metric):
         self.true_positive += torch.from_numpy(counts[1].astype(np.int64)).to(self.true_positive.device)
         self.false_positive += torch.from_numpy(counts[2].astype(np.int64)).to(self.false_positive.device)
         self.false_negative += torch.from_numpy(counts[3].astype(np.int64)).to(self.false_negative.device)
+
+    def update_dense(self, gt_instances, pred_instances, gt_labels=None) -> None:
+        """Add dense instance ids, numpy or torch, ``(B x) T x X x Y x Z`` (0 = none); the
+        voxels where ``gt_labels`` (same shape) is 255 are ignored."""
+        gt_list = dense_batch_to_sparse(gt_instances, "instance")
+        pred_list = dense_batch_to_sparse(pred_instances, "instance")
+        if gt_labels is None:
+            ignore_list = [None] * len(gt_list)
+        else:
+            if hasattr(gt_labels, "detach"):
+                gt_labels = gt_labels.detach().cpu().numpy()
+            ignore_list = dense_batch_to_sparse(np.asarray(gt_labels) == IGNORE, "ignored")
+        if not len(gt_list) == len(pred_list) == len(ignore_list):
+            raise MetricInputError(f"batch size mismatch: ground truth {len(gt_list)}, prediction {len(pred_list)}")
+        for gt_sample, pred_sample, ignore in zip(gt_list, pred_list, ignore_list):
+            self.update(gt_sample, pred_sample, ignore)
 
     def compute(self) -> dict[str, Any]:
         """``VPQ`` (percent or None), ``VPQ_per_step`` (t = 0..Nf), the pooled counts and options."""

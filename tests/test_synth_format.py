@@ -135,3 +135,10 @@ def test_cli_refuses_non_empty_directory_and_bad_parameters(tmp_path, capsys):
     assert main(args) == 0
     assert (tmp_path / "busy" / "keep.txt").read_text() == "mine"  # only our own outputs are replaced
     assert json.loads((tmp_path / "busy" / "synth_result.json").read_text())["key_frames"] == 1
+
+
+def test_parallel_generation_is_identical(tmp_path):
+    options = dict(num_scenes=2, frames_per_scene=1, image_size=(18, 32), lidar_azimuth_steps=64, progress=False)
+    generate(tmp_path / "serial", seed=5, workers=1, **options)
+    generate(tmp_path / "parallel", seed=5, workers=2, **options)
+    assert _digest(tmp_path / "serial") == _digest(tmp_path / "parallel")

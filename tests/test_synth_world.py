@@ -122,3 +122,18 @@ def test_constant_velocity_world(constant_velocity_world):
                 assert np.abs(local[:2]).max() < 45
     assert moving >= 5
     assert geo.transform_points(ego_from_lidar(), np.zeros((1, 3)))[0][0] == pytest.approx(0.9437, abs=1e-3)
+
+
+def test_full_preset_has_nuscenes_like_density():
+    from cam4docc.synthetic.generate import PRESETS
+
+    _, version, options = PRESETS["full"]
+    assert version == "v1.0-trainval" and options.image_size == (900, 1600)
+    scene = build_world(0, 0, options, "scene-0001")
+    annotated = [i for i, kind in enumerate(scene.static_kinds) if cat.KINDS[kind].category]
+    for t in np.arange(0, options.duration + 1e-9, 5.0):
+        boxes = scene.boxes_at(t)
+        lidar_xy = (scene.ego_transform(t) @ ego_from_lidar())[:2, 3]
+        near = np.linalg.norm(boxes.centres[:, :2] - lidar_xy, axis=1) <= options.annotation_radius
+        count = near[scene.num_static:].sum() + near[annotated].sum()
+        assert count >= 40, f"only {count} annotated objects at t = {t}"

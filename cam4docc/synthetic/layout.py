@@ -283,22 +283,38 @@ def build_world(seed: int, index: int, opts: WorldOptions, name: str) -> SceneWo
                 parked_agent(kind, s0=near)
             else:
                 lane_agent(kind, s0=near, stop=0.0)
+    def fill(target: int, place) -> None:
+        """Call ``place()`` until ``target`` of them succeeded (or 5 x target attempts)."""
+        placed = 0
+        for _ in range(5 * target):
+            placed += bool(place())
+            if placed >= target:
+                break
+
     lane_kinds = ["car"] * 14 + ["truck"] * 2 + ["bus", "motorcycle", "bicycle"]
-    for _ in range(opts.num_lane_agents * 3):
-        if sum(a.motion in ("lane", "towed") and a.kind not in ("pedestrian", "child") for a in placer.agents) \
-                >= opts.num_lane_agents:
-            break
+
+    def lane_traffic():
         kind = lane_kinds[rng.integers(len(lane_kinds))]
-        side = rng.choice([-1, 1])  # bicycles ride at the kerb, with the traffic
-        lane_agent(kind, lane=(side * 7.0, -side) if kind == "bicycle" else None)
+        if kind == "bicycle":  # bicycles ride at the kerb, with the traffic
+            side = rng.choice([-1, 1])
+            return lane_agent(kind, lane=(side * 7.0, -side))
+        lane = int(rng.integers(4))
+        low, high = KINDS[kind].speed  # each lane flows at its own pace, so few catch up
+        speed = float(np.clip(lane_speed[lane] * rng.uniform(0.92, 1.08), low, high))
+        return lane_agent(kind, lane=LANES[lane], speed=speed)
+
+    lane_speed = np.r_[ego_speed.mean(), rng.uniform(6, 13, 3)]
+    fill(opts.num_lane_agents, lane_traffic)
     parked_kinds = ["car"] * 10 + ["truck", "motorcycle", "bicycle"]
-    for _ in range(opts.num_parked):
+
+    def parked():
         kind = parked_kinds[rng.integers(len(parked_kinds))]
-        parked_agent(kind, on_sidewalk=kind == "bicycle")
-    for i in range(opts.num_pedestrians):
-        pedestrian("child" if rng.random() < 0.1 else "pedestrian", crossing=rng.random() < 0.15)
-    for _ in range(opts.num_cross_agents):
-        cross_agent(["car", "car", "car", "truck", "motorcycle", "bus"][rng.integers(6)])
+        return parked_agent(kind, on_sidewalk=kind == "bicycle")
+
+    fill(opts.num_parked, parked)
+    fill(opts.num_pedestrians,
+         lambda: pedestrian("child" if rng.random() < 0.1 else "pedestrian", crossing=rng.random() < 0.15))
+    fill(opts.num_cross_agents, lambda: cross_agent(["car", "car", "car", "truck", "motorcycle", "bus"][rng.integers(6)]))
     agents = placer.agents
     if opts.keep_in_range:
         key_times = np.arange(opts.frames_per_scene) * opts.key_frame_interval

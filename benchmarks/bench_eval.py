@@ -14,20 +14,22 @@ The last line is the headline: the CPU time of the four tasks' IoU + task-1 VPQ 
 
 from __future__ import annotations
 
-import argparse
-import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from cam4docc import io
-from cam4docc.engine.evaluate import evaluate
-from cam4docc.geometry import VoxelGrid, yaw_to_matrix
-from cam4docc.io.labels import OCC_STATIC
-from cam4docc.io.sparse import SparseFrames
-from cam4docc.metrics import VPQ, OccupancyIoU
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import make_parser, report  # noqa: E402
+
+from cam4docc import io  # noqa: E402
+from cam4docc.engine.evaluate import evaluate  # noqa: E402
+from cam4docc.geometry import VoxelGrid, yaw_to_matrix  # noqa: E402
+from cam4docc.io.labels import OCC_STATIC  # noqa: E402
+from cam4docc.io.sparse import SparseFrames  # noqa: E402
+from cam4docc.metrics import VPQ, OccupancyIoU  # noqa: E402
 
 GRID = VoxelGrid()
 NUM_FUTURE = 4
@@ -118,10 +120,9 @@ def time_call(function, repeats):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--sequences", type=int, default=3, help="synthetic sequences (each ~2 s to make)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sequence (median)")
-    parser.add_argument("--json", default=None, metavar="FILE", help="write the figures here")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     data = [make_sequence(rng) for _ in range(args.sequences)]
@@ -162,12 +163,8 @@ def main() -> None:
             name = f"end_to_end_task{task}{'_vpq' if vpq else ''}"
             figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(data), cpu / len(data)
     headline = sum(figures[f"task{t}_iou_cpu_ms"] for t in (1, 2, 3, 4)) + figures["task1_vpq_cpu_ms"]
-    for name, value in {**voxels, **figures}.items():
-        print(f"{name}: {value:.1f}{'' if 'voxels' in name else ' ms/sequence'}")
-    if args.json:
-        result = {**voxels, **figures, "four_tasks_plus_vpq_cpu_ms": headline}
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"eval_four_tasks_plus_vpq_cpu: {headline:.1f} ms/sequence")
+    rounded = {name: round(value, 1) for name, value in {**voxels, **figures}.items()}
+    report("eval_four_tasks_plus_vpq_cpu", round(headline, 1), "ms/sequence", rounded, args.json)
 
 
 if __name__ == "__main__":

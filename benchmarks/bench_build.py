@@ -15,14 +15,14 @@ the headline, ``build_task1_flow`` (inflated GMO + instance centres for flow), o
 
 from __future__ import annotations
 
-import argparse
-import json
 import resource
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from common import make_parser, report
 
 from cam4docc import geometry
 from cam4docc.build.config import BuildConfig
@@ -109,12 +109,11 @@ def _cpu_seconds() -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(__doc__)
     parser.add_argument("--dataroot"), parser.add_argument("--version"), parser.add_argument("--occ-root")
     parser.add_argument("--scenes", type=int, default=2, help="in-memory scenes (34 sequences each)")
     parser.add_argument("--fine", action="store_true", help="in-memory: also nuScenes-Occupancy fine labels")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--json", help="write the figures to this file")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -145,13 +144,8 @@ def main() -> None:
             "instances_per_sequence": round(summary["instances"] / max(written, 1), 1),
             "gmo_voxels_per_sequence": round(summary["voxels"].get("gmo_inflated", 0) / max(written, 1)),
         }
-    for key, value in result.items():
-        print(f"{key}: {value}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1))
     name = "build_fine" if result["with_fine"] else "build_task1_flow"
-    print(f"{name}: {result['sequences_per_second']} sequences/s")
-
+    report(name, result["sequences_per_second"], "sequences/s", result, args.json)
 
 if __name__ == "__main__":
     main()

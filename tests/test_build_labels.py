@@ -253,3 +253,14 @@ def test_assign_fine_instances_uses_margin_and_nearest_box():
     assert ids.tolist() == [a, 0, b, 0]  # -1.3: only in a's grown box; 0.1: in both, nearer b
     cls, ids = assign_fine_instances(GRID, flat, np.array([4, 15, 4, 4], np.uint8), instances, 0, margin=0.0)
     assert ids.tolist() == [0, 0, b, 0] and cls[0] == 255
+
+
+def test_voxel_mean_flow_centre_is_the_mean_of_the_instance_voxels(tmp_path):
+    frames = [[box("car", (0.4 * (k - 2) + 0.05, 0.07, 0.0), yaw=0.3)] for k in range(7)]
+    built = build(scene(frames), present=2, cfg=config(flow_centre="voxel_mean"))
+    boxed = build(scene(frames), present=2)
+    for t in range(5):
+        index, _ = built.gmo.frame(t)
+        np.testing.assert_allclose(built.centres[t + 2, 1], GRID.flat_to_centre(index).mean(axis=0), atol=1e-5)
+        assert not np.allclose(built.centres[t + 2, 1], boxed.centres[t + 2, 1], atol=1e-3)
+    assert np.all(np.isfinite(built.centres[:, 1]))  # past frames too: the flow at t = 0 needs t = -1

@@ -453,28 +453,23 @@ def ray_box_intersection(
     rotation = np.asarray(rotation, dtype=np.float64)
     origins_local = (np.asarray(origins, dtype=np.float64) - np.asarray(centre, dtype=np.float64)) @ rotation
     directions_local = np.asarray(directions, dtype=np.float64) @ rotation
-    origins_local = np.broadcast_to(origins_local, directions_local.shape)
     w, l, h = np.asarray(size, dtype=np.float64)
     half = np.array([l / 2, w / 2, h / 2])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inverse = 1.0 / directions_local
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # A ray parallel to a slab gets a tiny direction: its slab interval becomes (-inf, inf)
+        # if it runs inside the slab and is empty otherwise, as it should.
+        inverse = 1.0 / np.where(directions_local == 0, 1e-300, directions_local)
         t_low = (-half - origins_local) * inverse
         t_high = (half - origins_local) * inverse
-    # A ray parallel to a slab: inside it (t = -inf..inf) or outside (nan -> miss).
-    t_near_axis = np.fmin(t_low, t_high)
-    t_far_axis = np.fmax(t_low, t_high)
-    parallel = directions_local == 0
-    inside_slab = np.abs(origins_local) <= half
-    t_near_axis = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), t_near_axis)
-    t_far_axis = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), t_far_axis)
+    t_near_axis = np.minimum(t_low, t_high)
     axis = np.argmax(t_near_axis, axis=-1)
-    t_near = np.take_along_axis(t_near_axis, axis[:, None], axis=-1)[:, 0]
-    t_far = t_far_axis.min(axis=-1)
+    rows = np.arange(len(axis))
+    t_near = t_near_axis[rows, axis]
+    t_far = np.maximum(t_low, t_high).min(axis=-1)
     hit = (t_near <= t_far) & (t_near > 0)
     t = np.where(hit, t_near, np.inf)
     local = origins_local + np.where(hit, t_near, 0.0)[:, None] * directions_local
-    positive = np.take_along_axis(directions_local, axis[:, None], axis=-1)[:, 0] < 0
-    face = np.where(hit, 2 * axis + positive, -1)
+    face = np.where(hit, 2 * axis + (directions_local[rows, axis] < 0), -1)
     return t, face, local
 
 

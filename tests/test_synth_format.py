@@ -142,3 +142,11 @@ def test_parallel_generation_is_identical(tmp_path):
     generate(tmp_path / "serial", seed=5, workers=1, **options)
     generate(tmp_path / "parallel", seed=5, workers=2, **options)
     assert _digest(tmp_path / "serial") == _digest(tmp_path / "parallel")
+
+
+def test_cli_reports_an_unusable_output_path_in_one_line(tmp_path, capsys):
+    (tmp_path / "a_file").write_text("")
+    for out in (tmp_path / "a_file", tmp_path / "a_file" / "below"):
+        assert main(["synth", "--out", str(out), "--scenes", "1", "--frames", "1"]) == 2
+        error = capsys.readouterr().err
+        assert error.startswith("cam4docc synth: error:") and len(error.splitlines()) == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 import yaml
 
@@ -19,7 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--version", dest="dataset_version", default=None,
                         help="nuScenes version folder (default v1.0-mini for mini, v1.0-trainval for full)")
     parser.add_argument("--format", default="nuscenes", choices=["nuscenes", "lyft"], help="dataset format")
-    parser.add_argument("--workers", type=int, default=1, help="processes rendering scenes in parallel")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                        help="processes rendering scenes in parallel (default: up to 2)")
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="any world option, e.g. constant_velocity=true, num_pedestrians=5 (repeatable)")
     parser.add_argument("--overwrite", action="store_true", help="replace a synthetic world already in --out")
@@ -56,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
             info = generate(args.out, preset=args.preset, seed=args.seed, num_scenes=args.scenes,
                             overwrite=args.overwrite, version=args.dataset_version, workers=args.workers, **options)
     except (ValueError, TypeError) as error:
+        raise UserError(str(error)) from error
+    except OSError as error:  # unwritable folder, disk full, ...: one line, not a traceback
         raise UserError(str(error)) from error
     result = json.loads((info.dataroot / "synth_result.json").read_text())
     where = (f"Lyft layout, tables in {info.version}/ (cam4docc build --source lyft --version {info.version})"

@@ -59,3 +59,12 @@ def test_bad_arguments_fail_loudly():
         upsample_to_grid(logits, (32, 24), chunk_size=4)
     with pytest.raises(ValueError, match="flow"):
         upsample_to_grid(logits, FULL, chunk_size=4, flow=flow[:, :2])
+
+
+def test_argmax_classes_equals_torch_argmax_including_ties():
+    from cam4docc.models.upsample import argmax_classes
+
+    scores = torch.randint(0, 3, (4, 3, 6, 5)).float()  # many exact ties
+    assert torch.equal(argmax_classes(scores, dim=1), scores.argmax(dim=1).to(torch.uint8))
+    relative = scores[:, 1:] - scores[:, :1]
+    assert torch.equal(argmax_classes(relative, dim=1, implicit_zero=True), scores.argmax(dim=1).to(torch.uint8))

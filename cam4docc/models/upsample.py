@@ -38,8 +38,23 @@ def _upsample_slab(volume: torch.Tensor, x0: int, x1: int, full_shape: tuple[int
     lead = slab.shape[:-3]
     planes = F.interpolate(slab.reshape(-1, *slab.shape[-3:]), size=(ny, nz), mode="bilinear", align_corners=False)
     planes = planes.view(*lead, *planes.shape[-3:])
-    lam = lam.view(-1, 1, 1, 1)
-    return (1 - lam) * planes[..., i0 - first, :, :, :] + lam * planes[..., i1 - first, :, :, :]
+    lower, upper = planes.index_select(-4, i0 - first), planes.index_select(-4, i1 - first)
+    return torch.lerp(lower, upper, lam.view(-1, 1, 1, 1))
+
+
+def argmax_classes(scores: torch.Tensor, dim: int = -3, implicit_zero: bool = False) -> torch.Tensor:
+    """``torch.argmax(scores, dim)`` as uint8 (first maximum wins), by a loop over the few classes:
+    torch's CPU argmax over a short middle dimension is ~50 x slower on full grids. With
+    ``implicit_zero``, ``scores`` are the logits of classes 1.. minus those of class 0 (which
+    then scores 0)."""
+    offset = 1 if implicit_zero else 0
+    best = torch.zeros_like(scores.select(dim, 0)) if implicit_zero else scores.select(dim, 0)
+    classes = torch.zeros(best.shape, dtype=torch.uint8, device=scores.device)
+    for index in range(1 - offset, scores.shape[dim]):
+        candidate = scores.select(dim, index)
+        classes.masked_fill_(candidate > best, index + offset)
+        best = torch.maximum(best, candidate)
+    return classes
 
 
 def upsample_to_grid(
@@ -69,10 +84,13 @@ def upsample_to_grid(
     classes = torch.empty(*lead, *full_shape, dtype=torch.uint8, device=logits.device)
     flow_full = None if flow is None else torch.empty(*lead, 3, *full_shape, dtype=torch.float32, device=flow.device)
     with torch.no_grad():
+        # Interpolation is linear, so the argmax of interpolated logits is that of interpolated
+        # differences to class 0: one channel less to upsample (half the work for two classes).
+        relative = logits[..., 1:, :, :, :] - logits[..., :1, :, :, :]
         for x0 in range(0, full_shape[0], chunk_size):
             x1 = min(x0 + chunk_size, full_shape[0])
-            scores = _upsample_slab(logits, x0, x1, full_shape)  # ... x n x C x Y x Z
-            classes[..., x0:x1, :, :] = scores.argmax(dim=-3).to(torch.uint8)
+            scores = _upsample_slab(relative, x0, x1, full_shape)  # ... x n x (C - 1) x Y x Z
+            classes[..., x0:x1, :, :] = argmax_classes(scores, dim=-3, implicit_zero=True)
             del scores
             if flow is not None:
                 flow_full[..., x0:x1, :, :] = _upsample_slab(flow, x0, x1, full_shape).transpose(-4, -3)

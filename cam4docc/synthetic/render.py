@@ -9,6 +9,7 @@ the cone of its bounding sphere. The slab test itself is ``geometry.ray_box_inte
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -74,29 +75,37 @@ def _ground(origin, directions, t_best, far):
     return (t_ground < t_best) & (t_ground < far), t_ground
 
 
+_VEHICLES = np.array([cat.CAR, cat.BUS, cat.TRUCK, cat.CONSTRUCTION, cat.MOTORCYCLE, cat.TRAILER])
+
+
 def _box_texture(classes, axis, local, sizes) -> np.ndarray:
     """Brightness multiplier per box hit: windows, wheels, clothing, facades, foliage, stripes."""
     shade = np.ones(len(classes))
     z_up = local[:, 2] + sizes[:, 2] / 2
     relative = z_up / sizes[:, 2]
     side = axis != 2
-    vehicle = np.isin(classes, [cat.CAR, cat.BUS, cat.TRUCK, cat.CONSTRUCTION, cat.MOTORCYCLE, cat.TRAILER])
-    shade[vehicle & side & (relative > 0.62) & (relative < 0.92) & (classes != cat.TRAILER)] *= 0.42
-    shade[vehicle & side & (relative < 0.2)] *= 0.45
-    person = classes == cat.PEDESTRIAN
-    shade[person & (relative < 0.45)] *= 0.55
-    shade[person & (relative > 0.86)] *= 0.75
-    facade = (classes == cat.MANMADE) & (sizes[:, 0] > 2)
-    across = np.where(axis == 0, local[:, 1], local[:, 0])
-    windows = facade & side & (np.mod(across, 3.0) > 0.8) & (np.mod(across, 3.0) < 2.2) & (
-        np.mod(z_up, 3.2) > 1.0) & (np.mod(z_up, 3.2) < 2.4)
-    shade[windows] *= 0.5
-    foliage = classes == cat.VEGETATION
-    cells = np.floor(local * 2.5)
-    shade[foliage] *= 0.7 + 0.45 * _hash(cells[foliage, 0] + 7 * cells[foliage, 2], cells[foliage, 1])
-    barrier = classes == cat.BARRIER
-    shade[barrier & (np.mod((local[:, 0] + local[:, 1] + z_up) * 1.5, 2.0) < 1.0)] *= 0.6
-    shade[(classes == cat.TRAFFIC_CONE) & (relative > 0.45) & (relative < 0.65)] *= 1.25
+
+    def group(mask):  # indices of one kind of surface, and their heights
+        index = np.flatnonzero(mask)
+        return index, relative[index]
+
+    index, height = group(np.isin(classes, _VEHICLES) & side)
+    shade[index[(height > 0.62) & (height < 0.92) & (classes[index] != cat.TRAILER)]] *= 0.42  # windows
+    shade[index[height < 0.2]] *= 0.45  # wheels and sills
+    index, height = group(classes == cat.PEDESTRIAN)
+    shade[index[height < 0.45]] *= 0.55  # trousers
+    shade[index[height > 0.86]] *= 0.75  # head
+    index, _ = group((classes == cat.MANMADE) & (sizes[:, 0] > 2) & side)
+    across = np.mod(np.where(axis[index] == 0, local[index, 1], local[index, 0]), 3.0)
+    level = np.mod(z_up[index], 3.2)
+    shade[index[(across > 0.8) & (across < 2.2) & (level > 1.0) & (level < 2.4)]] *= 0.5  # windows
+    index, _ = group(classes == cat.VEGETATION)
+    cells = np.floor(local[index] * 2.5)
+    shade[index] *= 0.7 + 0.45 * _hash(cells[:, 0] + 7 * cells[:, 2], cells[:, 1])
+    index, _ = group(classes == cat.BARRIER)
+    shade[index[np.mod((local[index, 0] + local[index, 1] + z_up[index]) * 1.5, 2.0) < 1.0]] *= 0.6
+    index, height = group(classes == cat.TRAFFIC_CONE)
+    shade[index[(height > 0.45) & (height < 0.65)]] *= 1.25
     fine = np.floor(local * 8)
     return shade * (0.96 + 0.08 * _hash(fine[:, 0] + 3 * fine[:, 2], fine[:, 1]))
 
@@ -120,18 +129,33 @@ def _ground_colour(road: RoadLayout, xy: np.ndarray) -> tuple[np.ndarray, np.nda
     return colours, classes
 
 
-def _shade(directions, t, normals, colours) -> np.ndarray:
+def _shade(distance, normals, colours) -> np.ndarray:
+    """Lambert shading under the sun plus distance haze; ``distance`` metres."""
     lambert = 0.5 + 0.5 * np.clip(normals @ SUN, 0, 1)
-    fog = np.exp(-t * np.linalg.norm(directions, axis=1) / 500.0)[:, None]
-    return (colours * lambert[:, None]) * fog + HAZE * (1 - fog)
+    fog = np.exp(-distance / 500.0)[:, None]
+    return colours * (lambert[:, None] * fog) + HAZE * (1 - fog)
+
+
+_FACE_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], dtype=np.float64)
 
 
 def _face_normals(face: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    axis, positive = face // 2, face % 2
-    normal = np.zeros((len(face), 3))
-    normal[np.arange(len(face)), axis] = np.where(positive == 1, 1.0, -1.0)
+    """Global unit normals ``M x 3`` of entry faces ``M`` (``ray_box_intersection`` codes) of boxes
+    with yaws ``M``."""
+    normal = _FACE_NORMALS[face]
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack([c * normal[:, 0] - s * normal[:, 1], s * normal[:, 0] + c * normal[:, 1], normal[:, 2]], 1)
+
+
+@functools.lru_cache(maxsize=16)
+def _camera_rays(fx: float, fy: float, cx: float, cy: float, height: int, width: int):
+    """Rays through the pixel centres in the camera frame, ``(H * W) x 3`` with z = 1, and their lengths."""
+    rows, cols = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
+    rays = np.stack([(cols - cx) / fx, (rows - cy) / fy, np.ones_like(cols)], -1).reshape(-1, 3)
+    rays.setflags(write=False)
+    lengths = np.linalg.norm(rays, axis=1)
+    lengths.setflags(write=False)
+    return rays, lengths
 
 
 def render_camera(boxes: BoxSet, road: RoadLayout, global_from_camera: np.ndarray, intrinsic: np.ndarray,
@@ -142,8 +166,7 @@ def render_camera(boxes: BoxSet, road: RoadLayout, global_from_camera: np.ndarra
     camera_from_global = geo.invert_transform(global_from_camera)
     origin = global_from_camera[:3, 3]
     fx, fy, cx, cy = intrinsic[0, 0], intrinsic[1, 1], intrinsic[0, 2], intrinsic[1, 2]
-    rows, cols = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
-    rays_camera = np.stack([(cols - cx) / fx, (rows - cy) / fy, np.ones_like(cols)], -1).reshape(-1, 3)
+    rays_camera, ray_lengths = _camera_rays(float(fx), float(fy), float(cx), float(cy), int(height), int(width))
     directions = rays_camera @ global_from_camera[:3, :3].T  # t = depth along the optical axis
 
     near_enough = np.linalg.norm(boxes.centres - origin, axis=1) - boxes.radii < far
@@ -178,12 +201,11 @@ def render_camera(boxes: BoxSet, road: RoadLayout, global_from_camera: np.ndarra
         index = box[hit]
         base = boxes.colours[index] * _box_texture(boxes.classes[index], face[hit] // 2, local[hit],
                                                    boxes.sizes[index])[:, None]
-        colours[hit] = _shade(directions[hit], t[hit], _face_normals(face[hit], boxes.yaws[index]), base)
+        colours[hit] = _shade(t[hit] * ray_lengths[hit], _face_normals(face[hit], boxes.yaws[index]), base)
     if on_ground.any():
-        points_ground = origin + t_ground[on_ground, None] * directions[on_ground]
-        base, _ = _ground_colour(road, points_ground[:, :2])
-        colours[on_ground] = _shade(directions[on_ground], t_ground[on_ground],
-                                    np.tile([0.0, 0.0, 1.0], (on_ground.sum(), 1)), base)
+        points_ground = origin[:2] + t_ground[on_ground, None] * directions[on_ground, :2]
+        base, _ = _ground_colour(road, points_ground)
+        colours[on_ground] = _shade(t_ground[on_ground] * ray_lengths[on_ground], np.array([[0.0, 0.0, 1.0]]), base)
         box[on_ground], t[on_ground] = -1, t_ground[on_ground]
     sky = ~hit & ~on_ground
     elevation = directions[sky, 2] / np.linalg.norm(directions[sky], axis=1)

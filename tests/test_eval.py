@@ -8,6 +8,7 @@ from cam4docc.cli import main
 from cam4docc.engine.evaluate import EvaluationError, evaluate, format_table
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.sparse import SparseFrames
+from cam4docc.metrics import VPQ, OccupancyIoU
 
 GRID = VoxelGrid((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), 0.2)  # 20 x 20 x 10
 NUM_FUTURE = 2
@@ -200,3 +201,29 @@ def test_bad_roots_are_clear_errors(tmp_path):
         evaluate(tmp_path / "gt", tmp_path / "nope", 1, progress=False)
     with pytest.raises(EvaluationError, match="no sequences"):
         evaluate(tmp_path / "gt", tmp_path, 1, split="test", progress=False)
+
+
+def test_workers_and_metric_objects_give_the_same_numbers(tmp_path):
+    write_root(tmp_path / "gt")
+    rng = np.random.default_rng(4)
+    iou, vpq = OccupancyIoU(4, NUM_FUTURE), VPQ(NUM_FUTURE)
+    for sequence_id in ("seq_a", "seq_b", "seq_c"):
+        labels = io.read_labels(tmp_path / "gt", sequence_id, 4)
+        noisy = np.where(
+            rng.random(labels.shape) < 0.8, np.where(labels == 255, 0, labels), rng.integers(0, 3, labels.shape)
+        )
+        instances = io.read_instances(tmp_path / "gt", sequence_id, 4) * (noisy == 1)
+        io.write_prediction(tmp_path / "pred", sequence_id, noisy.astype(np.uint8), instances=instances)
+        gt = io.SequenceLabels(tmp_path / "gt", sequence_id)
+        pred = io.read_sparse_prediction(tmp_path / "pred", sequence_id)
+        iou.update(gt.sparse_labels(4), pred)
+        ignore = SparseFrames.from_dense((labels == 255).astype(np.uint8), "ignored", 0)
+        vpq.update(gt.sparse_instances(4), SparseFrames.from_dense(instances, "instance", 0), ignore)
+    one = evaluate(tmp_path / "gt", tmp_path / "pred", 4, vpq=True, progress=False)
+    two = evaluate(tmp_path / "gt", tmp_path / "pred", 4, vpq=True, progress=False, workers=2)
+    assert {k: v for k, v in one.items() if k != "config"} == {k: v for k, v in two.items() if k != "config"}
+    expected = iou.compute()
+    for key in ("IoU_c", "IoU_f", "wIoU_f", "IoU_per_step", "counts", "undefined", "sequences"):
+        assert one[key] == expected[key]
+    assert one["VPQ"] == pytest.approx(vpq.compute()["VPQ"]) and one["VPQ"] < 100
+    assert 0 < one["IoU_f"]["mean"] < 100

@@ -35,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--allow-missing", action="store_true", help="count sequences without a prediction as empty")
     parser.add_argument("--json", default=None, metavar="FILE", help="write the result (percent) and its config here")
+    parser.add_argument("--workers", type=int, default=1, help="processes scoring sequences in parallel (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -51,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
             vpq_normalisation=args.vpq_normalisation,
             vpq_consistency=args.vpq_consistency,
             progress=not args.no_progress,
+            workers=args.workers,
         )
     except EvaluationError as error:
         raise UserError(str(error)) from None

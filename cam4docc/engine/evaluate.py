@@ -7,7 +7,10 @@ metric objects of ``cam4docc.metrics``; ``format_table`` prints the result like 
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import os
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +20,9 @@ from tqdm import tqdm
 from cam4docc import io
 from cam4docc.io.labels import IGNORE, TASK_CLASSES
 from cam4docc.io.predictions import prediction_path
-from cam4docc.metrics import VPQ, MetricInputError, OccupancyIoU
+from cam4docc.metrics import NORMALISATIONS, MetricInputError, occupancy_counts, sequence_panoptic_counts, summarise
+from cam4docc.metrics.counts import check_pair
+from cam4docc.metrics.vpq import CONSISTENCY, summarise_vpq
 
 TASK_TITLES = {
     1: "inflated GMO",
@@ -59,6 +64,53 @@ def ignored_voxels(labels: io.SparseFrames) -> io.SparseFrames:
     return io.SparseFrames.from_frames(labels.shape, frames)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    """What a worker needs to score one sequence (picklable)."""
+
+    gt_root: str
+    pred_dir: str
+    sequence_id: str
+    task: int
+    num_frames: int
+    vpq: bool
+    allow_missing: bool
+    iou_threshold: float
+    vpq_consistency: str
+
+
+def score_sequence(job: _Job) -> tuple[np.ndarray, np.ndarray | None, bool]:
+    """Counts of one sequence: (occupancy counts 3 x C x T, VPQ counts 4 x T or None,
+    whether its forecast was missing). Errors name the sequence."""
+    labels = io.SequenceLabels(job.gt_root, job.sequence_id)
+    gt = labels.sparse_labels(job.task)
+    path = prediction_path(job.pred_dir, job.sequence_id)
+    missing = not path.is_file()
+    if not missing:
+        pred = io.read_sparse_prediction(job.pred_dir, job.sequence_id)
+    elif job.allow_missing:
+        pred = empty_prediction(gt.shape, gt.num_frames, with_instances=job.vpq)
+    else:
+        raise EvaluationError(
+            f"sequence {job.sequence_id!r}: no prediction {path} "
+            "(use --allow-missing to count missing sequences as empty forecasts)"
+        )
+    try:
+        check_pair(gt, pred, job.num_frames)
+        iou_counts = occupancy_counts(gt, pred, TASK_CLASSES[job.task])
+        vpq_counts = None
+        if job.vpq:
+            if "instance" not in pred.values:
+                raise MetricInputError("the prediction has no instance ids (write_prediction(instances=...))")
+            vpq_counts = sequence_panoptic_counts(
+                labels.sparse_instances(job.task), instances_of(pred), ignored_voxels(gt),
+                job.iou_threshold, job.vpq_consistency,
+            )  # fmt: skip
+    except MetricInputError as error:
+        raise EvaluationError(f"sequence {job.sequence_id!r} ({path}): {error}") from None
+    return iou_counts, vpq_counts, missing
+
+
 def evaluate(
     gt_root: str | os.PathLike,
     pred_dir: str | os.PathLike,
@@ -70,18 +122,27 @@ def evaluate(
     vpq_normalisation: str = "mean",
     vpq_consistency: str = "gt",
     progress: bool = True,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Score the forecasts in ``pred_dir`` against the built root ``gt_root``.
 
     Every sequence of ``split`` (all splits when None) must have ``PRED/<id>.npz`` of the
     same grid and Nf + 1 frames; with ``allow_missing`` a missing one counts as an all-free
-    forecast and is counted in ``missing``. Returns percentages: ``task``, ``IoU_c``,
-    ``IoU_f``, ``wIoU_f``, ``IoU_per_step`` (each {"GMO"/"GSO"/"mean": value, None =
-    undefined}), ``horizons_s`` (seconds of the per-step entries), ``sequences``, ``missing``,
-    ``undefined``, ``counts``, ``config``; and ``VPQ`` (+ ``VPQ_per_step``, counts) if ``vpq``.
+    forecast and is counted in ``missing``. ``workers`` > 1 scores sequences in that many
+    processes (the pooled counts are summed, so the result is identical). Returns percentages:
+    ``task``, ``IoU_c``, ``IoU_f``, ``wIoU_f``, ``IoU_per_step`` (each {"GMO"/"GSO"/"mean":
+    value, None = undefined}), ``horizons_s`` (seconds of the per-step entries), ``sequences``,
+    ``missing``, ``undefined``, ``counts``, ``config``; and ``VPQ`` (+ ``VPQ_per_step``,
+    counts) if ``vpq``. The numbers are those of ``OccupancyIoU`` / ``VPQ`` over the sequences.
     """
     if task not in TASK_CLASSES:
         raise EvaluationError(f"task must be one of {tuple(TASK_CLASSES)}, got {task!r}")
+    if vpq_normalisation not in NORMALISATIONS:
+        raise EvaluationError(f"VPQ normalisation must be one of {tuple(NORMALISATIONS)}, got {vpq_normalisation!r}")
+    if vpq_consistency not in CONSISTENCY:
+        raise EvaluationError(f"VPQ consistency must be one of {CONSISTENCY}, got {vpq_consistency!r}")
+    if int(workers) < 1:
+        raise EvaluationError(f"workers must be >= 1, got {workers!r}")
     index = io.read_index(gt_root)
     if task != 1 and not index.has_fine:
         raise EvaluationError(f"{gt_root}: task {task} needs fine-grained labels; this root was built without them")
@@ -91,33 +152,31 @@ def evaluate(
     sequences = io.list_sequences(gt_root, split)
     if not sequences:
         raise EvaluationError(f"{gt_root}: no sequences{f' in split {split!r}' if split else ''}")
-    iou_metric = OccupancyIoU(task, index.num_future)
-    vpq_metric = VPQ(index.num_future, iou_threshold, vpq_normalisation, vpq_consistency) if vpq else None
+    steps = index.num_future + 1
+    jobs = [
+        _Job(str(gt_root), str(pred_dir), sequence_id, task, steps, vpq, allow_missing, iou_threshold, vpq_consistency)
+        for sequence_id in sequences
+    ]
+    iou_total = np.zeros((3, len(TASK_CLASSES[task]), steps), np.int64)
+    vpq_total = np.zeros((4, steps))
     missing: list[str] = []
-    for sequence_id in tqdm(sequences, desc=f"eval task {task}", unit="seq", disable=not progress):
-        labels = io.SequenceLabels(gt_root, sequence_id)
-        gt = labels.sparse_labels(task)
-        if prediction_path(pred_dir, sequence_id).is_file():
-            pred = io.read_sparse_prediction(pred_dir, sequence_id)
-        elif allow_missing:
-            missing.append(sequence_id)
-            pred = empty_prediction(gt.shape, gt.num_frames, with_instances=vpq)
+    bar = tqdm(total=len(jobs), desc=f"eval task {task}", unit="seq", disable=not progress)
+    with contextlib.ExitStack() as stack:
+        if int(workers) > 1:
+            pool = stack.enter_context(ProcessPoolExecutor(max_workers=int(workers)))
+            results = pool.map(score_sequence, jobs, chunksize=max(1, min(16, len(jobs) // (4 * int(workers)))))
         else:
-            raise EvaluationError(
-                f"sequence {sequence_id!r}: no prediction {prediction_path(pred_dir, sequence_id)} "
-                "(use --allow-missing to count missing sequences as empty forecasts)"
-            )
-        try:
-            iou_metric.update(gt, pred)
-            if vpq_metric is not None:
-                if "instance" not in pred.values:
-                    raise MetricInputError("the prediction has no instance ids (write_prediction(instances=...))")
-                vpq_metric.update(labels.sparse_instances(task), instances_of(pred), ignored_voxels(gt))
-        except MetricInputError as error:
-            raise EvaluationError(
-                f"sequence {sequence_id!r} ({prediction_path(pred_dir, sequence_id)}): {error}"
-            ) from None
-    result = iou_metric.compute()
+            results = map(score_sequence, jobs)
+        for job, (iou_counts, vpq_counts, was_missing) in zip(jobs, results):
+            iou_total += iou_counts
+            if vpq_counts is not None:
+                vpq_total += vpq_counts
+            if was_missing:
+                missing.append(job.sequence_id)
+            bar.update()
+    bar.close()
+    classes = TASK_CLASSES[task]
+    result = {"task": task, **summarise(classes, *iou_total), "sequences": len(sequences)}
     result["horizons_s"] = [round(index.frame_interval * t, 6) for t in range(1, index.num_future + 1)]
     result["missing"] = len(missing)
     result["missing_ids"] = missing
@@ -132,9 +191,10 @@ def evaluate(
         "iou_threshold": iou_threshold,
         "vpq_normalisation": vpq_normalisation,
         "vpq_consistency": vpq_consistency,
+        "workers": int(workers),
     }
-    if vpq_metric is not None:
-        result.update(vpq_metric.compute())
+    if vpq:
+        result.update(summarise_vpq(vpq_total, iou_threshold, vpq_normalisation, vpq_consistency))
     return result
 
 

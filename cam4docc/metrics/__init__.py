@@ -13,7 +13,7 @@ from cam4docc.metrics.counts import (
     weighted_future_mean,
 )
 from cam4docc.metrics.occupancy import OccupancyIoU, summarise
-from cam4docc.metrics.vpq import NORMALISATIONS, VPQ, match_frame, sequence_panoptic_counts
+from cam4docc.metrics.vpq import NORMALISATIONS, VPQ, match_frame, sequence_panoptic_counts, summarise_vpq
 
 __all__ = [
     "MetricInputError",
@@ -26,5 +26,6 @@ __all__ = [
     "occupancy_counts",
     "sequence_panoptic_counts",
     "summarise",
+    "summarise_vpq",
     "weighted_future_mean",
 ]

@@ -252,16 +252,23 @@ class VPQ(Metric):
 
     def compute(self) -> dict[str, Any]:
         """``VPQ`` (percent or None), ``VPQ_per_step`` (t = 0..Nf), the pooled counts and options."""
-        iou_sum = self.iou_sum.cpu().numpy()
-        tp, fp, fn = (s.cpu().numpy() for s in (self.true_positive, self.false_positive, self.false_negative))
-        total, per_step = combine_steps(iou_sum, tp, fp, fn, self.normalisation)
-        return {
-            "VPQ": to_percent(total),
-            "VPQ_per_step": [to_percent(v) for v in per_step],
-            "VPQ_counts": {"iou_sum": iou_sum.tolist(), "TP": tp.tolist(), "FP": fp.tolist(), "FN": fn.tolist()},
-            "VPQ_options": {
-                "iou_threshold": self.iou_threshold,
-                "normalisation": self.normalisation,
-                "consistency": self.consistency,
-            },
-        }
+        counts = np.stack(
+            [
+                self.iou_sum.cpu().numpy(),
+                *(s.cpu().numpy() for s in (self.true_positive, self.false_positive, self.false_negative)),
+            ]
+        )
+        return summarise_vpq(counts, self.iou_threshold, self.normalisation, self.consistency)
+
+
+def summarise_vpq(counts: np.ndarray, iou_threshold: float, normalisation: str, consistency: str) -> dict[str, Any]:
+    """Pooled counts ``4 x (Nf + 1)`` ([sum of TP IoUs, TP, FP, FN]) -> ``VPQ`` (percent, None
+    = undefined), ``VPQ_per_step`` (t = 0..Nf), ``VPQ_counts`` and ``VPQ_options``."""
+    iou_sum, tp, fp, fn = np.asarray(counts[0], np.float64), *(np.asarray(c).astype(np.int64) for c in counts[1:])
+    total, per_step = combine_steps(iou_sum, tp, fp, fn, normalisation)
+    return {
+        "VPQ": to_percent(total),
+        "VPQ_per_step": [to_percent(v) for v in per_step],
+        "VPQ_counts": {"iou_sum": iou_sum.tolist(), "TP": tp.tolist(), "FP": fp.tolist(), "FN": fn.tolist()},
+        "VPQ_options": {"iou_threshold": iou_threshold, "normalisation": normalisation, "consistency": consistency},
+    }

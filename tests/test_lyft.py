@@ -148,3 +148,11 @@ def test_missing_dataset_folders_name_the_path(tmp_path):
     (tmp_path / "tables" / "scene.json").write_text("[")
     with pytest.raises(lyft.LyftSourceError, match="tables"):
         lyft.LyftSource(tmp_path, options=lyft.LyftOptions(json_dir="tables"))
+
+
+def test_both_devkits_import_together_under_numpy_1():
+    from lyft_dataset_sdk.lyftdataset import LyftDataset
+    from nuscenes.nuscenes import NuScenes
+
+    assert int(np.__version__.split(".")[0]) < 2  # nuscenes-devkit's pin, kept by pyproject.toml
+    assert callable(LyftDataset) and callable(NuScenes)

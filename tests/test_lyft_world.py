@@ -147,3 +147,18 @@ def test_build_cli_passes_lyft_options(world, tmp_path, capsys):
     assert main(["build", "--source", "nuscenes", "--dataroot", str(out), "--version", LYFT_VERSION, "--out",
                  str(tmp_path / "y"), "--set", "nuscenes.foo=1"]) == 2
     assert "takes no options" in capsys.readouterr().err
+
+
+def test_lidar_rule_needs_point_counts(world, tmp_path):
+    import shutil
+
+    out, _ = world
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    table = copy / LYFT_VERSION / "sample_annotation.json"
+    rows = json.loads(table.read_text())
+    del rows[3]["num_lidar_pts"]
+    table.write_text(json.dumps(rows))
+    with pytest.raises(lyft.LyftSourceError, match=f"{rows[3]['token']} has no num_lidar_pts"):
+        list(lyft.LyftSource(copy).scenes())
+    assert len(list(lyft.LyftSource(copy, options=lyft.LyftOptions(visibility="none")).scenes())) == 3

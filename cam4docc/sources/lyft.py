@@ -278,7 +278,13 @@ class LyftSource:
                 image_fraction(annotations, cameras, self.options.visibility_points_per_axis)
             ).tolist()
         elif rule == "lidar_points":
-            levels = [4 if int(a.get("num_lidar_pts", 0)) >= self.options.min_lidar_points else 1 for a in annotations]
+            unknown = next((a["token"] for a in annotations if a.get("num_lidar_pts") is None), None)
+            if unknown is not None:  # silently reading 0 points would drop every newcomer
+                raise LyftSourceError(
+                    f"{what}: sample_annotation {unknown} has no num_lidar_pts, which visibility=lidar_points "
+                    "needs; use visibility=image_fraction or none"
+                )
+            levels = [4 if int(a["num_lidar_pts"]) >= self.options.min_lidar_points else 1 for a in annotations]
         else:
             levels = [None] * len(annotations)
         boxes = []

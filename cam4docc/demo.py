@@ -177,8 +177,9 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     methods = list(config.methods) or learned_methods()
     runs = [(name, preset, task) for name, preset in methods for task in plan]
     say(clock, f"4/6 training {len(runs)} model(s) within the budget, then forecasting the val split")
+    measured: list[float] = []
     for i, (name, preset, task) in enumerate(runs):
-        run = train_and_predict(config, clock, built, out, name, preset, task, len(val), runs_left=len(runs) - i)
+        run = train_and_predict(config, clock, built, out, name, preset, task, len(val), len(runs) - i, measured)
         run["scored_tasks"] = plan[task]
         record["runs"].append(run)
         if run["status"] != "failed":
@@ -207,14 +208,17 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
 
 
 def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, name: str, preset: str, task: int,
-                      num_val: int, runs_left: int) -> dict[str, Any]:
+                      num_val: int, runs_left: int, measured: list[float]) -> dict[str, Any]:
     """Train ``preset`` on ``task`` for this run's share of what is left, then forecast val.
-    A failure is recorded (and printed), not raised: the other methods still run."""
+    ``measured``: seconds per sequence of the forecasts so far (appended to). A failure is
+    recorded (and printed), not raised: the other methods still run."""
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import train
 
-    reserve = num_val * config.predict_seconds_per_sequence * runs_left + 20.0 * config.figures
+    # Forecasting costs what the slowest forecast so far cost (or the configured guess) per sequence.
+    per_sequence = max([config.predict_seconds_per_sequence] + measured)
+    reserve = num_val * per_sequence * runs_left + 20.0 * config.figures
     share_minutes = max((clock.left() - reserve) / runs_left / 60.0, 0.05)
     folder = out / "runs" / f"{slug(name)}_task{task}"
     run: dict[str, Any] = {"method": name, "preset": preset, "task": task, "train_minutes": round(share_minutes, 3)}
@@ -233,6 +237,7 @@ def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, 
                             split="val", workers=0)
         run.update(predictions=str(out / "pred" / slug(name) / f"task{task}"),
                    predict_s_per_sequence=round(predicted["seconds_per_sequence"], 3))
+        measured.append(predicted["seconds_per_sequence"])
     except Exception as error:  # noqa: BLE001 - one broken method must not hide the others' results
         run.update(status="failed", error=f"{type(error).__name__}: {error}")
         say(clock, f"  {name}, task {task}: FAILED: {run['error']}")

@@ -276,3 +276,16 @@ def test_pretrained_weights_load_from_a_local_file(tmp_path):
     torch.save({"conv1.weight": torch.zeros(1)}, tmp_path / "wrong.pth")
     with pytest.raises(PretrainedWeightsError, match="wrong.pth"):
         TrunkFPNEncoder("mobilenet_v3_small", 8, 8, pretrained_path=str(tmp_path / "wrong.pth"))
+
+
+def test_ocfnet_under_bfloat16_autocast_keeps_geometry_in_float32():
+    cfg = small_config()
+    model = build_model(cfg)
+    batch = random_batch(cfg)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        outputs = model(batch)
+        volumes, _ = model.lifting(model.image_encoder(batch["images"].flatten(0, 2)),
+                                   batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), 3)
+    assert volumes.dtype == torch.float32
+    assert all(torch.isfinite(v.float()).all() for v in outputs.values())
+    assert outputs["occupancy_logits"].shape == (1, 5, 2, 16, 16, 4)

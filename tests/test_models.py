@@ -289,3 +289,12 @@ def test_ocfnet_under_bfloat16_autocast_keeps_geometry_in_float32():
     assert volumes.dtype == torch.float32
     assert all(torch.isfinite(v.float()).all() for v in outputs.values())
     assert outputs["occupancy_logits"].shape == (1, 5, 2, 16, 16, 4)
+
+
+def test_weights_of_another_trunk_fail_with_the_file_name(tmp_path):
+    import torchvision
+
+    path = tmp_path / "resnet18.pth"
+    torch.save(torchvision.models.resnet18().state_dict(), path)
+    with pytest.raises(PretrainedWeightsError, match="resnet18.pth.*does not fit"):
+        TrunkFPNEncoder("resnet34", 8, 8, pretrained_path=str(path))

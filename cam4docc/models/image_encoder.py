@@ -14,6 +14,7 @@ import torchvision
 from torch import nn
 from torchvision.ops import FeaturePyramidNetwork
 
+from cam4docc.config import ConfigError
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.registry import IMAGE_ENCODERS
 
@@ -29,8 +30,9 @@ _TRUNKS = {
 _MOBILENET_LEVEL_ENDS = (2, 4, 9, 13)
 
 
-class PretrainedWeightsError(ValueError):
-    """A pretrained weights file is missing, unreadable or does not fit the trunk."""
+class PretrainedWeightsError(ConfigError):
+    """``pretrained_path`` is missing, unreadable or does not fit the trunk (a ValueError, printed
+    by the CLI as one line)."""
 
 
 def load_trunk_weights(trunk: nn.Module, path: str | os.PathLike) -> None:
@@ -52,7 +54,10 @@ def load_trunk_weights(trunk: nn.Module, path: str | os.PathLike) -> None:
         raise PretrainedWeightsError(f"pretrained_path {path}: expected a state dict, got {type(state).__name__}")
     heads = ("fc.", "classifier.")
     state = {k.removeprefix("module."): v for k, v in state.items() if not k.removeprefix("module.").startswith(heads)}
-    result = trunk.load_state_dict(state, strict=False)
+    try:
+        result = trunk.load_state_dict(state, strict=False)
+    except RuntimeError as error:  # tensor shapes differ: weights of another trunk
+        raise PretrainedWeightsError(f"pretrained_path {path}: does not fit the trunk: {error}") from error
     missing = [k for k in result.missing_keys if not k.startswith(heads)]
     if missing or result.unexpected_keys:
         raise PretrainedWeightsError(

@@ -110,8 +110,7 @@ class OCFNetLoss(nn.Module):
             log_not_p = torch.log1p(-log_p.exp().clamp(max=1 - 1e-6))
             per_pixel = -(one_hot * log_p + (1 - one_hot) * log_not_p).sum(dim=2)
         per_pixel = torch.where(valid, per_pixel, torch.zeros_like(per_pixel))
-        count = valid.sum()
-        return torch.where(count > 0, per_pixel.sum() / count.clamp_min(1), per_pixel.sum() * 0)
+        return per_pixel.sum() / valid.sum().clamp_min(1)  # 0 when no pixel has a point in range
 
     # ------------------------------------------------------------------ total
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:

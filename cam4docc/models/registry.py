@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from typing import Callable, Generic, TypeVar
 
+from cam4docc.config import ConfigError
+
 T = TypeVar("T", bound=Callable)
 
 
 class Registry(Generic[T]):
     """A named set of constructors. ``REG.register("name")`` decorates one; ``REG.get("name")``
-    returns it, or raises ValueError naming the known choices."""
+    returns it, or raises ConfigError (a ValueError) naming the known choices."""
 
     def __init__(self, kind: str) -> None:
         self.kind = kind
@@ -28,7 +30,7 @@ class Registry(Generic[T]):
         try:
             return self._entries[name]
         except KeyError:
-            raise ValueError(f"unknown {self.kind} {name!r} (choices: {', '.join(sorted(self._entries))})") from None
+            raise ConfigError(f"unknown {self.kind} {name!r} (choices: {', '.join(sorted(self._entries))})") from None
 
     def names(self) -> list[str]:
         return sorted(self._entries)

@@ -19,8 +19,6 @@ and CPU milliseconds are both reported: on a shared machine CPU time is the stea
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -31,6 +29,9 @@ import torch
 from cam4docc.build.voxelise import voxelise_boxes
 from cam4docc.geometry import VoxelGrid, yaw_to_matrix
 from cam4docc.instances import InstanceConfig, predict_instances, track_flat
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import make_parser, report  # noqa: E402
 
 NUM_FUTURE = 4
 
@@ -92,13 +93,12 @@ def timed(function, repeat: int, device: str) -> tuple[float, float, object]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--flow-noise", type=float, default=0.0, help="Gaussian flow noise, voxels (std)")
     parser.add_argument("--flow-scale", type=float, default=1.0, help="flow multiplied by this (a shrunk flow)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    parser.add_argument("--json", help="write the figures as JSON here")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -139,13 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": args.device,
         "torch_threads": torch.get_num_threads(),
     }
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"sparse path: {sparse_ms:.1f} ms per sequence, {sparse_cpu_ms:.1f} ms CPU (ids correct: {sparse_ok})")
-    print(f"dense path: {dense_cpu_ms:.1f} ms CPU per sequence")
-    print(f"instances and GMO voxels per frame: {result['instances']}, {result['gmo_voxels_per_frame']}")
-    print(f"dense path ids correct: {dense_ok}")
-    print(f"instances_ms_per_sequence: {dense_ms:.1f} ms")
+    report("instances_ms_per_sequence", round(dense_ms, 1), "ms", result, args.json)
     return 0
 
 

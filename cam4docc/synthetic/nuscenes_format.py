@@ -11,6 +11,7 @@ import datetime
 import hashlib
 import io
 import time
+from pathlib import Path
 
 import numpy as np
 from PIL import Image
@@ -95,8 +96,6 @@ def _tick(seconds: dict[str, float], stage: str, since: float) -> float:
 
 def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | None = None) -> dict:
     """Render ``world`` into ``dataroot`` and return ``{"tables": {name: rows}, "stats": {...}}``."""
-    from pathlib import Path
-
     dataroot = Path(dataroot)
     opts = world.options
     grid = grid or geo.VoxelGrid()
@@ -206,20 +205,20 @@ def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | N
             count += 1
         objects_per_frame.append(count)
     gaps = 0
-    for i, annotations in tracks.items():
-        if len(annotations) >= 3 and rng.random() < opts.gap_fraction:
-            del annotations[int(rng.integers(1, len(annotations) - 1))]  # never the first or the last
+    for i, track in tracks.items():
+        if len(track) >= 3 and rng.random() < opts.gap_fraction:
+            del track[int(rng.integers(1, len(track) - 1))]  # never the first or the last
             gaps += 1
-        for n, annotation in enumerate(annotations):
+        for annotation in track:
             annotation["token"] = token(seed, "sample_annotation", world.name, i, annotation.pop("_frame"))
-        for n, annotation in enumerate(annotations):
-            annotation["prev"] = annotations[n - 1]["token"] if n else ""
-            annotation["next"] = annotations[n + 1]["token"] if n + 1 < len(annotations) else ""
-        tables["sample_annotation"].extend(annotations)
+        for n, annotation in enumerate(track):
+            annotation["prev"] = track[n - 1]["token"] if n else ""
+            annotation["next"] = track[n + 1]["token"] if n + 1 < len(track) else ""
+        tables["sample_annotation"].extend(track)
         tables["instance"].append({"token": token(seed, "instance", world.name, i),
                                    "category_token": token("category", cat.KINDS[kinds[i]].category),
-                                   "nbr_annotations": len(annotations), "first_annotation_token": annotations[0]["token"],
-                                   "last_annotation_token": annotations[-1]["token"]})
+                                   "nbr_annotations": len(track), "first_annotation_token": track[0]["token"],
+                                   "last_annotation_token": track[-1]["token"]})
     tables["scene"].append({"token": scene_token, "name": world.name, "log_token": log_token,
                             "description": f"synthetic scene {world.index} (cam4docc synth)",
                             "nbr_samples": opts.frames_per_scene, "first_sample_token": sample_tokens[0],

@@ -167,11 +167,14 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
         from cam4docc.engine.reference import predict_reference
 
         started = time.monotonic()
+        # A reference forecast of task 3 / 4 holds exactly the GMO voxels of its task 1 / 2
+        # forecast (GMO wins over GSO), so one forecast serves both tasks.
         for kind in reference_kinds():
-            for task in scored_tasks:
+            for task, scored in training_tasks(tuple(config.tasks), index.has_fine, per_task=False).items():
                 folder = out / "pred" / kind / f"task{task}"
                 predict_reference(built, folder, kind, task, split="val")
-                predictions.setdefault(f"{kind} (reference)", {})[task] = folder
+                for scored_task in scored:
+                    predictions.setdefault(f"{kind} (reference)", {})[scored_task] = folder
         record["steps"]["references_s"] = round(time.monotonic() - started, 2)
 
     methods = list(config.methods) or learned_methods()

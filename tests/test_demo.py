@@ -50,3 +50,24 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     assert figure["forecaster"] == "OCFNet (tiny)" and all((out / "figures").glob("*.gif"))
     for path in (out / "demo_config.yaml", out / "results" / "ocfnet-tiny_task1.json", figure["figure"], figure["gif"]):
         assert Path(path).is_file()
+
+
+def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_path):
+    """The demo scores task 1 on task-3 forecasts (and 2 on 4): their GMO voxels must be the same."""
+    from test_viz import SEQ, write_root
+
+    from cam4docc.engine.evaluate import evaluate
+    from cam4docc.engine.reference import predict_reference
+
+    root = tmp_path / "built"
+    write_root(root)
+    for kind in demo.reference_kinds():
+        for own, shared in ((1, 3), (2, 4)):
+            predict_reference(root, tmp_path / kind / str(own), kind, own, progress=False)
+            predict_reference(root, tmp_path / kind / str(shared), kind, shared, progress=False)
+            a = evaluate(root, tmp_path / kind / str(own), own, vpq=True, progress=False)
+            b = evaluate(root, tmp_path / kind / str(shared), own, vpq=True, progress=False)
+            assert a["sequences"] == b["sequences"] == 1 and SEQ not in a["missing_ids"]
+            for key in ("IoU_c", "IoU_f", "wIoU_f", "IoU_per_step"):
+                assert a[key] == b[key], (kind, own, key)
+            assert a["VPQ"] == b["VPQ"]

@@ -298,3 +298,11 @@ def test_weights_of_another_trunk_fail_with_the_file_name(tmp_path):
     torch.save(torchvision.models.resnet18().state_dict(), path)
     with pytest.raises(PretrainedWeightsError, match="resnet18.pth.*does not fit"):
         TrunkFPNEncoder("resnet34", 8, 8, pretrained_path=str(path))
+
+
+def test_model_config_round_trips_through_saved_yaml(tmp_path):
+    from cam4docc.config import load_section, save_config
+
+    cfg = load_model_config("efficient", ["model.num_classes=3", "model.loss.depth_loss=ce"])
+    save_config({"model": cfg}, tmp_path / "config.yaml")
+    assert load_section(ModelConfig, tmp_path / "config.yaml", "model") == cfg

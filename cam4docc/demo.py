@@ -31,6 +31,9 @@ DEFAULT_LEARNED = (("OCFNet (tiny)", "tiny"),)
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
 OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
 OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
+#: A learned forecast (network, full-grid upsampling, instances) took about this many times a
+#: reference forecast of the same sequence on a 2-core machine; used to budget the first one.
+PREDICT_OVER_REFERENCE = 30.0
 
 
 @dataclasses.dataclass
@@ -162,6 +165,7 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     scored_tasks = sorted(t for group in plan.values() for t in group)
 
     predictions: dict[str, dict[int, Path]] = {}  # row -> task -> prediction folder
+    reference_per_sequence = 0.0
     if config.references:
         say(clock, f"3/6 reference forecasts ({', '.join(reference_kinds()) or 'none available'}) of the val split")
         from cam4docc.engine.reference import predict_reference
@@ -176,13 +180,18 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
                 for scored_task in scored:
                     predictions.setdefault(f"{kind} (reference)", {})[scored_task] = folder
         record["steps"]["references_s"] = round(time.monotonic() - started, 2)
+        forecasts = len(reference_kinds()) * len(training_tasks(tuple(config.tasks), index.has_fine, False)) * len(val)
+        reference_per_sequence = record["steps"]["references_s"] / max(forecasts, 1)
 
     methods = list(config.methods) or learned_methods()
     runs = [(name, preset, task) for name, preset in methods for task in plan]
     say(clock, f"4/6 training {len(runs)} model(s) within the budget, then forecasting the val split")
+    # Until a learned forecast has been timed, budget one like PREDICT_OVER_REFERENCE reference
+    # forecasts (measured on a 2-core machine), or the configured guess if that is more.
+    guess = max(config.predict_seconds_per_sequence, PREDICT_OVER_REFERENCE * reference_per_sequence)
     measured: list[float] = []
     for i, (name, preset, task) in enumerate(runs):
-        run = train_and_predict(config, clock, built, out, name, preset, task, len(val), len(runs) - i, measured)
+        run = train_and_predict(config, clock, built, out, name, preset, task, len(val), len(runs) - i, measured, guess)
         run["scored_tasks"] = plan[task]
         record["runs"].append(run)
         if run["status"] != "failed":
@@ -211,16 +220,17 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
 
 
 def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, name: str, preset: str, task: int,
-                      num_val: int, runs_left: int, measured: list[float]) -> dict[str, Any]:
+                      num_val: int, runs_left: int, measured: list[float], guess: float) -> dict[str, Any]:
     """Train ``preset`` on ``task`` for this run's share of what is left, then forecast val.
-    ``measured``: seconds per sequence of the forecasts so far (appended to). A failure is
+    ``measured``: seconds per sequence of the forecasts so far (appended to); ``guess``: the
+    seconds per sequence to budget before any was measured. A failure is
     recorded (and printed), not raised: the other methods still run."""
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import train
 
     # Forecasting costs what the slowest forecast so far cost (or the configured guess) per sequence.
-    per_sequence = max([config.predict_seconds_per_sequence] + measured)
+    per_sequence = max(measured) if measured else guess
     reserve = num_val * per_sequence * runs_left + 20.0 * config.figures
     share_minutes = max((clock.left() - reserve) / runs_left / 60.0, 0.05)
     folder = out / "runs" / f"{slug(name)}_task{task}"

@@ -300,3 +300,27 @@ def test_vpq_100_on_built_synthetic_world(mini_world, tmp_path):
     result = metric.compute()
     assert sum(result["VPQ_counts"]["TP"]) > 0
     assert result["VPQ"] == pytest.approx(100.0)
+
+
+def test_noisy_flow_still_gives_one_id_per_instance():
+    tracks = {
+        1: moving_car((-5.0, -3.0, 0.0), (1.5, 0.0, 0.0)),
+        2: moving_car((4.0, 3.0, 0.0), (-1.0, -0.5, 0.0), yaw=0.5),
+        3: moving_car((-4.0, 5.0, 0.0), (0.3, 0.0, 0.0), size=(0.7, 0.7, 1.7)),
+    }
+    frames = gt_scene(tracks)
+    rng = np.random.default_rng(0)
+    noisy = [w + rng.normal(scale=1.5 * GRID.voxel_size, size=w.shape).astype(np.float32) for _, _, w in frames]
+    predicted = track_flat([f for f, _, _ in frames], noisy, GRID)
+    wrong = total = 0
+    for t, (_, truth, _) in enumerate(frames):
+        ids = predicted.frame(t)[1]["instance"]
+        assert len(np.unique(ids)) == len(np.unique(truth))
+        for k in np.unique(truth):
+            values, counts = np.unique(ids[truth == k], return_counts=True)
+            wrong += counts.sum() - counts.max()
+            total += counts.sum()
+    assert wrong <= 0.01 * total
+    # Without a mass threshold, the stray votes of the noise become false centres.
+    loose = track_flat([f for f, _, _ in frames], noisy, GRID, config=InstanceConfig(min_mass=1.0, window=3))
+    assert len(np.unique(loose.frame(0)[1]["instance"])) > 3

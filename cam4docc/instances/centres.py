@@ -33,7 +33,9 @@ class InstanceConfig:
     window: side of the cubic local-maximum window (odd, voxels); the heatmap value of a cell
         is the mass within this window around it.
     min_mass: a centre needs at least this much probability mass within its window
-        (1.0 = one certain voxel).
+        (1.0 = one certain voxel). The default suits the full 0.2 m grid, where a pedestrian
+        has ~100 voxels and stray votes of a noisy flow form small false peaks; lower it on a
+        coarse grid (a pedestrian is ~2 voxels at 0.8 m).
     nms_radius: a peak closer than this to a stronger kept peak is suppressed (Fast NMS:
         suppression is decided against every stronger candidate at once).
     max_instances: at most this many centres per sequence (the strongest are kept).
@@ -47,7 +49,7 @@ class InstanceConfig:
     foreground_threshold: float = 0.5
     heatmap: str = "flow"
     window: int = 5
-    min_mass: float = 1.0
+    min_mass: float = 10.0
     nms_radius: float = 3.0
     max_instances: int = 256
     max_candidates: int = 2048

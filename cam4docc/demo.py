@@ -162,7 +162,9 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
         raise UserError(f"{built}: the world gave no train or no val sequences; use more --scenes / --frames")
     record["sequences"] = {"train": len(io.list_sequences(built, "train")), "val": len(val)}
     plan = training_tasks(tuple(config.tasks), index.has_fine, config.train_per_task)
-    scored_tasks = sorted(t for group in plan.values() for t in group)
+    # A reference forecast of task 3 / 4 holds exactly the GMO voxels of its task 1 / 2
+    # forecast (GMO wins over GSO), so one forecast serves both tasks.
+    reference_plan = training_tasks(tuple(config.tasks), index.has_fine, per_task=False)
 
     predictions: dict[str, dict[int, Path]] = {}  # row -> task -> prediction folder
     reference_per_sequence = 0.0
@@ -171,16 +173,14 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
         from cam4docc.engine.reference import predict_reference
 
         started = time.monotonic()
-        # A reference forecast of task 3 / 4 holds exactly the GMO voxels of its task 1 / 2
-        # forecast (GMO wins over GSO), so one forecast serves both tasks.
         for kind in reference_kinds():
-            for task, scored in training_tasks(tuple(config.tasks), index.has_fine, per_task=False).items():
+            for task, scored in reference_plan.items():
                 folder = out / "pred" / kind / f"task{task}"
                 predict_reference(built, folder, kind, task, split="val")
                 for scored_task in scored:
                     predictions.setdefault(f"{kind} (reference)", {})[scored_task] = folder
         record["steps"]["references_s"] = round(time.monotonic() - started, 2)
-        forecasts = len(reference_kinds()) * len(training_tasks(tuple(config.tasks), index.has_fine, False)) * len(val)
+        forecasts = len(reference_kinds()) * len(reference_plan) * len(val)
         reference_per_sequence = record["steps"]["references_s"] / max(forecasts, 1)
 
     methods = list(config.methods) or learned_methods()
@@ -199,6 +199,8 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
                 predictions.setdefault(name, {})[scored] = Path(run["predictions"])
 
     say(clock, "5/6 evaluating every forecast (IoU_c, IoU_f, IoU~_f, per-horizon IoU; VPQ on task 1)")
+    # Table rows: the learned methods first, the reference forecasters as extra rows below.
+    predictions = dict(sorted(predictions.items(), key=lambda item: item[0].endswith("(reference)")))
     for name, per_task in predictions.items():
         for task, folder in sorted(per_task.items()):
             result = evaluate(built, folder, task, vpq=(task == 1), split="val", progress=False)

@@ -150,3 +150,16 @@ def test_cli_reports_an_unusable_output_path_in_one_line(tmp_path, capsys):
         assert main(["synth", "--out", str(out), "--scenes", "1", "--frames", "1"]) == 2
         error = capsys.readouterr().err
         assert error.startswith("cam4docc synth: error:") and len(error.splitlines()) == 1
+
+
+def test_annotate_unseen_false_keeps_only_objects_a_sensor_saw(tmp_path):
+    options = dict(num_scenes=1, frames_per_scene=3, image_size=(45, 80), lidar_azimuth_steps=128, gap_fraction=0.0,
+                   progress=False)
+    every = generate(tmp_path / "every", seed=2, **options)
+    seen = generate(tmp_path / "seen", seed=2, annotate_unseen=False, **options)
+    all_annotations = json.loads((every.dataroot / every.version / "sample_annotation.json").read_text())
+    kept = json.loads((seen.dataroot / seen.version / "sample_annotation.json").read_text())
+    unseen = [a for a in all_annotations if a["num_lidar_pts"] == 0 and a["visibility_token"] == "1"]
+    assert unseen and len(kept) < len(all_annotations)
+    assert {a["token"] for a in kept} >= {a["token"] for a in all_annotations if a["num_lidar_pts"] > 0}
+    NuScenes(version=seen.version, dataroot=str(seen.dataroot), verbose=False)  # links still consistent

@@ -194,6 +194,8 @@ def render_scene(world: SceneWorld, seed: int, dataroot, grid: geo.VoxelGrid | N
         for i in annotated:
             if distance[i] > opts.annotation_radius:
                 continue
+            if not opts.annotate_unseen and lidar_points[i] == 0 and seen[i] == 0:
+                continue  # like nuScenes: only objects some sensor saw (a hole in the track)
             fraction = seen[i] / own[i] if own[i] > 0 else 0.0
             attributes = _attribute(world, i - world.num_static, t_key) if i >= world.num_static else []
             tracks.setdefault(i, []).append({

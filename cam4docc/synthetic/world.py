@@ -34,6 +34,7 @@ class WorldOptions:
     range_margin: float = 45.0
     gap_fraction: float = 0.12  # share of tracks that lose one annotation in the middle
     annotation_radius: float = 80.0  # metres from the ego within which objects are annotated
+    annotate_unseen: bool = True  # False: skip objects without LiDAR points or visible pixels
     camera_far: float = 150.0  # metres; boxes beyond are not rendered in images
     lidar_range: float = 80.0
     jpeg_quality: int = 92

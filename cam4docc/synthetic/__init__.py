@@ -19,8 +19,13 @@ The world behind the files is analytic (``SynthInfo.worlds()`` rebuilds it): a f
 roads, sidewalks and terrain, buildings, poles, trees, barriers and cones as boxes, and agents of
 all eight GMO categories moving with realistic sizes and speeds. Visibility tokens come from the
 rendered cameras, ``num_lidar_pts`` from the rendered LiDAR. Options (``WorldOptions``) include
-``frames_per_scene``, ``image_size``, ``constant_velocity`` (straight road, constant speeds) and
-``keep_in_range``.
+``frames_per_scene``, ``image_size``, ``constant_velocity`` (straight road, constant speeds),
+``keep_in_range``, ``gap_fraction``, ``annotate_unseen`` and ``key_frame_interval``.
+
+Hand-made scenes for tests: ``custom_world(name, index, options, ego_speed, statics, agents)``
+builds a straight-road world with exactly the given boxes; ``write_worlds(out_dir, worlds)``
+writes such worlds as one nuScenes dataset. ``cam4docc.synthetic.lyft`` rewrites a world in the
+Lyft Level 5 layout (``cam4docc synth --format lyft``).
 """
 
 from cam4docc.synthetic.generate import PRESETS, SynthInfo, generate, split_scenes, write_worlds

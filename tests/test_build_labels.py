@@ -264,3 +264,15 @@ def test_voxel_mean_flow_centre_is_the_mean_of_the_instance_voxels(tmp_path):
         np.testing.assert_allclose(built.centres[t + 2, 1], GRID.flat_to_centre(index).mean(axis=0), atol=1e-5)
         assert not np.allclose(built.centres[t + 2, 1], boxed.centres[t + 2, 1], atol=1e-3)
     assert np.all(np.isfinite(built.centres[:, 1]))  # past frames too: the flow at t = 0 needs t = -1
+
+
+def test_no_past_frames_flow_at_present_points_to_own_centre(tmp_path):
+    frames = [[box("car", (0.4 * k, 0.0, 0.0))] for k in range(5)]
+    cfg = BuildConfig(grid=SMALL, sequence=SequenceConfig(0, 4), occupancy_grid=SMALL)
+    context = SceneContext(scene(frames), cfg, "/nonexistent", False)
+    built = build_sequence(context, Window("scene-0001", 0, 0, 4))
+    io.write_index(tmp_path, io.DatasetIndex(grid=GRID, num_past=0, num_future=4, source="test", version="v",
+                                             dataroot=".", has_fine=False, frame_interval=0.5))
+    io.write_sequence(tmp_path, built.meta, built.gmo, built.centres, None)
+    index, flow = io.read_flow(tmp_path, built.meta.sequence_id)[0]
+    np.testing.assert_allclose(flow, -GRID.index_to_centre(index), atol=1e-5)  # centre at t = 0 is the origin

@@ -311,7 +311,8 @@ class SequenceLabels:
         for t in range(instances.num_frames):
             index, values = instances.frame(t)
             ids = values["instance"].astype(np.int64)
-            previous = self.centres[num_past + t - 1, ids]
+            row = num_past + t - 1  # with Np = 0 there is no t = -1: the flow at t = 0 is to its own centre
+            previous = self.centres[row, ids] if row >= 0 else np.full((len(ids), 3), np.nan, np.float32)
             current = self.centres[num_past + t, ids]
             target = np.where(np.isfinite(previous), previous, current)
             flow = target - self.index.grid.flat_to_centre(index)

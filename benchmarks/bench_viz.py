@@ -9,8 +9,6 @@ the seconds to render the figure, BEV PNGs and GIF, ground truth and a forecast 
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import tempfile
 import time
@@ -23,6 +21,9 @@ from cam4docc import io
 from cam4docc.geometry import VoxelGrid, make_transform, yaw_to_matrix
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.viz import VizConfig, render_sequence
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import make_parser, report  # noqa: E402
 
 NP, NF = 2, 4
 SEQUENCE = "scene-street_0000"
@@ -121,8 +122,7 @@ def make_forecast(root: Path, pred_dir: Path, task: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", help="write the figures as JSON here")
+    parser = make_parser(__doc__)
     parser.add_argument("--keep", help="write the scene and pictures here instead of a temporary folder")
     parser.add_argument("--task", type=int, default=3)
     args = parser.parse_args(argv)
@@ -134,10 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         render_sequence(root, SEQUENCE, out, pred_dir=pred, config=VizConfig(task=args.task, gif=True))
         seconds = time.perf_counter() - start
-    result = {"viz_seconds_per_sequence": seconds, "grid": [512, 512, 40], "task": args.task, "gif": True}
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"viz_seconds_per_sequence: {seconds:.2f} s")
+    report("viz_seconds_per_sequence", round(seconds, 2), "s",
+           {"grid": "512 x 512 x 40", "task": args.task, "outputs": "figure PNG, 2 BEV PNGs, GIF of 5 frames"}, args.json)
     return 0
 
 

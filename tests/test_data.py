@@ -286,6 +286,8 @@ def test_subset_and_errors(tmp_path):
     subset = OccupancyDataset(tmp_path, "train", 1, spec(), DataConfig(subset_fraction=0.5), train=True)
     assert len(subset) == 3
     assert len(OccupancyDataset(tmp_path, "train", 1, spec(), DataConfig(subset_fraction=0.5))) == 6
+    repeated = OccupancyDataset(tmp_path, "train", 1, spec(), DataConfig(repeat=2, max_sequences=2), train=True)
+    assert repeated.sequence_ids == ["scene-0000_0000", "scene-0001_0000"] * 2
     with pytest.raises(DataError, match="Np=1"):
         OccupancyDataset(tmp_path, "train", 1, spec(num_past=2), DataConfig())
     with pytest.raises(DataError, match="fine-grained"):

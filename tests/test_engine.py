@@ -103,6 +103,16 @@ class StopAfter(L.Callback):
             trainer.should_stop = True
 
 
+@pytest.fixture(autouse=True)
+def single_thread():
+    """One intra-op thread: on a shared, loaded CPU, OpenMP's spinning threads make these
+    tiny convolutions 10-30 x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture
 def root(tmp_path):
     make_built_root(tmp_path / "built", num_sequences=1, grid=ENGINE_GRID, box_size=(2.0, 2.4, 1.2))
@@ -216,6 +226,27 @@ def test_nonfinite_loss_skipped_and_counted(tmp_path):
     result = train(config, tmp_path / "built", tmp_path / "skip_all", model=model, loss=all_bad)
     assert result["skipped_batches"] == 6
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+def test_forecast_to_grid_gives_metres_on_predicted_gmo_only():
+    from cam4docc.engine.predict import forecast_to_grid
+
+    config = engine_config("model.voxel_factor=2")  # model voxels 0.4 m: 16 x 16 x 4
+    logits = torch.zeros(3, 2, 16, 16, 4)
+    logits[:, 0] = 5.0
+    logits[:, 0, 4:8, 4:8, :] = 0.0
+    logits[:, 1, 4:8, 4:8, :] = 10.0  # GMO in a 4 x 4 block column, sharp enough to keep its edges
+    flow = torch.zeros(3, 3, 16, 16, 4)
+    flow[:, 0] = -1.0  # one model voxel backwards along x everywhere
+    occupancy, metres = forecast_to_grid(logits, flow, config, ENGINE_GRID.shape)
+    assert occupancy.shape == (3, 32, 32, 8) and occupancy.dtype == np.uint8
+    assert metres.shape == (3, 3, 32, 32, 8)
+    gmo = occupancy == 1
+    assert gmo[:, 8:16, 8:16].all() and gmo.sum() == 3 * 8 * 8 * 8  # the same blocks at 0.2 m
+    np.testing.assert_allclose(metres[:, 0][gmo], -0.4, rtol=1e-6)
+    assert not metres[:, :, ~gmo[0]].any()
+    occupancy_only, none = forecast_to_grid(logits, None, config, ENGINE_GRID.shape)
+    assert none is None and np.array_equal(occupancy_only, occupancy)
 
 
 # --------------------------------------------------------------------------- wall clock and CLI

@@ -47,6 +47,7 @@ class DataConfig:
     subset_fraction: float = 1.0
     subset_mode: Literal["uniform", "first"] = "uniform"
     max_sequences: int | None = None  # cap per split after the subset (smoke tests, demos)
+    repeat: int = 1  # training epochs visit every sequence this many times (tiny data sets)
 
     def __post_init__(self) -> None:
         from cam4docc.config import ConfigError
@@ -55,6 +56,8 @@ class DataConfig:
             raise ConfigError(f"data.subset_fraction: must be in (0, 1], got {self.subset_fraction}")
         if self.batch_size < 1:
             raise ConfigError(f"data.batch_size: must be >= 1, got {self.batch_size}")
+        if self.repeat < 1:
+            raise ConfigError(f"data.repeat: must be >= 1, got {self.repeat}")
         if self.workers < 0:
             raise ConfigError(f"data.workers: must be >= 0, got {self.workers}")
         lo, hi = self.resize_jitter

@@ -89,6 +89,8 @@ class OccupancyDataset(torch.utils.data.Dataset):
                 sequence_ids = select_subset(sequence_ids, self.config.subset_fraction, self.config.subset_mode)
             if self.config.max_sequences is not None:
                 sequence_ids = sequence_ids[: self.config.max_sequences]
+            if train:
+                sequence_ids = list(sequence_ids) * self.config.repeat
         self.sequence_ids = list(sequence_ids)
 
     def __len__(self) -> int:

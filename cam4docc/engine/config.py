@@ -61,6 +61,10 @@ class TrainerConfig:
     val_every_n_epochs: int = 1
     limit_val_batches: int | float = 1.0  # int: that many batches; float: that fraction
     nonfinite: Literal["stop", "skip"] = "stop"  # a NaN / inf loss stops the run, or skips the batch
+    # Recompute BatchNorm statistics over this many training batches at the end of each
+    # epoch ("precise BN"; 0 = off). Helps small data sets and batch 1, where the running
+    # statistics lag the weights.
+    precise_bn_batches: int = 0
     seed: int = 0
     deterministic: bool = False
     progress_bar: bool = True
@@ -68,6 +72,8 @@ class TrainerConfig:
     def __post_init__(self) -> None:
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise ConfigError(f"trainer.max_minutes: must be > 0, got {self.max_minutes}")
+        if self.precise_bn_batches < 0:
+            raise ConfigError(f"trainer.precise_bn_batches: must be >= 0, got {self.precise_bn_batches}")
         if self.accumulate < 1 or self.num_nodes < 1:
             raise ConfigError("trainer.accumulate and trainer.num_nodes must be >= 1")
         if self.nonfinite == "skip" and self.precision == "16-mixed":

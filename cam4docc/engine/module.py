@@ -151,6 +151,54 @@ class OCFNetModule(L.LightningModule):
         self.skipped_batches = int(checkpoint.get(CHECKPOINT_KEY, {}).get("skipped_batches", 0))
 
 
+@torch.no_grad()
+def recompute_batch_norm_statistics(model: nn.Module, batches, forward: Callable[[Any], Any]) -> int:
+    """"Precise BN": replace every BatchNorm's running mean / variance by their plain average
+    over ``batches`` (forwarded in train mode with the current weights). Returns the number of
+    batches used. The running statistics that training leaves behind lag the weights (momentum
+    0.1 over changing weights), which with small batches and small data sets (one sequence,
+    batch 1) makes eval-mode outputs differ badly from train-mode ones."""
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
+    if not norms:
+        return 0
+    momenta = [m.momentum for m in norms]
+    was_training = model.training
+    for norm in norms:
+        norm.reset_running_stats()
+        norm.momentum = None  # cumulative average over the batches below
+    model.train()
+    used = 0
+    try:
+        for batch in batches:
+            forward(batch)
+            used += 1
+    finally:
+        for norm, momentum in zip(norms, momenta):
+            norm.momentum = momentum
+        model.train(was_training)
+    return used
+
+
+class PreciseBatchNorm(L.Callback):
+    """At the end of every training epoch (before its checkpoint is written), recompute the
+    BatchNorm statistics over ``num_batches`` training batches (``trainer.precise_bn_batches``)."""
+
+    def __init__(self, num_batches: int):
+        self.num_batches = num_batches
+
+    def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        from lightning.fabric.utilities.apply_func import move_data_to_device
+
+        loader = trainer.train_dataloader
+        batches = (b for _, b in zip(range(self.num_batches), loader))
+
+        def forward(batch):
+            with trainer.precision_plugin.forward_context():
+                module.model(move_data_to_device(batch, module.device))
+
+        recompute_batch_norm_statistics(module.model, batches, forward)
+
+
 class OccupancyDataModule(L.LightningDataModule):
     """Train / val loaders over a built root (``data.train_split`` / ``data.val_split``)."""
 

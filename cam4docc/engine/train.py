@@ -24,7 +24,7 @@ from torch import nn
 from cam4docc import io
 from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
-from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule
+from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule, PreciseBatchNorm
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -140,7 +140,10 @@ def train(
         enable_model_summary=False,
         default_root_dir=out,
         logger=logger,
-        callbacks=[checkpoint, L.pytorch.callbacks.LearningRateMonitor("step"), *callbacks],
+        callbacks=[
+            checkpoint, L.pytorch.callbacks.LearningRateMonitor("step"),
+            *([PreciseBatchNorm(tc.precise_bn_batches)] if tc.precise_bn_batches else []), *callbacks,
+        ],
     )
     started = time.time()
     status = "finished"

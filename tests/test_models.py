@@ -306,3 +306,12 @@ def test_model_config_round_trips_through_saved_yaml(tmp_path):
     cfg = load_model_config("efficient", ["model.num_classes=3", "model.loss.depth_loss=ce"])
     save_config({"model": cfg}, tmp_path / "config.yaml")
     assert load_section(ModelConfig, tmp_path / "config.yaml", "model") == cfg
+
+
+def test_occupancy_prior_sets_the_initial_class_probabilities():
+    cfg = small_config(occupancy_prior=(0.9, 0.06, 0.04), num_classes=2)
+    model = build_model(cfg)
+    probabilities = model.occupancy_head.out.bias.detach().softmax(0)
+    torch.testing.assert_close(probabilities, torch.tensor([0.9, 0.06]) / 0.96)
+    with pytest.raises(ConfigError, match="occupancy_prior"):
+        small_config(occupancy_prior=(1.0,))

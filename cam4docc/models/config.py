@@ -88,6 +88,10 @@ class ModelConfig:
     decoder: str = "fpn_3d"
     decoder_channels_per_frame: int = 32
     separate_flow_stream: bool = True
+    #: Initial class frequencies (free, GMO, GSO; the first num_classes are used): the occupancy
+    #: head's bias starts at their logs, so training does not spend its first hundreds of steps
+    #: learning that most voxels are free. None: torch's default init (the paper says nothing).
+    occupancy_prior: tuple[float, ...] | None = None
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -121,6 +125,10 @@ class ModelConfig:
             fail("voxel_channels_per_frame", "channels must be > 0 and strides 1 or 2")
         if min(self.predictor_blocks) < 0 or self.predictor_blocks[1] < 1:
             fail("predictor_blocks", f"need >= 0 blocks and >= 1 expanding block, got {list(self.predictor_blocks)}")
+        if self.occupancy_prior is not None and (
+            len(self.occupancy_prior) < self.num_classes or min(self.occupancy_prior[: self.num_classes]) <= 0
+        ):
+            fail("occupancy_prior", f"needs {self.num_classes} positive frequencies, got {list(self.occupancy_prior)}")
         if any(k % 2 == 0 for k in self.predictor_kernel):
             fail("predictor_kernel", f"sizes must be odd, got {list(self.predictor_kernel)}")
 

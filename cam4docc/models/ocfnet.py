@@ -74,6 +74,10 @@ class OCFNet(nn.Module):
         frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
         self.occupancy_head = FrameHead(frames, channels, cfg.num_classes)
         self.flow_head = FrameHead(frames, channels, 3)
+        if cfg.occupancy_prior is not None:
+            prior = torch.tensor(cfg.occupancy_prior[: cfg.num_classes], dtype=torch.float32)
+            with torch.no_grad():
+                self.occupancy_head.out.bias.copy_((prior / prior.sum()).log())
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         cfg = self.cfg

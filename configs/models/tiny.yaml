@@ -14,3 +14,4 @@ model:
   context_channels: 8
   voxel_channels_per_frame: [2, 4, 8, 16]
   decoder_channels_per_frame: 4
+  occupancy_prior: [0.95, 0.03, 0.02]  # start from "mostly free": short CPU runs learn the scene sooner

@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--vpq-consistency",
         default="gt",
         choices=("gt", "both"),
-        help="gt: a GT instance must keep its predicted id (FIERY); both: a predicted id must also keep its GT instance",
+        help="gt: a GT instance must keep its predicted id (FIERY); both: also a predicted id its GT instance",
     )
     parser.add_argument("--allow-missing", action="store_true", help="count sequences without a prediction as empty")
     parser.add_argument("--json", default=None, metavar="FILE", help="write the result (percent) and its config here")

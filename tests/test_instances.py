@@ -168,13 +168,13 @@ def reference_find_centres(points, weights, config):
     return np.array([p[1] for p in kept]).reshape(-1, 3)[: config.max_instances]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_find_centres_matches_slow_reference(seed):
+@pytest.mark.parametrize("seed,window", [(0, 3), (1, 3), (2, 5), (3, 1)])
+def test_find_centres_matches_slow_reference(seed, window):
     rng = np.random.default_rng(seed)
     blobs = rng.uniform(0, 30, size=(6, 3))
     points = np.concatenate([b + rng.normal(scale=1.0, size=(40, 3)) for b in blobs] + [rng.uniform(0, 30, (30, 3))])
     weights = rng.uniform(0.2, 1.0, len(points))
-    config = InstanceConfig(window=3, min_mass=1.5, nms_radius=2.5, max_instances=5)
+    config = InstanceConfig(window=window, min_mass=1.5, nms_radius=2.5, max_instances=5)
     centres, scores = find_centres(torch.from_numpy(points).float(), torch.from_numpy(weights).float(), config)
     expected = reference_find_centres(points.astype(np.float32).astype(np.float64), weights.astype(np.float32), config)
     assert len(centres) == len(expected) <= 5

@@ -110,12 +110,13 @@ def find_centres(
     found = (keys[position] == neighbour_keys).reshape(len(keys), len(offsets))
     position = position.reshape(len(keys), len(offsets))
     window_mass = torch.where(found, mass[position], 0.0).sum(dim=1)
-    window_moment = torch.where(found[..., None], moment[position], 0.0).sum(dim=1)
     neighbour_window_mass = torch.where(found, window_mass[position], -math.inf)
     is_peak = (window_mass >= neighbour_window_mass.max(dim=1).values) & (window_mass >= config.min_mass)
 
+    # The window moments are needed only at the peaks, which are few.
+    peak_position, peak_found = position[is_peak], found[is_peak]
     scores = window_mass[is_peak]
-    centres = window_moment[is_peak] / scores[:, None]
+    centres = torch.where(peak_found[..., None], moment[peak_position], 0.0).sum(dim=1) / scores[:, None]
     order = torch.argsort(scores, descending=True, stable=True)[: config.max_candidates]
     scores, centres = scores[order], centres[order]
     # Fast NMS: drop a peak if any stronger peak lies within the radius.

@@ -24,6 +24,7 @@ frame), computed by ``read_flow`` from ``centres``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import zipfile
@@ -231,26 +232,34 @@ def read_meta(root: str | os.PathLike, sequence_id: str) -> SequenceMeta:
         raise LabelFormatError(f"{path}: malformed sequence metadata: {error}") from None
 
 
-def _load_arrays(root: str | os.PathLike, sequence_id: str) -> dict[str, np.ndarray]:
-    path = sequence_path(root, sequence_id)
+def _load_arrays(path: Path, prefixes: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The npz members of ``path`` whose names start with one of ``prefixes``."""
     try:
         with np.load(path) as npz:
-            return {key: npz[key] for key in npz.files}
+            return {key: npz[key] for key in npz.files if key.startswith(prefixes)}
     except (OSError, ValueError) as error:
         raise LabelFormatError(f"{path}: cannot read labels: {error}") from None
 
 
 class SequenceLabels:
-    """All stored labels of one sequence, decoded once; derive any task from it."""
+    """All stored labels of one sequence; derive any task from it. The fine-grained labels are
+    read and decoded only when a task needs them (tasks 1 and 3-with-boxes-only never pay)."""
 
-    def __init__(self, root: str | os.PathLike, sequence_id: str):
-        self.index = read_index(root)
+    def __init__(self, root: str | os.PathLike, sequence_id: str, index: DatasetIndex | None = None):
+        self.index = index or read_index(root)
         self.sequence_id = sequence_id
-        arrays = _load_arrays(root, sequence_id)
-        shape = self.index.grid.shape
-        self.gmo = SparseFrames.decode(arrays, "gmo", shape)
-        self.fine = SparseFrames.decode(arrays, "fine", shape) if "fine/offsets" in arrays else None
+        self.path = sequence_path(root, sequence_id)
+        arrays = _load_arrays(self.path, ("gmo/", "centres"))
+        self.gmo = SparseFrames.decode(arrays, "gmo", self.index.grid.shape)
         self.centres = arrays["centres"]
+
+    @functools.cached_property
+    def fine(self) -> SparseFrames | None:
+        """Fine-grained labels (payloads ``cls``, ``instance``), or None when not built."""
+        arrays = _load_arrays(self.path, ("fine/",))
+        if "fine/offsets" not in arrays:
+            return None
+        return SparseFrames.decode(arrays, "fine", self.index.grid.shape)
 
     def _require_fine(self, task: int) -> SparseFrames:
         if self.fine is None:

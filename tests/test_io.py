@@ -116,3 +116,18 @@ def test_write_sequence_is_byte_identical_when_repeated(tmp_path, monkeypatch):
     monkeypatch.setattr(time, "time", lambda: later)
     io.write_sequence(tmp_path / "a", _meta(), gmo, centres, fine)
     assert {p.name: p.read_bytes() for p in (tmp_path / "a" / "train").iterdir()} == first
+
+
+def test_sparse_prediction_writer_matches_dense_writer(tmp_path):
+    rng = np.random.default_rng(4)
+    occupancy = rng.choice(np.array([0, 0, 1, 2], np.uint8), size=(2, 20, 20, 10))
+    flow = rng.normal(size=(2, 3, 20, 20, 10)).astype(np.float32)
+    io.write_prediction(tmp_path / "dense", "seq", occupancy, flow=flow)
+    sparse = io.read_sparse_prediction(tmp_path / "dense", "seq")
+    io.write_sparse_prediction(tmp_path / "sparse", "seq", sparse)
+    again = io.read_sparse_prediction(tmp_path / "sparse", "seq")
+    np.testing.assert_array_equal(again.index, sparse.index)
+    np.testing.assert_array_equal(again.values["flow"], sparse.values["flow"])
+    bad = SparseFrames(sparse.shape, sparse.offsets, sparse.index, {"label": np.zeros_like(sparse.values["label"])})
+    with pytest.raises(ValueError, match="only occupied"):
+        io.write_sparse_prediction(tmp_path / "bad", "seq", bad)

@@ -30,7 +30,7 @@ from cam4docc.io.labels import (
     write_index,
     write_sequence,
 )
-from cam4docc.io.predictions import read_prediction, read_sparse_prediction, write_prediction
+from cam4docc.io.predictions import read_prediction, read_sparse_prediction, write_prediction, write_sparse_prediction
 from cam4docc.io.sparse import SparseFrames
 
 __all__ = [name for name in dir() if not name.startswith("_")]

@@ -49,11 +49,30 @@ def write_prediction(
             frame_flow = _check(flow, (occupancy.shape[0], 3) + occupancy.shape[1:], "flow", sequence_id)[t]
             values["flow"] = frame_flow.reshape(3, -1)[:, index].T.astype(np.float32)
         frames.append((index, values))
-    sparse = SparseFrames.from_frames(occupancy.shape[1:], frames)
+    return write_sparse_prediction(pred_dir, sequence_id, SparseFrames.from_frames(occupancy.shape[1:], frames))
+
+
+def write_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str, prediction: SparseFrames) -> Path:
+    """Store a forecast already in sparse form (no dense (Nf+1) x 3 x X x Y x Z flow needed).
+
+    prediction: SparseFrames over the full grid with payload ``label`` (uint8, no FREE or
+    IGNORE voxels listed) and optionally ``instance`` (int32) and ``flow`` (float32 M x 3, metres).
+    """
+    if "label" not in prediction.values:
+        raise ValueError(f"{sequence_id}: a sparse prediction needs the payload 'label'")
+    label = prediction.values["label"]
+    if np.any(label == IGNORE) or np.any(label == FREE):
+        raise ValueError(f"{sequence_id}: list only occupied voxels (no {FREE} or ignore label {IGNORE})")
+    values = {"label": label.astype(np.uint8)}
+    if "instance" in prediction.values:
+        values["instance"] = prediction.values["instance"].astype(np.int32)
+    if "flow" in prediction.values:
+        values["flow"] = prediction.values["flow"].astype(np.float32).reshape(-1, 3)
+    sparse = SparseFrames(prediction.shape, prediction.offsets, prediction.index, values)
     path = Path(pred_dir) / f"{sequence_id}.npz"
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, shape=np.asarray(occupancy.shape[1:], np.int64), **sparse.encode("pred"))
+            np.savez_compressed(handle, shape=np.asarray(prediction.shape, np.int64), **sparse.encode("pred"))
     return path
 
 

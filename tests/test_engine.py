@@ -166,6 +166,7 @@ def test_checkpoint_loads_weights_only_and_resume_gives_same_next_losses(root, t
     written = json.loads((tmp_path / "full" / "result.json").read_text())
     assert written["global_step"] == 4 and (tmp_path / "full" / "config.yaml").is_file()
     assert (tmp_path / "full" / "logs" / "version_0" / "metrics.csv").is_file()
+    assert "val/IoU_c_GMO" in written["metrics"] and "train/total" in written["metrics"]
 
     first = engine_config("trainer.max_epochs=4")
     _train(first, root, tmp_path / "resumed", callbacks=[StopAfter(2)])

@@ -154,11 +154,20 @@ def train(
         raise
     if trainer.interrupted:
         status = "interrupted"
-    elif tc.max_minutes and (time.time() - started) >= tc.max_minutes * 60 * 0.999:
+    elif _time_is_up(trainer):
         status = "time_limit"
     last = checkpoint_dir / "last.ckpt"
     trainer.save_checkpoint(last)  # the newest state, also after a time-limited stop mid-epoch
     return _write_result(trainer, module, out, status, started, checkpoint=str(last))
+
+
+def _time_is_up(trainer: L.Trainer) -> bool:
+    """True when Lightning's Timer (trainer.max_minutes) ended training."""
+    for callback in trainer.callbacks:
+        if isinstance(callback, L.pytorch.callbacks.Timer):
+            remaining = callback.time_remaining()
+            return remaining is not None and remaining <= 0
+    return False
 
 
 def _write_result(trainer: L.Trainer, module: OCFNetModule, out: Path, status: str, started: float,

@@ -1,0 +1,51 @@
+"""The tiny OCFNet (configs/ocfnet/tiny.yaml, shrunk further: 16 x 32 images, two cameras, a
+6.4 m grid) overfits one synthetic sequence: train -> checkpoint -> ``predict`` -> ``evaluate``,
+task-1 IoU on that sequence > 80 % at the full grid, within a fixed number of CPU steps."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from cam4docc import io
+from cam4docc.engine.config import load_experiment
+from cam4docc.engine.evaluate import evaluate
+from cam4docc.engine.predict import predict
+from cam4docc.engine.train import train
+
+from test_data import CAMERAS, SPEED, make_built_root
+from test_engine import ENGINE_GRID, single_thread  # noqa: F401  (autouse fixture)
+
+STEPS = 50
+
+
+def test_tiny_ocfnet_overfits_one_sequence(tmp_path):
+    root = tmp_path / "built"
+    # a box as tall as the grid, its faces on model-voxel (0.4 m) boundaries, moving 0.4 m a frame
+    (sequence_id,) = make_built_root(root, num_sequences=1, grid=ENGINE_GRID, box_size=(1.6, 2.4, 1.6),
+                                     source_hw=(24, 40))
+    config = load_experiment("tiny", [
+        "model.image_size=[16, 32]", f"model.cameras={list(CAMERAS)}", "model.num_past=1", "model.num_future=2",
+        "model.voxel_factor=2", "model.depth_bins=[0.5, 8.5, 1.0]", "model.voxel_encoder_strides=[1, 1, 2, 2]",
+        "data.workers=0", "data.augment=false", f"data.repeat={STEPS}", "trainer.max_epochs=1",
+        "trainer.accelerator=cpu", "trainer.devices=1", "trainer.progress_bar=false", "trainer.limit_val_batches=0",
+        "trainer.precise_bn_batches=2", "optim.lr=0.03", "optim.warmup_steps=5", "optim.min_lr_ratio=0.1",
+    ])
+    result = train(config, root, tmp_path / "run")
+    assert result["status"] == "finished" and result["global_step"] == STEPS
+    checkpoint = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    assert "state_dict" in torch.load(checkpoint, map_location="cpu", weights_only=True)
+
+    predict(str(checkpoint), str(root), str(tmp_path / "pred"), split="train", workers=0)
+    scores = evaluate(root, tmp_path / "pred", 1, split="train", progress=False)
+    assert scores["IoU_c"]["GMO"] > 80 and scores["IoU_f"]["GMO"] > 80, scores
+
+    # the forecast flow is in metres on predicted GMO voxels: the box moves +SPEED per frame, so
+    # the backward centripetal flow averages to about -SPEED along x over the box
+    forecast = io.read_prediction(tmp_path / "pred", sequence_id)
+    labels = io.read_labels(root, sequence_id, 1)
+    for t in (1, 2):
+        flat, vectors = forecast["flow"][t]
+        on_box = labels[t].reshape(-1)[flat] == io.GMO
+        assert on_box.mean() > 0.8
+        assert abs(vectors[on_box, 0].mean() + SPEED) < 0.2

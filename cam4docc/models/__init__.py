@@ -51,6 +51,7 @@ from cam4docc.models.config import LossConfig, ModelConfig, load_model_config, m
 from cam4docc.models.losses import OCFNetLoss, build_loss
 from cam4docc.models.ocfnet import OCFNet, build_model, expected_input_shapes
 from cam4docc.models.upsample import upsample_to_grid
+from cam4docc.models import baselines  # noqa: E402,F401  (registers the baseline models and their losses)
 
 __all__ = [
     "LossConfig",

@@ -52,6 +52,23 @@ class LossConfig:
 
 
 @dataclasses.dataclass
+class BEVConfig:
+    """PowerBEV-3D only (``name: powerbev3d``, ``cam4docc.models.baselines.powerbev``): the BEV
+    GMO cells are replicated along z over the height band [z_low, z_high] (metres, present
+    LIDAR_TOP frame). The LiDAR is 1.84 m above the ground in nuScenes (and the synthetic world),
+    so the ground is at z = -1.84; the default band reaches 2.2 m above it (cars, pedestrians
+    and vans; buses and trucks are taller). The band is realised at model resolution: a model
+    voxel belongs to it when its centre lies within [z_low, z_high]."""
+
+    z_low: float = -1.84
+    z_high: float = 0.36
+
+    def __post_init__(self) -> None:
+        if not self.z_low < self.z_high:
+            raise ConfigError(f"model.bev: need z_low < z_high, got {self.z_low}, {self.z_high}")
+
+
+@dataclasses.dataclass
 class ModelConfig:
     """OCFNet. Defaults are the paper's configuration (configs/models/paper.yaml)."""
 
@@ -92,6 +109,7 @@ class ModelConfig:
     #: head's bias starts at their logs, so training does not spend its first hundreds of steps
     #: learning that most voxels are free. None: torch's default init (the paper says nothing).
     occupancy_prior: tuple[float, ...] | None = None
+    bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # PowerBEV-3D's height band
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:

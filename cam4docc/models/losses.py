@@ -133,6 +133,11 @@ class OCFNetLoss(nn.Module):
         return {"total": total, "occupancy": occupancy.mean(), "flow": flow.mean(), "depth": depth}
 
 
-def build_loss(cfg: ModelConfig) -> OCFNetLoss:
-    """The loss of a model config: ``OCFNetLoss(cfg.loss, depth_bins=cfg.depth_bins)``."""
+def build_loss(cfg: ModelConfig) -> nn.Module:
+    """The loss of a model config: the one registered for ``cfg.name`` in ``LOSSES`` (the
+    baselines), else ``OCFNetLoss(cfg.loss, depth_bins=cfg.depth_bins)``."""
+    from cam4docc.models.registry import LOSSES
+
+    if cfg.name in LOSSES.names():
+        return LOSSES.get(cfg.name)(cfg)
     return OCFNetLoss(cfg.loss, cfg.depth_bins)

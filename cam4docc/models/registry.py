@@ -42,3 +42,4 @@ VOXEL_ENCODERS: Registry = Registry("voxel encoder")
 PREDICTORS: Registry = Registry("predictor")
 DECODERS: Registry = Registry("decoder")
 MODELS: Registry = Registry("model")
+LOSSES: Registry = Registry("loss")  # by model name; models without an entry use OCFNetLoss

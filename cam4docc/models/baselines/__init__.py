@@ -1,0 +1,10 @@
+"""The baselines of the benchmark, registered by model name (``model.name``) with their losses
+(``cam4docc.models.registry.MODELS`` / ``LOSSES``), so the engine trains and predicts them like
+OCFNet: ``static_world`` (OpenOccupancy-C, present copied to the future) and ``powerbev3d``
+(PowerBEV's BEV forecast lifted along z). Presets: ``configs/baselines/*.yaml``."""
+
+from cam4docc.models.baselines import powerbev, static_world  # noqa: F401  (register the models)
+from cam4docc.models.baselines.powerbev import PowerBEV3D, PowerBEVLoss, bev_targets, lift_bev
+from cam4docc.models.baselines.static_world import StaticWorldLoss, StaticWorldModel
+
+__all__ = ["PowerBEV3D", "PowerBEVLoss", "StaticWorldLoss", "StaticWorldModel", "bev_targets", "lift_bev"]

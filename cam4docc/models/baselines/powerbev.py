@@ -1,0 +1,263 @@
+"""PowerBEV-3D (paper, "Baselines" c; "Baseline setups"): BEV instance prediction in the
+PowerBEV manner, lifted to 3D along z.
+
+BEV forecast: image encoder -> LSS lifting (OCFNet's parts) -> past volumes warped into the
+present frame -> summed over z to BEV features (LSS's BEV pooling) -> 6-DoF pose channels ->
+per stream (segmentation, flow) a temporal 2D model: a ResNet-18-style encoder, PowerBEV's
+multi-scale residual predictor (time Np + 1 -> Nf + 1), an FPN decoder -> per-frame heads: BEV
+segmentation (2 classes: background, GMO) and 2D backward centripetal flow (x, y). The 2D convs
+are OCFNet's 3D parts with kernels (3, 3, 1) on a one-voxel-high volume, i.e. exactly 2D convs.
+
+Lifting to 3D (``cfg.bev``): a model voxel is in the height band when its centre lies within
+[z_low, z_high]; in the band the GMO-vs-background margin is the BEV cell's, outside it the
+negated absolute margin (so trilinear upsampling to the full grid puts the top and bottom of a
+predicted GMO column exactly on the band's model-voxel faces), and GSO is never predicted
+(PowerBEV-3D is scored on GMO only, as the paper does). The 3D flow is the BEV flow in x, y, and
+in z points at the band's centre: the centre of the lifted object column, so it is the 3D
+backward centripetal flow of the lifted forecast.
+
+Loss (``PowerBEVLoss``): on BEV-projected targets (a BEV cell is GMO if any voxel of its column
+is GMO, ignored if every voxel is ignored; its 2D flow is the mean x, y flow of the column's
+GMO voxels), mean over t of (w_occ CE_t + w_flow smooth-L1_t), plus w_depth x OCFNet's depth
+loss (PowerBEV has none: the preset sets it to 0).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cam4docc import io
+from cam4docc.config import ConfigError
+from cam4docc.models.config import ModelConfig
+from cam4docc.models.decoder import FrameHead
+from cam4docc.models.image_encoder import build_image_encoder
+from cam4docc.models.lifting import LiftSplat, full_precision
+from cam4docc.models.losses import OCFNetLoss
+from cam4docc.models.ocfnet import POSE_CHANNELS, check_batch
+from cam4docc.models.prediction import ResidualPredictor
+from cam4docc.models.registry import LOSSES, MODELS
+from cam4docc.models.voxel_encoder import BasicBlock3d, conv_bn_relu_3d
+from cam4docc.models.warp import grid_sample_flops, warp_to_present
+
+#: Kernel of every spatial conv of the BEV model: 3 x 3 in x, y; 1 in the singleton z.
+BEV_KERNEL = (3, 3, 1)
+BEV_CLASSES = 2  # background, GMO
+
+
+def height_band(cfg: ModelConfig) -> torch.Tensor:
+    """Bool ``Z'``: the model voxels whose centre lies within [bev.z_low, bev.z_high] (metres).
+    ConfigError if none does (the band is thinner than a model voxel)."""
+    grid = cfg.voxel_grid()
+    centres = grid.lower[2] + (torch.arange(grid.shape[2], dtype=torch.float64) + 0.5) * grid.voxel_size
+    band = (centres >= cfg.bev.z_low) & (centres <= cfg.bev.z_high)
+    if not bool(band.any()):
+        raise ConfigError(
+            f"model.bev: no model voxel centre (z = {[round(float(c), 3) for c in centres]} m) lies in the "
+            f"height band [{cfg.bev.z_low}, {cfg.bev.z_high}]; widen it or use a smaller voxel_factor"
+        )
+    return band
+
+
+class BEVEncoder(nn.Module):
+    """``B x Cin x X x Y x 1`` -> four scales ``B x C_i x X_i x Y_i x 1``: a 3 x 3 stem and four
+    stages of two basic blocks (ResNet-18), stage i strided by ``strides[i]`` in x and y."""
+
+    def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...]):
+        super().__init__()
+        self.stem = conv_bn_relu_3d(in_channels, channels[0], BEV_KERNEL)
+        stages, previous = [], channels[0]
+        for width, stride in zip(channels, strides):
+            # stride 2 on the singleton z (kernel 1, no padding) keeps it 1
+            stages.append(nn.Sequential(BasicBlock3d(previous, width, stride, BEV_KERNEL),
+                                        BasicBlock3d(width, width, 1, BEV_KERNEL)))
+            previous = width
+        self.stages = nn.ModuleList(stages)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(x)
+        scales = []
+        for stage in self.stages:
+            x = stage(x)
+            scales.append(x)
+        return scales
+
+
+class BEVDecoder(nn.Module):
+    """Scales ``B x b_i x X_i x Y_i x 1`` (finest first) -> ``B x out x X_0 x Y_0 x 1``: the
+    coarsest projected 1 x 1, each finer one concatenated with the upsampled result and fused
+    by a 3 x 3 conv (an FPN, top-down)."""
+
+    def __init__(self, in_channels: tuple[int, ...], out_channels: int):
+        super().__init__()
+        self.lateral = conv_bn_relu_3d(in_channels[-1], out_channels, 1)
+        self.fuse = nn.ModuleList([conv_bn_relu_3d(c + out_channels, out_channels, BEV_KERNEL) for c in in_channels[:-1]])
+
+    def forward(self, scales: list[torch.Tensor]) -> torch.Tensor:
+        x = self.lateral(scales[-1])
+        for fuse, skip in zip(reversed(self.fuse), reversed(scales[:-1])):
+            x = F.interpolate(x, size=skip.shape[2:], mode="trilinear", align_corners=False)
+            x = fuse(torch.cat([skip, x], dim=1))
+        return x
+
+
+class BEVStream(nn.Module):
+    """PowerBEV's temporal model: ``B x T_in c x X x Y x 1`` -> ``B x (Nf+1) c_dec x X x Y x 1``."""
+
+    def __init__(self, cfg: ModelConfig, in_channels: int):
+        super().__init__()
+        c = cfg.voxel_channels_per_frame
+        encoded = tuple(cfg.num_input_frames * ci for ci in c)
+        forecast = tuple(cfg.num_output_frames * ci for ci in c)
+        self.encoder = BEVEncoder(in_channels, encoded, tuple(cfg.voxel_encoder_strides))
+        self.predictor = ResidualPredictor(encoded, forecast, tuple(cfg.predictor_blocks), BEV_KERNEL)
+        self.decoder = BEVDecoder(forecast, cfg.num_output_frames * cfg.decoder_channels_per_frame)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self.predictor(self.encoder(x)))
+
+
+def lift_bev(bev_logits: torch.Tensor, bev_flow: torch.Tensor, band: torch.Tensor, num_classes: int,
+             band_centre_offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """BEV logits ``B x T x 2 x X x Y`` and flow ``B x T x 2 x X x Y`` (model-voxel units) ->
+    3D ``occupancy_logits`` ``B x T x C x X x Y x Z`` and ``flow`` ``B x T x 3 x X x Y x Z``.
+
+    ``band`` bool ``Z`` (the height band), ``band_centre_offset`` float ``Z``: band centre minus
+    voxel centre, model voxels (the z flow). Free logits are 0, GMO logits the BEV margin m in
+    the band and -|m| outside it, GSO logits (C = 3) -|m| - 1 (never the largest)."""
+    margin = (bev_logits[:, :, 1] - bev_logits[:, :, 0])[..., None]  # B x T x X x Y x 1
+    nz = band.shape[0]
+    gmo = torch.where(band, margin, -margin.abs())  # broadcast over z: B x T x X x Y x Z
+    logits = [torch.zeros_like(gmo), gmo]
+    if num_classes > 2:
+        logits += [-margin.abs().expand_as(gmo) - 1.0] * (num_classes - 2)
+    occupancy = torch.stack(logits, dim=2)
+    z = band_centre_offset.to(bev_flow.dtype).expand(*bev_flow.shape[:2], 1, *bev_flow.shape[3:], nz)
+    flow = torch.cat([bev_flow[..., None].expand(-1, -1, -1, -1, -1, nz), z], dim=2)
+    return occupancy, flow
+
+
+class PowerBEV3D(nn.Module):
+    """``forward(batch) -> outputs`` (the ``cam4docc.models`` contract, plus ``bev_logits``
+    ``B x (Nf+1) x 2 x X' x Y'`` and ``bev_flow`` ``B x (Nf+1) x 2 x X' x Y'`` for the loss)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.grid = cfg.voxel_grid()
+        band = height_band(cfg)
+        centres = torch.arange(self.grid.shape[2], dtype=torch.float32)  # model-voxel index = position
+        self.register_buffer("band", band, persistent=False)
+        self.register_buffer("band_centre_offset", centres[band].mean() - centres, persistent=False)
+        self.image_encoder = build_image_encoder(cfg)
+        self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
+        per_frame = cfg.context_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
+        in_channels = cfg.num_input_frames * per_frame
+        self.segmentation_stream = BEVStream(cfg, in_channels)
+        self.flow_stream = BEVStream(cfg, in_channels) if cfg.separate_flow_stream else None
+        frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
+        self.segmentation_head = FrameHead(frames, channels, BEV_CLASSES)
+        self.flow_head = FrameHead(frames, channels, 2)
+        if cfg.occupancy_prior is not None:
+            prior = torch.tensor(cfg.occupancy_prior[:BEV_CLASSES], dtype=torch.float32)
+            with torch.no_grad():
+                self.segmentation_head.out.bias.copy_((prior / prior.sum()).log())
+
+    def bev_features(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Motion-aware BEV features ``B x T_in (c + 6) x X' x Y' x 1`` and t = 0 depth logits
+        ``B x N x D x h x w``."""
+        cfg = self.cfg
+        batch_size = check_batch(cfg, batch)
+        images = batch["images"]
+        t_in, n = images.shape[1], images.shape[2]
+        features = self.image_encoder(images.flatten(0, 2))
+        volumes, depth_logits = self.lifting(
+            features, batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), batch_size * t_in
+        )
+        volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
+        with full_precision(images.device):
+            if cfg.warp_past and t_in > 1:
+                past = warp_to_present(
+                    volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid
+                )
+                volumes = torch.cat([past.view(batch_size, t_in - 1, *past.shape[1:]), volumes[:, -1:]], dim=1)
+            bev = volumes.sum(dim=-1)  # B x T_in x c x X' x Y': LSS's BEV pooling over the column
+        if cfg.pose_channels:
+            pose = batch["relative_pose"].to(bev.dtype)[..., None, None]
+            bev = torch.cat([bev, pose.expand(-1, -1, -1, *bev.shape[3:])], dim=2)
+        depth_logits = depth_logits.view(batch_size, t_in, n, *depth_logits.shape[1:])[:, -1]
+        return bev.flatten(1, 2)[..., None], depth_logits
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        x, depth_logits = self.bev_features(batch)
+        segmentation = self.segmentation_stream(x)
+        flow = self.flow_stream(x) if self.flow_stream is not None else segmentation
+        bev_logits = self.segmentation_head(segmentation)[..., 0]  # B x T x 2 x X' x Y'
+        bev_flow = self.flow_head(flow)[..., 0]
+        occupancy, flow_3d = lift_bev(bev_logits, bev_flow, self.band, self.cfg.num_classes, self.band_centre_offset)
+        return {"occupancy_logits": occupancy, "flow": flow_3d, "depth_logits": depth_logits,
+                "bev_logits": bev_logits, "bev_flow": bev_flow}
+
+    def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
+        """Analytic FLOPs torch's counter skips (lifting, the warp)."""
+        cfg = self.cfg
+        flops = self.lifting.analytic_flops(batch_size * cfg.num_input_frames * len(cfg.cameras))
+        if cfg.warp_past and cfg.num_past > 0:
+            flops["warp_grid_sample"] = grid_sample_flops((batch_size * cfg.num_past, cfg.context_channels, *self.grid.shape))
+        return flops
+
+
+def bev_targets(labels: torch.Tensor, flow: torch.Tensor, flow_mask: torch.Tensor,
+                ignore_index: int = io.IGNORE) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """3D targets at model resolution -> BEV targets.
+
+    labels ``B x T x X x Y x Z`` (int, ``ignore_index`` ignored), flow ``B x T x 3 x X x Y x Z``
+    (model-voxel units), flow_mask ``B x T x X x Y x Z`` -> BEV labels ``B x T x X x Y`` (1 if
+    any voxel of the column is GMO, ``ignore_index`` if all are ignored, else 0), BEV flow
+    ``B x T x 2 x X x Y`` (mean x, y flow over the column's masked voxels; 0 elsewhere) and BEV
+    flow mask ``B x T x X x Y``. Flow off the mask is never read."""
+    gmo = (labels == io.GMO).any(dim=-1)
+    ignored = (labels == ignore_index).all(dim=-1)
+    bev_labels = torch.where(gmo, torch.ones_like(labels[..., 0]),
+                             torch.where(ignored, torch.full_like(labels[..., 0], ignore_index),
+                                         torch.zeros_like(labels[..., 0])))
+    mask = flow_mask.bool()
+    count = mask.sum(dim=-1)
+    planar = torch.where(mask[:, :, None], flow[:, :, :2].float(), torch.zeros((), device=flow.device))
+    bev_flow = planar.sum(dim=-1) / count[:, :, None].clamp_min(1)
+    return bev_labels.long(), bev_flow, count > 0
+
+
+class PowerBEVLoss(nn.Module):
+    """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth"}`` on BEV-projected
+    targets (see the module docstring); occupancy is the BEV segmentation CE."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.terms = OCFNetLoss(cfg.loss, cfg.depth_bins)
+
+    def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
+        cfg = self.terms.cfg
+        for key in ("labels", "flow", "flow_mask"):
+            if key not in batch:
+                raise ValueError(f"loss: batch has no {key!r}")
+        labels, flow, mask = bev_targets(batch["labels"], batch["flow"], batch["flow_mask"], cfg.ignore_index)
+        occupancy = self.terms.occupancy_loss(outputs["bev_logits"][..., None], labels[..., None])
+        flow_term = self.terms.flow_loss(outputs["bev_flow"][..., None], flow[..., None], mask[..., None])
+        if cfg.depth_weight > 0:
+            depth = self.terms.depth_loss(outputs["depth_logits"], batch["depth"])
+        else:
+            depth = occupancy.new_zeros(())
+        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow_term).mean() + cfg.depth_weight * depth
+        return {"total": total, "occupancy": occupancy.mean(), "flow": flow_term.mean(), "depth": depth}
+
+
+@MODELS.register("powerbev3d")
+def _powerbev3d(cfg: ModelConfig) -> nn.Module:
+    return PowerBEV3D(cfg)
+
+
+@LOSSES.register("powerbev3d")
+def _powerbev3d_loss(cfg: ModelConfig) -> nn.Module:
+    return PowerBEVLoss(cfg)

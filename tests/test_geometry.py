@@ -243,3 +243,21 @@ def test_matrices_to_quaternions_matches_matrix_to_quaternion():
         expected = g.matrix_to_quaternion(rotation)
         assert np.allclose(q, expected, atol=1e-9) or np.allclose(q, -expected, atol=1e-9) and abs(q[0]) < 1e-9
     assert g.matrices_to_quaternions(np.zeros((0, 3, 3))).shape == (0, 4)
+
+
+def test_range_image_pixels_invert_directions_and_follow_the_layout():
+    import torch
+
+    shape, fov = (8, 32), (-25.0, 15.0)
+    directions = geo.torch_range_image_directions(shape, fov)
+    ranges = torch.rand(shape) * 50 + 1
+    row, column, distance, inside = geo.torch_range_image_pixels(directions * ranges[..., None], shape, fov)
+    rows, columns = torch.meshgrid(torch.arange(shape[0]), torch.arange(shape[1]), indexing="ij")
+    assert bool(inside.all())
+    np.testing.assert_array_equal(row.numpy(), rows.numpy())
+    np.testing.assert_array_equal(column.numpy(), columns.numpy())
+    np.testing.assert_allclose(distance.numpy(), ranges.numpy(), rtol=1e-5)
+    # x forward lands mid-image; straight up / down and the origin are outside the field of view
+    points = torch.tensor([[10.0, 0.0, 0.0], [0.0, 0.0, 5.0], [0.0, 0.0, -5.0], [0.0, 0.0, 0.0]])
+    row, column, _, inside = geo.torch_range_image_pixels(points, shape, fov)
+    assert int(column[0]) == shape[1] // 2 and inside.tolist() == [True, False, False, False]

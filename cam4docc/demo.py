@@ -306,8 +306,8 @@ def report_markdown(config: DemoConfig, record: dict[str, Any], tables: str) -> 
                      f"{run.get('train_s', '--')} | {run.get('predict_s_per_sequence', '--')} |")
         if run["status"] == "failed":
             lines.append(f"|  | | {run['error'][:200]} | | | |")
-    shared = sorted({(run["task"], scored) for run in record["runs"] for scored in run.get("scored_tasks", [])
-                     if scored != run["task"]})
+    shared = sorted({(run["task"], scored) for run in record["runs"] if run["status"] != "failed"
+                     for scored in run.get("scored_tasks", []) if scored != run["task"]})
     if shared:
         lines += ["", "Scored on another task's model (its GMO output; GSO counts as rest): "
                   + ", ".join(f"task {scored} from the task-{task} model" for task, scored in shared) + "."]

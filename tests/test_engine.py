@@ -146,6 +146,15 @@ def test_num_classes_follows_task_and_bad_values_fail():
         load_experiment(None, ["trainer.nonfinite=skip", "trainer.precision=16-mixed"])
 
 
+@pytest.mark.parametrize("preset", ["paper", "tiny", "efficient"])
+def test_experiment_presets_load(preset):
+    config = load_experiment(preset, ["task=4"])
+    assert config.model.num_classes == 3 and config.optim.weight_decay == pytest.approx(0.01)
+    if preset != "tiny":
+        assert config.optim.lr == pytest.approx(3e-4) and config.trainer.max_epochs == 15
+        assert config.trainer.precision == "bf16-mixed" and config.data.resize_jitter == (-0.06, 0.11)
+
+
 def test_backbone_parameters_get_a_tenth_of_the_lr():
     config = engine_config("optim.backbone_prefix=image_encoder")
     module = OCFNetModule(config, ContractModel(config), ContractLoss())

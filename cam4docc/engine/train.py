@@ -148,7 +148,9 @@ def train(
     started = time.time()
     status = "finished"
     try:
-        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path)
+        # weights_only=True: our checkpoints hold only tensors and plain values, and resuming
+        # never unpickles code from a file
+        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True if ckpt_path else None)
     except NonFiniteLossError as error:
         _write_result(trainer, module, out, "nonfinite", started, message=str(error))
         raise
@@ -157,7 +159,7 @@ def train(
     elif _time_is_up(trainer):
         status = "time_limit"
     last = checkpoint_dir / "last.ckpt"
-    trainer.save_checkpoint(last)  # the newest state, also after a time-limited stop mid-epoch
+    trainer.save_checkpoint(last, weights_only=False)  # the full newest state, also after a stop mid-epoch
     return _write_result(trainer, module, out, status, started, checkpoint=str(last))
 
 

@@ -16,3 +16,4 @@ trainer:
   devices: 1
   logger: csv
   log_every_n_steps: 5
+  precise_bn_batches: 4   # small data, batch 1: recompute BatchNorm statistics each epoch

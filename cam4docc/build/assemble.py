@@ -127,23 +127,27 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
         scene_name=scene.name,
         frames=[_frame_meta(frame, t - window.num_past, lidar_from_global) for t, frame in enumerate(frames)],
         instances=[
-            InstanceMeta(
-                i.id, i.track.instance_token, i.track.category, i.track.gmo_class, i.first_t, i.last_t,
-                boxes=_boxes_meta(i.boxes),
-            )
-            for i in instances
+            InstanceMeta(i.id, i.track.instance_token, i.track.category, i.track.gmo_class, i.first_t, i.last_t, boxes)
+            for i, boxes in zip(instances, _boxes_meta(instances))
         ],
     )
     return BuiltSequence(meta, gmo, centres, fine, stats)
 
 
-def _boxes_meta(boxes: dict) -> list[dict]:
-    """Present-frame boxes as InstanceMeta stores them (0.1 mm / 1e-6 precision keeps the JSON small)."""
-    ts = sorted(boxes)
-    centres = np.round(np.stack([boxes[t].centre for t in ts]), 4).tolist()
-    sizes = np.round(np.stack([boxes[t].size for t in ts]), 4).tolist()
-    rotations = np.round(geometry.matrices_to_quaternions(np.stack([boxes[t].rotation for t in ts])), 6).tolist()
-    return [{"t": t, "centre": c, "size": s, "rotation": r} for t, c, s, r in zip(ts, centres, sizes, rotations)]
+def _boxes_meta(instances: list) -> list[list[dict]]:
+    """Each instance's present-frame boxes as InstanceMeta stores them, one quaternion
+    conversion for all (0.1 mm / 1e-6 precision keeps the JSON small)."""
+    keys = [(n, t) for n, instance in enumerate(instances) for t in sorted(instance.boxes)]
+    if not keys:
+        return [[] for _ in instances]
+    boxes = [instances[n].boxes[t] for n, t in keys]
+    centres = np.round(np.stack([b.centre for b in boxes]), 4).tolist()
+    sizes = np.round(np.stack([b.size for b in boxes]), 4).tolist()
+    rotations = np.round(geometry.matrices_to_quaternions(np.stack([b.rotation for b in boxes])), 6).tolist()
+    result: list[list[dict]] = [[] for _ in instances]
+    for (n, t), centre, size, rotation in zip(keys, centres, sizes, rotations):
+        result[n].append({"t": t, "centre": centre, "size": size, "rotation": rotation})
+    return result
 
 
 def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) -> FrameMeta:

@@ -68,6 +68,45 @@ class BEVConfig:
             raise ConfigError(f"model.bev: need z_low < z_high, got {self.z_low}, {self.z_high}")
 
 
+SPC_STAGES = ("depth", "forecast_range", "forecast_chamfer", "segment")
+
+
+@dataclasses.dataclass
+class SPCConfig:
+    """SPC only (``name: spc``, ``cam4docc.models.baselines.spc``): depth -> pseudo points ->
+    range-image forecast -> range-image segmentation -> voxels. ``stage`` picks the part that
+    trains and its loss (the others are frozen); ``init_from`` is the previous stage's
+    checkpoint, loaded at the first training step. Range images are ``range_image`` = (H_r,
+    W_r) pixels over the elevation ``fov_degrees`` (down, up), about the present LIDAR_TOP
+    origin, ranges up to ``max_range`` metres. See docs/baselines.md."""
+
+    stage: str = "depth"
+    init_from: str | None = None
+    point_stride: int = 1  # pseudo points every point_stride feature cells (image / feature_stride)
+    range_image: tuple[int, int] = (32, 1024)
+    fov_degrees: tuple[float, float] = (-25.0, 15.0)
+    max_range: float = 60.0
+    forecast_channels: int = 32
+    segment_channels: int = 32
+    mask_threshold: float = 0.5  # forecast pixels with validity probability above it hold a point
+    mask_weight: float = 1.0  # weight of the validity BCE beside the range / Chamfer loss
+    chamfer_points: int = 2048  # target points per frame for the Chamfer loss (random subset)
+
+    def __post_init__(self) -> None:
+        if self.stage not in SPC_STAGES:
+            raise ConfigError(f"model.spc.stage: {self.stage!r} is not one of {list(SPC_STAGES)}")
+        height, width = self.range_image
+        if height <= 0 or width <= 0 or height % 4 or width % 4:
+            raise ConfigError(f"model.spc.range_image: {list(self.range_image)} must be positive multiples of 4")
+        if not self.fov_degrees[0] < self.fov_degrees[1]:
+            raise ConfigError(f"model.spc.fov_degrees: need down < up, got {list(self.fov_degrees)}")
+        for key in ("point_stride", "forecast_channels", "segment_channels", "chamfer_points"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"model.spc.{key}: must be >= 1, got {getattr(self, key)}")
+        if self.max_range <= 0 or not 0 < self.mask_threshold < 1 or self.mask_weight < 0:
+            raise ConfigError("model.spc: need max_range > 0, 0 < mask_threshold < 1, mask_weight >= 0")
+
+
 @dataclasses.dataclass
 class ModelConfig:
     """OCFNet. Defaults are the paper's configuration (configs/models/paper.yaml)."""
@@ -110,6 +149,7 @@ class ModelConfig:
     #: learning that most voxels are free. None: torch's default init (the paper says nothing).
     occupancy_prior: tuple[float, ...] | None = None
     bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # PowerBEV-3D's height band
+    spc: SPCConfig = dataclasses.field(default_factory=SPCConfig)  # the SPC baseline's stages
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:

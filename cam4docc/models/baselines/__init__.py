@@ -4,6 +4,7 @@ OCFNet: ``static_world`` (OpenOccupancy-C, present copied to the future) and ``p
 (PowerBEV's BEV forecast lifted along z). Presets: ``configs/baselines/*.yaml``."""
 
 from cam4docc.models.baselines import powerbev, static_world  # noqa: F401  (register the models)
+from cam4docc.models.baselines import spc  # noqa: F401  (SPC: depth -> pseudo points -> forecast -> segment)
 from cam4docc.models.baselines.powerbev import PowerBEV3D, PowerBEVLoss, bev_targets, lift_bev
 from cam4docc.models.baselines.static_world import StaticWorldLoss, StaticWorldModel
 

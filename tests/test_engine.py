@@ -238,6 +238,24 @@ def test_nonfinite_loss_skipped_and_counted(tmp_path):
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
 
 
+def test_precise_batch_norm_averages_batch_statistics():
+    from cam4docc.engine.module import recompute_batch_norm_statistics
+
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv3d(2, 3, 1), nn.BatchNorm3d(3), nn.ReLU(), nn.BatchNorm3d(3))
+    batches = [torch.randn(2, 2, 4, 4, 3) * (i + 1) + i for i in range(3)]
+    model.eval()
+    assert recompute_batch_norm_statistics(model, batches, model) == 3
+    assert not model.training and model[1].momentum == 0.1
+    with torch.no_grad():
+        features = [model[0](b) for b in batches]
+    means = torch.stack([f.mean(dim=(0, 2, 3, 4)) for f in features]).mean(0)
+    variances = torch.stack([f.var(dim=(0, 2, 3, 4), unbiased=True) for f in features]).mean(0)
+    torch.testing.assert_close(model[1].running_mean, means)
+    torch.testing.assert_close(model[1].running_var, variances)
+    assert recompute_batch_norm_statistics(nn.Linear(2, 2), batches, lambda b: None) == 0
+
+
 def test_forecast_to_grid_gives_metres_on_predicted_gmo_only():
     from cam4docc.engine.predict import forecast_to_grid
 

@@ -49,9 +49,10 @@ def make_built_root(
         sequence_id = f"scene-{number:04d}_0000"
         frames = []
         for t in range(-num_past, num_future + 1):
-            # ego at x = 0.3 t (global), yawing slightly: present_from_lidar moves it back
+            # ego at x = 0.3 t (global), yawing 0.05 rad per frame; the present pose is the identity,
+            # so present <- frame t equals global <- frame t
             global_from_lidar = make_transform(yaw_to_matrix(0.05 * t), [0.3 * t, 0.0, 0.0])
-            present_from_lidar = invert_transform(make_transform(np.eye(3), [0.0, 0, 0])) @ global_from_lidar
+            present_from_lidar = global_from_lidar
             cameras = []
             for channel in CAMERAS:
                 path = f"samples/{channel}/{sequence_id}_{t + num_past}.png"

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -18,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cam4docc.config import ConfigError
-from cam4docc.engine.config import ExperimentConfig, from_mapping, load_experiment
+from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, cosine_with_warmup, load_checkpoint
 from cam4docc.engine.train import train
 from cam4docc.geometry import VoxelGrid

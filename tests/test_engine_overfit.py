@@ -4,7 +4,6 @@ task-1 IoU on that sequence > 80 % at the full grid, within a fixed number of CP
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from cam4docc import io

@@ -248,8 +248,10 @@ def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, 
         run.update(status=trained["status"], steps=trained["global_step"], epochs=trained["epochs"],
                    train_s=trained["elapsed_s"], checkpoint=trained["checkpoint"])
         say(clock, f"  {name}, task {task}: {trained['global_step']} steps; forecasting {num_val} val sequences")
+        import torch
+
         predicted = predict(trained["checkpoint"], str(built), str(out / "pred" / slug(name) / f"task{task}"),
-                            split="val", workers=0)
+                            split="val", workers=0, device="cuda" if torch.cuda.is_available() else "cpu")
         run.update(predictions=str(out / "pred" / slug(name) / f"task{task}"),
                    predict_s_per_sequence=round(predicted["seconds_per_sequence"], 3))
         measured.append(predicted["seconds_per_sequence"])

@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pred", help="forecast folder (cam4docc predict output) to show beside the ground truth")
     parser.add_argument("--sequence", action="append", required=True, metavar="ID",
                         help="sequence id to draw (repeat for several)")
-    parser.add_argument("--task", type=int, default=defaults.task, choices=(1, 2, 3, 4))
+    parser.add_argument("--task", type=int, default=defaults.task, choices=(1, 2, 3, 4),
+                        help="task whose labels are drawn (default 1; 2-4 need fine labels)")
     parser.add_argument("--out", default="viz", help="output folder (default: ./viz)")
     parser.add_argument("--gif", action="store_true", help="also write an animated GIF of t = 0..Nf")
     parser.add_argument("--no-cameras", action="store_true", help="leave the camera images out")

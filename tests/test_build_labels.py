@@ -276,3 +276,16 @@ def test_no_past_frames_flow_at_present_points_to_own_centre(tmp_path):
     io.write_sequence(tmp_path, built.meta, built.gmo, built.centres, None)
     index, flow = io.read_flow(tmp_path, built.meta.sequence_id)[0]
     np.testing.assert_allclose(flow, -GRID.index_to_centre(index), atol=1e-5)  # centre at t = 0 is the origin
+
+
+def test_frames_to_sparse_equals_from_frames():
+    from cam4docc.build.voxelise import frames_to_sparse
+    from cam4docc.io.sparse import SparseFrames
+
+    rng = np.random.default_rng(5)
+    frames = [(np.unique(rng.integers(0, GRID.num_voxels, n)), None) for n in (0, 7, 50)]
+    frames = [(f, {"instance": rng.integers(1, 9, len(f)).astype(np.uint16)}) for f, _ in frames]
+    fast, slow = frames_to_sparse(GRID.shape, frames), SparseFrames.from_frames(GRID.shape, frames)
+    np.testing.assert_array_equal(fast.offsets, slow.offsets)
+    np.testing.assert_array_equal(fast.index, slow.index)
+    np.testing.assert_array_equal(fast.values["instance"], slow.values["instance"])

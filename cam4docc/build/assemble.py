@@ -21,6 +21,7 @@ from cam4docc.build.sequences import Window
 from cam4docc.build.voxelise import (
     OccupancyError,
     assign_fine_instances,
+    frames_to_sparse,
     gmo_labels,
     load_occupancy,
     occupancy_to_present,
@@ -115,9 +116,9 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
             flat, cls = occupancy_to_present(grid, points, cls, present_from_lidar)
             cls, instance = assign_fine_instances(grid, flat, cls, instances, t, config.fine_instance_margin)
             fine_frames.append((flat, {"cls": cls, "instance": instance}))
-        fine = SparseFrames.from_frames(grid.shape, fine_frames)
-        values, counts = np.unique(fine.values["cls"], return_counts=True)
-        stats.update({f"voxels/fine_{OCC_CLASS_NAMES[int(v)]}": int(n) for v, n in zip(values, counts)})
+        fine = frames_to_sparse(grid.shape, fine_frames)
+        counts = np.bincount(fine.values["cls"], minlength=256)
+        stats.update({f"voxels/fine_{OCC_CLASS_NAMES[int(v)]}": int(counts[v]) for v in np.flatnonzero(counts)})
         stats["voxels/fine_gmo_assigned"] += int(np.count_nonzero(fine.values["instance"]))
 
     meta = SequenceMeta(

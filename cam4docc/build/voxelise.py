@@ -28,6 +28,16 @@ class OccupancyError(ValueError):
     """A nuScenes-Occupancy file is missing or malformed; the message names the file."""
 
 
+def frames_to_sparse(shape: tuple[int, int, int], frames: list[tuple[np.ndarray, dict[str, np.ndarray]]]) -> SparseFrames:
+    """``SparseFrames.from_frames`` for frames whose flat indices are already sorted and unique
+    (as every function here returns them), without sorting them again."""
+    names = sorted(frames[0][1]) if frames else []
+    offsets = np.cumsum([0] + [len(index) for index, _ in frames]).astype(np.int64)
+    index = np.concatenate([f[0] for f in frames]).astype(np.int64) if frames else np.zeros(0, np.int64)
+    values = {name: np.concatenate([f[1][name] for f in frames]) for name in names}
+    return SparseFrames(tuple(int(v) for v in shape), offsets, index, values)
+
+
 # --------------------------------------------------------------------------- inflated GMO
 def voxelise_boxes(
     grid: geometry.VoxelGrid, boxes: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]], mode: str = "oriented"
@@ -97,7 +107,7 @@ def gmo_labels(
             boxes = [(i.id, i.boxes[t].centre, i.boxes[t].size, i.boxes[t].rotation) for i in labelled]
             flat, ids = voxelise_boxes(grid, boxes, box_mode)
             frames.append((flat, {"instance": ids}))
-    return SparseFrames.from_frames(grid.shape, frames), centres
+    return frames_to_sparse(grid.shape, frames), centres
 
 
 # --------------------------------------------------------------------------- fine labels

@@ -10,8 +10,9 @@ are OCFNet's 3D parts with kernels (3, 3, 1) on a one-voxel-high volume, i.e. ex
 
 Lifting to 3D (``cfg.bev``): a model voxel is in the height band when its centre lies within
 [z_low, z_high]; in the band the GMO-vs-background margin is the BEV cell's, outside it the
-negated absolute margin (so trilinear upsampling to the full grid puts the top and bottom of a
-predicted GMO column exactly on the band's model-voxel faces), and GSO is never predicted
+negated absolute margin: after trilinear upsampling to the full grid no voxel outside the
+band's model voxels is GMO, and a column inside a predicted GMO region fills them exactly (at
+the region's x, y edges it is shorter, as interpolation mixes in background). GSO is never predicted
 (PowerBEV-3D is scored on GMO only, as the paper does). The 3D flow is the BEV flow in x, y, and
 in z points at the band's centre: the centre of the lifted object column, so it is the 3D
 backward centripetal flow of the lifted forecast.

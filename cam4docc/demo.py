@@ -31,9 +31,11 @@ DEFAULT_LEARNED = (("OCFNet (tiny)", "tiny"),)
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
 OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
 OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
-#: A learned forecast (network, full-grid upsampling, instances) took about this many times a
-#: reference forecast of the same sequence on a 2-core machine; used to budget the first one.
-PREDICT_OVER_REFERENCE = 30.0
+#: A learned forecast (network, full-grid upsampling, instances) took 5-6 times as long as a
+#: reference forecast of the same sequence on a 2-core machine; budget the first one at 8 x.
+PREDICT_OVER_REFERENCE = 8.0
+#: Seconds a training run spends outside its time limit (data set-up, model, checkpoint).
+TRAIN_OVERHEAD_SECONDS = 45.0
 
 
 @dataclasses.dataclass
@@ -234,7 +236,7 @@ def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, 
     # Forecasting costs what the slowest forecast so far cost (or the configured guess) per sequence.
     per_sequence = max(measured) if measured else guess
     reserve = num_val * per_sequence * runs_left + 20.0 * config.figures
-    share_minutes = max((clock.left() - reserve) / runs_left / 60.0, 0.05)
+    share_minutes = max(((clock.left() - reserve) / runs_left - TRAIN_OVERHEAD_SECONDS) / 60.0, 0.05)
     folder = out / "runs" / f"{slug(name)}_task{task}"
     run: dict[str, Any] = {"method": name, "preset": preset, "task": task, "train_minutes": round(share_minutes, 3)}
     overrides = [f"task={task}", f"trainer.max_minutes={share_minutes:.4f}", "trainer.limit_val_batches=0",

@@ -47,7 +47,7 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     report = (out / "report.md").read_text()
     assert "| OCFNet (tiny) | 1 |" in report and "figures/" in report
     figure = next(iter(record["figures"].values()))
-    assert figure["forecaster"] == "OCFNet (tiny)" and all((out / "figures").glob("*.gif"))
+    assert figure["forecaster"] == "OCFNet (tiny)" and len(list((out / "figures").glob("*.gif"))) == 1
     for path in (out / "demo_config.yaml", out / "results" / "ocfnet-tiny_task1.json", figure["figure"], figure["gif"]):
         assert Path(path).is_file()
 

@@ -225,3 +225,16 @@ def test_stages_train_in_order_on_the_synthetic_world_and_predict(built_mini, tm
     assert occupancy.shape == (3 + 2, *shape) and set(np.unique(occupancy)) <= {0, 1, 2}
     scores = evaluate(built_mini, tmp_path / "pred", 3, split="val", allow_missing=True, progress=False)
     assert scores["sequences"] >= 1 and set(scores["IoU_c"]) >= {"GMO", "GSO", "mean"}
+
+
+def test_random_subset_keeps_only_valid_points_and_all_of_them_when_few():
+    from cam4docc.models.baselines.spc import random_subset
+
+    valid = torch.zeros(3, 50, dtype=torch.bool)
+    valid[0, :5] = True  # fewer than k: all kept
+    valid[1] = True  # more than k: k distinct ones
+    chosen_valid, chosen = random_subset(valid, 10)
+    assert chosen.shape == (3, 10)
+    assert sorted(chosen[0][chosen_valid[0]].tolist()) == list(range(5))
+    assert bool(chosen_valid[1].all()) and len(set(chosen[1].tolist())) == 10
+    assert not chosen_valid[2].any()

@@ -204,6 +204,15 @@ def target_points(labels: torch.Tensor, grid: geometry.VoxelGrid) -> tuple[torch
     return centres, (flat > 0) & (flat != IGNORE)
 
 
+def random_subset(valid: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Up to ``k`` of the valid points of each row, uniformly at random: valid ``B x P`` (bool)
+    -> (chosen valid ``B x min(k, P)`` bool, their indices ``B x min(k, P)`` int64); a row with
+    fewer than k valid points keeps all of them (the rest of its picks are invalid)."""
+    score = torch.rand(valid.shape, device=valid.device).masked_fill(~valid, -1.0)
+    chosen = score.topk(min(k, valid.shape[-1]), dim=-1).indices
+    return valid.gather(-1, chosen), chosen
+
+
 class SPCLoss(nn.Module):
     """``loss(outputs, batch) -> {"total", <stage term>}`` for ``cfg.spc.stage``: ``depth``
     (OCFNet's depth loss), ``range`` (L1 on target-valid pixels, metres) + ``mask`` (validity
@@ -238,14 +247,12 @@ class SPCLoss(nn.Module):
         spc = self.spc
         centres, occupied = self.future_targets(batch)
         b, nf = occupied.shape[:2]
-        # a random subset of chamfer_points occupied centres per frame (all of them if fewer)
-        k = min(spc.chamfer_points, occupied.shape[-1])
-        score = torch.rand(occupied.shape, device=occupied.device).masked_fill(~occupied, -1.0)
-        chosen = score.topk(k, dim=-1).indices
-        target = centres[chosen].flatten(0, 1)
-        target_valid = occupied.gather(-1, chosen).flatten(0, 1)
+        target_valid, chosen = random_subset(occupied.flatten(0, 1), spc.chamfer_points)
+        target = centres[chosen]
         forecast = range_image_to_points(outputs["range_forecast"].float(), tuple(spc.fov_degrees)).flatten(0, 1).flatten(1, 2)
         forecast_valid = (torch.sigmoid(outputs["mask_logits"].detach()) > spc.mask_threshold).flatten(0, 1).flatten(1)
+        forecast_valid, picked = random_subset(forecast_valid, spc.chamfer_points)
+        forecast = forecast.gather(1, picked[..., None].expand(-1, -1, 3))
         return chamfer_distance(forecast, forecast_valid, target, target_valid).view(b, nf).mean()
 
     def segment(self, outputs: dict, batch: dict) -> torch.Tensor:

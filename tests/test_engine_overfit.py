@@ -4,6 +4,7 @@ task-1 IoU on that sequence > 80 % at the full grid, within a fixed number of CP
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from cam4docc import io
@@ -48,3 +49,18 @@ def test_tiny_ocfnet_overfits_one_sequence(tmp_path):
         on_box = labels[t].reshape(-1)[flat] == io.GMO
         assert on_box.mean() > 0.8
         assert abs(vectors[on_box, 0].mean() + SPEED) < 0.2
+
+
+def test_tiny_ocfnet_trains_in_bf16_mixed_precision(tmp_path):
+    """bf16 autocast (the paper preset's precision; CPU autocast here) gives finite losses."""
+    root = tmp_path / "built"
+    make_built_root(root, num_sequences=1, grid=ENGINE_GRID, box_size=(1.6, 2.4, 1.6), source_hw=(24, 40))
+    config = load_experiment("tiny", [
+        "model.image_size=[16, 32]", f"model.cameras={list(CAMERAS)}", "model.num_past=1", "model.num_future=2",
+        "model.voxel_factor=2", "model.depth_bins=[0.5, 8.5, 1.0]", "data.workers=0", "trainer.max_steps=2",
+        "trainer.accelerator=cpu", "trainer.devices=1", "trainer.progress_bar=false", "trainer.precision=bf16-mixed",
+        "trainer.log_every_n_steps=1",
+    ])
+    result = train(config, root, tmp_path / "run")
+    assert result["global_step"] == 2 and result["skipped_batches"] == 0
+    assert all(np.isfinite(result["metrics"][k]) for k in ("train/total", "train/occupancy", "train/depth"))

@@ -238,3 +238,14 @@ def test_random_subset_keeps_only_valid_points_and_all_of_them_when_few():
     assert sorted(chosen[0][chosen_valid[0]].tolist()) == list(range(5))
     assert bool(chosen_valid[1].all()) and len(set(chosen[1].tolist())) == 10
     assert not chosen_valid[2].any()
+
+
+def test_bf16_autocast_keeps_ranges_and_points_in_float32():
+    cfg = small_config("model.spc.stage=forecast_chamfer")
+    model, loss = build_model(cfg).train(), build_loss(cfg)
+    batch = random_batch(cfg)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(batch)
+        losses = loss(out, batch)
+    assert out["range_forecast"].dtype == out["segment_points"].dtype == torch.float32
+    assert all(torch.isfinite(v) for v in losses.values())

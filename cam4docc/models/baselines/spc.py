@@ -84,7 +84,7 @@ class SPC(nn.Module):
         s = self.spc.point_stride
         self.register_buffer("pixels", pixels.view(-1, h, w, 2)[0, ::s, ::s].reshape(-1, 2), persistent=False)
         self.register_buffer("bin_centres", depths.view(-1, h, w)[:, 0, 0].clone(), persistent=False)
-        self.register_buffer("initialised", torch.tensor(self.spc.init_from is None))
+        self.register_buffer("initialised", torch.tensor(int(self.spc.init_from is None)))  # int64: DDP broadcasts it
         self.trained = set(STAGE_PARTS[self.spc.stage])
         for name in {p for parts in STAGE_PARTS.values() for p in parts} - self.trained:
             getattr(self, name).requires_grad_(False)
@@ -110,7 +110,7 @@ class SPC(nn.Module):
         state = checkpoint.get("state_dict", checkpoint)
         if any(key.startswith("model.") for key in state):
             state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
-        state["initialised"] = torch.tensor(True)
+        state["initialised"] = torch.tensor(1)
         try:
             self.load_state_dict(state)
         except RuntimeError as error:
@@ -145,7 +145,7 @@ class SPC(nn.Module):
         scale = self.spc.max_range
         x = torch.cat([range_input / scale, (range_input > 0).float()], dim=1)
         with self._grad("forecaster"):
-            out = self.forecaster(x)
+            out = self.forecaster(x).float()  # ranges in float32 also under autocast
         nf = self.cfg.num_future
         return torch.sigmoid(out[:, :nf]) * scale, out[:, nf:]
 

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from cam4docc.cli import UserError
-from cam4docc.engine.evaluate import EvaluationError, evaluate, format_table
+from cam4docc.engine.evaluate import EvaluationError, evaluate, evaluate_methods, format_methods_table, format_table
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.metrics import NORMALISATIONS
 
@@ -13,7 +14,9 @@ from cam4docc.metrics import NORMALISATIONS
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gt", required=True, help="built label root (cam4docc build output, with index.json)")
     parser.add_argument(
-        "--pred", required=True, help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction)"
+        "--pred", required=True, action="append", metavar="[NAME=]DIR",
+        help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction); repeat as NAME=DIR "
+        "to print one row per method (e.g. --pred PowerBEV-3D=p1 --pred OCFNet*=p2 --vpq)",
     )
     parser.add_argument("--task", type=int, required=True, choices=(1, 2, 3, 4), help="evaluation task (paper: 1-4)")
     parser.add_argument("--split", default=None, help="split of the built root to score (e.g. val); default: all")
@@ -39,11 +42,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+def named_predictions(values: list[str]) -> dict[str, str] | None:
+    """``--pred`` values -> {method: folder} when given as NAME=DIR (a value that is an
+    existing folder is a folder, even with '=' in it), None for one plain folder."""
+    values = [values] if isinstance(values, (str, os.PathLike)) else list(values)
+    if len(values) == 1 and ("=" not in values[0] or os.path.isdir(values[0])):
+        return None
+    named: dict[str, str] = {}
+    for value in values:
+        name, sep, folder = value.partition("=")
+        if not sep or not name or not folder or os.path.isdir(value):
+            raise UserError(f"--pred {value!r}: with several --pred, give each as NAME=DIR")
+        if name in named:
+            raise UserError(f"--pred: method {name!r} is given twice")
+        named[name] = folder
+    return named
+
+
 def run(args: argparse.Namespace) -> int:
+    named = named_predictions(args.pred)
+    if named is not None:
+        return run_methods(args, named)
     try:
         result = evaluate(
             args.gt,
-            args.pred,
+            next(iter(args.pred)) if isinstance(args.pred, list) else args.pred,
             args.task,
             vpq=args.vpq,
             split=args.split,
@@ -59,5 +82,22 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(result))
     if args.json:
         atomic_write_json(args.json, result)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def run_methods(args: argparse.Namespace, named: dict[str, str]) -> int:
+    """Several methods over the same ground truth: one table row per method."""
+    try:
+        results = evaluate_methods(
+            args.gt, named, args.task, vpq=args.vpq, split=args.split, allow_missing=args.allow_missing,
+            iou_threshold=args.vpq_threshold, vpq_normalisation=args.vpq_normalisation,
+            vpq_consistency=args.vpq_consistency, progress=not args.no_progress, workers=args.workers,
+        )
+    except EvaluationError as error:
+        raise UserError(str(error)) from None
+    print(format_methods_table(results))
+    if args.json:
+        atomic_write_json(args.json, {"task": args.task, "methods": results})
         print(f"wrote {args.json}")
     return 0

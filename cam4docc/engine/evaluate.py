@@ -244,3 +244,35 @@ def format_table(result: dict[str, Any]) -> str:
         f"undefined per-class step IoUs (class absent in ground truth and prediction): {result.get('undefined', 0)}",
     ]
     return "\n".join(lines)
+
+
+def evaluate_methods(gt_root: str | os.PathLike, predictions: dict[str, str | os.PathLike], task: int,
+                     **options: Any) -> dict[str, dict[str, Any]]:
+    """``evaluate`` of several methods' forecasts over the same built root: ``predictions``
+    maps a method name (a table row, e.g. "PowerBEV-3D", "OCFNet*") to its prediction folder;
+    ``options`` are ``evaluate``'s. Returns {name: result}, in the given order."""
+    if not predictions:
+        raise EvaluationError("no prediction folders to evaluate")
+    return {name: evaluate(gt_root, folder, task, **options) for name, folder in predictions.items()}
+
+
+def format_methods_table(results: dict[str, dict[str, Any]]) -> str:
+    """One row per method (values in percent): IoU_c, IoU_f, IoU~_f of each class and, when
+    computed, VPQ; the paper's instance-prediction table is the VPQ column (task 1)."""
+    first = next(iter(results.values()))
+    names = list(first["IoU_c"])
+    columns = [f"{metric} {name}" for name in names for metric in ("IoU_c", "IoU_f", "IoU~_f")]
+    with_vpq = any("VPQ" in result for result in results.values())
+    columns += ["VPQ"] if with_vpq else []
+    width = max(6, *(len(method) for method in results))
+    header = f"{'method':<{width}}  " + "  ".join(f"{c:>{max(8, len(c))}}" for c in columns)
+    lines = [f"Task {first['task']} ({TASK_TITLES.get(first['task'], '')}): {first['sequences']} sequences",
+             header, "-" * len(header)]
+    for method, result in results.items():
+        cells = []
+        for name in names:
+            cells += [_cell(result[key].get(name)) for key in ("IoU_c", "IoU_f", "wIoU_f")]
+        if with_vpq:
+            cells.append(_cell(result.get("VPQ")))
+        lines.append(f"{method:<{width}}  " + "  ".join(f"{v:>{max(8, len(c))}}" for v, c in zip(cells, columns)))
+    return "\n".join(lines)

@@ -74,8 +74,8 @@ def test_models_and_losses_are_registered_by_name():
 def test_height_band_is_the_voxels_whose_centre_is_inside():
     # paper resolution 0.8 m: centres -4.6 ... 2.6; the default band [-1.84, 0.36] keeps -1.4, -0.6, 0.2
     paper = load_experiment("ocfnet/paper", ["model.name=powerbev3d"]).model
-    assert height_band(paper).nonzero().flatten().tolist() == [4, 5, 6]
-    assert height_band(tiny("powerbev3d").model).nonzero().flatten().tolist() == [2]  # 1.6 m: centre -1.0
+    assert np.flatnonzero(height_band(paper)).tolist() == [4, 5, 6]
+    assert np.flatnonzero(height_band(tiny("powerbev3d").model)).tolist() == [2]  # 1.6 m: centre -1.0
 
 
 # --------------------------------------------------------------------------- static world
@@ -183,7 +183,7 @@ def test_powerbev_contract_and_bev_loss(task):
     assert out["bev_logits"].shape == (2, cfg.num_output_frames, 2, *grid[:2])
     predicted = out["occupancy_logits"].argmax(2)
     assert not (predicted == io.GSO).any()
-    assert not ((predicted == io.GMO) & ~height_band(cfg)).any()
+    assert not ((predicted == io.GMO) & ~torch.as_tensor(height_band(cfg))).any()
     losses = build_loss(cfg)(out, batch)
     labels, flow, mask = bev_targets(batch["labels"], batch["flow"], batch["flow_mask"])
     reference = OCFNetLoss(cfg.loss, cfg.depth_bins)

@@ -25,6 +25,7 @@ loss (PowerBEV has none: the preset sets it to 0).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -47,13 +48,14 @@ BEV_KERNEL = (3, 3, 1)
 BEV_CLASSES = 2  # background, GMO
 
 
-def height_band(cfg: ModelConfig) -> torch.Tensor:
+def height_band(cfg: ModelConfig) -> np.ndarray:
     """Bool ``Z'``: the model voxels whose centre lies within [bev.z_low, bev.z_high] (metres).
-    ConfigError if none does (the band is thinner than a model voxel)."""
+    ConfigError if none does (the band is thinner than a model voxel). NumPy, so that models
+    built on the meta device (FLOP counting) can decide it too."""
     grid = cfg.voxel_grid()
-    centres = grid.lower[2] + (torch.arange(grid.shape[2], dtype=torch.float64) + 0.5) * grid.voxel_size
+    centres = grid.lower[2] + (np.arange(grid.shape[2], dtype=np.float64) + 0.5) * grid.voxel_size
     band = (centres >= cfg.bev.z_low) & (centres <= cfg.bev.z_high)
-    if not bool(band.any()):
+    if not band.any():
         raise ConfigError(
             f"model.bev: no model voxel centre (z = {[round(float(c), 3) for c in centres]} m) lies in the "
             f"height band [{cfg.bev.z_low}, {cfg.bev.z_high}]; widen it or use a smaller voxel_factor"
@@ -148,9 +150,9 @@ class PowerBEV3D(nn.Module):
         self.cfg = cfg
         self.grid = cfg.voxel_grid()
         band = height_band(cfg)
-        centres = torch.arange(self.grid.shape[2], dtype=torch.float32)  # model-voxel index = position
-        self.register_buffer("band", band, persistent=False)
-        self.register_buffer("band_centre_offset", centres[band].mean() - centres, persistent=False)
+        centres = np.arange(self.grid.shape[2], dtype=np.float32)  # model-voxel index = position
+        self.register_buffer("band", torch.as_tensor(band), persistent=False)
+        self.register_buffer("band_centre_offset", torch.as_tensor(centres[band].mean() - centres), persistent=False)
         self.image_encoder = build_image_encoder(cfg)
         self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
         per_frame = cfg.context_channels + (POSE_CHANNELS if cfg.pose_channels else 0)

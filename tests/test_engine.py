@@ -276,6 +276,38 @@ def test_forecast_to_grid_gives_metres_on_predicted_gmo_only():
     assert none is None and np.array_equal(occupancy_only, occupancy)
 
 
+class InfiniteGradient(torch.autograd.Function):
+    """Identity forward, infinite gradient backward: a finite loss with an overflowing gradient."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return torch.full_like(grad, float("inf"))
+
+
+class OverflowLoss(ContractLoss):
+    def forward(self, outputs, batch):
+        losses = super().forward(outputs, batch)
+        losses["total"] = losses["total"] + InfiniteGradient.apply(outputs["occupancy_logits"].sum()) * 0
+        return losses
+
+
+def test_nonfinite_gradient_stops_or_is_skipped(root, tmp_path):
+    config = engine_config("trainer.max_epochs=2")
+    torch.manual_seed(0)
+    with pytest.raises(NonFiniteLossError, match=r"gradient norm .*step 0 .*scene-0000_0000"):
+        train(config, root, tmp_path / "stop", model=ContractModel(config), loss=OverflowLoss())
+    skip = engine_config("trainer.max_epochs=2", "trainer.nonfinite=skip")
+    model = ContractModel(skip)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    result = train(skip, root, tmp_path / "skip", model=model, loss=OverflowLoss())
+    assert result["skipped_batches"] == 2
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
 # --------------------------------------------------------------------------- wall clock and CLI
 def test_max_minutes_stops_training(root, tmp_path):
     config = engine_config("trainer.max_epochs=100000", "trainer.max_minutes=0.02")

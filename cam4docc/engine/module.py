@@ -93,11 +93,34 @@ class OCFNetModule(L.LightningModule):
             self.skipped_batches += 1
             self.log("train/skipped_batches", float(self.skipped_batches), rank_zero_only=True)
             return None  # Lightning skips backward and the optimizer update
+        self._sequence_ids = list(batch["sequence_id"])
         batch_size = len(batch["sequence_id"])
         for name, value in losses.items():
             if torch.is_tensor(value) and value.numel() == 1:
                 self.log(f"train/{name}", value.detach(), batch_size=batch_size, prog_bar=name == "total")
         return total
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        """A finite loss can still give gradients whose norm is not finite (overflow in mixed
+        precision); clipping by that norm would write NaN or zero into the update. Same policy
+        as a non-finite loss: stop, or drop this step's gradients (no update) and count it.
+        Under DDP the gradients are already averaged, so every process decides alike."""
+        grads = [p.grad.detach() for p in self.model.parameters() if p.grad is not None]
+        if not grads:
+            return
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads]))
+        if bool(torch.isfinite(norm)):
+            return
+        if self.config.trainer.nonfinite == "stop":
+            raise NonFiniteLossError(
+                f"non-finite gradient norm ({float(norm)}) at training step {self.global_step} "
+                f"(epoch {self.current_epoch}) on batch sequences {getattr(self, '_sequence_ids', '?')}; "
+                "set trainer.nonfinite=skip to skip such steps"
+            )
+        for parameter in self.model.parameters():
+            parameter.grad = None  # AdamW leaves parameters without gradient untouched
+        self.skipped_batches += 1
+        self.log("train/skipped_batches", float(self.skipped_batches), rank_zero_only=True)
 
     # ----------------------------------------------------------------------- validation
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:

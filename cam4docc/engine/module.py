@@ -104,7 +104,10 @@ class OCFNetModule(L.LightningModule):
         """A finite loss can still give gradients whose norm is not finite (overflow in mixed
         precision); clipping by that norm would write NaN or zero into the update. Same policy
         as a non-finite loss: stop, or drop this step's gradients (no update) and count it.
-        Under DDP the gradients are already averaged, so every process decides alike."""
+        Under DDP the gradients are already averaged, so every process decides alike. With
+        16-mixed, the gradient scaler owns this case (it skips the step and lowers its scale)."""
+        if str(self.config.trainer.precision).startswith("16"):
+            return
         grads = [p.grad.detach() for p in self.model.parameters() if p.grad is not None]
         if not grads:
             return

@@ -261,6 +261,8 @@ def format_methods_table(results: dict[str, dict[str, Any]]) -> str:
     computed, VPQ; the paper's instance-prediction table is the VPQ column (task 1)."""
     first = next(iter(results.values()))
     names = list(first["IoU_c"])
+    if len(names) == 2:  # one class and its "mean": the same numbers
+        names = names[:1]
     columns = [f"{metric} {name}" for name in names for metric in ("IoU_c", "IoU_f", "IoU~_f")]
     with_vpq = any("VPQ" in result for result in results.values())
     columns += ["VPQ"] if with_vpq else []

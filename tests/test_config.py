@@ -48,3 +48,9 @@ def test_load_section(tmp_path):
     (tmp_path / "exp.yaml").write_text("model: {name: tiny}\nother: 1\n")
     inner = load_section(Inner, tmp_path / "exp.yaml", "model", ["model.voxel_channels=8", "lr=1"])
     assert inner == Inner(voxel_channels=8, name="tiny")
+
+
+def test_float_fields_accept_yaml_exponent_strings():
+    assert load_config(Outer, None, ["lr=3e-4"]).lr == 3e-4
+    with pytest.raises(ConfigError, match="lr: expected a number"):
+        load_config(Outer, None, ["lr=fast"])

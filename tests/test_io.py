@@ -131,3 +131,15 @@ def test_sparse_prediction_writer_matches_dense_writer(tmp_path):
     bad = SparseFrames(sparse.shape, sparse.offsets, sparse.index, {"label": np.zeros_like(sparse.values["label"])})
     with pytest.raises(ValueError, match="only occupied"):
         io.write_sparse_prediction(tmp_path / "bad", "seq", bad)
+
+
+def test_atomic_writes_have_the_usual_file_mode(tmp_path):
+    import os
+    import stat
+
+    from cam4docc.io.atomic import atomic_write_text
+
+    atomic_write_text(tmp_path / "a.txt", "x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o666 & ~mask

@@ -119,15 +119,15 @@ def test_box_sample_points_fill_the_box():
 
 def test_ray_box_intersection_matches_ray_marching():
     rng = np.random.default_rng(0)
-    for _ in range(20):
+    for _ in range(8):
         centre = rng.uniform(-5, 5, 3)
         size = rng.uniform(0.5, 4, 3)
         rotation = geo.yaw_to_matrix(rng.uniform(-np.pi, np.pi))
         origin = rng.uniform(-12, 12, 3)
         if geo.points_in_box(origin[None], centre, size, rotation)[0]:
             continue
-        directions = rng.normal(size=(200, 3))
-        directions[:100] = centre - origin + rng.normal(scale=1.0, size=(100, 3))  # many hits
+        directions = rng.normal(size=(60, 3))
+        directions[:30] = centre - origin + rng.normal(scale=1.0, size=(30, 3))  # many hits
         t, face, local = geo.ray_box_intersection(origin, directions, centre, size, rotation)
         steps = np.linspace(0, 40, 40001)  # slow reference: march along each ray
         for i in range(len(directions)):

@@ -23,7 +23,6 @@ from cam4docc.config import save_config
 from cam4docc.data import OccupancyDataset, make_loader
 from cam4docc.engine.config import ExperimentConfig
 from cam4docc.engine.module import load_checkpoint
-from cam4docc.instances import instances_from_forecast
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -91,6 +90,51 @@ def forecast_to_grid(
     return occupancy, metres
 
 
+def forecast_to_sparse(
+    occupancy_logits: torch.Tensor, flow: torch.Tensor | None, config: ExperimentConfig, grid,
+    chunk_size: int = 32, device: str | torch.device = "cpu",
+) -> io.SparseFrames:
+    """One sequence's outputs -> the stored forecast (what ``io.write_sparse_prediction`` takes),
+    without any dense full-grid flow: the same files as ``forecast_to_grid`` +
+    ``instances_from_forecast`` + ``io.write_prediction``, in a fraction of the time and memory.
+
+    occupancy_logits ``(Nf+1) x C x X' x Y' x Z'``, flow ``(Nf+1) x 3 x X' x Y' x Z'`` (model-voxel
+    units), grid: the full VoxelGrid. Classes are upsampled on the full grid (uint8 only); the
+    flow is sampled trilinearly at the predicted GMO voxels only, then tracked (``track_flat``).
+    Returns SparseFrames with payloads ``label`` (+ ``instance``, ``flow`` in metres when flow is given)."""
+    from cam4docc.instances import track_flat
+    from cam4docc.models import sample_upsampled, upsample_to_grid
+
+    shape = tuple(int(v) for v in grid.shape)
+    classes = upsample_to_grid(occupancy_logits, shape, chunk_size=chunk_size).classes
+    classes = classes.reshape(classes.shape[0], -1).cpu().numpy()
+    model_voxel = np.float32(config.model.voxel_grid().voxel_size)
+    flats, labels, gmo_flats, gmo_flows = [], [], [], []
+    for t in range(classes.shape[0]):
+        flat = np.flatnonzero(classes[t] != io.FREE)
+        flats.append(flat)
+        labels.append(classes[t, flat])
+        if flow is not None:
+            gmo = flat[labels[-1] == io.GMO]
+            coords = torch.from_numpy(grid.unflatten(gmo)).to(flow.device)
+            vectors = sample_upsampled(flow[t].float(), coords, shape).T.cpu().numpy() * model_voxel
+            gmo_flats.append(gmo)
+            gmo_flows.append(vectors.astype(np.float32))
+    if flow is None:
+        return io.SparseFrames.from_frames(shape, [(f, {"label": v}) for f, v in zip(flats, labels)])
+    tracked = track_flat(gmo_flats, gmo_flows, grid, device=device)
+    frames = []
+    for t, (flat, label) in enumerate(zip(flats, labels)):
+        is_gmo = label == io.GMO
+        tracked_index, tracked_values = tracked.frame(t)
+        instance = np.zeros(len(flat), np.int32)
+        instance[is_gmo] = tracked_values["instance"]  # both sorted by flat index
+        vectors = np.zeros((len(flat), 3), np.float32)
+        vectors[is_gmo] = gmo_flows[t]
+        frames.append((flat, {"label": label, "instance": instance, "flow": vectors}))
+    return io.SparseFrames.from_frames(shape, frames)
+
+
 @torch.no_grad()
 def predict(
     ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
@@ -125,13 +169,13 @@ def predict(
         inputs = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         outputs = model(inputs)
         for b, sequence_id in enumerate(batch["sequence_id"]):
-            occupancy, flow = forecast_to_grid(
+            # Sparse: classes on the full grid, flow and 3D instances (cam4docc.instances) only
+            # at the predicted GMO voxels; the same files as the dense forecast_to_grid path.
+            forecast = forecast_to_sparse(
                 outputs["occupancy_logits"][b].float(), outputs["flow"][b].float() if with_flow else None,
-                config, index.grid.shape, chunk_size,
+                config, index.grid, chunk_size, device=device,
             )
-            # 3D instance prediction from the forecast flow (cam4docc.instances), at the full grid.
-            instances = None if flow is None else instances_from_forecast(occupancy, flow, index.grid, device=device)
-            io.write_prediction(out_path, sequence_id, occupancy, instances=instances, flow=flow)
+            io.write_sparse_prediction(out_path, sequence_id, forecast)
             count += 1
     elapsed = time.time() - started
     result = {

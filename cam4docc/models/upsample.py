@@ -95,3 +95,27 @@ def upsample_to_grid(
             if flow is not None:
                 flow_full[..., x0:x1, :, :] = _upsample_slab(flow, x0, x1, full_shape).transpose(-4, -3)
     return UpsampledPrediction(classes, flow_full)
+
+
+def sample_upsampled(volume: torch.Tensor, coords: torch.Tensor, full_shape: tuple[int, int, int]) -> torch.Tensor:
+    """The trilinear upsampling of ``volume`` ``C x X' x Y' x Z'`` to ``full_shape``, evaluated
+    only at the full-grid voxels ``coords`` ``N x 3`` (int64 indices) -> ``C x N`` float32.
+
+    Equals ``upsample_to_grid``'s flow (and ``F.interpolate(..., mode="trilinear",
+    align_corners=False)``) at those voxels, at a cost of N instead of X * Y * Z: the sparse
+    path of prediction, where only the predicted GMO voxels need a flow vector."""
+    if volume.dim() != 4 or coords.dim() != 2 or coords.shape[1] != 3:
+        raise ValueError(f"sample_upsampled: need C x X x Y x Z and N x 3, got {tuple(volume.shape)}, {tuple(coords.shape)}")
+    volume = volume.float()
+    coords = coords.to(volume.device).long()
+    axes = []
+    for axis in range(3):
+        i0, i1, lam = _source_positions(int(full_shape[axis]), volume.shape[1 + axis], volume.device)
+        c = coords[:, axis]
+        axes.append(((i0[c], 1.0 - lam[c]), (i1[c], lam[c])))
+    result = torch.zeros(volume.shape[0], coords.shape[0], dtype=torch.float32, device=volume.device)
+    for ix, wx in axes[0]:
+        for iy, wy in axes[1]:
+            for iz, wz in axes[2]:
+                result += volume[:, ix, iy, iz] * (wx * wy * wz)
+    return result

@@ -1,0 +1,81 @@
+"""The sparse forecast path (engine/predict.py forecast_to_sparse) against the dense one
+(forecast_to_grid + instances_from_forecast + write_prediction), and sample_upsampled
+against the full trilinear upsampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from cam4docc import io
+from cam4docc.config import GridConfig
+from cam4docc.engine.config import load_experiment
+from cam4docc.engine.predict import forecast_to_grid, forecast_to_sparse
+from cam4docc.geometry import VoxelGrid
+from cam4docc.instances import instances_from_forecast
+from cam4docc.models import sample_upsampled
+
+
+def small_config(num_classes_task: int = 3):
+    config = load_experiment("tiny", [f"task={num_classes_task}"])
+    config.model.grid = GridConfig((-6.4, -6.4, -1.6), (6.4, 6.4, 1.6), 0.2)  # 64 x 64 x 16
+    config.model.__post_init__()
+    return config, VoxelGrid((-6.4, -6.4, -1.6), (6.4, 6.4, 1.6), 0.2)
+
+
+def test_sample_upsampled_equals_interpolate():
+    torch.manual_seed(0)
+    volume = torch.randn(3, 5, 4, 3)
+    full = (20, 16, 9)
+    dense = F.interpolate(volume[None], size=full, mode="trilinear", align_corners=False)[0]
+    coords = torch.stack([torch.randint(0, s, (200,)) for s in full], dim=1)
+    coords = torch.cat([coords, torch.tensor([[0, 0, 0], [19, 15, 8]])])  # the clamped borders
+    sampled = sample_upsampled(volume, coords, full)
+    expected = dense[:, coords[:, 0], coords[:, 1], coords[:, 2]]
+    assert torch.allclose(sampled, expected, atol=1e-5)
+    assert sample_upsampled(volume, torch.zeros(0, 3, dtype=torch.long), full).shape == (3, 0)
+
+
+def _dense_files(logits, flow, config, grid, tmp_path):
+    occupancy, metres = forecast_to_grid(logits, flow, config, grid.shape)
+    instances = None if metres is None else instances_from_forecast(occupancy, metres, grid)
+    io.write_prediction(tmp_path / "dense", "s", occupancy, instances=instances, flow=metres)
+    return io.read_sparse_prediction(tmp_path / "dense", "s")
+
+
+def _compare(logits, flow, config, grid, tmp_path):
+    (tmp_path / "sparse").mkdir(exist_ok=True)
+    (tmp_path / "dense").mkdir(exist_ok=True)
+    dense = _dense_files(logits, flow, config, grid, tmp_path)
+    io.write_sparse_prediction(tmp_path / "sparse", "s", forecast_to_sparse(logits, flow, config, grid))
+    sparse = io.read_sparse_prediction(tmp_path / "sparse", "s")
+    assert np.array_equal(dense.offsets, sparse.offsets) and np.array_equal(dense.index, sparse.index)
+    assert np.array_equal(dense.values["label"], sparse.values["label"])
+    assert sorted(dense.values) == sorted(sparse.values)
+    if flow is not None:
+        assert np.allclose(dense.values["flow"], sparse.values["flow"], atol=1e-4)
+        assert np.array_equal(dense.values["instance"], sparse.values["instance"])
+    return sparse
+
+
+def test_sparse_forecast_equals_dense(tmp_path):
+    config, grid = small_config(3)
+    torch.manual_seed(1)
+    coarse = config.model.voxel_grid().shape  # 8 x 8 x 2
+    logits = torch.randn(5, 3, *coarse) * 2
+    logits[:, 1, 2:4, 2:4] += 6  # a GMO blob per frame
+    flow = torch.randn(5, 3, *coarse)
+    sparse = _compare(logits, flow, config, grid, tmp_path)
+    assert (sparse.values["label"] == io.GMO).any() and (sparse.values["instance"] > 0).any()
+
+
+def test_sparse_forecast_empty_and_no_flow(tmp_path):
+    config, grid = small_config(1)
+    coarse = config.model.voxel_grid().shape
+    logits = torch.zeros(5, 2, *coarse)
+    logits[:, 0] = 5.0  # everything free: no voxel, no instance
+    sparse = _compare(logits, torch.zeros(5, 3, *coarse), config, grid, tmp_path)
+    assert len(sparse.index) == 0
+    logits[:, 1, 0, 0, 0] = 10.0
+    _compare(logits, None, config, grid, tmp_path / "noflow" if (tmp_path / "noflow").mkdir() is None else tmp_path)

@@ -300,3 +300,21 @@ def test_subset_and_errors(tmp_path):
     bad_cameras = InputSpec((16, 32), ("CAM_FRONT", "CAM_SIDE"), 1, 2, 2)
     with pytest.raises(DataError, match="CAM_SIDE"):
         OccupancyDataset(tmp_path, "train", 1, bad_cameras, DataConfig())[1]
+
+
+def test_cache_keeps_deterministic_parts_and_augments_per_step(tmp_path, monkeypatch):
+    make_built_root(tmp_path)
+    config = DataConfig(augment=True, resize_jitter=(0.0, 0.3), cache=True)
+    dataset = OccupancyDataset(tmp_path, "train", 1, spec(), config, train=True)
+    torch.manual_seed(0)
+    first = dataset[0]
+    reads = []
+    original = io.SequenceLabels
+    monkeypatch.setattr(io, "SequenceLabels", lambda *a, **k: reads.append(a) or original(*a, **k))
+    torch.manual_seed(1)
+    second = dataset[0]
+    assert reads == []  # targets came from the cache
+    uncached = OccupancyDataset(tmp_path, "train", 1, spec(), DataConfig(augment=False), train=False)[0]
+    for key in ("labels", "flow", "flow_mask"):
+        assert torch.equal(first[key], second[key]) and torch.equal(first[key], uncached[key]), key
+    assert not torch.equal(first["intrinsics"], second["intrinsics"])  # augmentation is still drawn per step

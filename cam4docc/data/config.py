@@ -48,6 +48,11 @@ class DataConfig:
     subset_mode: Literal["uniform", "first"] = "uniform"
     max_sequences: int | None = None  # cap per split after the subset (smoke tests, demos)
     repeat: int = 1  # training epochs visit every sequence this many times (tiny data sets)
+    # Keep each sequence's deterministic parts (decoded camera images, model-resolution targets)
+    # in memory after their first read, per DataLoader worker (workers persist across epochs),
+    # so later epochs cost only augmentation + the model step. For small data sets (the demo):
+    # about 10 MB per sequence per worker at the tiny size.
+    cache: bool = False
 
     def __post_init__(self) -> None:
         from cam4docc.config import ConfigError

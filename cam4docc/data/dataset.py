@@ -92,6 +92,7 @@ class OccupancyDataset(torch.utils.data.Dataset):
             if train:
                 sequence_ids = list(sequence_ids) * self.config.repeat
         self.sequence_ids = list(sequence_ids)
+        self._cache: dict[Any, Any] = {}  # DataConfig.cache: (kind, key) -> decoded data
 
     def __len__(self) -> int:
         return len(self.sequence_ids)
@@ -117,7 +118,8 @@ class OccupancyDataset(torch.utils.data.Dataset):
                         (camera.height, camera.width), self.spec.image_size, rng, self.config.resize_jitter
                     )
                 transform = transforms[camera.channel]
-                image = load_image(self.dataroot / camera.path, (camera.height, camera.width))
+                image = self._cached(("image", camera.path),
+                                     lambda: load_image(self.dataroot / camera.path, (camera.height, camera.width)))
                 frame_images.append(apply_transform(image, transform, self.config.mean, self.config.std))
                 frame_k.append(transform.intrinsic_matrix() @ np.asarray(camera.intrinsic, np.float64))
                 frame_e.append(np.asarray(camera.lidar_from_camera, np.float64))
@@ -139,8 +141,16 @@ class OccupancyDataset(torch.utils.data.Dataset):
         }
         if self.config.depth_targets:
             sample["depth"] = self._depth(frames[-1], intrinsics[-1], lidar_from_camera[-1])
-        sample.update(self._targets(sequence_id))
+        sample.update(self._cached(("targets", sequence_id), lambda: self._targets(sequence_id)))
         return sample
+
+    def _cached(self, key: Any, compute: Any) -> Any:
+        """``compute()``, kept for the next call with ``key`` when ``DataConfig.cache`` is on."""
+        if not self.config.cache:
+            return compute()
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
 
     def _input_frames(self, meta: io.SequenceMeta) -> list[io.FrameMeta]:
         by_t = {frame.t: frame for frame in meta.frames}
@@ -160,7 +170,7 @@ class OccupancyDataset(torch.utils.data.Dataset):
         return [by_channel[c] for c in self.spec.cameras]
 
     def _depth(self, frame: io.FrameMeta, intrinsics: np.ndarray, lidar_from_camera: np.ndarray) -> torch.Tensor:
-        points = read_lidar_points(self.dataroot / frame.lidar_path)
+        points = self._cached(("lidar", frame.lidar_path), lambda: read_lidar_points(self.dataroot / frame.lidar_path))
         maps = [
             depth_image(points, extrinsic, intrinsic, self.spec.image_size, self.config.min_depth)
             for intrinsic, extrinsic in zip(intrinsics, lidar_from_camera)

@@ -13,8 +13,8 @@ Stages, each a named sub-module (``cfg.spc``, docs/baselines.md):
    validity BCE), then ``forecast_chamfer`` (Chamfer distance of the forecast points to the
    target points + validity BCE). Targets: future LiDAR sweeps are not in the batch, so the
    target of frame t is the built labels' occupied model voxels (class > 0) at t, their centres
-   seen from the present origin (a range image for the range loss, a random subset of
-   ``chamfer_points`` centres for the Chamfer loss).
+   seen from the present origin as a range image (nearest centre per pixel, the sweep a LiDAR
+   there would see); the Chamfer loss compares up to ``chamfer_points`` random points of each side.
 3. ``segmenter`` (Cylinder3D's role): a range-image U-Net labelling every point of each output
    frame (t = 0: the present pseudo points; t >= 1: the forecast points) free / GMO (/ GSO), from
    (range, validity, x, y, z); ``segment`` trains it with cross-entropy on the labels of the
@@ -226,34 +226,37 @@ class SPCLoss(nn.Module):
         self.terms = OCFNetLoss(cfg.loss, cfg.depth_bins)
         self.register_buffer("class_weights", torch.tensor(cfg.loss.class_weights[: cfg.num_classes]), persistent=False)
 
-    def future_targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> target centres ``X Y Z x 3`` and occupied ``B x Nf x (X Y Z)`` of frames 1..Nf."""
-        return target_points(batch["labels"][:, 1:], self.grid)
-
-    def mask_and_range(self, outputs: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    def future_range_targets(self, batch: dict) -> torch.Tensor:
+        """The substitute future sweeps as range images ``B x Nf x H_r x W_r`` (metres, 0 = no
+        point): the occupied voxel centres of frames 1..Nf seen from the present origin."""
         spc = self.spc
-        centres, occupied = self.future_targets(batch)
+        centres, occupied = target_points(batch["labels"][:, 1:], self.grid)
         b, nf = occupied.shape[:2]
-        target = points_to_range_image(
+        return points_to_range_image(
             centres.expand(b * nf, -1, -1), occupied.flatten(0, 1), tuple(spc.range_image), tuple(spc.fov_degrees), spc.max_range
         ).view(b, nf, *spc.range_image)
+
+    def mask_and_range(self, outputs: dict, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         has_point = target > 0
         mask = F.binary_cross_entropy_with_logits(outputs["mask_logits"].float(), has_point.float())
         error = (outputs["range_forecast"].float() - target).abs()
         range_l1 = torch.where(has_point, error, torch.zeros_like(error)).sum() / has_point.sum().clamp_min(1)
         return mask, range_l1
 
-    def chamfer(self, outputs: dict, batch: dict) -> torch.Tensor:
+    def chamfer(self, outputs: dict, target: torch.Tensor) -> torch.Tensor:
+        """Chamfer distance between the forecast points and the target sweep's points (the
+        visible centres: the same field of view and range limit as the forecast)."""
         spc = self.spc
-        centres, occupied = self.future_targets(batch)
-        b, nf = occupied.shape[:2]
-        target_valid, chosen = random_subset(occupied.flatten(0, 1), spc.chamfer_points)
-        target = centres[chosen]
-        forecast = range_image_to_points(outputs["range_forecast"].float(), tuple(spc.fov_degrees)).flatten(0, 1).flatten(1, 2)
+        fov = tuple(spc.fov_degrees)
+        b, nf = target.shape[:2]
+        target_valid, chosen = random_subset((target > 0).flatten(0, 1).flatten(1), spc.chamfer_points)
+        target_points_ = range_image_to_points(target, fov).flatten(0, 1).flatten(1, 2)
+        target_points_ = target_points_.gather(1, chosen[..., None].expand(-1, -1, 3))
+        forecast = range_image_to_points(outputs["range_forecast"].float(), fov).flatten(0, 1).flatten(1, 2)
         forecast_valid = (torch.sigmoid(outputs["mask_logits"].detach()) > spc.mask_threshold).flatten(0, 1).flatten(1)
         forecast_valid, picked = random_subset(forecast_valid, spc.chamfer_points)
         forecast = forecast.gather(1, picked[..., None].expand(-1, -1, 3))
-        return chamfer_distance(forecast, forecast_valid, target, target_valid).view(b, nf).mean()
+        return chamfer_distance(forecast, forecast_valid, target_points_, target_valid).view(b, nf).mean()
 
     def segment(self, outputs: dict, batch: dict) -> torch.Tensor:
         logits = outputs["segment_logits"].float()  # B x T x C x H_r x W_r
@@ -274,10 +277,11 @@ class SPCLoss(nn.Module):
         if stage == "segment":
             segment = self.segment(outputs, batch)
             return {"total": segment, "segment": segment}
-        mask, range_l1 = self.mask_and_range(outputs, batch)
+        target = self.future_range_targets(batch)
+        mask, range_l1 = self.mask_and_range(outputs, target)
         if stage == "forecast_range":
             return {"total": range_l1 + self.spc.mask_weight * mask, "range": range_l1, "mask": mask}
-        chamfer = self.chamfer(outputs, batch)
+        chamfer = self.chamfer(outputs, target)
         return {"total": chamfer + self.spc.mask_weight * mask, "chamfer": chamfer, "mask": mask, "range": range_l1.detach()}
 
 

@@ -58,7 +58,44 @@ class PredictionStream(nn.Module):
         return self.decoder(self.predictor(self.encoder(x)))
 
 
-class OCFNet(nn.Module):
+class MultiFrameLifting:
+    """The multi-frame feature aggregation shared by OCFNet and the BEV baseline. Needs
+    ``self.cfg``, ``self.grid``, ``self.image_encoder`` and ``self.lifting``."""
+
+    def lift_frames(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-frame voxel features in the present frame ``B x T_in x c x X' x Y' x Z'`` (image
+        encoder -> LSS lifting -> past volumes warped by the ego poses) and the t = 0 depth logits
+        ``B x N x D x h x w``."""
+        cfg = self.cfg
+        batch_size = check_batch(cfg, batch)
+        images = batch["images"]
+        t_in, n = images.shape[1], images.shape[2]
+        features = self.image_encoder(images.flatten(0, 2))
+        volumes, depth_logits = self.lifting(
+            features, batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), batch_size * t_in
+        )
+        volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
+        with full_precision(images.device):
+            if cfg.warp_past and t_in > 1:
+                past = warp_to_present(
+                    volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid
+                )
+                volumes = torch.cat([past.view(batch_size, t_in - 1, *past.shape[1:]), volumes[:, -1:]], dim=1)
+        return volumes, depth_logits.view(batch_size, t_in, n, *depth_logits.shape[1:])[:, -1]
+
+    def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
+        """Analytic FLOPs of the work torch's FLOP counter does not see (element-wise lifting,
+        scatter-add voxel pooling, the grid_sample warp), for one forward of ``batch_size``."""
+        cfg = self.cfg
+        images = batch_size * cfg.num_input_frames * len(cfg.cameras)
+        flops = self.lifting.analytic_flops(images)
+        if cfg.warp_past and cfg.num_past > 0:
+            shape = (batch_size * cfg.num_past, cfg.context_channels, *self.grid.shape)
+            flops["warp_grid_sample"] = grid_sample_flops(shape)
+        return flops
+
+
+class OCFNet(MultiFrameLifting, nn.Module):
     """``forward(batch) -> outputs``; shapes in the ``cam4docc.models`` docstring."""
 
     def __init__(self, cfg: ModelConfig):
@@ -80,44 +117,18 @@ class OCFNet(nn.Module):
                 self.occupancy_head.out.bias.copy_((prior / prior.sum()).log())
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        batch_size = check_batch(cfg, batch)
-        images = batch["images"]
-        t_in, n = images.shape[1], images.shape[2]
-        features = self.image_encoder(images.flatten(0, 2))
-        volumes, depth_logits = self.lifting(
-            features, batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), batch_size * t_in
-        )
-        volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
-        with full_precision(images.device):
-            if cfg.warp_past and t_in > 1:
-                past = warp_to_present(
-                    volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid
-                )
-                volumes = torch.cat([past.view(batch_size, t_in - 1, *past.shape[1:]), volumes[:, -1:]], dim=1)
-        if cfg.pose_channels:
+        volumes, depth_logits = self.lift_frames(batch)
+        if self.cfg.pose_channels:
             pose = batch["relative_pose"].to(volumes.dtype)[..., None, None, None]
             volumes = torch.cat([volumes, pose.expand(-1, -1, -1, *volumes.shape[3:])], dim=2)
         motion_aware = volumes.flatten(1, 2)  # F_pm: B x T_in (c + 6) x X' x Y' x Z'
         occupancy = self.occupancy_stream(motion_aware)
         flow = self.flow_stream(motion_aware) if self.flow_stream is not None else occupancy
-        depth_logits = depth_logits.view(batch_size, t_in, n, *depth_logits.shape[1:])[:, -1]
         return {
             "occupancy_logits": self.occupancy_head(occupancy),
             "flow": self.flow_head(flow),
             "depth_logits": depth_logits,
         }
-
-    def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
-        """Analytic FLOPs of the work torch's FLOP counter does not see (element-wise lifting,
-        scatter-add voxel pooling, the grid_sample warp), for one forward of ``batch_size``."""
-        cfg = self.cfg
-        images = batch_size * cfg.num_input_frames * len(cfg.cameras)
-        flops = self.lifting.analytic_flops(images)
-        if cfg.warp_past and cfg.num_past > 0:
-            shape = (batch_size * cfg.num_past, cfg.context_channels, *self.grid.shape)
-            flops["warp_grid_sample"] = grid_sample_flops(shape)
-        return flops
 
 
 @MODELS.register("ocfnet")

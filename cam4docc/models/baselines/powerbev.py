@@ -37,11 +37,10 @@ from cam4docc.models.decoder import FrameHead
 from cam4docc.models.image_encoder import build_image_encoder
 from cam4docc.models.lifting import LiftSplat, full_precision
 from cam4docc.models.losses import OCFNetLoss
-from cam4docc.models.ocfnet import POSE_CHANNELS, check_batch
+from cam4docc.models.ocfnet import POSE_CHANNELS, MultiFrameLifting
 from cam4docc.models.prediction import ResidualPredictor
 from cam4docc.models.registry import LOSSES, MODELS
 from cam4docc.models.voxel_encoder import BasicBlock3d, conv_bn_relu_3d
-from cam4docc.models.warp import grid_sample_flops, warp_to_present
 
 #: Kernel of every spatial conv of the BEV model: 3 x 3 in x, y; 1 in the singleton z.
 BEV_KERNEL = (3, 3, 1)
@@ -141,7 +140,7 @@ def lift_bev(bev_logits: torch.Tensor, bev_flow: torch.Tensor, band: torch.Tenso
     return occupancy, flow
 
 
-class PowerBEV3D(nn.Module):
+class PowerBEV3D(MultiFrameLifting, nn.Module):
     """``forward(batch) -> outputs`` (the ``cam4docc.models`` contract, plus ``bev_logits``
     ``B x (Nf+1) x 2 x X' x Y'`` and ``bev_flow`` ``B x (Nf+1) x 2 x X' x Y'`` for the loss)."""
 
@@ -170,26 +169,12 @@ class PowerBEV3D(nn.Module):
     def bev_features(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Motion-aware BEV features ``B x T_in (c + 6) x X' x Y' x 1`` and t = 0 depth logits
         ``B x N x D x h x w``."""
-        cfg = self.cfg
-        batch_size = check_batch(cfg, batch)
-        images = batch["images"]
-        t_in, n = images.shape[1], images.shape[2]
-        features = self.image_encoder(images.flatten(0, 2))
-        volumes, depth_logits = self.lifting(
-            features, batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), batch_size * t_in
-        )
-        volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
-        with full_precision(images.device):
-            if cfg.warp_past and t_in > 1:
-                past = warp_to_present(
-                    volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid
-                )
-                volumes = torch.cat([past.view(batch_size, t_in - 1, *past.shape[1:]), volumes[:, -1:]], dim=1)
+        volumes, depth_logits = self.lift_frames(batch)
+        with full_precision(volumes.device):
             bev = volumes.sum(dim=-1)  # B x T_in x c x X' x Y': LSS's BEV pooling over the column
-        if cfg.pose_channels:
+        if self.cfg.pose_channels:
             pose = batch["relative_pose"].to(bev.dtype)[..., None, None]
             bev = torch.cat([bev, pose.expand(-1, -1, -1, *bev.shape[3:])], dim=2)
-        depth_logits = depth_logits.view(batch_size, t_in, n, *depth_logits.shape[1:])[:, -1]
         return bev.flatten(1, 2)[..., None], depth_logits
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
@@ -201,15 +186,6 @@ class PowerBEV3D(nn.Module):
         occupancy, flow_3d = lift_bev(bev_logits, bev_flow, self.band, self.cfg.num_classes, self.band_centre_offset)
         return {"occupancy_logits": occupancy, "flow": flow_3d, "depth_logits": depth_logits,
                 "bev_logits": bev_logits, "bev_flow": bev_flow}
-
-    def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
-        """Analytic FLOPs torch's counter skips (lifting, the warp)."""
-        cfg = self.cfg
-        flops = self.lifting.analytic_flops(batch_size * cfg.num_input_frames * len(cfg.cameras))
-        if cfg.warp_past and cfg.num_past > 0:
-            flops["warp_grid_sample"] = grid_sample_flops((batch_size * cfg.num_past, cfg.context_channels, *self.grid.shape))
-        return flops
-
 
 def bev_targets(labels: torch.Tensor, flow: torch.Tensor, flow_mask: torch.Tensor,
                 ignore_index: int = io.IGNORE) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -251,13 +251,9 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[ExperimentConfig, dict[str
     from cam4docc.config import ConfigError
     from cam4docc.engine.config import from_mapping
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many kinds (zip, pickle, ...): name the file
-        raise ConfigError(f"{path}: cannot read checkpoint: {error}") from error
+    from cam4docc.models.weights_file import load_weights_file
+
+    checkpoint = load_weights_file(path, "checkpoint")
     if CHECKPOINT_KEY not in checkpoint or "state_dict" not in checkpoint:
         raise ConfigError(f"{path}: not a cam4docc training checkpoint (no '{CHECKPOINT_KEY}' entry)")
     config = from_mapping(checkpoint[CHECKPOINT_KEY]["config"])

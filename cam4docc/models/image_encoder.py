@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import collections
 import os
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -15,6 +14,7 @@ from torch import nn
 from torchvision.ops import FeaturePyramidNetwork
 
 from cam4docc.config import ConfigError
+from cam4docc.models.weights_file import load_weights_file
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.registry import IMAGE_ENCODERS
 
@@ -40,13 +40,7 @@ def load_trunk_weights(trunk: nn.Module, path: str | os.PathLike) -> None:
 
     The classifier (``fc.*``, ``classifier.*``) is ignored; any other missing or extra key is an error naming the
     file. Nothing is ever downloaded."""
-    path = Path(path)
-    if not path.is_file():
-        raise PretrainedWeightsError(f"pretrained_path {path}: no such file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many kinds (pickle, zip, ...): name the file
-        raise PretrainedWeightsError(f"pretrained_path {path}: cannot read a state dict: {error}") from error
+    state = load_weights_file(path, "pretrained_path", PretrainedWeightsError)
     for wrapper in ("state_dict", "model"):
         if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
             state = state[wrapper]

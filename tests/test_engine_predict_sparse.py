@@ -79,3 +79,18 @@ def test_sparse_forecast_empty_and_no_flow(tmp_path):
     assert len(sparse.index) == 0
     logits[:, 1, 0, 0, 0] = 10.0
     _compare(logits, None, config, grid, tmp_path / "noflow" if (tmp_path / "noflow").mkdir() is None else tmp_path)
+
+
+def test_occupied_classes_sparse_equals_upsample_to_grid():
+    from cam4docc.models import occupied_classes_sparse, upsample_to_grid
+
+    torch.manual_seed(2)
+    for full in ((20, 16, 9), (24, 16, 6)):
+        logits = torch.randn(3, 3, 5, 4, 3)
+        logits[0, 0] += 3.0  # mostly free
+        logits[1, 0] += 10.0  # all free: nothing listed
+        dense = upsample_to_grid(logits, full).classes.reshape(3, -1)
+        for t, (flat, classes) in enumerate(occupied_classes_sparse(logits, full)):
+            expected = torch.nonzero(dense[t]).flatten()
+            assert torch.equal(flat, expected) and torch.equal(classes, dense[t][expected])
+        assert len(occupied_classes_sparse(logits, full)[1][0]) == 0

@@ -101,19 +101,19 @@ def forecast_to_sparse(
     occupancy_logits ``(Nf+1) x C x X' x Y' x Z'``, flow ``(Nf+1) x 3 x X' x Y' x Z'`` (model-voxel
     units), grid: the full VoxelGrid. Classes are upsampled on the full grid (uint8 only); the
     flow is sampled trilinearly at the predicted GMO voxels only, then tracked (``track_flat``).
+    The classes are evaluated only near coarse voxels that score above free
+    (``occupied_classes_sparse``); ``chunk_size`` is unused here (kept for the dense path's callers).
     Returns SparseFrames with payloads ``label`` (+ ``instance``, ``flow`` in metres when flow is given)."""
     from cam4docc.instances import track_flat
-    from cam4docc.models import sample_upsampled, upsample_to_grid
+    from cam4docc.models import occupied_classes_sparse, sample_upsampled
 
     shape = tuple(int(v) for v in grid.shape)
-    classes = upsample_to_grid(occupancy_logits, shape, chunk_size=chunk_size).classes
-    classes = classes.reshape(classes.shape[0], -1).cpu().numpy()
     model_voxel = np.float32(config.model.voxel_grid().voxel_size)
     flats, labels, gmo_flats, gmo_flows = [], [], [], []
-    for t in range(classes.shape[0]):
-        flat = np.flatnonzero(classes[t] != io.FREE)
+    for t, (flat, label) in enumerate(occupied_classes_sparse(occupancy_logits, shape)):
+        flat, label = flat.cpu().numpy(), label.cpu().numpy()
         flats.append(flat)
-        labels.append(classes[t, flat])
+        labels.append(label)
         if flow is not None:
             gmo = flat[labels[-1] == io.GMO]
             coords = torch.from_numpy(grid.unflatten(gmo)).to(flow.device)

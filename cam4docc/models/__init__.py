@@ -50,7 +50,7 @@ full grid (and the flow), memory bounded by the chunk size.
 from cam4docc.models.config import LossConfig, ModelConfig, load_model_config, model_preset_path
 from cam4docc.models.losses import OCFNetLoss, build_loss
 from cam4docc.models.ocfnet import OCFNet, build_model, expected_input_shapes
-from cam4docc.models.upsample import sample_upsampled, upsample_to_grid
+from cam4docc.models.upsample import occupied_classes_sparse, sample_upsampled, upsample_to_grid
 from cam4docc.models import baselines  # noqa: E402,F401  (registers the baseline models and their losses)
 
 __all__ = [
@@ -65,4 +65,5 @@ __all__ = [
     "model_preset_path",
     "upsample_to_grid",
     "sample_upsampled",
+    "occupied_classes_sparse",
 ]

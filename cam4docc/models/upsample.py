@@ -119,3 +119,40 @@ def sample_upsampled(volume: torch.Tensor, coords: torch.Tensor, full_shape: tup
             for iz, wz in axes[2]:
                 result += volume[:, ix, iy, iz] * (wx * wy * wz)
     return result
+
+
+def occupied_classes_sparse(logits: torch.Tensor, full_shape: tuple[int, int, int]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The non-zero classes of ``upsample_to_grid(logits, full_shape).classes``, computed only
+    where they can occur. logits ``T x C x X' x Y' x Z'`` -> per t, (flat full-grid indices ``M``
+    int64, ascending; classes ``M`` uint8 in 1..C-1).
+
+    Why it is exact: a full-grid score is a convex combination of the 2 x 2 x 2 coarse scores of
+    its trilinear stencil, and the stencil of full voxel i lies in coarse cells
+    floor(i / f) - 1 .. floor(i / f) + 1. Where every class-minus-class-0 score of those cells
+    is <= 0 the voxel is class 0 (free), so only the full voxels of coarse cells next to a
+    positive score are evaluated (``sample_upsampled``; equal to the slab path up to float
+    rounding at exact ties)."""
+    if logits.dim() != 5:
+        raise ValueError(f"occupied_classes_sparse: logits must be T x C x X x Y x Z, got {tuple(logits.shape)}")
+    full_shape = tuple(int(v) for v in full_shape)
+    relative = (logits[:, 1:] - logits[:, :1]).float()
+    coarse_shape = relative.shape[-3:]
+    maybe = F.max_pool3d((relative.amax(1, keepdim=True) > -1e-6).float(), 3, stride=1, padding=1)[:, 0] > 0
+    # full voxel i -> its coarse cell, per axis (the same cell rule as any 0-based nearest map)
+    cells = [torch.div(torch.arange(n, device=logits.device) * c, n, rounding_mode="floor")
+             for n, c in zip(full_shape, coarse_shape)]
+    result = []
+    for t in range(relative.shape[0]):
+        mx = maybe[t].any(2).any(1)[cells[0]]  # x-slabs worth looking at
+        xs = torch.nonzero(mx)[:, 0]
+        keep = maybe[t][cells[0][xs]][:, cells[1]][:, :, cells[2]]  # nx' x Y x Z
+        local = torch.nonzero(keep)
+        coords = torch.stack([xs[local[:, 0]], local[:, 1], local[:, 2]], dim=1)
+        scores = sample_upsampled(relative[t], coords, full_shape)  # (C-1) x M
+        classes = argmax_classes(scores, dim=0, implicit_zero=True)
+        occupied = classes > 0
+        coords, classes = coords[occupied], classes[occupied]
+        flat = (coords[:, 0] * full_shape[1] + coords[:, 1]) * full_shape[2] + coords[:, 2]
+        order = torch.argsort(flat)
+        result.append((flat[order], classes[order]))
+    return result

@@ -28,12 +28,16 @@ from cam4docc.cli import UserError
 #: The learned methods trained by default: (table row, experiment preset). Baseline presets
 #: named ``configs/baselines/*tiny*.yaml`` are added when they exist (see ``learned_methods``).
 DEFAULT_LEARNED = (("OCFNet (tiny)", "tiny"),)
+#: Baseline presets of the tiny (CPU) size whose names do not say so: (table row, preset).
+#: The static world is the comparison the demo exists for (does forecasting beat copying
+#: the present?), so it is always trained.
+TINY_BASELINES = (("Static world (tiny)", "baselines/static_world"),)
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
 OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
 OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
-#: A learned forecast (network, full-grid upsampling, instances) took 5-6 times as long as a
-#: reference forecast of the same sequence on a 2-core machine; budget the first one at 8 x.
-PREDICT_OVER_REFERENCE = 8.0
+#: A learned forecast (network, sparse upsampling near occupied voxels, instances) costs about
+#: as much as 2 reference forecasts of the same sequence; budget the first one at 3 x.
+PREDICT_OVER_REFERENCE = 3.0
 #: Seconds a training run spends outside its time limit (data set-up, model, checkpoint).
 TRAIN_OVERHEAD_SECONDS = 45.0
 
@@ -56,14 +60,16 @@ class DemoConfig:
     figures: int = 3
     workers: int = 2
     grid_half_width: float = 51.2  # metres: the label grid is x, y in [-w, w), z in [-5, 3) at 0.2 m
-    predict_seconds_per_sequence: float = 30.0  # budget reserved per forecast sequence (CPU)
+    predict_seconds_per_sequence: float = 10.0  # budget reserved per forecast sequence (CPU), until measured
 
 
 def learned_methods() -> list[tuple[str, str]]:
-    """OCFNet (tiny) plus every baseline preset ``configs/baselines/*tiny*.yaml`` that exists."""
+    """OCFNet (tiny), the static world (``TINY_BASELINES``) and every baseline preset
+    ``configs/baselines/*tiny*.yaml`` that exists."""
     from cam4docc.config import PRESET_DIR
 
     methods = list(DEFAULT_LEARNED)
+    methods += [(row, preset) for row, preset in TINY_BASELINES if (PRESET_DIR / f"{preset}.yaml").is_file()]
     for path in sorted((PRESET_DIR / "baselines").glob("*tiny*.yaml")):
         methods.append((path.stem, f"baselines/{path.stem}"))
     return methods
@@ -240,7 +246,11 @@ def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, 
     folder = out / "runs" / f"{slug(name)}_task{task}"
     run: dict[str, Any] = {"method": name, "preset": preset, "task": task, "train_minutes": round(share_minutes, 3)}
     overrides = [f"task={task}", f"trainer.max_minutes={share_minutes:.4f}", "trainer.limit_val_batches=0",
-                 f"data.workers={min(config.workers, 2)}"]
+                 f"data.workers={min(config.workers, 2)}",
+                 # a few sequences, many epochs: decode images / targets once per worker
+                 "data.cache=true",
+                 # a time-bounded run of tens of steps: a short warm-up, or most of it is warm-up
+                 "optim.warmup_steps=5"]
     if config.max_steps is not None:
         overrides.append(f"trainer.max_steps={config.max_steps}")
     say(clock, f"  {name}, task {task}: training for up to {share_minutes:.1f} min ({preset})")

@@ -18,6 +18,7 @@ def test_methods_are_data_driven():
     methods = demo.learned_methods()
     assert methods[0] == ("OCFNet (tiny)", "tiny")
     assert all(preset.startswith("baselines/") for _, preset in methods[1:])
+    assert ("Static world (tiny)", "baselines/static_world") in methods  # the comparison the demo is for
     assert set(demo.reference_kinds()) == {"static-oracle", "constant-velocity"}
 
 
@@ -39,8 +40,10 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "Task 1: inflated GMO" in printed and "| OCFNet (tiny)" in printed and "3D instance prediction" in printed
     record = json.loads((out / "demo.json").read_text())
-    assert [run["status"] for run in record["runs"]] in (["finished"], ["time_limit"])
-    assert set(record["results"]) == {"OCFNet (tiny)", "static-oracle (reference)", "constant-velocity (reference)"}
+    assert [run["method"] for run in record["runs"]] == ["OCFNet (tiny)", "Static world (tiny)"]
+    assert all(run["status"] in ("finished", "time_limit") for run in record["runs"])
+    assert set(record["results"]) == {"OCFNet (tiny)", "Static world (tiny)", "static-oracle (reference)",
+                                      "constant-velocity (reference)"}
     oracle = record["results"]["static-oracle (reference)"]["1"]
     assert oracle["IoU_c"]["GMO"] == pytest.approx(100.0)  # the oracle copies the present: exact at t = 0
     assert oracle["sequences"] == record["sequences"]["val"] == 1

@@ -51,6 +51,7 @@ from cam4docc.models.image_encoder import build_image_encoder
 from cam4docc.models.lifting import camera_parameters, frustum_pixels_and_depths, full_precision
 from cam4docc.models.losses import OCFNetLoss
 from cam4docc.models.ocfnet import check_batch
+from cam4docc.models.weights_file import load_weights_file
 from cam4docc.models.registry import DEPTH_NETS, LOSSES, MODELS
 
 SEGMENT_INPUTS = 5  # range / max_range, validity, x, y, z / max_range
@@ -101,12 +102,7 @@ class SPC(nn.Module):
         """Copy the weights of ``cfg.spc.init_from`` (a cam4docc training checkpoint, or a plain
         state dict of this model) into this model; ConfigError naming the file if it does not fit."""
         path = Path(self.spc.init_from)
-        if not path.is_file():
-            raise ConfigError(f"model.spc.init_from: no such checkpoint {path}")
-        try:
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as error:  # torch raises many kinds (zip, pickle, ...): name the file
-            raise ConfigError(f"model.spc.init_from: cannot read {path}: {error}") from error
+        checkpoint = load_weights_file(path, "model.spc.init_from")
         state = checkpoint.get("state_dict", checkpoint)
         if any(key.startswith("model.") for key in state):
             state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}

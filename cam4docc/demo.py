@@ -2,9 +2,11 @@
 
 Synthesises a ``mini`` world (nuScenes format), builds the labels of all four tasks, writes
 the reference forecasts (static-oracle, constant-velocity), trains every learned method
-(OCFNet ``tiny`` and each baseline preset ``configs/baselines/*tiny*.yaml``) for its share of
-the time budget, forecasts the val split, evaluates everything in one pass per task, prints
-the paper's tables and writes ``DIR/report.md``, ``DIR/demo.json``, ``DIR/demo_config.yaml``
+(``BUILTIN_METHODS``: OCFNet-dagger on all training sequences, OCFNet on a uniform 1/6 of them,
+the static world, PowerBEV-3D on the GMO tasks; SPC with ``--methods``) for a fair share of the
+time budget, forecasts the val split, forms OCFNet* from the OCFNet-dagger and PowerBEV-3D
+forecasts, evaluates everything in one pass per task, prints the paper's tables (tasks 1-4,
+per horizon, 3D instance prediction) and writes ``DIR/report.md``, ``DIR/demo.json``, ``DIR/demo_config.yaml``
 and figures of a few sequences (``DIR/figures/``). Every number comes from this run.
 
 To fit the budget, one model is trained per kind of GMO label by default: the task-3 model
@@ -24,14 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from cam4docc.cli import UserError
+from cam4docc.demo_methods import (BUILTIN_METHODS, DEFAULT_METHOD_KEYS, NOT_DEFAULT, OCFNET_STAR, TABLE_ORDER,
+                                   Method, demo_tables, learned_methods, ocfnet_star, subset_size)
 
-#: The learned methods trained by default: (table row, experiment preset). Baseline presets
-#: named ``configs/baselines/*tiny*.yaml`` are added when they exist (see ``learned_methods``).
-DEFAULT_LEARNED = (("OCFNet (tiny)", "tiny"),)
-#: Baseline presets of the tiny (CPU) size whose names do not say so: (table row, preset).
-#: The static world is the comparison the demo exists for (does forecasting beat copying
-#: the present?), so it is always trained.
-TINY_BASELINES = (("Static world (tiny)", "baselines/static_world"),)
+
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
 OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
 OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
@@ -40,6 +38,10 @@ OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
 PREDICT_OVER_REFERENCE = 3.0
 #: Seconds a training run spends outside its time limit (data set-up, model, checkpoint).
 TRAIN_OVERHEAD_SECONDS = 45.0
+#: Fewer training seconds per stage than this is no training: the run is skipped (and reported).
+MIN_TRAIN_SECONDS = 10.0
+#: Seconds reserved per drawn figure sequence (task 1 with a GIF, task 3).
+FIGURE_SECONDS = 20.0
 
 
 @dataclasses.dataclass
@@ -53,7 +55,8 @@ class DemoConfig:
     frames_per_scene: int = 10
     image_size: tuple[int, int] = (90, 160)
     tasks: tuple[int, ...] = (1, 2, 3, 4)
-    methods: tuple[tuple[str, str], ...] = ()  # (row, preset); empty: learned_methods()
+    method_keys: tuple[str, ...] = DEFAULT_METHOD_KEYS  # built-in methods (Method.key) to train
+    methods: tuple[tuple[str, str], ...] = ()  # (row, preset) to train instead of method_keys
     references: bool = True
     train_per_task: bool = False
     max_steps: int | None = None  # cap optimiser steps per training (smoke tests)
@@ -61,18 +64,6 @@ class DemoConfig:
     workers: int = 2
     grid_half_width: float = 51.2  # metres: the label grid is x, y in [-w, w), z in [-5, 3) at 0.2 m
     predict_seconds_per_sequence: float = 10.0  # budget reserved per forecast sequence (CPU), until measured
-
-
-def learned_methods() -> list[tuple[str, str]]:
-    """OCFNet (tiny), the static world (``TINY_BASELINES``) and every baseline preset
-    ``configs/baselines/*tiny*.yaml`` that exists."""
-    from cam4docc.config import PRESET_DIR
-
-    methods = list(DEFAULT_LEARNED)
-    methods += [(row, preset) for row, preset in TINY_BASELINES if (PRESET_DIR / f"{preset}.yaml").is_file()]
-    for path in sorted((PRESET_DIR / "baselines").glob("*tiny*.yaml")):
-        methods.append((path.stem, f"baselines/{path.stem}"))
-    return methods
 
 
 def reference_kinds() -> tuple[str, ...]:
@@ -84,7 +75,7 @@ def reference_kinds() -> tuple[str, ...]:
 
 
 def slug(name: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+    return re.sub(r"[^a-z0-9]+", "-", name.lower().replace("*", " star")).strip("-")
 
 
 def training_tasks(tasks: tuple[int, ...], has_fine: bool, per_task: bool) -> dict[int, list[int]]:
@@ -191,37 +182,53 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
         forecasts = len(reference_kinds()) * len(reference_plan) * len(val)
         reference_per_sequence = record["steps"]["references_s"] / max(forecasts, 1)
 
-    methods = list(config.methods) or learned_methods()
-    runs = [(name, preset, task) for name, preset in methods for task in plan]
+    methods = [Method(slug(name), name, preset, vpq=True) for name, preset in config.methods] \
+        or learned_methods(tuple(config.method_keys))
+    record["not_run"] = {m.name: NOT_DEFAULT[m.key] for m in BUILTIN_METHODS
+                         if not config.methods and m.key not in config.method_keys and m.key in NOT_DEFAULT}
+    # PowerBEV-3D forecasts GMO only: it trains on the GMO-only tasks, each scored on itself.
+    gmo_plan = {t: [t] for t in (1, 2) if any(t in scored for scored in plan.values())}
+    runs = [(method, task, scored) for method in methods
+            for task, scored in (gmo_plan if method.gmo_only else plan).items()]
     say(clock, f"4/6 training {len(runs)} model(s) within the budget, then forecasting the val split")
     # Until a learned forecast has been timed, budget one like PREDICT_OVER_REFERENCE reference
     # forecasts (measured on a 2-core machine), or the configured guess if that is more.
     guess = max(config.predict_seconds_per_sequence, PREDICT_OVER_REFERENCE * reference_per_sequence)
     measured: list[float] = []
-    for i, (name, preset, task) in enumerate(runs):
-        run = train_and_predict(config, clock, built, out, name, preset, task, len(val), len(runs) - i, measured, guess)
-        run["scored_tasks"] = plan[task]
+    learned: dict[str, dict[int, Path]] = {}
+    for i, (method, task, scored) in enumerate(runs):
+        pending_calls = [max(len(m.stages), 1) for m, _, _ in runs[i:]]
+        run = train_and_predict(config, clock, built, out, method, task, len(val), pending_calls, measured, guess)
+        run["scored_tasks"] = scored
+        if method.key == "ocfnet":
+            run["train_sequences"] = subset_size(built)
         record["runs"].append(run)
-        if run["status"] != "failed":
-            for scored in plan[task]:
-                predictions.setdefault(name, {})[scored] = Path(run["predictions"])
+        if run["status"] not in ("failed", "skipped"):
+            for scored_task in scored:
+                learned.setdefault(method.name, {})[scored_task] = Path(run["predictions"])
 
+    star = ocfnet_star(built, out / "pred" / slug(OCFNET_STAR) / "task1", learned, methods, record,
+                       log=lambda message: say(clock, message))
     say(clock, "5/6 evaluating every forecast (IoU_c, IoU_f, IoU~_f, per-horizon IoU; VPQ on task 1)")
-    # Table rows: the learned methods first, the reference forecasters as extra rows below.
-    predictions = dict(sorted(predictions.items(), key=lambda item: item[0].endswith("(reference)")))
-    for name, per_task in predictions.items():
+    # Table rows: the learned methods in the paper's order, OCFNet* (instance table only), then
+    # the reference forecasters as extra rows.
+    order = {name: i for i, name in enumerate(TABLE_ORDER)}
+    rows = dict(sorted(learned.items(), key=lambda item: order.get(item[0], len(order))))
+    rows.update(star)
+    rows.update(predictions)
+    with_vpq = {m.name for m in methods if m.vpq} | set(star) | set(predictions)
+    for name, per_task in rows.items():
         for task, folder in sorted(per_task.items()):
-            result = evaluate(built, folder, task, vpq=(task == 1), split="val", progress=False)
+            result = evaluate(built, folder, task, vpq=(task == 1 and name in with_vpq), split="val", progress=False)
             record["results"].setdefault(name, {})[task] = result
             atomic_write_json(out / "results" / f"{slug(name)}_task{task}.json", result)
+    predictions = {**learned, **predictions}  # figures: the first trained method's forecast
 
     say(clock, f"6/6 figures of {min(config.figures, len(val))} val sequence(s)")
     record["figures"] = draw_figures(config, built, out, val, predictions, index.has_fine)
     record["steps"]["total_s"] = round(clock.elapsed(), 2)
 
-    from cam4docc.viz.tables import all_tables
-
-    tables = all_tables(record["results"])
+    tables = demo_tables(record["results"], instance_only=set(star))
     print("\n" + tables + "\n", flush=True)
     atomic_write_text(out / "report.md", report_markdown(config, record, tables))
     atomic_write_json(out / "demo.json", record)
@@ -229,43 +236,77 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     return record
 
 
-def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, name: str, preset: str, task: int,
-                      num_val: int, runs_left: int, measured: list[float], guess: float) -> dict[str, Any]:
-    """Train ``preset`` on ``task`` for this run's share of what is left, then forecast val.
-    ``measured``: seconds per sequence of the forecasts so far (appended to); ``guess``: the
-    seconds per sequence to budget before any was measured. A failure is
-    recorded (and printed), not raised: the other methods still run."""
+def runs_that_fit(seconds: float, pending_calls: list[int], forecast_s: float) -> int:
+    """How many of the pending runs (priority order; each its number of training calls) fit in
+    ``seconds``: each needs ``forecast_s``, and per call its set-up and ``MIN_TRAIN_SECONDS``."""
+    need, count = 0.0, 0
+    for calls in pending_calls:
+        need += forecast_s + calls * (TRAIN_OVERHEAD_SECONDS + MIN_TRAIN_SECONDS)
+        if need > seconds:
+            break
+        count += 1
+    return count
+
+
+def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, method: Method, task: int,
+                      num_val: int, pending_calls: list[int], measured: list[float], guess: float) -> dict[str, Any]:
+    """Train ``method`` on ``task`` for a fair share of what is left (its stages in order,
+    splitting the share), then forecast val. ``pending_calls``: the training calls of this and
+    every later run, in priority order: the share is fair among the leading runs that fit, so a
+    tight budget skips the last ones; ``measured``: seconds per sequence of the forecasts so far
+    (appended to); ``guess``: the seconds per sequence to budget before any was measured. A
+    skipped run or a failure is recorded (and printed), not raised: the other methods still run."""
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import train
 
     # Forecasting costs what the slowest forecast so far cost (or the configured guess) per sequence.
-    per_sequence = max(measured) if measured else guess
-    reserve = num_val * per_sequence * runs_left + 20.0 * config.figures
-    share_minutes = max(((clock.left() - reserve) / runs_left - TRAIN_OVERHEAD_SECONDS) / 60.0, 0.05)
-    folder = out / "runs" / f"{slug(name)}_task{task}"
-    run: dict[str, Any] = {"method": name, "preset": preset, "task": task, "train_minutes": round(share_minutes, 3)}
-    overrides = [f"task={task}", f"trainer.max_minutes={share_minutes:.4f}", "trainer.limit_val_batches=0",
-                 f"data.workers={min(config.workers, 2)}",
-                 # a few sequences, many epochs: decode images / targets once per worker
-                 "data.cache=true",
-                 # a time-bounded run of tens of steps: a short warm-up, or most of it is warm-up
-                 "optim.warmup_steps=5"]
+    forecast_s = num_val * (max(measured) if measured else guess)
+    seconds = clock.left() - FIGURE_SECONDS * config.figures
+    fit = len(pending_calls) if config.max_steps is not None else runs_that_fit(seconds, pending_calls, forecast_s)
+    stages = method.stages or ((),)
+    name = method.name
+    run: dict[str, Any] = {"method": name, "preset": method.preset, "task": task, "stages": len(method.stages),
+                           "runs_that_fit": fit, "runs_pending": len(pending_calls)}
+    if fit == 0:
+        run.update(status="skipped", error=f"out of budget: {clock.left():.0f} s left; a model needs its forecast "
+                   f"(~{forecast_s:.0f} s) and per training stage ~{TRAIN_OVERHEAD_SECONDS:.0f} s of set-up + "
+                   f"{MIN_TRAIN_SECONDS:.0f} s of training")
+        say(clock, f"  {name}, task {task}: SKIPPED: {run['error']}")
+        return run
+    share_s = (seconds - sum(forecast_s + calls * TRAIN_OVERHEAD_SECONDS for calls in pending_calls[:fit])) / fit
+    run["train_minutes"] = round(max(share_s, 0.0) / 60.0, 3)
+    stage_minutes = max(share_s / len(stages) / 60.0, 0.05)
+    base = [f"task={task}", f"trainer.max_minutes={stage_minutes:.4f}", "trainer.limit_val_batches=0",
+            f"data.workers={min(config.workers, 2)}",
+            # a few sequences, many epochs: decode images / targets once per worker
+            "data.cache=true",
+            # a time-bounded run of tens of steps: a short warm-up, or most of it is warm-up
+            "optim.warmup_steps=5", *method.overrides]
     if config.max_steps is not None:
-        overrides.append(f"trainer.max_steps={config.max_steps}")
-    say(clock, f"  {name}, task {task}: training for up to {share_minutes:.1f} min ({preset})")
+        base.append(f"trainer.max_steps={config.max_steps}")
+    say(clock, f"  {name}, task {task}: training for up to {stage_minutes * len(stages):.1f} min"
+               f"{f' in {len(stages)} stages' if method.stages else ''} ({method.preset})")
+    pred_dir = out / "pred" / slug(name) / f"task{task}"
     try:
-        experiment = load_experiment(preset, overrides)
-        trained = train(experiment, built, folder)
-        run.update(status=trained["status"], steps=trained["global_step"], epochs=trained["epochs"],
-                   train_s=trained["elapsed_s"], checkpoint=trained["checkpoint"])
-        say(clock, f"  {name}, task {task}: {trained['global_step']} steps; forecasting {num_val} val sequences")
+        checkpoint, steps, train_s = None, [], 0.0
+        for number, stage in enumerate(stages):
+            folder = out / "runs" / (f"{slug(name)}_task{task}" + (f"_stage{number + 1}" if method.stages else ""))
+            previous = [f"model.spc.init_from={checkpoint}"] if checkpoint else []
+            trained = train(load_experiment(method.preset, base + list(stage) + previous), built, folder)
+            checkpoint = trained["checkpoint"]
+            steps.append(trained["global_step"])
+            train_s += trained["elapsed_s"]
+            run.update(status=trained["status"], epochs=trained["epochs"])
+        run.update(steps=sum(steps), train_s=round(train_s, 2), checkpoint=checkpoint)
+        if method.stages:
+            run["stage_steps"] = steps
+        say(clock, f"  {name}, task {task}: {sum(steps)} steps; forecasting {num_val} val sequences")
         import torch
 
-        predicted = predict(trained["checkpoint"], str(built), str(out / "pred" / slug(name) / f"task{task}"),
-                            split="val", workers=0, device="cuda" if torch.cuda.is_available() else "cpu")
-        run.update(predictions=str(out / "pred" / slug(name) / f"task{task}"),
-                   predict_s_per_sequence=round(predicted["seconds_per_sequence"], 3))
+        predicted = predict(checkpoint, str(built), str(pred_dir), split="val", workers=0, with_flow=method.flow,
+                            device="cuda" if torch.cuda.is_available() else "cpu")
+        run.update(predictions=str(pred_dir), predict_s_per_sequence=round(predicted["seconds_per_sequence"], 3))
         measured.append(predicted["seconds_per_sequence"])
     except Exception as error:  # noqa: BLE001 - one broken method must not hide the others' results
         run.update(status="failed", error=f"{type(error).__name__}: {error}")
@@ -318,13 +359,30 @@ def report_markdown(config: DemoConfig, record: dict[str, Any], tables: str) -> 
     for run in record["runs"]:
         lines.append(f"| {run['method']} | {run['task']} | {run['status']} | {run.get('steps', '--')} | "
                      f"{run.get('train_s', '--')} | {run.get('predict_s_per_sequence', '--')} |")
-        if run["status"] == "failed":
+        if run["status"] in ("failed", "skipped"):
             lines.append(f"|  | | {run['error'][:200]} | | | |")
-    shared = sorted({(run["task"], scored) for run in record["runs"] if run["status"] != "failed"
+    shared = sorted({(run["task"], scored) for run in record["runs"] if run["status"] not in ("failed", "skipped")
                      for scored in run.get("scored_tasks", []) if scored != run["task"]})
     if shared:
         lines += ["", "Scored on another task's model (its GMO output; GSO counts as rest): "
                   + ", ".join(f"task {scored} from the task-{task} model" for task, scored in shared) + "."]
+    notes = []
+    subset = [run for run in record["runs"] if "train_sequences" in run]
+    if subset:
+        notes.append(f"OCFNet (1/6 data) trained on a uniform 1/6 subset of the training sequences: "
+                     f"{subset[0]['train_sequences']} of {record['sequences']['train']} (on a tiny world a "
+                     "handful), OCFNet-dagger on all of them, as in the paper.")
+    if "ocfnet_star" in record:
+        star = record["ocfnet_star"]
+        notes.append(f"OCFNet* = OCFNet-dagger occupancy with PowerBEV-3D's flow on the GMO voxels both forecast "
+                     f"({star['voxels_with_powerbev_flow']} of {star['gmo_voxels']} GMO voxels over "
+                     f"{star['sequences']} sequences), OCFNet-dagger's own elsewhere; its IoUs are OCFNet-dagger's, "
+                     "so it is a row of the instance table only.")
+    notes += [f"Not run: {name}: {reason}." for name, reason in record.get("not_run", {}).items()]
+    notes += [f"Not scored: {run['method']}, task {run['task']}: {run['status']} ({run['error']})."
+              for run in record["runs"] if run["status"] in ("failed", "skipped")]
+    if notes:
+        lines += ["", "## Notes", ""] + [f"- {note}" for note in notes]
     lines += ["", "## Results (val split, %)", "", tables, "", "## Figures", ""]
     for key, files in record["figures"].items():
         lines.append(f"### {key} (forecast: {files['forecaster']})")
@@ -347,8 +405,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"key frames per scene (default {d.frames_per_scene}; a sequence needs 7)")
     parser.add_argument("--image-size", type=int, nargs=2, default=list(d.image_size), metavar=("H", "W"))
     parser.add_argument("--tasks", type=int, nargs="+", default=list(d.tasks), choices=(1, 2, 3, 4))
+    parser.add_argument("--methods", nargs="+", default=list(d.method_keys), metavar="KEY",
+                        choices=[m.key for m in BUILTIN_METHODS],
+                        help=f"built-in methods to train (default: {' '.join(d.method_keys)}; also: spc)")
     parser.add_argument("--method", action="append", default=[], metavar="NAME=PRESET",
-                        help="a learned method to train (repeatable; default: OCFNet tiny + baselines/*tiny*)")
+                        help="train this preset instead of the built-in methods (repeatable)")
     parser.add_argument("--no-reference", action="store_true", help="skip the static-oracle / constant-velocity rows")
     parser.add_argument("--train-per-task", action="store_true", help="one model per task (default: per GMO label kind)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap optimiser steps per training")
@@ -372,6 +433,7 @@ def run(args: argparse.Namespace) -> int:
     config = DemoConfig(
         out=args.out, minutes=args.minutes, seed=args.seed, scenes=args.scenes, frames_per_scene=args.frames,
         image_size=tuple(args.image_size), tasks=tuple(sorted(set(args.tasks))), methods=tuple(methods),
+        method_keys=tuple(dict.fromkeys(args.methods)),
         references=not args.no_reference, train_per_task=args.train_per_task, max_steps=args.max_steps,
         figures=args.figures, workers=args.workers, grid_half_width=args.grid_half_width,
     )

@@ -14,12 +14,38 @@ def test_training_plan_shares_models_per_gmo_label_kind():
     assert demo.training_tasks((1, 3, 4), has_fine=False, per_task=False) == {1: [1]}  # boxes only: task 1
 
 
-def test_methods_are_data_driven():
+def test_the_paper_methods_are_built_in_and_spc_is_left_out_with_a_reason():
+    from cam4docc.engine.config import load_experiment
+
     methods = demo.learned_methods()
-    assert methods[0] == ("OCFNet (tiny)", "tiny")
-    assert all(preset.startswith("baselines/") for _, preset in methods[1:])
-    assert ("Static world (tiny)", "baselines/static_world") in methods  # the comparison the demo is for
+    assert [m.name for m in methods] == ["OCFNet-dagger", "PowerBEV-3D", "OCFNet (1/6 data)",
+                                         "OpenOccupancy-C (static world)"]
+    assert [m.name for m in methods if m.vpq] == ["OCFNet-dagger", "PowerBEV-3D", "OCFNet (1/6 data)"]
+    assert [m.key for m in methods if m.gmo_only] == ["powerbev3d"]
+    assert "spc" not in demo.DEFAULT_METHOD_KEYS and demo.NOT_DEFAULT["spc"]
+    for method in demo.BUILTIN_METHODS:  # every preset and stage override resolves
+        for stage in method.stages or ((),):
+            experiment = load_experiment(method.preset, list(method.overrides) + list(stage))
+            assert experiment.model.name in ("ocfnet", "powerbev3d", "static_world", "spc")
+    assert load_experiment("tiny", ["data.subset_fraction=0.1667"]).data.subset_fraction == pytest.approx(1 / 6, abs=1e-3)
+    assert [m.name for m in demo.learned_methods(("spc", "ocfnet-dagger"))] == ["OCFNet-dagger", "SPC"]
+    with pytest.raises(demo.UserError, match="unknown"):
+        demo.learned_methods(("ocfnet-tiny",))
     assert set(demo.reference_kinds()) == {"static-oracle", "constant-velocity"}
+
+
+def test_ocfnet_star_appears_only_in_the_instance_table():
+    def result(task, iou, vpq=None):
+        r = {"IoU_c": {"GMO": iou, "mean": iou}, "IoU_f": {"GMO": iou, "mean": iou},
+             "wIoU_f": {"GMO": iou, "mean": iou}, "IoU_per_step": {"GMO": [iou] * 4}, "horizons_s": [0.5, 1, 1.5, 2]}
+        return {**r, **({"VPQ": vpq} if vpq is not None else {})}
+
+    results = {"PowerBEV-3D": {1: result(1, 10.0, 5.0)}, "OCFNet-dagger": {1: result(1, 20.0, 6.0)},
+               "OCFNet*": {1: result(1, 20.0, 7.0)}, "OpenOccupancy-C (static world)": {1: result(1, 3.0)}}
+    tables = demo.demo_tables(results, instance_only={"OCFNet*"})
+    occupancy, instance = tables.split("3D instance prediction")
+    assert "OCFNet*" not in occupancy and "| OCFNet*" in instance and "7.00" in instance
+    assert "OpenOccupancy-C" in occupancy and "OpenOccupancy-C" not in instance
 
 
 def test_bad_arguments_and_a_foreign_out_folder_are_refused(tmp_path, capsys):
@@ -33,25 +59,35 @@ def test_bad_arguments_and_a_foreign_out_folder_are_refused(tmp_path, capsys):
 
 def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     out = tmp_path / "demo"
+    # The two methods OCFNet* is formed from (the other built-ins run the same code path).
     args = ["demo", "--out", str(out), "--minutes", "3", "--scenes", "2", "--frames", "7", "--tasks", "1",
             "--grid-half-width", "12.8", "--image-size", "36", "64", "--max-steps", "1", "--figures", "1",
-            "--workers", "1"]
+            "--workers", "1", "--methods", "ocfnet-dagger", "powerbev3d"]
     assert main(args) == 0
     printed = capsys.readouterr().out
-    assert "Task 1: inflated GMO" in printed and "| OCFNet (tiny)" in printed and "3D instance prediction" in printed
+    assert "Task 1: inflated GMO" in printed and "| OCFNet-dagger" in printed and "3D instance prediction" in printed
     record = json.loads((out / "demo.json").read_text())
-    assert [run["method"] for run in record["runs"]] == ["OCFNet (tiny)", "Static world (tiny)"]
+    assert [run["method"] for run in record["runs"]] == ["OCFNet-dagger", "PowerBEV-3D"]
     assert all(run["status"] in ("finished", "time_limit") for run in record["runs"])
-    assert set(record["results"]) == {"OCFNet (tiny)", "Static world (tiny)", "static-oracle (reference)",
-                                      "constant-velocity (reference)"}
+    assert list(record["results"]) == ["PowerBEV-3D", "OCFNet-dagger", "OCFNet*", "static-oracle (reference)",
+                                       "constant-velocity (reference)"]
+    assert all("VPQ" in per_task["1"] for per_task in record["results"].values())
+    star = record["results"]["OCFNet*"]["1"]
+    for key in ("IoU_c", "IoU_f", "wIoU_f"):  # OCFNet*'s occupancy is OCFNet-dagger's
+        assert star[key] == record["results"]["OCFNet-dagger"]["1"][key]
+    assert record["ocfnet_star"]["sequences"] == 1
+    tables = printed[printed.index("Task 1: inflated GMO"):]
+    assert "OCFNet*" not in tables.split("3D instance prediction")[0] and "| OCFNet*" in tables
+    assert (out / "results" / "ocfnet-star_task1.json").is_file()
     oracle = record["results"]["static-oracle (reference)"]["1"]
     assert oracle["IoU_c"]["GMO"] == pytest.approx(100.0)  # the oracle copies the present: exact at t = 0
     assert oracle["sequences"] == record["sequences"]["val"] == 1
     report = (out / "report.md").read_text()
-    assert "| OCFNet (tiny) | 1 |" in report and "figures/" in report
+    assert "| OCFNet-dagger | 1 |" in report and "| PowerBEV-3D | 1 |" in report and "figures/" in report
+    assert "Not run: SPC" in report and "Not run: OpenOccupancy-C" not in report  # chosen out by --methods
     figure = next(iter(record["figures"].values()))
-    assert figure["forecaster"] == "OCFNet (tiny)" and len(list((out / "figures").glob("*.gif"))) == 1
-    for path in (out / "demo_config.yaml", out / "results" / "ocfnet-tiny_task1.json", figure["figure"], figure["gif"]):
+    assert figure["forecaster"] == "OCFNet-dagger" and len(list((out / "figures").glob("*.gif"))) == 1
+    for path in (out / "demo_config.yaml", out / "results" / "ocfnet-dagger_task1.json", figure["figure"], figure["gif"]):
         assert Path(path).is_file()
 
 

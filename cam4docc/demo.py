@@ -63,6 +63,10 @@ class DemoConfig:
     figures: int = 3
     workers: int = 2
     grid_half_width: float = 51.2  # metres: the label grid is x, y in [-w, w), z in [-5, 3) at 0.2 m
+    # torch intra-op threads of this process: on a small shared CPU two threads plus two data
+    # workers oversubscribe the cores, and OpenMP's barriers then cost 10 x (one tiny training
+    # step measured 26-60 s at 2 threads vs 2.7 s at 1 thread on a loaded 2-core machine)
+    threads: int = 1
     predict_seconds_per_sequence: float = 10.0  # budget reserved per forecast sequence (CPU), until measured
 
 
@@ -134,6 +138,10 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     from cam4docc.synthetic import generate
 
     clock = Clock(config.minutes)
+    if config.threads > 0:
+        import torch
+
+        torch.set_num_threads(config.threads)
     out = Path(config.out)
     prepare_out(out, overwrite)
     save_config(config, out / "demo_config.yaml")
@@ -416,6 +424,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--figures", type=int, default=d.figures, help=f"sequences to draw (default {d.figures})")
     parser.add_argument("--workers", type=int, default=d.workers, help=f"processes (default {d.workers})")
     parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--threads", type=int, default=d.threads,
+                        help=f"torch threads of the main process (default {d.threads}; 0: torch's default)")
     parser.add_argument("--grid-half-width", type=float, default=d.grid_half_width, metavar="M",
                         help=f"label grid x, y in [-M, M) metres (default {d.grid_half_width}; smaller is faster)")
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
@@ -428,14 +438,14 @@ def run(args: argparse.Namespace) -> int:
         if not sep or not name.strip() or not preset.strip():
             raise UserError(f"--method {item!r}: expected NAME=PRESET, e.g. 'OCFNet (tiny)=tiny'")
         methods.append((name.strip(), preset.strip()))
-    if args.minutes <= 0 or args.scenes < 2 or args.frames < 7 or args.workers < 1 or args.figures < 0:
-        raise UserError("need --minutes > 0, --scenes >= 2 (train and val), --frames >= 7, --workers >= 1, --figures >= 0")
+    if args.minutes <= 0 or args.scenes < 2 or args.frames < 7 or args.workers < 1 or args.figures < 0 or args.threads < 0:
+        raise UserError("need --minutes > 0, --scenes >= 2 (train and val), --frames >= 7, --workers >= 1, --figures >= 0, --threads >= 0")
     config = DemoConfig(
         out=args.out, minutes=args.minutes, seed=args.seed, scenes=args.scenes, frames_per_scene=args.frames,
         image_size=tuple(args.image_size), tasks=tuple(sorted(set(args.tasks))), methods=tuple(methods),
         method_keys=tuple(dict.fromkeys(args.methods)),
         references=not args.no_reference, train_per_task=args.train_per_task, max_steps=args.max_steps,
-        figures=args.figures, workers=args.workers, grid_half_width=args.grid_half_width,
+        figures=args.figures, workers=args.workers, grid_half_width=args.grid_half_width, threads=args.threads,
     )
     run_demo(config, overwrite=args.overwrite)
     return 0

@@ -203,10 +203,12 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     # forecasts (measured on a 2-core machine), or the configured guess if that is more.
     guess = max(config.predict_seconds_per_sequence, PREDICT_OVER_REFERENCE * reference_per_sequence)
     measured: list[float] = []
+    setups: list[float] = []  # measured seconds of each training call beyond its time limit
     learned: dict[str, dict[int, Path]] = {}
     for i, (method, task, scored) in enumerate(runs):
         pending_calls = [max(len(m.stages), 1) for m, _, _ in runs[i:]]
-        run = train_and_predict(config, clock, built, out, method, task, len(val), pending_calls, measured, guess)
+        run = train_and_predict(config, clock, built, out, method, task, len(val), pending_calls, measured, guess,
+                                setups)
         run["scored_tasks"] = scored
         if method.key == "ocfnet":
             run["train_sequences"] = subset_size(built)
@@ -244,12 +246,13 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     return record
 
 
-def runs_that_fit(seconds: float, pending_calls: list[int], forecast_s: float) -> int:
+def runs_that_fit(seconds: float, pending_calls: list[int], forecast_s: float,
+                  setup_s: float = TRAIN_OVERHEAD_SECONDS) -> int:
     """How many of the pending runs (priority order; each its number of training calls) fit in
-    ``seconds``: each needs ``forecast_s``, and per call its set-up and ``MIN_TRAIN_SECONDS``."""
+    ``seconds``: each needs ``forecast_s``, and per call ``setup_s`` and ``MIN_TRAIN_SECONDS``."""
     need, count = 0.0, 0
     for calls in pending_calls:
-        need += forecast_s + calls * (TRAIN_OVERHEAD_SECONDS + MIN_TRAIN_SECONDS)
+        need += forecast_s + calls * (setup_s + MIN_TRAIN_SECONDS)
         if need > seconds:
             break
         count += 1
@@ -257,12 +260,15 @@ def runs_that_fit(seconds: float, pending_calls: list[int], forecast_s: float) -
 
 
 def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, method: Method, task: int,
-                      num_val: int, pending_calls: list[int], measured: list[float], guess: float) -> dict[str, Any]:
+                      num_val: int, pending_calls: list[int], measured: list[float], guess: float,
+                      setups: list[float] | None = None) -> dict[str, Any]:
     """Train ``method`` on ``task`` for a fair share of what is left (its stages in order,
     splitting the share), then forecast val. ``pending_calls``: the training calls of this and
     every later run, in priority order: the share is fair among the leading runs that fit, so a
     tight budget skips the last ones; ``measured``: seconds per sequence of the forecasts so far
-    (appended to); ``guess``: the seconds per sequence to budget before any was measured. A
+    (appended to); ``guess``: the seconds per sequence to budget before any was measured;
+    ``setups``: seconds each training call took beyond its time limit (appended to; their mean,
+    at least ``TRAIN_OVERHEAD_SECONDS``, is budgeted per call). A
     skipped run or a failure is recorded (and printed), not raised: the other methods still run."""
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.predict import predict
@@ -271,18 +277,21 @@ def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, 
     # Forecasting costs what the slowest forecast so far cost (or the configured guess) per sequence.
     forecast_s = num_val * (max(measured) if measured else guess)
     seconds = clock.left() - FIGURE_SECONDS * config.figures
-    fit = len(pending_calls) if config.max_steps is not None else runs_that_fit(seconds, pending_calls, forecast_s)
+    setups = [] if setups is None else setups
+    setup_s = max(TRAIN_OVERHEAD_SECONDS, sum(setups) / len(setups)) if setups else TRAIN_OVERHEAD_SECONDS
+    fit = len(pending_calls) if config.max_steps is not None else runs_that_fit(seconds, pending_calls, forecast_s,
+                                                                                setup_s)
     stages = method.stages or ((),)
     name = method.name
     run: dict[str, Any] = {"method": name, "preset": method.preset, "task": task, "stages": len(method.stages),
                            "runs_that_fit": fit, "runs_pending": len(pending_calls)}
     if fit == 0:
         run.update(status="skipped", error=f"out of budget: {clock.left():.0f} s left; a model needs its forecast "
-                   f"(~{forecast_s:.0f} s) and per training stage ~{TRAIN_OVERHEAD_SECONDS:.0f} s of set-up + "
+                   f"(~{forecast_s:.0f} s) and per training stage ~{setup_s:.0f} s of set-up + "
                    f"{MIN_TRAIN_SECONDS:.0f} s of training")
         say(clock, f"  {name}, task {task}: SKIPPED: {run['error']}")
         return run
-    share_s = (seconds - sum(forecast_s + calls * TRAIN_OVERHEAD_SECONDS for calls in pending_calls[:fit])) / fit
+    share_s = (seconds - sum(forecast_s + calls * setup_s for calls in pending_calls[:fit])) / fit
     run["train_minutes"] = round(max(share_s, 0.0) / 60.0, 3)
     stage_minutes = max(share_s / len(stages) / 60.0, 0.05)
     base = [f"task={task}", f"trainer.max_minutes={stage_minutes:.4f}", "trainer.limit_val_batches=0",
@@ -301,7 +310,9 @@ def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, 
         for number, stage in enumerate(stages):
             folder = out / "runs" / (f"{slug(name)}_task{task}" + (f"_stage{number + 1}" if method.stages else ""))
             previous = [f"model.spc.init_from={checkpoint}"] if checkpoint else []
+            called = time.monotonic()
             trained = train(load_experiment(method.preset, base + list(stage) + previous), built, folder)
+            setups.append(time.monotonic() - called - min(trained["elapsed_s"], stage_minutes * 60.0))
             checkpoint = trained["checkpoint"]
             steps.append(trained["global_step"])
             train_s += trained["elapsed_s"]
@@ -367,7 +378,7 @@ def report_markdown(config: DemoConfig, record: dict[str, Any], tables: str) -> 
     for run in record["runs"]:
         lines.append(f"| {run['method']} | {run['task']} | {run['status']} | {run.get('steps', '--')} | "
                      f"{run.get('train_s', '--')} | {run.get('predict_s_per_sequence', '--')} |")
-        if run["status"] in ("failed", "skipped"):
+        if run["status"] == "failed":  # a skipped run's reason is in the notes
             lines.append(f"|  | | {run['error'][:200]} | | | |")
     shared = sorted({(run["task"], scored) for run in record["runs"] if run["status"] not in ("failed", "skipped")
                      for scored in run.get("scored_tasks", []) if scored != run["task"]})

@@ -110,3 +110,12 @@ def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_pa
             for key in ("IoU_c", "IoU_f", "wIoU_f", "IoU_per_step"):
                 assert a[key] == b[key], (kind, own, key)
             assert a["VPQ"] == b["VPQ"]
+
+
+def test_the_budget_keeps_the_leading_runs_that_fit():
+    per_call = demo.TRAIN_OVERHEAD_SECONDS + demo.MIN_TRAIN_SECONDS
+    assert demo.runs_that_fit(3 * (10 + per_call), [1, 1, 1, 1], forecast_s=10) == 3
+    assert demo.runs_that_fit(10 + per_call - 1, [1, 1], forecast_s=10) == 0
+    assert demo.runs_that_fit(10 + 4 * per_call, [4, 1], forecast_s=10) == 1  # SPC: 4 set-ups
+    assert demo.runs_that_fit(1e9, [], forecast_s=10) == 0
+    assert demo.runs_that_fit(2 * (10 + 100 + demo.MIN_TRAIN_SECONDS), [1, 1, 1], 10, setup_s=100) == 2

@@ -59,8 +59,15 @@ class PredictionStream(nn.Module):
 
 
 class MultiFrameLifting:
-    """The multi-frame feature aggregation shared by OCFNet and the BEV baseline. Needs
-    ``self.cfg``, ``self.grid``, ``self.image_encoder`` and ``self.lifting``."""
+    """The multi-frame feature aggregation shared by OCFNet and its baselines: call
+    ``init_lifting(cfg)`` in ``__init__`` (after ``nn.Module.__init__``)."""
+
+    def init_lifting(self, cfg: ModelConfig) -> None:
+        """The config, the model's voxel grid, the image encoder and the LSS lifting."""
+        self.cfg = cfg
+        self.grid = cfg.voxel_grid()
+        self.image_encoder = build_image_encoder(cfg)
+        self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
 
     def lift_frames(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-frame voxel features in the present frame ``B x T_in x c x X' x Y' x Z'`` (image
@@ -100,10 +107,7 @@ class OCFNet(MultiFrameLifting, nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.cfg = cfg
-        self.grid = cfg.voxel_grid()
-        self.image_encoder = build_image_encoder(cfg)
-        self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
+        self.init_lifting(cfg)
         per_frame = cfg.context_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
         in_channels = cfg.num_input_frames * per_frame
         self.occupancy_stream = PredictionStream(cfg, in_channels)

@@ -34,8 +34,7 @@ from cam4docc import io
 from cam4docc.config import ConfigError
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.decoder import FrameHead
-from cam4docc.models.image_encoder import build_image_encoder
-from cam4docc.models.lifting import LiftSplat, full_precision
+from cam4docc.models.lifting import full_precision
 from cam4docc.models.losses import OCFNetLoss
 from cam4docc.models.ocfnet import POSE_CHANNELS, MultiFrameLifting
 from cam4docc.models.prediction import ResidualPredictor
@@ -146,14 +145,11 @@ class PowerBEV3D(MultiFrameLifting, nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.cfg = cfg
-        self.grid = cfg.voxel_grid()
+        self.init_lifting(cfg)
         band = height_band(cfg)
         centres = np.arange(self.grid.shape[2], dtype=np.float32)  # model-voxel index = position
         self.register_buffer("band", torch.as_tensor(band), persistent=False)
         self.register_buffer("band_centre_offset", torch.as_tensor(centres[band].mean() - centres), persistent=False)
-        self.image_encoder = build_image_encoder(cfg)
-        self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
         per_frame = cfg.context_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
         in_channels = cfg.num_input_frames * per_frame
         self.segmentation_stream = BEVStream(cfg, in_channels)

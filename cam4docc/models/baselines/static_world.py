@@ -18,14 +18,12 @@ from torch import nn
 
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.decoder import FPNDecoder3d, FrameHead
-from cam4docc.models.image_encoder import build_image_encoder
-from cam4docc.models.lifting import LiftSplat
 from cam4docc.models.losses import OCFNetLoss
-from cam4docc.models.ocfnet import check_batch
+from cam4docc.models.ocfnet import MultiFrameLifting, check_batch
 from cam4docc.models.registry import LOSSES, MODELS
 from cam4docc.models.voxel_encoder import ResNet18Encoder3d
 
-class StaticWorldModel(nn.Module):
+class StaticWorldModel(MultiFrameLifting, nn.Module):
     """``forward(batch) -> outputs`` (the ``cam4docc.models`` contract). Only the t = 0 frame
     of ``images`` / ``intrinsics`` / ``lidar_from_camera`` is read; ``occupancy_logits``
     ``B x (Nf+1) x C x X' x Y' x Z'`` holds the same present logits at every step, ``flow``
@@ -33,10 +31,7 @@ class StaticWorldModel(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.cfg = cfg
-        self.grid = cfg.voxel_grid()
-        self.image_encoder = build_image_encoder(cfg)
-        self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
+        self.init_lifting(cfg)
         channels = tuple(cfg.num_input_frames * c for c in cfg.voxel_channels_per_frame)
         self.voxel_encoder = ResNet18Encoder3d(cfg.context_channels, channels, tuple(cfg.voxel_encoder_strides))
         decoded = cfg.num_output_frames * cfg.decoder_channels_per_frame

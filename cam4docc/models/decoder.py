@@ -16,12 +16,12 @@ from cam4docc.models.voxel_encoder import conv_bn_relu_3d
 class FPNDecoder3d(nn.Module):
     """Scales ``B x b_i x X_i x Y_i x Z_i`` (finest first) -> ``B x out_channels x X_0 x Y_0 x Z_0``:
     the coarsest is projected 1 x 1 x 1, then each finer scale is concatenated with the trilinear
-    upsampled result and fused by a 3 x 3 x 3 conv."""
+    upsampled result and fused by a conv of ``kernel`` (3 x 3 x 3, or (3, 3, 1) for BEV volumes)."""
 
-    def __init__(self, in_channels: tuple[int, ...], out_channels: int):
+    def __init__(self, in_channels: tuple[int, ...], out_channels: int, kernel=3):
         super().__init__()
         self.lateral = conv_bn_relu_3d(in_channels[-1], out_channels, 1)
-        self.fuse = nn.ModuleList([conv_bn_relu_3d(c + out_channels, out_channels) for c in in_channels[:-1]])
+        self.fuse = nn.ModuleList([conv_bn_relu_3d(c + out_channels, out_channels, kernel) for c in in_channels[:-1]])
         self.out_channels = out_channels
 
     def forward(self, scales: list[torch.Tensor]) -> torch.Tensor:

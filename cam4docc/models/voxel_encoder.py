@@ -43,14 +43,16 @@ class BasicBlock3d(nn.Module):
 
 class ResNet18Encoder3d(nn.Module):
     """``B x Cin x X x Y x Z`` -> four scales ``B x C_i x X_i x Y_i x Z_i`` (C_i = ``channels[i]``,
-    each stage's first block has stride ``strides[i]``)."""
+    each stage's first block has stride ``strides[i]``). ``kernel`` 3 or e.g. (3, 3, 1) for BEV
+    volumes with Z = 1 (a stride on a singleton z with kernel 1 keeps it 1)."""
 
-    def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...]):
+    def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...], kernel=3):
         super().__init__()
-        self.stem = conv_bn_relu_3d(in_channels, channels[0])
+        self.stem = conv_bn_relu_3d(in_channels, channels[0], kernel)
         stages, previous = [], channels[0]
         for width, stride in zip(channels, strides):
-            stages.append(nn.Sequential(BasicBlock3d(previous, width, stride), BasicBlock3d(width, width)))
+            stages.append(nn.Sequential(BasicBlock3d(previous, width, stride, kernel),
+                                        BasicBlock3d(width, width, 1, kernel)))
             previous = width
         self.stages = nn.ModuleList(stages)
         self.out_channels = tuple(channels)

@@ -27,19 +27,18 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from cam4docc import io
 from cam4docc.config import ConfigError
 from cam4docc.models.config import ModelConfig
-from cam4docc.models.decoder import FrameHead
+from cam4docc.models.decoder import FPNDecoder3d, FrameHead
 from cam4docc.models.lifting import full_precision
 from cam4docc.models.losses import OCFNetLoss
 from cam4docc.models.ocfnet import POSE_CHANNELS, MultiFrameLifting
 from cam4docc.models.prediction import ResidualPredictor
 from cam4docc.models.registry import LOSSES, MODELS
-from cam4docc.models.voxel_encoder import BasicBlock3d, conv_bn_relu_3d
+from cam4docc.models.voxel_encoder import ResNet18Encoder3d
 
 #: Kernel of every spatial conv of the BEV model: 3 x 3 in x, y; 1 in the singleton z.
 BEV_KERNEL = (3, 3, 1)
@@ -61,46 +60,20 @@ def height_band(cfg: ModelConfig) -> np.ndarray:
     return band
 
 
-class BEVEncoder(nn.Module):
-    """``B x Cin x X x Y x 1`` -> four scales ``B x C_i x X_i x Y_i x 1``: a 3 x 3 stem and four
-    stages of two basic blocks (ResNet-18), stage i strided by ``strides[i]`` in x and y."""
+class BEVEncoder(ResNet18Encoder3d):
+    """``B x Cin x X x Y x 1`` -> four scales ``B x C_i x X_i x Y_i x 1``: the 3D ResNet-18 with
+    (3, 3, 1) kernels, stage i strided by ``strides[i]`` in x and y."""
 
     def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...]):
-        super().__init__()
-        self.stem = conv_bn_relu_3d(in_channels, channels[0], BEV_KERNEL)
-        stages, previous = [], channels[0]
-        for width, stride in zip(channels, strides):
-            # stride 2 on the singleton z (kernel 1, no padding) keeps it 1
-            stages.append(nn.Sequential(BasicBlock3d(previous, width, stride, BEV_KERNEL),
-                                        BasicBlock3d(width, width, 1, BEV_KERNEL)))
-            previous = width
-        self.stages = nn.ModuleList(stages)
-
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        x = self.stem(x)
-        scales = []
-        for stage in self.stages:
-            x = stage(x)
-            scales.append(x)
-        return scales
+        super().__init__(in_channels, channels, strides, BEV_KERNEL)
 
 
-class BEVDecoder(nn.Module):
-    """Scales ``B x b_i x X_i x Y_i x 1`` (finest first) -> ``B x out x X_0 x Y_0 x 1``: the
-    coarsest projected 1 x 1, each finer one concatenated with the upsampled result and fused
-    by a 3 x 3 conv (an FPN, top-down)."""
+class BEVDecoder(FPNDecoder3d):
+    """Scales ``B x b_i x X_i x Y_i x 1`` (finest first) -> ``B x out x X_0 x Y_0 x 1``: the 3D FPN
+    with (3, 3, 1) fusing convs."""
 
     def __init__(self, in_channels: tuple[int, ...], out_channels: int):
-        super().__init__()
-        self.lateral = conv_bn_relu_3d(in_channels[-1], out_channels, 1)
-        self.fuse = nn.ModuleList([conv_bn_relu_3d(c + out_channels, out_channels, BEV_KERNEL) for c in in_channels[:-1]])
-
-    def forward(self, scales: list[torch.Tensor]) -> torch.Tensor:
-        x = self.lateral(scales[-1])
-        for fuse, skip in zip(reversed(self.fuse), reversed(scales[:-1])):
-            x = F.interpolate(x, size=skip.shape[2:], mode="trilinear", align_corners=False)
-            x = fuse(torch.cat([skip, x], dim=1))
-        return x
+        super().__init__(in_channels, out_channels, BEV_KERNEL)
 
 
 class BEVStream(nn.Module):

@@ -56,6 +56,7 @@ def test_tiny_ocfnet_bf16_mixed_precision_never_trains_on_nan(tmp_path):
     """bf16 autocast (the paper preset's precision; CPU autocast here). At this toy size the
     coarsest voxel level is 2 x 2 x 1 and bf16 gradients can overflow there: the engine must
     then skip the step (trainer.nonfinite=skip) and keep every weight finite."""
+    torch.manual_seed(0)  # the model is built before train() seeds: fix its init, not the suite's RNG state
     root = tmp_path / "built"
     make_built_root(root, num_sequences=1, grid=ENGINE_GRID, box_size=(1.6, 2.4, 1.6), source_hw=(24, 40))
     config = load_experiment("tiny", [

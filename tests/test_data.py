@@ -16,7 +16,8 @@ from PIL import Image
 from cam4docc import io
 from cam4docc.data import DataConfig, DataError, InputSpec, OccupancyDataset, collate, make_loader, select_subset
 from cam4docc.data.images import apply_transform, choose_transform
-from cam4docc.data.targets import block_counts, depth_image, downsample_flow, downsample_labels, mode_from_counts
+from cam4docc.data.targets import (block_counts, depth_image, downsample_flow, downsample_labels, mode_from_counts,
+                                   occupied_from_counts)
 from cam4docc.geometry import VoxelGrid, invert_transform, make_transform, project_to_image, transform_points, yaw_to_matrix
 
 GRID = VoxelGrid((-1.6, -1.6, -0.8), (1.6, 1.6, 0.8), 0.2)  # 16 x 16 x 8
@@ -182,18 +183,50 @@ def _slow_downsample(dense: np.ndarray, factor: int) -> np.ndarray:
     return out
 
 
-def test_downsample_labels_matches_dense_reference():
+def test_occupied_rule_keeps_any_non_free_block():
+    counts = np.array([
+        [64, 0, 0, 0],    # all free
+        [60, 4, 0, 0],    # a few GMO voxels -> GMO
+        [1, 0, 63, 0],    # GSO
+        [30, 17, 17, 0],  # tie -> GMO
+        [40, 4, 10, 10],  # GSO most frequent non-free (tie with ignore -> GSO)
+        [40, 4, 2, 18],   # mostly ignored non-free -> ignore
+        [63, 1, 0, 0],    # one lone voxel -> ignore
+        [0, 1, 0, 0],     # a one-voxel block (factor 1) keeps its voxel
+    ])
+    np.testing.assert_array_equal(occupied_from_counts(counts), [0, 1, 2, 1, 2, 255, 255, 1])
+
+
+def _slow_occupied_downsample(dense: np.ndarray, factor: int) -> np.ndarray:
+    """OpenOccupancy's formulation: free voxels get distinct negative values so they never form
+    the mode, torch.mode picks the most frequent value (the smallest on ties), negative -> 255."""
+    nx, ny, nz = (s // factor for s in dense.shape)
+    blocks = torch.from_numpy(dense.astype(np.int64)).reshape(nx, factor, ny, factor, nz, factor)
+    blocks = blocks.permute(0, 2, 4, 1, 3, 5).reshape(-1, factor**3).clone()
+    empty = blocks.sum(-1) == 0
+    for row in torch.nonzero(~empty).flatten().tolist():
+        free = blocks[row] == 0
+        blocks[row, free] = -torch.arange(1, int(free.sum()) + 1)
+    out = torch.where(empty, 0, torch.mode(blocks, dim=-1).values)
+    return torch.where(out < 0, 255, out).numpy().astype(np.uint8).reshape(nx, ny, nz)
+
+
+@pytest.mark.parametrize("rule, slow", [("majority", _slow_downsample), ("occupied", _slow_occupied_downsample)])
+def test_downsample_labels_matches_dense_reference(rule, slow):
     rng = np.random.default_rng(1)
-    dense = rng.choice(np.array([0, 1, 2, 255], np.uint8), p=[0.55, 0.2, 0.2, 0.05], size=(2,) + GRID.shape)
+    dense = rng.choice(np.array([0, 1, 2, 255], np.uint8), p=[0.55, 0.2, 0.2, 0.05], size=(3,) + GRID.shape)
     dense[1, :4, :4, :4] = 1  # a solid block
+    dense[2] = np.where(rng.random(GRID.shape) < 0.05, dense[2], 0)  # sparse: lone voxels, free blocks
     sparse = io.SparseFrames.from_dense(dense, "label", background=0)
-    fast = downsample_labels(sparse, GRID, 2)
-    assert fast.shape == (2, 8, 8, 4) and fast.dtype == np.uint8
-    for t in range(2):
-        np.testing.assert_array_equal(fast[t], _slow_downsample(dense[t], 2))
+    fast = downsample_labels(sparse, GRID, 2, rule)
+    assert fast.shape == (3, 8, 8, 4) and fast.dtype == np.uint8
+    for t in range(3):
+        np.testing.assert_array_equal(fast[t], slow(dense[t], 2))
     assert (fast[1, :2, :2, :2] == 1).all()
     with pytest.raises(ValueError, match="unknown class"):
         block_counts(GRID, np.array([0]), np.array([7], np.uint8), 2)
+    with pytest.raises(ValueError, match="block rule"):
+        downsample_labels(sparse, GRID, 2, "max")
 
 
 def test_downsample_flow_is_block_mean_in_model_voxels():

@@ -41,6 +41,10 @@ class DataConfig:
     depth_targets: bool = True  # t = 0 LiDAR depth per camera
     min_depth: float = 0.5  # metres; closer LiDAR points (the ego car's own body) are dropped
     full_resolution_labels: bool = False  # also return labels at the built grid (memory!)
+    # How built voxels become the model's coarser labels (cam4docc.data.targets): "occupied"
+    # (a block with non-free voxels takes their most frequent class: the reference's rule) or
+    # "majority" (the block's most frequent class; ambiguous blocks ignored).
+    block_rule: Literal["occupied", "majority"] = "occupied"
     # Training subset: keep a fraction of the training sequences. "uniform" keeps every
     # k-th sequence (k = round(1 / fraction)): the paper's OCFNet uses a uniform 1/6, while
     # OCFNet-dagger uses all. "first" keeps the first fraction (what the reference code does).

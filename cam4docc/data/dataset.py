@@ -181,7 +181,7 @@ class OccupancyDataset(torch.utils.data.Dataset):
         labels = io.SequenceLabels(self.root, sequence_id)
         sparse = labels.sparse_labels(self.task)
         factor = self.spec.voxel_factor
-        coarse = downsample_labels(sparse, self.grid, factor)
+        coarse = downsample_labels(sparse, self.grid, factor, self.config.block_rule)
         flow = downsample_flow(labels.flow(self.task), self.grid, factor)
         targets = {
             "labels": torch.from_numpy(coarse.astype(np.int64)),

@@ -1,11 +1,19 @@
-"""Training targets at the model's resolution: block-mode labels, block-mean flow, LiDAR depth.
+"""Training targets at the model's resolution: block labels, block-mean flow, LiDAR depth.
 
-Block-mode downsampling (``voxel_factor`` = f): each model voxel covers an f x f x f block of
-built voxels. Count the block's voxels per class (free, GMO, GSO) and the ignored ones. The
-block takes the most frequent class when its lead over the runner-up is larger than the
-number of ignored voxels; otherwise it is *ambiguous* and labelled IGNORE (255). So a tie is
-ambiguous, a block that is mostly ignore is ambiguous, and a block whose ignored voxels could
-have changed the winner is ambiguous; a block with no ignored voxel and a clear winner never is.
+Block downsampling (``voxel_factor`` = f): each model voxel covers an f x f x f block of built
+voxels. Count the block's voxels per class (free, GMO, GSO) and the ignored ones; then one of
+two rules (``DataConfig.block_rule``) labels the block:
+
+- ``occupied`` (default; OpenOccupancy's rule, which the public reference implementation
+  trains with): a block holding any non-free voxel takes its most frequent non-free value
+  (GMO, GSO or IGNORE; ties go to GMO, then GSO), except that a block whose most frequent
+  non-free value has a single voxel beside free ones is IGNORE (one voxel in f^3 says little);
+  an all-free block is free. Thin surfaces (road, walls: GSO) and small objects survive
+  coarse grids.
+- ``majority``: the most frequent class when its lead over the runner-up is larger than the
+  number of ignored voxels; otherwise *ambiguous* -> IGNORE. The best labels for IoU at a
+  coarse grid, but a surface thinner than half a block vanishes (at f = 8, 1.6 m voxels, the
+  ground plane and most pedestrians are lost) and GMO becomes rarer.
 
 Flow at model resolution: the mean of the 3D backward centripetal flow of the block's GMO
 voxels, divided by the model voxel size (model-voxel units); ``flow_mask`` is true where the
@@ -47,9 +55,24 @@ def block_counts(grid: VoxelGrid, flat: np.ndarray, label: np.ndarray, factor: i
     return counts
 
 
+#: The rules of block downsampling (module docstring).
+BLOCK_RULES = ("occupied", "majority")
+
+
+def occupied_from_counts(counts: np.ndarray) -> np.ndarray:
+    """Block labels ``B`` (uint8) from counts ``B x 4`` (free, GMO, GSO, ignore) by the
+    ``occupied`` rule in the module docstring."""
+    non_free = counts[:, 1:]
+    best = np.argmax(non_free, axis=1)  # first maximum: GMO before GSO before ignore
+    count = non_free[np.arange(len(counts)), best]
+    label = np.asarray(_CODES[1:], np.uint8)[best]
+    label = np.where(count == 0, np.uint8(FREE), label)
+    return np.where((count == 1) & (counts[:, 0] > 0), np.uint8(IGNORE), label).astype(np.uint8)
+
+
 def mode_from_counts(counts: np.ndarray) -> np.ndarray:
-    """Block labels ``B`` (uint8) from counts ``B x 4`` (free, GMO, GSO, ignore) by the rule
-    in the module docstring."""
+    """Block labels ``B`` (uint8) from counts ``B x 4`` (free, GMO, GSO, ignore) by the
+    ``majority`` rule in the module docstring."""
     classes = counts[:, :3]
     order = np.argsort(-classes, axis=1, kind="stable")
     best = np.take_along_axis(classes, order[:, :1], axis=1)[:, 0]
@@ -58,14 +81,17 @@ def mode_from_counts(counts: np.ndarray) -> np.ndarray:
     return np.where(best - second > counts[:, 3], label, np.uint8(IGNORE)).astype(np.uint8)
 
 
-def downsample_labels(labels: SparseFrames, grid: VoxelGrid, factor: int) -> np.ndarray:
+def downsample_labels(labels: SparseFrames, grid: VoxelGrid, factor: int, rule: str = "occupied") -> np.ndarray:
     """Sparse labels (payload ``label``) -> dense uint8 ``T x X' x Y' x Z'`` at ``factor``
-    times coarser voxels (block mode, ambiguous -> IGNORE)."""
+    times coarser voxels, by ``rule`` (``BLOCK_RULES``, module docstring)."""
+    rules = {"occupied": occupied_from_counts, "majority": mode_from_counts}
+    if rule not in rules:
+        raise ValueError(f"block rule must be one of {BLOCK_RULES}, got {rule!r}")
     coarse = grid.coarsen(factor)
     frames = []
     for t in range(labels.num_frames):
         flat, values = labels.frame(t)
-        frames.append(mode_from_counts(block_counts(grid, flat, values["label"], factor)))
+        frames.append(rules[rule](block_counts(grid, flat, values["label"], factor)))
     if not frames:
         return np.zeros((0,) + coarse.shape, np.uint8)
     return np.stack(frames).reshape((len(frames),) + coarse.shape)

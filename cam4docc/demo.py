@@ -3,8 +3,8 @@
 Synthesises a ``mini`` world (nuScenes format), builds the labels of all four tasks, writes
 the reference forecasts (static-oracle, constant-velocity), trains every learned method
 (``BUILTIN_METHODS``: OCFNet-dagger on all training sequences, OCFNet on a uniform 1/6 of them,
-the static world, PowerBEV-3D on the GMO tasks; SPC with ``--methods``) for a fair share of the
-time budget, forecasts the val split, forms OCFNet* from the OCFNet-dagger and PowerBEV-3D
+the static world, PowerBEV-3D on the GMO tasks; SPC with ``--methods``) for the same number of
+optimiser steps, as many as the time budget allows (``cam4docc.demo_budget``), forecasts the val split, forms OCFNet* from the OCFNet-dagger and PowerBEV-3D
 forecasts, evaluates everything in one pass per task, prints the paper's tables (tasks 1-4,
 per horizon, 3D instance prediction) and writes ``DIR/report.md``, ``DIR/demo.json``, ``DIR/demo_config.yaml``
 and figures of a few sequences (``DIR/figures/``). Every number comes from this run.
@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from cam4docc.cli import UserError
+from cam4docc.demo_budget import MIN_STEPS, SETUP_SECONDS, RunCost, equal_steps, time_training_step
 from cam4docc.demo_methods import (BUILTIN_METHODS, DEFAULT_METHOD_KEYS, NOT_DEFAULT, OCFNET_STAR, TABLE_ORDER,
                                    Method, demo_tables, learned_methods, ocfnet_star, subset_size)
 
@@ -33,15 +34,10 @@ from cam4docc.demo_methods import (BUILTIN_METHODS, DEFAULT_METHOD_KEYS, NOT_DEF
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
 OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
 OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
-#: A learned forecast (network, sparse upsampling near occupied voxels, instances) costs about
-#: as much as 2 reference forecasts of the same sequence; budget the first one at 3 x.
-PREDICT_OVER_REFERENCE = 3.0
-#: Seconds a training run spends outside its time limit (data set-up, model, checkpoint).
-TRAIN_OVERHEAD_SECONDS = 45.0
-#: Fewer training seconds per stage than this is no training: the run is skipped (and reported).
-MIN_TRAIN_SECONDS = 10.0
 #: Seconds reserved per drawn figure sequence (task 1 with a GIF, task 3).
 FIGURE_SECONDS = 20.0
+#: Seconds reserved per scored forecast and val sequence (reading the files, IoU, VPQ).
+EVAL_SECONDS_PER_SEQUENCE = 0.5
 
 
 @dataclasses.dataclass
@@ -67,7 +63,8 @@ class DemoConfig:
     # workers oversubscribe the cores, and OpenMP's barriers then cost 10 x (one tiny training
     # step measured 26-60 s at 2 threads vs 2.7 s at 1 thread on a loaded 2-core machine)
     threads: int = 1
-    predict_seconds_per_sequence: float = 10.0  # budget reserved per forecast sequence (CPU), until measured
+    # seconds reserved per forecast val sequence (a tiny model's forecast: 1.7-2.7 s on 2 cores)
+    predict_seconds_per_sequence: float = 4.0
 
 
 def reference_kinds() -> tuple[str, ...]:
@@ -174,7 +171,6 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     reference_plan = training_tasks(tuple(config.tasks), index.has_fine, per_task=False)
 
     predictions: dict[str, dict[int, Path]] = {}  # row -> task -> prediction folder
-    reference_per_sequence = 0.0
     if config.references:
         say(clock, f"3/6 reference forecasts ({', '.join(reference_kinds()) or 'none available'}) of the val split")
         from cam4docc.engine.reference import predict_reference
@@ -187,28 +183,49 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
                 for scored_task in scored:
                     predictions.setdefault(f"{kind} (reference)", {})[scored_task] = folder
         record["steps"]["references_s"] = round(time.monotonic() - started, 2)
-        forecasts = len(reference_kinds()) * len(reference_plan) * len(val)
-        reference_per_sequence = record["steps"]["references_s"] / max(forecasts, 1)
 
     methods = [Method(slug(name), name, preset, vpq=True) for name, preset in config.methods] \
         or learned_methods(tuple(config.method_keys))
     record["not_run"] = {m.name: NOT_DEFAULT[m.key] for m in BUILTIN_METHODS
                          if not config.methods and m.key not in config.method_keys and m.key in NOT_DEFAULT}
-    # PowerBEV-3D forecasts GMO only: it trains on the GMO-only tasks, each scored on itself.
-    gmo_plan = {t: [t] for t in (1, 2) if any(t in scored for scored in plan.values())}
-    runs = [(method, task, scored) for method in methods
-            for task, scored in (gmo_plan if method.gmo_only else plan).items()]
-    say(clock, f"4/6 training {len(runs)} model(s) within the budget, then forecasting the val split")
-    # Until a learned forecast has been timed, budget one like PREDICT_OVER_REFERENCE reference
-    # forecasts (measured on a 2-core machine), or the configured guess if that is more.
-    guess = max(config.predict_seconds_per_sequence, PREDICT_OVER_REFERENCE * reference_per_sequence)
+    # PowerBEV-3D forecasts GMO only: it trains on the GMO-only task of each label kind.
+    runs = []  # priority order: the first label kind's runs (tasks 1 / 3) first, methods in order
+    for task, scored in plan.items():
+        for method in methods:
+            if not method.gmo_only:
+                runs.append((method, task, scored))
+            elif gmo_tasks := [t for t in scored if t in (1, 2)]:
+                runs.append((method, gmo_tasks[0], gmo_tasks[:1]))
+    say(clock, f"4/6 timing one training step of each method; then {len(runs)} training run(s) of the same "
+               "number of steps, each followed by its forecast of the val split")
+    record["step_seconds"] = {}
+    for method, task, _ in runs:
+        if method.name not in record["step_seconds"]:  # the tasks of one method differ by one class only
+            first_stage = list(method.stages[0]) if method.stages else []
+            record["step_seconds"][method.name] = round(time_training_step(
+                method.preset, [f"task={task}", *method.overrides, *first_stage], built, config.threads), 3)
+    forecast_s = len(val) * config.predict_seconds_per_sequence
+    costs = [RunCost(max(len(m.stages), 1), record["step_seconds"][m.name], forecast_s) for m, _, _ in runs]
+    scored_forecasts = sum(len(scored) for _, _, scored in runs) + len(predictions) + 1  # + OCFNet*
+    reserve = FIGURE_SECONDS * min(config.figures, len(val)) + EVAL_SECONDS_PER_SEQUENCE * scored_forecasts * len(val)
+    steps, fit = equal_steps(clock.left() - reserve, costs)
+    if config.max_steps is not None:  # smoke tests: every run, at most max_steps
+        steps, fit = min(steps, config.max_steps) if steps else config.max_steps, len(runs)
+    record["steps_per_run"] = steps
+    say(clock, f"  every method trains {steps} optimiser steps" + (f"; {len(runs) - fit} run(s) do not fit" if fit < len(runs) else ""))
     measured: list[float] = []
-    setups: list[float] = []  # measured seconds of each training call beyond its time limit
     learned: dict[str, dict[int, Path]] = {}
     for i, (method, task, scored) in enumerate(runs):
-        pending_calls = [max(len(m.stages), 1) for m, _, _ in runs[i:]]
-        run = train_and_predict(config, clock, built, out, method, task, len(val), pending_calls, measured, guess,
-                                setups)
+        if i >= fit:
+            run = {"method": method.name, "preset": method.preset, "task": task, "status": "skipped",
+                   "error": f"out of budget: with it, every method would train fewer than {MIN_STEPS} steps"}
+            say(clock, f"  {method.name}, task {task}: SKIPPED: {run['error']}")
+        else:
+            # a time cap per run, so one slow run cannot eat the later runs' time
+            later = sum(c.calls * SETUP_SECONDS + steps * c.step_s + c.forecast_s for c in costs[i + 1:fit])
+            expected = costs[i].calls * SETUP_SECONDS + steps * costs[i].step_s
+            cap_s = min(2.0 * expected, clock.left() - reserve - later - costs[i].forecast_s)
+            run = train_and_predict(config, built, out, method, task, steps, cap_s, measured, clock)
         run["scored_tasks"] = scored
         if method.key == "ocfnet":
             run["train_sequences"] = subset_size(built)
@@ -246,81 +263,46 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     return record
 
 
-def runs_that_fit(seconds: float, pending_calls: list[int], forecast_s: float,
-                  setup_s: float = TRAIN_OVERHEAD_SECONDS) -> int:
-    """How many of the pending runs (priority order; each its number of training calls) fit in
-    ``seconds``: each needs ``forecast_s``, and per call ``setup_s`` and ``MIN_TRAIN_SECONDS``."""
-    need, count = 0.0, 0
-    for calls in pending_calls:
-        need += forecast_s + calls * (setup_s + MIN_TRAIN_SECONDS)
-        if need > seconds:
-            break
-        count += 1
-    return count
-
-
-def train_and_predict(config: DemoConfig, clock: Clock, built: Path, out: Path, method: Method, task: int,
-                      num_val: int, pending_calls: list[int], measured: list[float], guess: float,
-                      setups: list[float] | None = None) -> dict[str, Any]:
-    """Train ``method`` on ``task`` for a fair share of what is left (its stages in order,
-    splitting the share), then forecast val. ``pending_calls``: the training calls of this and
-    every later run, in priority order: the share is fair among the leading runs that fit, so a
-    tight budget skips the last ones; ``measured``: seconds per sequence of the forecasts so far
-    (appended to); ``guess``: the seconds per sequence to budget before any was measured;
-    ``setups``: seconds each training call took beyond its time limit (appended to; their mean,
-    at least ``TRAIN_OVERHEAD_SECONDS``, is budgeted per call). A
-    skipped run or a failure is recorded (and printed), not raised: the other methods still run."""
+def train_and_predict(config: DemoConfig, built: Path, out: Path, method: Method, task: int, steps: int,
+                      cap_s: float, measured: list[float], clock: Clock) -> dict[str, Any]:
+    """Train ``method`` on ``task`` for ``steps`` optimiser steps (split over its stages, each from
+    the previous stage's checkpoint), stopping early at ``cap_s`` seconds of training, then
+    forecast val (its seconds per sequence appended to ``measured``). A failure is recorded (and
+    printed), not raised: the other methods still run."""
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import train
 
-    # Forecasting costs what the slowest forecast so far cost (or the configured guess) per sequence.
-    forecast_s = num_val * (max(measured) if measured else guess)
-    seconds = clock.left() - FIGURE_SECONDS * config.figures
-    setups = [] if setups is None else setups
-    setup_s = max(TRAIN_OVERHEAD_SECONDS, sum(setups) / len(setups)) if setups else TRAIN_OVERHEAD_SECONDS
-    fit = len(pending_calls) if config.max_steps is not None else runs_that_fit(seconds, pending_calls, forecast_s,
-                                                                                setup_s)
     stages = method.stages or ((),)
     name = method.name
+    stage_steps = max(1, steps // len(stages))
+    stage_minutes = max(cap_s / len(stages) / 60.0, 0.05)
     run: dict[str, Any] = {"method": name, "preset": method.preset, "task": task, "stages": len(method.stages),
-                           "runs_that_fit": fit, "runs_pending": len(pending_calls)}
-    if fit == 0:
-        run.update(status="skipped", error=f"out of budget: {clock.left():.0f} s left; a model needs its forecast "
-                   f"(~{forecast_s:.0f} s) and per training stage ~{setup_s:.0f} s of set-up + "
-                   f"{MIN_TRAIN_SECONDS:.0f} s of training")
-        say(clock, f"  {name}, task {task}: SKIPPED: {run['error']}")
-        return run
-    share_s = (seconds - sum(forecast_s + calls * setup_s for calls in pending_calls[:fit])) / fit
-    run["train_minutes"] = round(max(share_s, 0.0) / 60.0, 3)
-    stage_minutes = max(share_s / len(stages) / 60.0, 0.05)
-    base = [f"task={task}", f"trainer.max_minutes={stage_minutes:.4f}", "trainer.limit_val_batches=0",
-            f"data.workers={min(config.workers, 2)}",
+                           "planned_steps": stage_steps * len(stages), "cap_minutes": round(stage_minutes * len(stages), 3)}
+    base = [f"task={task}", f"trainer.max_steps={stage_steps}", f"trainer.max_minutes={stage_minutes:.4f}",
+            "trainer.limit_val_batches=0", f"data.workers={min(config.workers, 2)}",
             # a few sequences, many epochs: decode images / targets once per worker
             "data.cache=true",
-            # a time-bounded run of tens of steps: a short warm-up, or most of it is warm-up
+            # a run of tens of steps: a short warm-up, or most of it is warm-up
             "optim.warmup_steps=5", *method.overrides]
-    if config.max_steps is not None:
-        base.append(f"trainer.max_steps={config.max_steps}")
-    say(clock, f"  {name}, task {task}: training for up to {stage_minutes * len(stages):.1f} min"
-               f"{f' in {len(stages)} stages' if method.stages else ''} ({method.preset})")
+    say(clock, f"  {name}, task {task}: training {stage_steps * len(stages)} steps"
+               f"{f' in {len(stages)} stages' if method.stages else ''} ({method.preset}; "
+               f"stops at {stage_minutes * len(stages):.1f} min)")
     pred_dir = out / "pred" / slug(name) / f"task{task}"
     try:
-        checkpoint, steps, train_s = None, [], 0.0
+        checkpoint, done, train_s = None, [], 0.0
         for number, stage in enumerate(stages):
             folder = out / "runs" / (f"{slug(name)}_task{task}" + (f"_stage{number + 1}" if method.stages else ""))
             previous = [f"model.spc.init_from={checkpoint}"] if checkpoint else []
-            called = time.monotonic()
             trained = train(load_experiment(method.preset, base + list(stage) + previous), built, folder)
-            setups.append(time.monotonic() - called - min(trained["elapsed_s"], stage_minutes * 60.0))
             checkpoint = trained["checkpoint"]
-            steps.append(trained["global_step"])
+            done.append(trained["global_step"])
             train_s += trained["elapsed_s"]
             run.update(status=trained["status"], epochs=trained["epochs"])
-        run.update(steps=sum(steps), train_s=round(train_s, 2), checkpoint=checkpoint)
+        run.update(steps=sum(done), train_s=round(train_s, 2), checkpoint=checkpoint)
         if method.stages:
-            run["stage_steps"] = steps
-        say(clock, f"  {name}, task {task}: {sum(steps)} steps; forecasting {num_val} val sequences")
+            run["stage_steps"] = done
+        say(clock, f"  {name}, task {task}: {sum(done)} steps in {train_s:.0f} s; forecasting the val split")
         import torch
 
         predicted = predict(checkpoint, str(built), str(pred_dir), split="val", workers=0, with_flow=method.flow,
@@ -371,6 +353,12 @@ def report_markdown(config: DemoConfig, record: dict[str, Any], tables: str) -> 
         f"- total: {record['steps']['total_s'] / 60:.1f} min (budget {config.minutes:g} min)",
         "",
         "## Training runs",
+        "",
+        f"Every learned method trains the same number of optimiser steps, {record.get('steps_per_run', 0)} here, as "
+        "the paper trains every method on one schedule: as many as the budget allows, from one timed training step "
+        "per method (s per step, data loading included: "
+        + ", ".join(f"{name} {seconds:.2f}" for name, seconds in record.get("step_seconds", {}).items())
+        + "). A run that reaches its time cap first stops early (status time_limit).",
         "",
         "| method | trained on task | status | steps | train s | predict s / seq |",
         "|---|--:|---|--:|--:|--:|",

@@ -40,8 +40,10 @@ class Method:
 BUILTIN_METHODS = (
     Method("ocfnet-dagger", "OCFNet-dagger", "tiny", vpq=True),
     Method("powerbev3d", "PowerBEV-3D", "baselines/powerbev3d", gmo_only=True, vpq=True),
-    Method("ocfnet", "OCFNet (1/6 data)", "tiny", ("data.subset_fraction=0.1667",), vpq=True),
-    Method("static-world", "OpenOccupancy-C (static world)", "baselines/static_world"),
+    # repeat: epochs as long as OCFNet-dagger's, so per-epoch work (precise BN, checkpoint) costs the same
+    Method("ocfnet", "OCFNet (1/6 data)", "tiny", ("data.subset_fraction=0.1667", "data.repeat=6"), vpq=True),
+    # no flow (its flow is zero by definition), so no instances: it is not a row of the VPQ table
+    Method("static-world", "OpenOccupancy-C (static world)", "baselines/static_world", flow=False),
     Method("spc", "SPC", "baselines/spc", flow=False, stages=(
         ("model.spc.stage=depth",), ("model.spc.stage=forecast_range",),
         ("model.spc.stage=forecast_chamfer", "optim.lr=6e-4"), ("model.spc.stage=segment",),

@@ -112,10 +112,13 @@ def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_pa
             assert a["VPQ"] == b["VPQ"]
 
 
-def test_the_budget_keeps_the_leading_runs_that_fit():
-    per_call = demo.TRAIN_OVERHEAD_SECONDS + demo.MIN_TRAIN_SECONDS
-    assert demo.runs_that_fit(3 * (10 + per_call), [1, 1, 1, 1], forecast_s=10) == 3
-    assert demo.runs_that_fit(10 + per_call - 1, [1, 1], forecast_s=10) == 0
-    assert demo.runs_that_fit(10 + 4 * per_call, [4, 1], forecast_s=10) == 1  # SPC: 4 set-ups
-    assert demo.runs_that_fit(1e9, [], forecast_s=10) == 0
-    assert demo.runs_that_fit(2 * (10 + 100 + demo.MIN_TRAIN_SECONDS), [1, 1, 1], 10, setup_s=100) == 2
+def test_every_method_gets_the_same_steps_and_the_last_runs_are_dropped_first():
+    from cam4docc.demo_budget import RunCost, equal_steps
+
+    runs = [RunCost(1, 1.5, 10.0), RunCost(1, 0.5, 10.0)]
+    # 2 set-ups of 15 s + 2 forecasts of 10 s, then (1.5 + 0.5) s per common step
+    assert equal_steps(50 + 2 * 100, runs, setup_s=15) == (100, 2)
+    assert equal_steps(50 + 2 * 19.9, runs, setup_s=15, min_steps=20) == (43, 1)  # alone: (89.8 - 25) / 1.5 = 43.2
+    assert equal_steps(25 + 1.5 * 19, runs, setup_s=15, min_steps=20) == (0, 0)
+    assert equal_steps(1e4, [RunCost(4, 1.0, 0.0)], setup_s=100) == (9600, 1)  # SPC: 4 set-ups
+    assert equal_steps(1e9, []) == (0, 0)

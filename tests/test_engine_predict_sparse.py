@@ -5,6 +5,7 @@ against the full trilinear upsampling."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -81,9 +82,11 @@ def test_sparse_forecast_empty_and_no_flow(tmp_path):
     _compare(logits, None, config, grid, tmp_path / "noflow" if (tmp_path / "noflow").mkdir() is None else tmp_path)
 
 
-def test_occupied_classes_sparse_equals_upsample_to_grid():
-    from cam4docc.models import occupied_classes_sparse, upsample_to_grid
+@pytest.mark.parametrize("dense_fraction", [0.02, 1.0])  # frames of many candidates go dense / stay sparse
+def test_occupied_classes_sparse_equals_upsample_to_grid(monkeypatch, dense_fraction):
+    from cam4docc.models import occupied_classes_sparse, upsample, upsample_to_grid
 
+    monkeypatch.setattr(upsample, "DENSE_FRACTION", dense_fraction)
     torch.manual_seed(2)
     for full in ((20, 16, 9), (24, 16, 6)):
         logits = torch.randn(3, 3, 5, 4, 3)

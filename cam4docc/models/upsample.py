@@ -121,6 +121,10 @@ def sample_upsampled(volume: torch.Tensor, coords: torch.Tensor, full_shape: tup
     return result
 
 
+#: Above this fraction of candidate voxels, ``occupied_classes_sparse`` upsamples the frame in slabs.
+DENSE_FRACTION = 0.02
+
+
 def occupied_classes_sparse(logits: torch.Tensor, full_shape: tuple[int, int, int]) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """The non-zero classes of ``upsample_to_grid(logits, full_shape).classes``, computed only
     where they can occur. logits ``T x C x X' x Y' x Z'`` -> per t, (flat full-grid indices ``M``
@@ -131,7 +135,9 @@ def occupied_classes_sparse(logits: torch.Tensor, full_shape: tuple[int, int, in
     floor(i / f) - 1 .. floor(i / f) + 1. Where every class-minus-class-0 score of those cells
     is <= 0 the voxel is class 0 (free), so only the full voxels of coarse cells next to a
     positive score are evaluated (``sample_upsampled``; equal to the slab path up to float
-    rounding at exact ties)."""
+    rounding at exact ties). A frame whose candidates exceed ``DENSE_FRACTION`` of the grid (a
+    model that scores the ground plane as GSO, say) is upsampled in slabs instead: per voxel the
+    sparse sampling costs ~30 x a slab's, so beyond that fraction the slabs are faster."""
     if logits.dim() != 5:
         raise ValueError(f"occupied_classes_sparse: logits must be T x C x X x Y x Z, got {tuple(logits.shape)}")
     full_shape = tuple(int(v) for v in full_shape)
@@ -146,6 +152,11 @@ def occupied_classes_sparse(logits: torch.Tensor, full_shape: tuple[int, int, in
         mx = maybe[t].any(2).any(1)[cells[0]]  # x-slabs worth looking at
         xs = torch.nonzero(mx)[:, 0]
         keep = maybe[t][cells[0][xs]][:, cells[1]][:, :, cells[2]]  # nx' x Y x Z
+        if int(keep.sum()) > DENSE_FRACTION * keep.shape[1] * keep.shape[2] * full_shape[0]:
+            classes = upsample_to_grid(logits[t], full_shape).classes.flatten()
+            flat = torch.nonzero(classes)[:, 0]  # ascending
+            result.append((flat, classes[flat]))
+            continue
         local = torch.nonzero(keep)
         coords = torch.stack([xs[local[:, 0]], local[:, 1], local[:, 2]], dim=1)
         scores = sample_upsampled(relative[t], coords, full_shape)  # (C-1) x M

@@ -13,5 +13,7 @@ model:
   depth_net_blocks: 1
   context_channels: 8
   voxel_channels_per_frame: [2, 4, 8, 16]
-  decoder_channels_per_frame: 4
+  # 4 channels per output frame never left "all free" in 130 steps; 8 learn (demo world, task 1:
+  # GMO IoU_f 0.0 -> 10.3 after 3 min on one core)
+  decoder_channels_per_frame: 8
   occupancy_prior: [0.95, 0.03, 0.02]  # start from "mostly free": short CPU runs learn the scene sooner

@@ -7,7 +7,9 @@ data:
   workers: 2
   augment: true
 optim:
-  lr: 1.0e-3
+  # short CPU runs (tens to hundreds of steps): 5e-3 learns GMO and GSO within ~100 steps where
+  # 1e-3 had not left "all free" (demo world, task 3: GMO IoU_f 0.0 -> 10.9 after 3 min)
+  lr: 5.0e-3
   warmup_steps: 20
 trainer:
   max_epochs: 30

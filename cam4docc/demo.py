@@ -35,7 +35,7 @@ from cam4docc.demo_methods import (BUILTIN_METHODS, DEFAULT_METHOD_KEYS, NOT_DEF
 OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
 OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
 #: Seconds reserved per drawn figure sequence (task 1 with a GIF, task 3).
-FIGURE_SECONDS = 20.0
+FIGURE_SECONDS = 12.0
 #: Seconds reserved per scored forecast and val sequence (reading the files, IoU, VPQ).
 EVAL_SECONDS_PER_SEQUENCE = 0.5
 
@@ -59,12 +59,13 @@ class DemoConfig:
     figures: int = 3
     workers: int = 2
     grid_half_width: float = 51.2  # metres: the label grid is x, y in [-w, w), z in [-5, 3) at 0.2 m
-    # torch intra-op threads of this process: on a small shared CPU two threads plus two data
-    # workers oversubscribe the cores, and OpenMP's barriers then cost 10 x (one tiny training
-    # step measured 26-60 s at 2 threads vs 2.7 s at 1 thread on a loaded 2-core machine)
-    threads: int = 1
-    # seconds reserved per forecast val sequence (a tiny model's forecast: 1.7-2.7 s on 2 cores)
-    predict_seconds_per_sequence: float = 4.0
+    # torch intra-op threads of this process; 0: torch's default (one per core). With the data
+    # cache the loader workers idle after the first epoch, so the cores go to the model: 50 tiny
+    # OCFNet steps took 54 s at 2 threads vs 80 s at 1 on a quiet 2-core machine. On a machine
+    # shared with other jobs, 1 avoids oversubscription (OpenMP barriers then cost 10 x).
+    threads: int = 0
+    # seconds reserved per forecast val sequence (a tiny model's forecast: 1.2-3.5 s on 2 cores)
+    predict_seconds_per_sequence: float = 3.0
 
 
 def reference_kinds() -> tuple[str, ...]:
@@ -424,7 +425,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=d.workers, help=f"processes (default {d.workers})")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--threads", type=int, default=d.threads,
-                        help=f"torch threads of the main process (default {d.threads}; 0: torch's default)")
+                        help="torch threads of the main process (default 0: torch's default, one per core; 1 on a shared machine)")
     parser.add_argument("--grid-half-width", type=float, default=d.grid_half_width, metavar="M",
                         help=f"label grid x, y in [-M, M) metres (default {d.grid_half_width}; smaller is faster)")
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")

@@ -49,10 +49,13 @@ BUILTIN_METHODS = (
         ("model.spc.stage=forecast_chamfer", "optim.lr=6e-4"), ("model.spc.stage=segment",),
     )),
 )
-#: Methods trained by default: SPC is left out (see ``NOT_DEFAULT``), ``--methods`` adds it.
-DEFAULT_METHOD_KEYS = ("ocfnet-dagger", "powerbev3d", "ocfnet", "static-world")
+#: Methods trained by default: OCFNet (1/6) and SPC are left out (see ``NOT_DEFAULT``), ``--methods`` adds them.
+DEFAULT_METHOD_KEYS = ("ocfnet-dagger", "powerbev3d", "static-world")
 #: Why a built-in method is not in the default list (printed in the report).
 NOT_DEFAULT = {
+    "ocfnet": "left out of the default methods: on the demo world a 1/6 subset is 2 training sequences, and its "
+              "runs cost as much as OCFNet-dagger's, so every method would train a third fewer steps in the default "
+              "budget (too few for OCFNet to leave 'all free' on 2 cores); add it with --methods ... ocfnet",
     "spc": "left out of the default methods: it trains in 4 stages, i.e. 4 training runs per model, each "
            "paying the set-up (measured on 2 cores, 1 step per stage: 78 s per model vs 25-35 s for a "
            "one-stage method), which a fair share of the default budget cannot pay; add it with --methods ... spc",

@@ -14,15 +14,19 @@ def test_training_plan_shares_models_per_gmo_label_kind():
     assert demo.training_tasks((1, 3, 4), has_fine=False, per_task=False) == {1: [1]}  # boxes only: task 1
 
 
-def test_the_paper_methods_are_built_in_and_spc_is_left_out_with_a_reason():
+def test_the_paper_methods_are_built_in_and_the_costly_ones_are_left_out_with_a_reason():
     from cam4docc.engine.config import load_experiment
 
     methods = demo.learned_methods()
-    assert [m.name for m in methods] == ["OCFNet-dagger", "PowerBEV-3D", "OCFNet (1/6 data)",
-                                         "OpenOccupancy-C (static world)"]
-    assert [m.name for m in methods if m.vpq] == ["OCFNet-dagger", "PowerBEV-3D", "OCFNet (1/6 data)"]
+    assert [m.name for m in methods] == ["OCFNet-dagger", "PowerBEV-3D", "OpenOccupancy-C (static world)"]
+    assert [m.name for m in methods if m.vpq] == ["OCFNet-dagger", "PowerBEV-3D"]
     assert [m.key for m in methods if m.gmo_only] == ["powerbev3d"]
-    assert "spc" not in demo.DEFAULT_METHOD_KEYS and demo.NOT_DEFAULT["spc"]
+    assert [m.name for m in methods if not m.flow] == ["OpenOccupancy-C (static world)"]  # zero flow: no instances
+    for key in ("spc", "ocfnet"):
+        assert key not in demo.DEFAULT_METHOD_KEYS and demo.NOT_DEFAULT[key]
+    everything = demo.learned_methods(tuple(m.key for m in demo.BUILTIN_METHODS))
+    assert [m.name for m in everything] == ["OCFNet-dagger", "PowerBEV-3D", "OCFNet (1/6 data)",
+                                            "OpenOccupancy-C (static world)", "SPC"]
     for method in demo.BUILTIN_METHODS:  # every preset and stage override resolves
         for stage in method.stages or ((),):
             experiment = load_experiment(method.preset, list(method.overrides) + list(stage))

@@ -35,7 +35,8 @@ class ContractModel(nn.Module):
         super().__init__()
         m = config.model
         shape = m.voxel_grid().shape
-        self.image_encoder = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.ReLU())
+        # BatchNorm: a skipped step must not move its running statistics either
+        self.image_encoder = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.BatchNorm2d(4), nn.ReLU())
         self.mix = nn.Linear(4, m.num_classes)
         self.occupancy = nn.Parameter(torch.zeros(m.num_output_frames, m.num_classes, *shape))
         self.flow = nn.Parameter(torch.zeros(m.num_output_frames, 3, *shape))

@@ -69,7 +69,21 @@ class OCFNetModule(L.LightningModule):
         return self.model(batch)
 
     # ----------------------------------------------------------------------- training
+    def _norm_buffers(self) -> list[torch.Tensor]:
+        return [buffer for module in self.model.modules()
+                if isinstance(module, nn.modules.batchnorm._BatchNorm) and module.track_running_stats
+                for buffer in (module.running_mean, module.running_var, module.num_batches_tracked)
+                if buffer is not None]
+
+    def _restore_norm_buffers(self) -> None:
+        """A skipped step must leave no trace: the forward already moved the BatchNorm running
+        statistics (towards the bad batch's, possibly non-finite, values); put them back."""
+        for buffer, saved in zip(self._norm_buffers(), getattr(self, "_saved_norm_buffers", [])):
+            buffer.copy_(saved)
+
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor | None:
+        if self.config.trainer.nonfinite == "skip":
+            self._saved_norm_buffers = [buffer.detach().clone() for buffer in self._norm_buffers()]
         outputs = self.model(batch)
         losses = self.loss(outputs, batch)
         total = losses["total"]
@@ -92,6 +106,7 @@ class OCFNetModule(L.LightningModule):
                 )
             self.skipped_batches += 1
             self.log("train/skipped_batches", float(self.skipped_batches), rank_zero_only=True)
+            self._restore_norm_buffers()
             return None  # Lightning skips backward and the optimizer update
         self._sequence_ids = list(batch["sequence_id"])
         batch_size = len(batch["sequence_id"])
@@ -122,6 +137,7 @@ class OCFNetModule(L.LightningModule):
             )
         for parameter in self.model.parameters():
             parameter.grad = None  # AdamW leaves parameters without gradient untouched
+        self._restore_norm_buffers()
         self.skipped_batches += 1
         self.log("train/skipped_batches", float(self.skipped_batches), rank_zero_only=True)
 

@@ -36,6 +36,8 @@ OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
 OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
 #: Seconds reserved per drawn figure sequence (task 1 with a GIF, task 3).
 FIGURE_SECONDS = 12.0
+#: Share of the time left that the training plan may fill (the rest absorbs estimation errors).
+PLAN_FRACTION = 0.92
 #: Seconds reserved per scored forecast and val sequence (reading the files, IoU, VPQ).
 EVAL_SECONDS_PER_SEQUENCE = 0.5
 
@@ -209,7 +211,9 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     costs = [RunCost(max(len(m.stages), 1), record["step_seconds"][m.name], forecast_s) for m, _, _ in runs]
     scored_forecasts = sum(len(scored) for _, _, scored in runs) + len(predictions) + 1  # + OCFNet*
     reserve = FIGURE_SECONDS * min(config.figures, len(val)) + EVAL_SECONDS_PER_SEQUENCE * scored_forecasts * len(val)
-    steps, fit = equal_steps(clock.left() - reserve, costs)
+    # plan on PLAN_FRACTION of what is left: the timed steps are estimates (the fine-label runs
+    # measured up to 1.4 x slower per step than their timing)
+    steps, fit = equal_steps(PLAN_FRACTION * clock.left() - reserve, costs)
     if config.max_steps is not None:  # smoke tests: every run, at most max_steps
         steps, fit = min(steps, config.max_steps) if steps else config.max_steps, len(runs)
     record["steps_per_run"] = steps

@@ -282,7 +282,10 @@ def test_ocfnet_under_bfloat16_autocast_keeps_geometry_in_float32():
     cfg = small_config()
     model = build_model(cfg)
     batch = random_batch(cfg)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    # oneDNN's CPU bf16 kernels: 2 in 10 runs of this test after the lifting / warp tests wrote
+    # non-finite values in the 3D encoder's 4 x 4 x 1 stage (never with oneDNN off); what this
+    # test checks is our dtype handling, so it runs torch's native kernels
+    with torch.backends.mkldnn.flags(enabled=False), torch.autocast("cpu", dtype=torch.bfloat16):
         outputs = model(batch)
         volumes, _ = model.lifting(model.image_encoder(batch["images"].flatten(0, 2)),
                                    batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), 3)

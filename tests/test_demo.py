@@ -73,6 +73,8 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     record = json.loads((out / "demo.json").read_text())
     assert [run["method"] for run in record["runs"]] == ["OCFNet-dagger", "PowerBEV-3D"]
     assert all(run["status"] in ("finished", "time_limit") for run in record["runs"])
+    assert record["steps_per_run"] == 1 and [run["steps"] for run in record["runs"]] == [1, 1]  # the same for all
+    assert set(record["step_seconds"]) == {"OCFNet-dagger", "PowerBEV-3D"}
     assert list(record["results"]) == ["PowerBEV-3D", "OCFNet-dagger", "OCFNet*", "static-oracle (reference)",
                                        "constant-velocity (reference)"]
     assert all("VPQ" in per_task["1"] for per_task in record["results"].values())

@@ -1,11 +1,11 @@
 """``cam4docc demo [--out DIR] [--minutes M]``: the whole benchmark, end to end, on a synthetic world.
 
 Synthesises a ``mini`` world (nuScenes format), builds the labels of all four tasks, writes
-the reference forecasts (static-oracle, constant-velocity), trains every learned method
-(``BUILTIN_METHODS``: OCFNet-dagger on all training sequences, OCFNet on a uniform 1/6 of them,
-the static world, PowerBEV-3D on the GMO tasks; SPC with ``--methods``) for the same number of
-optimiser steps, as many as the time budget allows (``cam4docc.demo_budget``), forecasts the val split, forms OCFNet* from the OCFNet-dagger and PowerBEV-3D
-forecasts, evaluates everything in one pass per task, prints the paper's tables (tasks 1-4,
+the reference forecasts (static-oracle, constant-velocity), trains the learned methods
+(``BUILTIN_METHODS``: OCFNet-dagger on all training sequences, the static world, PowerBEV-3D on
+the GMO tasks; OCFNet on a uniform 1/6 and SPC with ``--methods``) for the same number of
+optimiser steps, as many as the time budget allows (``cam4docc.demo_budget``), forecasts the val
+split, forms OCFNet* from the OCFNet-dagger and PowerBEV-3D forecasts, evaluates everything in one pass per task, prints the paper's tables (tasks 1-4,
 per horizon, 3D instance prediction) and writes ``DIR/report.md``, ``DIR/demo.json``, ``DIR/demo_config.yaml``
 and figures of a few sequences (``DIR/figures/``). Every number comes from this run.
 
@@ -218,9 +218,18 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
         steps, fit = min(steps, config.max_steps) if steps else config.max_steps, len(runs)
     record["steps_per_run"] = steps
     say(clock, f"  every method trains {steps} optimiser steps" + (f"; {len(runs) - fit} run(s) do not fit" if fit < len(runs) else ""))
-    measured: list[float] = []
     learned: dict[str, dict[int, Path]] = {}
+    planned_s, spent_s = 0.0, 0.0  # the finished runs' planned and measured training seconds
     for i, (method, task, scored) in enumerate(runs):
+        expected = costs[i].calls * SETUP_SECONDS + steps * costs[i].step_s
+        if i >= fit and planned_s > 0:
+            # the runs so far were faster (or slower) than timed: a left-out run comes back if,
+            # at the measured pace, it fits in what is left
+            pace = spent_s / planned_s
+            if pace * expected + costs[i].forecast_s <= PLAN_FRACTION * clock.left() - reserve:
+                fit = i + 1
+                say(clock, f"  {method.name}, task {task}: fits after all (the runs so far took {pace:.2f} x "
+                           "their timed estimate)")
         if i >= fit:
             run = {"method": method.name, "preset": method.preset, "task": task, "status": "skipped",
                    "error": f"out of budget: with it, every method would train fewer than {MIN_STEPS} steps"}
@@ -228,9 +237,10 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
         else:
             # a time cap per run, so one slow run cannot eat the later runs' time
             later = sum(c.calls * SETUP_SECONDS + steps * c.step_s + c.forecast_s for c in costs[i + 1:fit])
-            expected = costs[i].calls * SETUP_SECONDS + steps * costs[i].step_s
             cap_s = min(2.0 * expected, clock.left() - reserve - later - costs[i].forecast_s)
-            run = train_and_predict(config, built, out, method, task, steps, cap_s, measured, clock)
+            run = train_and_predict(config, built, out, method, task, steps, cap_s, clock)
+            if "train_s" in run:
+                planned_s, spent_s = planned_s + expected, spent_s + run["train_s"]
         run["scored_tasks"] = scored
         if method.key == "ocfnet":
             run["train_sequences"] = subset_size(built)
@@ -269,11 +279,10 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
 
 
 def train_and_predict(config: DemoConfig, built: Path, out: Path, method: Method, task: int, steps: int,
-                      cap_s: float, measured: list[float], clock: Clock) -> dict[str, Any]:
+                      cap_s: float, clock: Clock) -> dict[str, Any]:
     """Train ``method`` on ``task`` for ``steps`` optimiser steps (split over its stages, each from
     the previous stage's checkpoint), stopping early at ``cap_s`` seconds of training, then
-    forecast val (its seconds per sequence appended to ``measured``). A failure is recorded (and
-    printed), not raised: the other methods still run."""
+    forecast val. A failure is recorded (and printed), not raised: the other methods still run."""
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import train
@@ -313,7 +322,6 @@ def train_and_predict(config: DemoConfig, built: Path, out: Path, method: Method
         predicted = predict(checkpoint, str(built), str(pred_dir), split="val", workers=0, with_flow=method.flow,
                             device="cuda" if torch.cuda.is_available() else "cpu")
         run.update(predictions=str(pred_dir), predict_s_per_sequence=round(predicted["seconds_per_sequence"], 3))
-        measured.append(predicted["seconds_per_sequence"])
     except Exception as error:  # noqa: BLE001 - one broken method must not hide the others' results
         run.update(status="failed", error=f"{type(error).__name__}: {error}")
         say(clock, f"  {name}, task {task}: FAILED: {run['error']}")

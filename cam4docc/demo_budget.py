@@ -2,10 +2,11 @@
 
 The paper trains every method on one schedule, so the demo does too: every learned method
 trains the same number S of optimiser steps, S as large as the budget allows. A method's cost
-per step is timed once before training (one real training step on a random batch of the
-model's shapes, ``engine.profile.measure_train_step``), times ``DATA_STEP_OVERHEAD`` for the data
-loading and bookkeeping of a real run. Giving each method the same *time* instead would hand
-the cheapest model (the static world: one frame, one stream) three times OCFNet's steps.
+per step is timed before training (the mean of ``TIMED_STEPS`` real training steps on a random
+batch of the model's shapes, ``engine.profile.measure_train_step``), times ``DATA_STEP_OVERHEAD``
+for the data loading and bookkeeping of a real run. Giving each method the same *time* instead
+would hand the cheapest model (the static world: one frame, one stream) three times OCFNet's
+steps.
 
 Each run also pays a set-up (model, data loader, the first read of its sequences, the last
 checkpoint) and its forecast of the val split. When S would fall below ``MIN_STEPS``, the
@@ -21,8 +22,11 @@ from typing import Sequence
 #: Seconds of a real training step per second of a timed synthetic one (measured on a 2-core
 #: machine with the data cache on: OCFNet tiny 1.42 / 1.06 s, static world 0.48 / 0.31 s).
 DATA_STEP_OVERHEAD = 1.4
-#: Fewer steps than this is no training: runs are dropped instead.
-MIN_STEPS = 20
+#: Steps timed per method (after one warm-up step).
+TIMED_STEPS = 3
+#: Fewer steps than this is no training: runs are dropped instead. Measured on the demo world: the
+#: tiny 3-class OCFNet forecasts no GMO at all after 46-80 steps, and GMO IoU_f 7.4-7.6 after 111-131.
+MIN_STEPS = 100
 #: Seconds a training call spends outside its steps, until measured (set-up, first epoch's reads,
 #: last checkpoint; measured 5-15 s for the tiny presets on the demo world).
 SETUP_SECONDS = 15.0
@@ -61,5 +65,6 @@ def time_training_step(preset: str, overrides: Sequence[str], built: Path, threa
     from cam4docc.engine.train import adopt_built_grid
 
     config = adopt_built_grid(load_experiment(preset, list(overrides)), built)
-    measured = measure_train_step(config.model, threads=threads or None, steps=1)
+    # the mean of 3 steps after the warm-up: one step alone measured up to 2 x too slow
+    measured = measure_train_step(config.model, threads=threads or None, steps=TIMED_STEPS)
     return measured["seconds_wall"] * DATA_STEP_OVERHEAD

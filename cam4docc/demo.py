@@ -199,7 +199,7 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
                 runs.append((method, task, scored))
             elif gmo_tasks := [t for t in scored if t in (1, 2)]:
                 runs.append((method, gmo_tasks[0], gmo_tasks[:1]))
-    say(clock, f"4/6 timing one training step of each method; then {len(runs)} training run(s) of the same "
+    say(clock, f"4/6 timing training steps of each method; then {len(runs)} training run(s) of the same "
                "number of steps, each followed by its forecast of the val split")
     record["step_seconds"] = {}
     for method, task, _ in runs:
@@ -368,8 +368,8 @@ def report_markdown(config: DemoConfig, record: dict[str, Any], tables: str) -> 
         "## Training runs",
         "",
         f"Every learned method trains the same number of optimiser steps, {record.get('steps_per_run', 0)} here, as "
-        "the paper trains every method on one schedule: as many as the budget allows, from one timed training step "
-        "per method (s per step, data loading included: "
+        "the paper trains every method on one schedule: as many as the budget allows, from training steps timed "
+        "per method before training (estimated s per step, data loading included: "
         + ", ".join(f"{name} {seconds:.2f}" for name, seconds in record.get("step_seconds", {}).items())
         + "). A run that reaches its time cap first stops early (status time_limit).",
         "",

@@ -20,12 +20,13 @@ from pathlib import Path
 from typing import Sequence
 
 #: Seconds of a real training step per second of a timed synthetic one (measured on a 2-core
-#: machine with the data cache on: OCFNet tiny 1.42 / 1.06 s, static world 0.48 / 0.31 s).
+#: machine with the data cache on: OCFNet tiny 1.42 / 1.06 s, static world 0.48 / 0.31 s; other
+#: runs on the same VM gave 0.65-1.3, so the demo re-admits left-out runs when the pace allows).
 DATA_STEP_OVERHEAD = 1.4
 #: Steps timed per method (after one warm-up step).
 TIMED_STEPS = 3
 #: Fewer steps than this is no training: runs are dropped instead. Measured on the demo world: the
-#: tiny 3-class OCFNet forecasts no GMO at all after 46-80 steps, and GMO IoU_f 7.4-7.6 after 111-131.
+#: tiny 3-class OCFNet forecasts no GMO at all after 46-80 steps, and GMO IoU_f 7.4-8.8 after 111-131.
 MIN_STEPS = 100
 #: Seconds a training call spends outside its steps, until measured (set-up, first epoch's reads,
 #: last checkpoint; measured 5-15 s for the tiny presets on the demo world).
@@ -58,8 +59,9 @@ def equal_steps(seconds: float, runs: Sequence[RunCost], setup_s: float = SETUP_
 
 
 def time_training_step(preset: str, overrides: Sequence[str], built: Path, threads: int) -> float:
-    """Wall seconds of one training step of ``preset`` (with ``overrides``) on a random batch at
-    the built root's grid, times ``DATA_STEP_OVERHEAD``: what a step of a real run costs."""
+    """Wall seconds of a training step of ``preset`` (with ``overrides``; the mean of
+    ``TIMED_STEPS``) on a random batch at the built root's grid, times ``DATA_STEP_OVERHEAD``:
+    what a step of a real run costs."""
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.profile import measure_train_step
     from cam4docc.engine.train import adopt_built_grid

@@ -127,11 +127,15 @@ class OCFNetModule(L.LightningModule):
         if not grads:
             return
         norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads]))
-        if bool(torch.isfinite(norm)):
+        # a forward can leave non-finite BatchNorm statistics behind a finite loss (outputs the
+        # loss masks out, e.g. flow outside GMO): the same policy as a non-finite gradient
+        statistics_finite = all(bool(torch.isfinite(b).all()) for b in self._norm_buffers() if b.is_floating_point())
+        if bool(torch.isfinite(norm)) and statistics_finite:
             return
         if self.config.trainer.nonfinite == "stop":
             raise NonFiniteLossError(
-                f"non-finite gradient norm ({float(norm)}) at training step {self.global_step} "
+                f"non-finite {'gradient norm' if statistics_finite else 'BatchNorm statistics'} ({float(norm)}) "
+                f"at training step {self.global_step} "
                 f"(epoch {self.current_epoch}) on batch sequences {getattr(self, '_sequence_ids', '?')}; "
                 "set trainer.nonfinite=skip to skip such steps"
             )
@@ -197,7 +201,7 @@ class OCFNetModule(L.LightningModule):
 def recompute_batch_norm_statistics(model: nn.Module, batches, forward: Callable[[Any], Any]) -> int:
     """"Precise BN": replace every BatchNorm's running mean / variance by their plain average
     over ``batches`` (forwarded in train mode with the current weights). Returns the number of
-    batches used. The running statistics that training leaves behind lag the weights (momentum
+    batches used (0 when the new statistics were not finite and the old ones were kept). The running statistics that training leaves behind lag the weights (momentum
     0.1 over changing weights), which with small batches and small data sets (one sequence,
     batch 1) makes eval-mode outputs differ badly from train-mode ones."""
     norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
@@ -205,6 +209,7 @@ def recompute_batch_norm_statistics(model: nn.Module, batches, forward: Callable
         return 0
     momenta = [m.momentum for m in norms]
     was_training = model.training
+    saved = [(m.running_mean.clone(), m.running_var.clone()) for m in norms]
     for norm in norms:
         norm.reset_running_stats()
         norm.momentum = None  # cumulative average over the batches below
@@ -218,6 +223,12 @@ def recompute_batch_norm_statistics(model: nn.Module, batches, forward: Callable
         for norm, momentum in zip(norms, momenta):
             norm.momentum = momentum
         model.train(was_training)
+    if not all(bool(torch.isfinite(m.running_mean).all() and torch.isfinite(m.running_var).all()) for m in norms):
+        # a non-finite forward (bf16 overflow) must not poison the statistics: keep the old ones
+        for norm, (mean, var) in zip(norms, saved):
+            norm.running_mean.copy_(mean)
+            norm.running_var.copy_(var)
+        return 0
     return used
 
 

@@ -70,8 +70,7 @@ class OCFNetModule(L.LightningModule):
 
     # ----------------------------------------------------------------------- training
     def _norm_buffers(self) -> list[torch.Tensor]:
-        return [buffer for module in self.model.modules()
-                if isinstance(module, nn.modules.batchnorm._BatchNorm) and module.track_running_stats
+        return [buffer for module in batch_norms(self.model)
                 for buffer in (module.running_mean, module.running_var, module.num_batches_tracked)
                 if buffer is not None]
 
@@ -198,13 +197,19 @@ class OCFNetModule(L.LightningModule):
 
 
 @torch.no_grad()
+def batch_norms(model: nn.Module) -> list[nn.Module]:
+    """The BatchNorm layers of ``model`` that keep running statistics."""
+    return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
+
+
 def recompute_batch_norm_statistics(model: nn.Module, batches, forward: Callable[[Any], Any]) -> int:
     """"Precise BN": replace every BatchNorm's running mean / variance by their plain average
     over ``batches`` (forwarded in train mode with the current weights). Returns the number of
-    batches used (0 when the new statistics were not finite and the old ones were kept). The running statistics that training leaves behind lag the weights (momentum
-    0.1 over changing weights), which with small batches and small data sets (one sequence,
-    batch 1) makes eval-mode outputs differ badly from train-mode ones."""
-    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
+    batches used (0 when the new statistics were not finite and the old ones were kept). The
+    running statistics that training leaves behind lag the weights (momentum 0.1 over changing
+    weights), which with small batches and small data sets (one sequence, batch 1) makes
+    eval-mode outputs differ badly from train-mode ones."""
+    norms = batch_norms(model)
     if not norms:
         return 0
     momenta = [m.momentum for m in norms]

@@ -14,7 +14,8 @@ from cam4docc.models.decoder import FPNDecoder3d, FrameHead
 from cam4docc.models.image_encoder import PretrainedWeightsError, TrunkFPNEncoder, build_image_encoder
 from cam4docc.models.lifting import LiftSplat, frustum_pixels_and_depths, voxel_pool
 from cam4docc.models.prediction import ResidualPredictor
-from cam4docc.models.voxel_encoder import ResNet18Encoder3d
+from cam4docc.models.config import NORMS_3D_NAMES
+from cam4docc.models.voxel_encoder import NORMS_3D, ResNet18Encoder3d, conv_norm_relu_3d, norm_3d
 from cam4docc.models.warp import voxel_centres, warp_to_present
 
 torch.set_num_threads(1)  # the test machine is shared; more threads only contend
@@ -81,6 +82,35 @@ def test_voxel_encoder_predictor_decoder_head_shapes():
     assert decoded.shape == (2, 15, 16, 12, 5)
     head = FrameHead(5, 3, 4)
     assert head(decoded).shape == (2, 5, 4, 16, 12, 5)
+
+
+def test_instance_norm_trains_as_batch_norm_at_one_sample_and_predicts_as_it_trains():
+    torch.manual_seed(0)
+    batch_layer, instance_layer = (conv_norm_relu_3d(3, 4, 3, norm=kind) for kind in ("batch", "instance"))
+    with torch.no_grad():
+        batch_layer[1].weight.uniform_(0.5, 1.5)
+        batch_layer[1].bias.uniform_(-0.5, 0.5)
+    instance_layer.load_state_dict(batch_layer.state_dict(), strict=False)  # same conv and affine weights
+    volumes = [torch.randn(1, 3, 6, 5, 4) * scale + shift for scale, shift in ((1.0, 0.0), (3.0, 2.0), (0.5, -1.0))]
+    for x in volumes:  # training at one sample per batch: the same function
+        assert torch.allclose(batch_layer(x), instance_layer(x), atol=1e-5)
+    batch_layer.eval()
+    instance_layer.eval()
+    x = volumes[1]
+    assert torch.allclose(instance_layer(x), instance_layer.train()(x), atol=1e-6)  # test = train
+    assert not torch.allclose(batch_layer(x), instance_layer(x), atol=1e-2)  # running averages differ
+
+
+def test_norm_3d_names_and_unknown_norm():
+    assert set(NORMS_3D) == set(NORMS_3D_NAMES)
+    assert isinstance(norm_3d("instance", 4), torch.nn.InstanceNorm3d)
+    with pytest.raises(ValueError, match="unknown 'layer'"):
+        norm_3d("layer", 4)
+    with pytest.raises(ConfigError, match="model.norm_3d"):
+        small_config(norm_3d="layer")
+    model = build_model(small_config(norm_3d="instance"))
+    assert not any(isinstance(m, torch.nn.BatchNorm3d) for m in model.modules())
+    assert load_model_config("tiny").norm_3d == "instance" and load_model_config("paper").norm_3d == "batch"
 
 
 def test_ocfnet_outputs_and_gradients():

@@ -10,6 +10,10 @@ import os
 from cam4docc.config import ConfigError, GridConfig, load_section, resolve_config_path
 from cam4docc.geometry import GeometryError, VoxelGrid
 
+#: The normalisations a model's 3D parts can use (``ModelConfig.norm_3d``; the layers are
+#: ``cam4docc.models.voxel_encoder.NORMS_3D``).
+NORMS_3D_NAMES: tuple[str, ...] = ("batch", "instance")
+
 #: The six nuScenes surround cameras, in the reference implementation's order.
 NUSCENES_CAMERAS: tuple[str, ...] = (
     "CAM_FRONT_LEFT",
@@ -147,6 +151,10 @@ class ModelConfig:
     decoder: str = "fpn_3d"
     decoder_channels_per_frame: int = 32
     separate_flow_stream: bool = True
+    #: Normalisation of every 3D part (voxel encoder, predictor, decoder, heads): "batch" (the
+    #: paper's BatchNorm3d) or "instance" (each volume's own statistics at train and test; for
+    #: one sample per batch, see ``cam4docc.models.voxel_encoder.NORMS_3D``).
+    norm_3d: str = "batch"
     #: Initial class frequencies (free, GMO, GSO; the first num_classes are used): the occupancy
     #: head's bias starts at their logs, so training does not spend its first hundreds of steps
     #: learning that most voxels are free. None: torch's default init (the paper says nothing).
@@ -190,6 +198,8 @@ class ModelConfig:
             len(self.occupancy_prior) < self.num_classes or min(self.occupancy_prior[: self.num_classes]) <= 0
         ):
             fail("occupancy_prior", f"needs {self.num_classes} positive frequencies, got {list(self.occupancy_prior)}")
+        if self.norm_3d not in NORMS_3D_NAMES:
+            fail("norm_3d", f"unknown {self.norm_3d!r}; choose one of {list(NORMS_3D_NAMES)}")
         if any(k % 2 == 0 for k in self.predictor_kernel):
             fail("predictor_kernel", f"sizes must be odd, got {list(self.predictor_kernel)}")
 

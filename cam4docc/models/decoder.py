@@ -10,18 +10,21 @@ from torch import nn
 
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.registry import DECODERS
-from cam4docc.models.voxel_encoder import conv_bn_relu_3d
+from cam4docc.models.voxel_encoder import conv_norm_relu_3d
 
 
 class FPNDecoder3d(nn.Module):
     """Scales ``B x b_i x X_i x Y_i x Z_i`` (finest first) -> ``B x out_channels x X_0 x Y_0 x Z_0``:
     the coarsest is projected 1 x 1 x 1, then each finer scale is concatenated with the trilinear
-    upsampled result and fused by a conv of ``kernel`` (3 x 3 x 3, or (3, 3, 1) for BEV volumes)."""
+    upsampled result and fused by a conv of ``kernel`` (3 x 3 x 3, or (3, 3, 1) for BEV volumes).
+    ``norm``: a key of ``NORMS_3D``."""
 
-    def __init__(self, in_channels: tuple[int, ...], out_channels: int, kernel=3):
+    def __init__(self, in_channels: tuple[int, ...], out_channels: int, kernel=3, norm: str = "batch"):
         super().__init__()
-        self.lateral = conv_bn_relu_3d(in_channels[-1], out_channels, 1)
-        self.fuse = nn.ModuleList([conv_bn_relu_3d(c + out_channels, out_channels, kernel) for c in in_channels[:-1]])
+        self.lateral = conv_norm_relu_3d(in_channels[-1], out_channels, 1, norm=norm)
+        self.fuse = nn.ModuleList(
+            [conv_norm_relu_3d(c + out_channels, out_channels, kernel, norm=norm) for c in in_channels[:-1]]
+        )
         self.out_channels = out_channels
 
     def forward(self, scales: list[torch.Tensor]) -> torch.Tensor:
@@ -34,17 +37,17 @@ class FPNDecoder3d(nn.Module):
 
 @DECODERS.register("fpn_3d")
 def _fpn_3d(cfg: ModelConfig, in_channels: tuple[int, ...]) -> nn.Module:
-    return FPNDecoder3d(tuple(in_channels), cfg.num_output_frames * cfg.decoder_channels_per_frame)
+    return FPNDecoder3d(tuple(in_channels), cfg.num_output_frames * cfg.decoder_channels_per_frame, norm=cfg.norm_3d)
 
 
 class FrameHead(nn.Module):
     """Per-frame head shared over time: ``B x (T c) x X x Y x Z`` -> ``B x T x out x X x Y x Z``
-    (a 1 x 1 x 1 conv + BN + ReLU, then a 1 x 1 x 1 conv to ``out_channels``)."""
+    (a 1 x 1 x 1 conv + the ``norm`` normalisation + ReLU, then a 1 x 1 x 1 conv to ``out_channels``)."""
 
-    def __init__(self, frames: int, channels: int, out_channels: int):
+    def __init__(self, frames: int, channels: int, out_channels: int, norm: str = "batch"):
         super().__init__()
         self.frames = frames
-        self.hidden = conv_bn_relu_3d(channels, channels, 1)
+        self.hidden = conv_norm_relu_3d(channels, channels, 1, norm=norm)
         self.out = nn.Conv3d(channels, out_channels, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -113,8 +113,8 @@ class OCFNet(MultiFrameLifting, nn.Module):
         self.occupancy_stream = PredictionStream(cfg, in_channels)
         self.flow_stream = PredictionStream(cfg, in_channels) if cfg.separate_flow_stream else None
         frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
-        self.occupancy_head = FrameHead(frames, channels, cfg.num_classes)
-        self.flow_head = FrameHead(frames, channels, 3)
+        self.occupancy_head = FrameHead(frames, channels, cfg.num_classes, cfg.norm_3d)
+        self.flow_head = FrameHead(frames, channels, 3, cfg.norm_3d)
         if cfg.occupancy_prior is not None:
             prior = torch.tensor(cfg.occupancy_prior[: cfg.num_classes], dtype=torch.float32)
             with torch.no_grad():

@@ -17,3 +17,7 @@ model:
   # GMO IoU_f 0.0 -> 10.3 after 3 min on one core)
   decoder_channels_per_frame: 8
   occupancy_prior: [0.95, 0.03, 0.02]  # start from "mostly free": short CPU runs learn the scene sooner
+  # One sample per batch: BatchNorm's running averages describe no single volume, and its test-time
+  # forecasts lost the future GMO (demo world, task 4, 122 steps: GMO IoU_f 5.1 with batch, 8.7
+  # with instance; docs/training.md, "Normalisation at small batches")
+  norm_3d: instance

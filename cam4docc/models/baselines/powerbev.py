@@ -64,16 +64,16 @@ class BEVEncoder(ResNet18Encoder3d):
     """``B x Cin x X x Y x 1`` -> four scales ``B x C_i x X_i x Y_i x 1``: the 3D ResNet-18 with
     (3, 3, 1) kernels, stage i strided by ``strides[i]`` in x and y."""
 
-    def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...]):
-        super().__init__(in_channels, channels, strides, BEV_KERNEL)
+    def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...], norm: str = "batch"):
+        super().__init__(in_channels, channels, strides, BEV_KERNEL, norm)
 
 
 class BEVDecoder(FPNDecoder3d):
     """Scales ``B x b_i x X_i x Y_i x 1`` (finest first) -> ``B x out x X_0 x Y_0 x 1``: the 3D FPN
     with (3, 3, 1) fusing convs."""
 
-    def __init__(self, in_channels: tuple[int, ...], out_channels: int):
-        super().__init__(in_channels, out_channels, BEV_KERNEL)
+    def __init__(self, in_channels: tuple[int, ...], out_channels: int, norm: str = "batch"):
+        super().__init__(in_channels, out_channels, BEV_KERNEL, norm)
 
 
 class BEVStream(nn.Module):
@@ -84,9 +84,9 @@ class BEVStream(nn.Module):
         c = cfg.voxel_channels_per_frame
         encoded = tuple(cfg.num_input_frames * ci for ci in c)
         forecast = tuple(cfg.num_output_frames * ci for ci in c)
-        self.encoder = BEVEncoder(in_channels, encoded, tuple(cfg.voxel_encoder_strides))
-        self.predictor = ResidualPredictor(encoded, forecast, tuple(cfg.predictor_blocks), BEV_KERNEL)
-        self.decoder = BEVDecoder(forecast, cfg.num_output_frames * cfg.decoder_channels_per_frame)
+        self.encoder = BEVEncoder(in_channels, encoded, tuple(cfg.voxel_encoder_strides), cfg.norm_3d)
+        self.predictor = ResidualPredictor(encoded, forecast, tuple(cfg.predictor_blocks), BEV_KERNEL, cfg.norm_3d)
+        self.decoder = BEVDecoder(forecast, cfg.num_output_frames * cfg.decoder_channels_per_frame, cfg.norm_3d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.decoder(self.predictor(self.encoder(x)))
@@ -128,8 +128,8 @@ class PowerBEV3D(MultiFrameLifting, nn.Module):
         self.segmentation_stream = BEVStream(cfg, in_channels)
         self.flow_stream = BEVStream(cfg, in_channels) if cfg.separate_flow_stream else None
         frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
-        self.segmentation_head = FrameHead(frames, channels, BEV_CLASSES)
-        self.flow_head = FrameHead(frames, channels, 2)
+        self.segmentation_head = FrameHead(frames, channels, BEV_CLASSES, cfg.norm_3d)
+        self.flow_head = FrameHead(frames, channels, 2, cfg.norm_3d)
         if cfg.occupancy_prior is not None:
             prior = torch.tensor(cfg.occupancy_prior[:BEV_CLASSES], dtype=torch.float32)
             with torch.no_grad():

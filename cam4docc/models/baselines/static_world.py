@@ -33,10 +33,12 @@ class StaticWorldModel(MultiFrameLifting, nn.Module):
         super().__init__()
         self.init_lifting(cfg)
         channels = tuple(cfg.num_input_frames * c for c in cfg.voxel_channels_per_frame)
-        self.voxel_encoder = ResNet18Encoder3d(cfg.context_channels, channels, tuple(cfg.voxel_encoder_strides))
+        self.voxel_encoder = ResNet18Encoder3d(
+            cfg.context_channels, channels, tuple(cfg.voxel_encoder_strides), norm=cfg.norm_3d
+        )
         decoded = cfg.num_output_frames * cfg.decoder_channels_per_frame
-        self.decoder = FPNDecoder3d(channels, decoded)
-        self.occupancy_head = FrameHead(1, decoded, cfg.num_classes)
+        self.decoder = FPNDecoder3d(channels, decoded, norm=cfg.norm_3d)
+        self.occupancy_head = FrameHead(1, decoded, cfg.num_classes, cfg.norm_3d)
         if cfg.occupancy_prior is not None:
             prior = torch.tensor(cfg.occupancy_prior[: cfg.num_classes], dtype=torch.float32)
             with torch.no_grad():

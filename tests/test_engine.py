@@ -153,6 +153,7 @@ def test_experiment_presets_load(preset):
     if preset != "tiny":
         assert config.optim.lr == pytest.approx(3e-4) and config.trainer.max_epochs == 15
         assert config.trainer.precision == "bf16-mixed" and config.data.resize_jitter == (-0.06, 0.11)
+    assert config.trainer.sync_batchnorm == (preset != "tiny")  # the reference's SyncBN on GPUs
 
 
 def test_backbone_parameters_get_a_tenth_of_the_lr():
@@ -206,6 +207,11 @@ def test_bad_resume_path_and_wrong_sequence_length(root, tmp_path):
         _train(engine_config(), root, tmp_path / "x", resume=str(tmp_path / "nope.ckpt"))
     with pytest.raises(ConfigError, match="Np=1"):
         _train(engine_config("model.num_past=2"), root, tmp_path / "y")
+    with pytest.raises(ConfigError, match="SyncBatchNorm runs on GPUs only"):
+        engine_config("trainer.sync_batchnorm=true")
+    if not torch.cuda.is_available():  # "auto" lands on the CPU: refused before any step
+        with pytest.raises(UserError, match="SyncBatchNorm runs on GPUs only"):
+            _train(engine_config("trainer.accelerator=auto", "trainer.sync_batchnorm=true"), root, tmp_path / "z")
 
 
 # --------------------------------------------------------------------------- non-finite losses

@@ -65,6 +65,9 @@ class TrainerConfig:
     # epoch ("precise BN"; 0 = off). Helps small data sets and batch 1, where the running
     # statistics lag the weights.
     precise_bn_batches: int = 0
+    # BatchNorm statistics over the whole batch of every process (torch's SyncBatchNorm, GPUs
+    # only), as the reference trains: with one sample per GPU, plain BatchNorm sees one volume.
+    sync_batchnorm: bool = False
     seed: int = 0
     deterministic: bool = False
     progress_bar: bool = True
@@ -76,6 +79,11 @@ class TrainerConfig:
             raise ConfigError(f"trainer.precise_bn_batches: must be >= 0, got {self.precise_bn_batches}")
         if self.accumulate < 1 or self.num_nodes < 1:
             raise ConfigError("trainer.accumulate and trainer.num_nodes must be >= 1")
+        if self.sync_batchnorm and self.accelerator == "cpu":
+            raise ConfigError(
+                "trainer.sync_batchnorm: torch's SyncBatchNorm runs on GPUs only; on CPUs set it to false "
+                "(with one sample per process, model.norm_3d=instance avoids BatchNorm's batch-of-one statistics)"
+            )
         if self.nonfinite == "skip" and self.precision == "16-mixed":
             raise ConfigError(
                 "trainer.nonfinite=skip needs precision 32 or bf16-mixed: with 16-mixed, the gradient "

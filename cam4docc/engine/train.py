@@ -130,6 +130,7 @@ def train(
         gradient_clip_val=config.optim.grad_clip,
         gradient_clip_algorithm="norm",
         accumulate_grad_batches=tc.accumulate,
+        sync_batchnorm=tc.sync_batchnorm,
         log_every_n_steps=tc.log_every_n_steps,
         check_val_every_n_epoch=tc.val_every_n_epochs,
         limit_val_batches=tc.limit_val_batches if has_val else 0,
@@ -144,6 +145,9 @@ def train(
             *([PreciseBatchNorm(tc.precise_bn_batches)] if tc.precise_bn_batches else []), *callbacks,
         ],
     )
+    if tc.sync_batchnorm and trainer.strategy.root_device.type == "cpu":
+        raise UserError("trainer.sync_batchnorm: torch's SyncBatchNorm runs on GPUs only, and this run is on the CPU; "
+                        "set trainer.sync_batchnorm=false")
     started = time.time()
     status = "finished"
     try:

@@ -26,5 +26,6 @@ trainer:
   devices: 8
   num_nodes: 1
   strategy: ddp
+  sync_batchnorm: true   # the reference's SyncBN: statistics over the batch of 8, not 1 per GPU
   logger: csv
   log_every_n_steps: 50

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import logging
 import os
 import time
 from pathlib import Path
@@ -25,6 +26,16 @@ from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule, PreciseBatchNorm
 from cam4docc.io.atomic import atomic_write_json
+
+
+class _NoLightningAdverts(logging.Filter):
+    """Drops Lightning's "Tip: try installing ..." advert from every run's log (it repeats per run)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Tip:" not in str(record.msg)
+
+
+logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_NoLightningAdverts())
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

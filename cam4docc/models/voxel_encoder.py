@@ -15,8 +15,8 @@ from cam4docc.models.registry import VOXEL_ENCODERS
 #: InstanceNorm3d with affine weights: each volume's own statistics, at train and test alike. At
 #: one sample per batch, BatchNorm trains on those same per-volume statistics (the per-frame heads
 #: aside, where its batch is the Nf + 1 frames) but predicts with running averages that describe
-#: no single volume: measured on the demo world, that mismatch took a third to all of the tiny
-#: OCFNet's future GMO (docs/training.md, "Normalisation at small batches").
+#: no single volume: on the demo world that mismatch cost the tiny OCFNet 41 % of its GMO IoU_f
+#: (docs/training.md, "Normalisation at small batches").
 NORMS_3D = {
     "batch": lambda channels: nn.BatchNorm3d(channels),
     "instance": lambda channels: nn.InstanceNorm3d(channels, affine=True),

@@ -10,6 +10,7 @@ GMO so the files stay small. Writes ``PRED/config.yaml`` and ``PRED/result.json`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-flow", action="store_true", help="store occupancy only")
     parser.add_argument("--max-sequences", type=int, default=None, help="forecast only the first N sequences")
     parser.add_argument("--chunk-size", type=int, default=32, help="x-slab size of the full-grid upsampling")
+    parser.add_argument("--instances", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="3D instance options (cam4docc.instances.InstanceConfig), e.g. min_mass=5 window=3")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,11 +61,14 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.ckpt:
         raise UserError("give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity")
+    from cam4docc.instances import instance_config_from_options
+
     try:
         result = predict(
             args.ckpt, args.data, args.out, split=args.split, device=args.device, batch_size=args.batch_size,
             workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
             max_sequences=args.max_sequences, chunk_size=args.chunk_size,
+            instance_config=instance_config_from_options(args.instances),
         )
     except ValueError as error:  # DataError and friends from the data layer
         raise UserError(str(error)) from None
@@ -92,7 +98,7 @@ def forecast_to_grid(
 
 def forecast_to_sparse(
     occupancy_logits: torch.Tensor, flow: torch.Tensor | None, config: ExperimentConfig, grid,
-    chunk_size: int = 32, device: str | torch.device = "cpu",
+    chunk_size: int = 32, device: str | torch.device = "cpu", instance_config=None,
 ) -> io.SparseFrames:
     """One sequence's outputs -> the stored forecast (what ``io.write_sparse_prediction`` takes),
     without any dense full-grid flow: the same files as ``forecast_to_grid`` +
@@ -100,7 +106,8 @@ def forecast_to_sparse(
 
     occupancy_logits ``(Nf+1) x C x X' x Y' x Z'``, flow ``(Nf+1) x 3 x X' x Y' x Z'`` (model-voxel
     units), grid: the full VoxelGrid. Classes are upsampled on the full grid (uint8 only); the
-    flow is sampled trilinearly at the predicted GMO voxels only, then tracked (``track_flat``).
+    flow is sampled trilinearly at the predicted GMO voxels only, then tracked (``track_flat`` with
+    ``instance_config``, an InstanceConfig; None: its defaults).
     The classes are evaluated only near coarse voxels that score above free
     (``occupied_classes_sparse``); ``chunk_size`` is unused here (kept for the dense path's callers).
     Returns SparseFrames with payloads ``label`` (+ ``instance``, ``flow`` in metres when flow is given)."""
@@ -122,7 +129,7 @@ def forecast_to_sparse(
             gmo_flows.append(vectors.astype(np.float32))
     if flow is None:
         return io.SparseFrames.from_frames(shape, [(f, {"label": v}) for f, v in zip(flats, labels)])
-    tracked = track_flat(gmo_flats, gmo_flows, grid, device=device)
+    tracked = track_flat(gmo_flats, gmo_flows, grid, config=instance_config, device=device)
     frames = []
     for t, (flat, label) in enumerate(zip(flats, labels)):
         is_gmo = label == io.GMO
@@ -139,10 +146,14 @@ def forecast_to_sparse(
 def predict(
     ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
     workers: int = 2, dataroot: str | None = None, with_flow: bool = True, max_sequences: int | None = None,
-    chunk_size: int = 32,
+    chunk_size: int = 32, instance_config=None,
 ) -> dict[str, Any]:
-    """Forecast every sequence of ``split``; returns (and writes to OUT/result.json) a summary."""
+    """Forecast every sequence of ``split``; returns (and writes to OUT/result.json) a summary.
+    ``instance_config``: the 3D instance options (an InstanceConfig; None: its defaults)."""
+    from cam4docc.instances import InstanceConfig
     from cam4docc.models import build_model
+
+    instance_config = instance_config or InstanceConfig()
 
     config, state, _ = load_checkpoint(ckpt)
     config.data.batch_size, config.data.workers = batch_size, workers
@@ -173,7 +184,7 @@ def predict(
             # at the predicted GMO voxels; the same files as the dense forecast_to_grid path.
             forecast = forecast_to_sparse(
                 outputs["occupancy_logits"][b].float(), outputs["flow"][b].float() if with_flow else None,
-                config, index.grid, chunk_size, device=device,
+                config, index.grid, chunk_size, device=device, instance_config=instance_config,
             )
             io.write_sparse_prediction(out_path, sequence_id, forecast)
             count += 1
@@ -181,6 +192,7 @@ def predict(
     result = {
         "checkpoint": str(ckpt), "data": str(data_root), "split": split, "task": config.task, "sequences": count,
         "seconds": round(elapsed, 3), "seconds_per_sequence": elapsed / max(count, 1), "flow": with_flow,
+        "instances": dataclasses.asdict(instance_config) if with_flow else None,
     }
     atomic_write_json(out_path / "result.json", result)
     return result

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from cam4docc import io
 from cam4docc.geometry import VoxelGrid
-from cam4docc.instances.centres import InstanceConfig
+from cam4docc.instances.centres import InstanceConfig, instance_config_from_options
 from cam4docc.instances.tracking import track_flat
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.io.predictions import prediction_path
@@ -153,6 +153,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="built root the forecasts are on (for the grid)")
     parser.add_argument("--no-flow", action="store_true", help="store occupancy and instances only")
     parser.add_argument("--device", default="cpu", help="device of the instance association (cpu, cuda)")
+    parser.add_argument("--instances", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="3D instance options (cam4docc.instances.InstanceConfig), e.g. min_mass=5 window=3")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -160,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = combine_ocfnet_star(args.ocfnet, args.powerbev, args.out, data_root=args.data,
+                                     instance_config=instance_config_from_options(args.instances),
                                      with_flow=not args.no_flow, device=args.device)
     except ValueError as error:
         raise UserError(str(error)) from None

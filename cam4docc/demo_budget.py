@@ -25,8 +25,11 @@ from typing import Sequence
 DATA_STEP_OVERHEAD = 1.4
 #: Steps timed per method (after one warm-up step).
 TIMED_STEPS = 3
-#: Fewer steps than this is no training: runs are dropped instead. Measured on the demo world: the
-#: tiny 3-class OCFNet forecasts no GMO at all after 46-80 steps, and GMO IoU_f 7.4-8.8 after 111-131.
+#: Fewer steps than this is no training: runs are dropped instead. Measured on the demo world with
+#: BatchNorm: the tiny 3-class OCFNet forecast no GMO at all after 46-80 steps, and GMO IoU_f
+#: 7.4-8.8 after 111-131; with instance norm (the tiny preset now), task 1 from the task-3 model:
+#: OCFNet 1.0 after 60 steps and 8.9 after 100, the static world 9.8 and 7.6 (it learns its one
+#: frame sooner, so fewer steps would favour it).
 MIN_STEPS = 100
 #: Seconds a training call spends outside its steps, until measured (set-up, first epoch's reads,
 #: last checkpoint; measured 5-15 s for the tiny presets on the demo world).

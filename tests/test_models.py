@@ -10,11 +10,11 @@ import torch
 from cam4docc import geometry as geo
 from cam4docc.config import ConfigError, GridConfig
 from cam4docc.models import ModelConfig, build_model, expected_input_shapes, load_model_config
+from cam4docc.models.config import NORMS_3D_NAMES
 from cam4docc.models.decoder import FPNDecoder3d, FrameHead
 from cam4docc.models.image_encoder import PretrainedWeightsError, TrunkFPNEncoder, build_image_encoder
 from cam4docc.models.lifting import LiftSplat, frustum_pixels_and_depths, voxel_pool
 from cam4docc.models.prediction import ResidualPredictor
-from cam4docc.models.config import NORMS_3D_NAMES
 from cam4docc.models.voxel_encoder import NORMS_3D, ResNet18Encoder3d, conv_norm_relu_3d, norm_3d
 from cam4docc.models.warp import voxel_centres, warp_to_present
 

@@ -24,6 +24,7 @@ from cam4docc.config import save_config
 from cam4docc.data import OccupancyDataset, make_loader
 from cam4docc.engine.config import ExperimentConfig
 from cam4docc.engine.module import load_checkpoint
+from cam4docc.instances import InstanceConfig, instance_config_from_options, track_flat
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -61,8 +62,6 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.ckpt:
         raise UserError("give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity")
-    from cam4docc.instances import instance_config_from_options
-
     try:
         result = predict(
             args.ckpt, args.data, args.out, split=args.split, device=args.device, batch_size=args.batch_size,
@@ -98,7 +97,7 @@ def forecast_to_grid(
 
 def forecast_to_sparse(
     occupancy_logits: torch.Tensor, flow: torch.Tensor | None, config: ExperimentConfig, grid,
-    chunk_size: int = 32, device: str | torch.device = "cpu", instance_config=None,
+    chunk_size: int = 32, device: str | torch.device = "cpu", instance_config: InstanceConfig | None = None,
 ) -> io.SparseFrames:
     """One sequence's outputs -> the stored forecast (what ``io.write_sparse_prediction`` takes),
     without any dense full-grid flow: the same files as ``forecast_to_grid`` +
@@ -111,7 +110,6 @@ def forecast_to_sparse(
     The classes are evaluated only near coarse voxels that score above free
     (``occupied_classes_sparse``); ``chunk_size`` is unused here (kept for the dense path's callers).
     Returns SparseFrames with payloads ``label`` (+ ``instance``, ``flow`` in metres when flow is given)."""
-    from cam4docc.instances import track_flat
     from cam4docc.models import occupied_classes_sparse, sample_upsampled
 
     shape = tuple(int(v) for v in grid.shape)
@@ -146,15 +144,13 @@ def forecast_to_sparse(
 def predict(
     ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
     workers: int = 2, dataroot: str | None = None, with_flow: bool = True, max_sequences: int | None = None,
-    chunk_size: int = 32, instance_config=None,
+    chunk_size: int = 32, instance_config: InstanceConfig | None = None,
 ) -> dict[str, Any]:
     """Forecast every sequence of ``split``; returns (and writes to OUT/result.json) a summary.
     ``instance_config``: the 3D instance options (an InstanceConfig; None: its defaults)."""
-    from cam4docc.instances import InstanceConfig
     from cam4docc.models import build_model
 
     instance_config = instance_config or InstanceConfig()
-
     config, state, _ = load_checkpoint(ckpt)
     config.data.batch_size, config.data.workers = batch_size, workers
     config.data.max_sequences = max_sequences

@@ -25,8 +25,8 @@ import numpy as np
 from common import make_parser, report
 
 from cam4docc import geometry
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.runner import run_build
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.runner import run_build
 from cam4docc.sources.nuscenes import SceneInfo
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
 
@@ -36,7 +36,7 @@ KINDS = [("vehicle.car", (1.95, 4.6, 1.7), 70), ("vehicle.truck", (2.5, 7.0, 3.0
 
 
 class MemorySource:
-    """Deterministic synthetic scenes as records (``cam4docc.build.sources`` contract)."""
+    """Deterministic synthetic scenes as records (``cam4docc.builder.sources`` contract)."""
 
     name, frame_interval = "nuscenes", 0.5
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cam4docc.build.voxelise import voxelise_boxes
+from cam4docc.builder.voxelise import voxelise_boxes
 from cam4docc.geometry import VoxelGrid, yaw_to_matrix
 from cam4docc.instances import InstanceConfig, predict_instances, track_flat
 

@@ -2,7 +2,7 @@
 
 Layers (data flows one way, a lower layer never imports a higher one)::
 
-    geometry, config, io  ->  sources, synthetic  ->  build  ->  data  ->  models
+    errors, geometry, config, io  ->  sources, synthetic  ->  builder  ->  data  ->  models
         ->  instances  ->  metrics  ->  engine  ->  viz  ->  cli
 """
 

@@ -13,10 +13,12 @@ import importlib
 import os
 import sys
 
+from cam4docc.errors import UserError
+
 #: name -> (module, one-line help). Order is the order of ``--help``.
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cam4docc.synthetic.cli", "write a synthetic world in the exact nuScenes (or Lyft) format"),
-    "build": ("cam4docc.build.cli", "build Cam4DOcc labels (GMO/GSO voxels, instances, flow) from a dataset"),
+    "build": ("cam4docc.builder.cli", "build Cam4DOcc labels (GMO/GSO voxels, instances, flow) from a dataset"),
     "train": ("cam4docc.engine.train", "train OCFNet on a built root (Lightning: DDP, mixed precision, checkpoints, --resume)"),
     "predict": ("cam4docc.engine.predict", "forecast occupancy and flow with a trained checkpoint, in the prediction format"),
     "eval": ("cam4docc.engine.eval_cli", "score forecasts against built labels: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ"),
@@ -25,10 +27,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("cam4docc.demo", "the whole benchmark end to end on a synthetic world: build, train, predict, eval, tables, figures"),
     "profile": ("cam4docc.engine.profile", "count a model preset's parameters and FLOPs (vs the paper); time a training step"),
 }
-
-
-class UserError(Exception):
-    """A problem with the user's input; printed without a traceback."""
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:

@@ -9,7 +9,7 @@ keys override the parent's, recursively. An unknown key fails loudly with its do
 
 Example::
 
-    cfg = load_config(TrainConfig, "configs/ocfnet/tiny.yaml", ["model.voxel_channels=32"])
+    cfg = load_config(TrainConfig, "cam4docc/configs/ocfnet/tiny.yaml", ["model.voxel_channels=32"])
     save_config(cfg, run_dir / "config.yaml")
 """
 
@@ -26,8 +26,8 @@ import yaml
 
 T = TypeVar("T")
 
-#: Folder of the YAML presets shipped with the repository (``configs/``).
-PRESET_DIR = Path(__file__).resolve().parent.parent / "configs"
+#: Folder of the YAML presets shipped inside the package (``cam4docc/configs/``, package data).
+PRESET_DIR = Path(__file__).resolve().parent / "configs"
 
 
 class ConfigError(ValueError):

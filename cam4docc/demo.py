@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cam4docc.cli import UserError
+from cam4docc.errors import UserError
 from cam4docc.demo_budget import MIN_STEPS, SETUP_SECONDS, RunCost, equal_steps, time_training_step
 from cam4docc.demo_methods import (BUILTIN_METHODS, DEFAULT_METHOD_KEYS, NOT_DEFAULT, OCFNET_STAR, TABLE_ORDER,
                                    Method, demo_tables, learned_methods, ocfnet_star, subset_size)
@@ -129,9 +129,9 @@ def prepare_out(out: Path, overwrite: bool) -> None:
 def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
     """Run every step; returns (and writes to ``OUT/demo.json``) what was run and measured."""
     from cam4docc import io
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import run_build
-    from cam4docc.build.sources import open_source
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
+    from cam4docc.builder.sources import open_source
     from cam4docc.config import GridConfig, save_config, to_dict
     from cam4docc.engine.evaluate import evaluate
     from cam4docc.io.atomic import atomic_write_json, atomic_write_text

@@ -11,7 +11,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Callable
 
-from cam4docc.cli import UserError
+from cam4docc.errors import UserError
 
 
 @dataclasses.dataclass(frozen=True)

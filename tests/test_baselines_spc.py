@@ -186,8 +186,8 @@ def test_init_from_loads_the_previous_stage_at_the_first_training_forward(tmp_pa
 # ---------------------------------------------------------------------------- end to end
 @pytest.fixture(scope="module")
 def built_mini(mini_world, tmp_path_factory):
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import run_build
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
     from cam4docc.config import GridConfig
     from cam4docc.sources.nuscenes import NuScenesSource
 

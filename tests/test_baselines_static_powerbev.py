@@ -199,8 +199,8 @@ def test_powerbev_contract_and_bev_loss(task):
 # --------------------------------------------------------------------------- end to end
 @pytest.fixture(scope="module")
 def built_world(mini_world, tmp_path_factory):
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import run_build
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
     from cam4docc.config import GridConfig
     from cam4docc.sources.nuscenes import NuScenesSource
 

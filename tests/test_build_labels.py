@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from cam4docc import geometry, io
-from cam4docc.build.assemble import SceneContext, build_sequence
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.instances import DROP_FUTURE, DROP_RANGE, DROP_VISIBILITY, scene_tracks, window_instances
-from cam4docc.build.sequences import Window, scene_windows
-from cam4docc.build.voxelise import assign_fine_instances, occupancy_to_present, voxelise_boxes
+from cam4docc.builder.assemble import SceneContext, build_sequence
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.tracks import DROP_FUTURE, DROP_RANGE, DROP_VISIBILITY, scene_tracks, window_instances
+from cam4docc.builder.sequences import Window, scene_windows
+from cam4docc.builder.voxelise import assign_fine_instances, occupancy_to_present, voxelise_boxes
 from cam4docc.config import GridConfig, SequenceConfig
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
 
@@ -279,7 +279,7 @@ def test_no_past_frames_flow_at_present_points_to_own_centre(tmp_path):
 
 
 def test_frames_to_sparse_equals_from_frames():
-    from cam4docc.build.voxelise import frames_to_sparse
+    from cam4docc.builder.voxelise import frames_to_sparse
     from cam4docc.io.sparse import SparseFrames
 
     rng = np.random.default_rng(5)

@@ -3,9 +3,9 @@
 import pytest
 
 from cam4docc import io
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.runner import run_build
-from cam4docc.build.sources import UnknownSourceError, open_source
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.runner import run_build
+from cam4docc.builder.sources import UnknownSourceError, open_source
 
 
 def test_lyft_world_builds_task1(tmp_path):

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from cam4docc import geometry, io
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.runner import BuildError, run_build
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.runner import BuildError, run_build
 from cam4docc.cli import main
 from cam4docc.sources.nuscenes import NuScenesSource
 from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes

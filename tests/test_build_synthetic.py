@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from cam4docc import io
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.runner import run_build
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.runner import run_build
 from cam4docc.sources.nuscenes import NuScenesSource
 
 

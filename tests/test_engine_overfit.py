@@ -1,4 +1,4 @@
-"""The tiny OCFNet (configs/ocfnet/tiny.yaml, shrunk further: 16 x 32 images, two cameras, a
+"""The tiny OCFNet (cam4docc/configs/ocfnet/tiny.yaml, shrunk further: 16 x 32 images, two cameras, a
 6.4 m grid) overfits one synthetic sequence: train -> checkpoint -> ``predict`` -> ``evaluate``,
 task-1 IoU on that sequence > 80 % at the full grid, within a fixed number of CPU steps."""
 

@@ -286,8 +286,8 @@ def test_vpq_100_on_built_synthetic_world(mini_world, tmp_path):
     """Built labels of the synthetic nuScenes world (all eight GMO classes, track gaps): their
     occupancy and flow through the pipeline reproduce their instances."""
     from cam4docc import io
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import run_build
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
     from cam4docc.metrics import VPQ
     from cam4docc.sources.nuscenes import NuScenesSource
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cam4docc import geometry as geo
-from cam4docc.build.classes import gmo_class
+from cam4docc.builder.classes import gmo_class
 from cam4docc.sources import lyft
 from cam4docc.sources.records import CameraRecord
 from cam4docc.synthetic.lyft import nuscenes_to_lyft_category

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from cam4docc import io
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.runner import run_build
-from cam4docc.build.sources import open_source
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.runner import run_build
+from cam4docc.builder.sources import open_source
 from cam4docc.cli import main
 from cam4docc.sources import lyft
 from cam4docc.synthetic.lyft import LYFT_VERSION, convert_to_lyft

@@ -45,8 +45,8 @@ def test_combine_frames_takes_powerbev_flow_on_the_shared_gmo_voxels_only():
 
 @pytest.fixture(scope="module")
 def built_world(mini_world, tmp_path_factory):
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import run_build
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
     from cam4docc.config import GridConfig
     from cam4docc.sources.nuscenes import NuScenesSource
 

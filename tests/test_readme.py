@@ -9,8 +9,8 @@ README = Path(__file__).resolve().parent.parent / "README.md"
 
 
 def test_readme_python_example_runs(mini_world, tmp_path, monkeypatch):
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import run_build
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
     from cam4docc.config import GridConfig
     from cam4docc.sources.nuscenes import NuScenesSource
 

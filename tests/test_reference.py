@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cam4docc import io
-from cam4docc.build.voxelise import voxelise_boxes
+from cam4docc.builder.voxelise import voxelise_boxes
 from cam4docc.engine.evaluate import evaluate
 from cam4docc.engine.reference import ReferenceError, predict_reference, reference_forecast
 from cam4docc.geometry import VoxelGrid, yaw_to_matrix, yaw_to_quaternion
@@ -161,8 +161,8 @@ def test_cli_predict_reference_then_eval(tmp_path, capsys):
 
 def test_end_to_end_synthetic_constant_velocity_world(constant_velocity_world, tmp_path):
     """Synthetic nuScenes world -> cam4docc build -> reference forecasts -> evaluation."""
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import run_build
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
     from cam4docc.sources.nuscenes import NuScenesSource
 
     info = constant_velocity_world

@@ -1,6 +1,6 @@
-"""``ExperimentConfig``: everything one training run needs (``configs/ocfnet/*.yaml``).
+"""``ExperimentConfig``: everything one training run needs (``cam4docc/configs/ocfnet/*.yaml``).
 
-A preset ``base:``-s a model preset (``configs/models/*.yaml``, top-level ``model:``) and adds
+A preset ``base:``-s a model preset (``cam4docc/configs/models/*.yaml``, top-level ``model:``) and adds
 ``task``, ``data:``, ``optim:`` and ``trainer:``. ``model.num_classes`` is derived from the
 task (2 for tasks 1/2, 3 for tasks 3/4); writing another value is an error.
 """

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cam4docc.cli import UserError
+from cam4docc.errors import UserError
 from cam4docc.engine.evaluate import EvaluationError, evaluate, evaluate_methods, format_methods_table, format_table
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.metrics import NORMALISATIONS

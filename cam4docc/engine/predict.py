@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.cli import UserError
+    from cam4docc.errors import UserError
 
     if args.reference:
         from cam4docc.engine.reference import predict_reference

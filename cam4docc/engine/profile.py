@@ -207,7 +207,7 @@ def format_report(name: str, report: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.cli import UserError
+    from cam4docc.errors import UserError
     from cam4docc.config import to_dict
     from cam4docc.io.atomic import atomic_write_json
     from cam4docc.models import load_model_config, model_preset_path

@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cam4docc import io
-from cam4docc.build.voxelise import voxelise_boxes
+from cam4docc.builder.voxelise import voxelise_boxes
 from cam4docc.geometry import VoxelGrid, quaternion_to_matrix
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.io.labels import GMO, GSO, IGNORE, TASK_CLASSES

@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.cli import UserError
+    from cam4docc.errors import UserError
 
     config = load_experiment(args.config, args.overrides)
     out = Path(args.out) if args.out else Path("runs") / f"{Path(str(args.config)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -101,7 +101,7 @@ def train(
 ) -> dict[str, Any]:
     """Train; returns (and writes to ``OUT/result.json``) status, steps, epochs, last losses
     and validation IoU. ``resume``: a checkpoint path or ``"last"`` (OUT/checkpoints/last.ckpt)."""
-    from cam4docc.cli import UserError
+    from cam4docc.errors import UserError
 
     out = Path(out)
     config = adopt_built_grid(config, data_root)

@@ -158,7 +158,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.cli import UserError
+    from cam4docc.errors import UserError
 
     try:
         result = combine_ocfnet_star(args.ocfnet, args.powerbev, args.out, data_root=args.data,

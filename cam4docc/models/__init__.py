@@ -15,7 +15,7 @@ Config: ``ModelConfig`` (``cam4docc.models.config``), with the input spec the da
 sets it), ``grid`` (the full 0.2 m grid, a ``GridConfig``), ``voxel_factor`` (model voxel =
 voxel_factor x 0.2 m; paper 4 -> 128 x 128 x 10), ``depth_bins`` (min, max, step metres),
 ``feature_stride`` (paper 16), channel settings, part names, and ``loss: LossConfig``.
-Presets: ``configs/models/{paper,tiny,efficient}.yaml``, top-level key ``model:``; load with
+Presets: ``cam4docc/configs/models/{paper,tiny,efficient}.yaml``, top-level key ``model:``; load with
 ``config.load_section(ModelConfig, path, "model", overrides)`` or ``load_model_config(name)``.
 
 ``build_model(cfg) -> nn.Module``; ``model(batch) -> outputs``. ``batch`` is a dict, float32

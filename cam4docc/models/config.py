@@ -1,5 +1,5 @@
 """``ModelConfig`` and ``LossConfig``: the typed settings of OCFNet, including the input spec the
-data loader follows. Presets live in ``configs/models/{paper,tiny,efficient}.yaml`` under the
+data loader follows. Presets live in ``cam4docc/configs/models/{paper,tiny,efficient}.yaml`` under the
 top-level key ``model:``; load one with ``load_model_config("paper", overrides)``."""
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ class SPCConfig:
 
 @dataclasses.dataclass
 class ModelConfig:
-    """OCFNet. Defaults are the paper's configuration (configs/models/paper.yaml)."""
+    """OCFNet. Defaults are the paper's configuration (cam4docc/configs/models/paper.yaml)."""
 
     name: str = "ocfnet"
     # ---- input spec (the data loader follows it)
@@ -230,7 +230,7 @@ class ModelConfig:
 
 
 def model_preset_path(name_or_path: str | os.PathLike) -> os.PathLike:
-    """``paper`` / ``tiny`` / ``efficient`` (configs/models/) or any YAML path with a ``model:``."""
+    """``paper`` / ``tiny`` / ``efficient`` (cam4docc/configs/models/) or any YAML path with a ``model:``."""
     try:
         return resolve_config_path(f"models/{name_or_path}")
     except ConfigError:

@@ -6,7 +6,7 @@ What differs from nuScenes, and what this adapter does about it (``docs/lyft.md`
 
 - Key frames are 5 Hz (``FRAME_INTERVAL`` = 0.2 s): a 7-frame sequence spans 0.8 s of future.
 - Categories are flat names (``car``, ``other_vehicle``, ...), passed on as they are; the
-  builder's ``cam4docc.build.classes.gmo_class`` maps them to GMO (``animal`` is not GMO).
+  builder's ``cam4docc.builder.classes.gmo_class`` maps them to GMO (``animal`` is not GMO).
 - There is no camera-visibility annotation. ``BoxRecord.visibility`` is filled by a named
   substitute rule (``LyftOptions.visibility``), on the nuScenes scale 1..4 (1 = under 40 %), so
   the builder's "first seen in the past with visibility < 40 %" rule applies as written:
@@ -56,7 +56,7 @@ FRAME_INTERVAL = 0.2
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 LIDAR = "LIDAR_TOP"
 #: Lyft's nine annotated categories. Which are GMO (all but ``animal``), and as which of the
-#: paper's eight classes, is decided by the builder (``cam4docc.build.classes.gmo_class``).
+#: paper's eight classes, is decided by the builder (``cam4docc.builder.classes.gmo_class``).
 CATEGORIES = (
     "car", "truck", "bus", "other_vehicle", "emergency_vehicle", "motorcycle", "bicycle", "pedestrian", "animal",
 )

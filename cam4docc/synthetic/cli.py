@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.cli import UserError
+    from cam4docc.errors import UserError
 
     options = {}
     for item in args.option:

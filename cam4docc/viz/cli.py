@@ -15,7 +15,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from cam4docc.cli import UserError
+from cam4docc.errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

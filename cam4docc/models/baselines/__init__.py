@@ -1,7 +1,7 @@
 """The baselines of the benchmark, registered by model name (``model.name``) with their losses
 (``cam4docc.models.registry.MODELS`` / ``LOSSES``), so the engine trains and predicts them like
 OCFNet: ``static_world`` (OpenOccupancy-C, present copied to the future) and ``powerbev3d``
-(PowerBEV's BEV forecast lifted along z). Presets: ``configs/baselines/*.yaml``."""
+(PowerBEV's BEV forecast lifted along z). Presets: ``cam4docc/configs/baselines/*.yaml``."""
 
 from cam4docc.models.baselines import powerbev, static_world  # noqa: F401  (register the models)
 from cam4docc.models.baselines import spc  # noqa: F401  (SPC: depth -> pseudo points -> forecast -> segment)

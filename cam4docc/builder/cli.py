@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from cam4docc.cli import UserError
+from cam4docc.errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,10 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.build.config import BuildConfig
-    from cam4docc.build.runner import BuildError, run_build
-    from cam4docc.build.sequences import parse_shard
-    from cam4docc.build.sources import UnknownSourceError, open_source, source_options
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import BuildError, run_build
+    from cam4docc.builder.sequences import parse_shard
+    from cam4docc.builder.sources import UnknownSourceError, open_source, source_options
     from cam4docc.config import load_section
     from cam4docc.sources.nuscenes import SourceError
 

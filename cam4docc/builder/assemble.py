@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from cam4docc import geometry
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.instances import scene_tracks, window_instances
-from cam4docc.build.sequences import Window
-from cam4docc.build.voxelise import (
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.tracks import scene_tracks, window_instances
+from cam4docc.builder.sequences import Window
+from cam4docc.builder.voxelise import (
     OccupancyError,
     assign_fine_instances,
     frames_to_sparse,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from cam4docc import geometry
-from cam4docc.build.instances import WindowInstance
+from cam4docc.builder.tracks import WindowInstance
 from cam4docc.io.labels import IGNORE, OCC_MOVABLE, OCC_STATIC
 from cam4docc.io.sparse import SparseFrames
 

@@ -17,9 +17,9 @@ from typing import Any
 
 from tqdm import tqdm
 
-from cam4docc.build.assemble import InputError, SceneContext, build_sequence
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.sequences import scene_windows, shard_of
+from cam4docc.builder.assemble import InputError, SceneContext, build_sequence
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.sequences import scene_windows, shard_of
 from cam4docc.config import save_config, to_dict
 from cam4docc.geometry import GeometryError, VoxelGrid
 from cam4docc.io.atomic import atomic_write_json

@@ -17,9 +17,9 @@ from collections import Counter
 import numpy as np
 
 from cam4docc import geometry
-from cam4docc.build.classes import gmo_class
-from cam4docc.build.config import BuildConfig
-from cam4docc.build.sequences import Window
+from cam4docc.builder.classes import gmo_class
+from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.sequences import Window
 from cam4docc.sources.records import SceneRecord
 
 #: Reasons an instance is dropped, as counted in the build summary.

@@ -19,7 +19,7 @@ from pathlib import Path
 #: name -> "module:callable(dataroot, version, occ_root=None)" returning a source.
 SOURCES = {
     "nuscenes": "cam4docc.sources.nuscenes:NuScenesSource",
-    "lyft": "cam4docc.build.sources:open_lyft_source",
+    "lyft": "cam4docc.builder.sources:open_lyft_source",
 }
 
 

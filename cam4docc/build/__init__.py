@@ -1,1 +1,0 @@
-"""cam4docc.build"""

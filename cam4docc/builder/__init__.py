@@ -1,0 +1,1 @@
+"""cam4docc.builder"""

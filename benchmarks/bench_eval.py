@@ -30,6 +30,7 @@ from cam4docc.geometry import VoxelGrid, yaw_to_matrix  # noqa: E402
 from cam4docc.io.labels import OCC_STATIC  # noqa: E402
 from cam4docc.io.sparse import SparseFrames  # noqa: E402
 from cam4docc.metrics import VPQ, OccupancyIoU  # noqa: E402
+from cam4docc.tasks import TASKS  # noqa: E402
 
 GRID = VoxelGrid()
 NUM_FUTURE = 4
@@ -138,7 +139,7 @@ def main() -> None:
             gt = labels.sparse_labels(task)
             pred = prediction_for(task, pred_gmo, pred_fine)
             times.append(time_call(lambda: OccupancyIoU(task, NUM_FUTURE).update(gt, pred), args.repeats))
-            if task in (1, 2):
+            if TASKS[task].gmo_only:
                 gt_instances = labels.sparse_instances(task)
                 pred_instances = SparseFrames(
                     pred.shape, pred.offsets, pred.index, {"instance": pred.values["instance"]}

@@ -24,6 +24,8 @@ from typing import Any, TypeVar
 
 import yaml
 
+from cam4docc.geometry import VoxelGrid
+
 T = TypeVar("T")
 
 #: Folder of the YAML presets shipped inside the package (``cam4docc/configs/``, package data).
@@ -37,11 +39,12 @@ class ConfigError(ValueError):
 # --------------------------------------------------------------------------- shared configs
 @dataclasses.dataclass
 class GridConfig:
-    """The voxel grid, in the present LIDAR_TOP frame (metres)."""
+    """The voxel grid, in the present LIDAR_TOP frame (metres); default: the Cam4DOcc grid
+    (``geometry.VoxelGrid``'s defaults)."""
 
-    lower: tuple[float, float, float] = (-51.2, -51.2, -5.0)
-    upper: tuple[float, float, float] = (51.2, 51.2, 3.0)
-    voxel_size: float = 0.2
+    lower: tuple[float, float, float] = VoxelGrid.lower
+    upper: tuple[float, float, float] = VoxelGrid.upper
+    voxel_size: float = VoxelGrid.voxel_size
 
 
 @dataclasses.dataclass
@@ -156,12 +159,11 @@ def _coerce(hint: Any, value: Any, key: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        errors = []
         for option in (a for a in args if a is not type(None)):
             try:
                 return _coerce(option, value, key)
-            except ConfigError as error:
-                errors.append(str(error))
+            except ConfigError:
+                continue
         raise ConfigError(f"{key}: {value!r} fits none of {hint}")
     if origin is typing.Literal:
         if value not in args:

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from cam4docc.errors import UserError
+from cam4docc.tasks import TASKS
 from cam4docc.demo_budget import MIN_STEPS, SETUP_SECONDS, RunCost, equal_steps, time_training_step
 from cam4docc.demo_methods import (BUILTIN_METHODS, DEFAULT_METHOD_KEYS, NOT_DEFAULT, OCFNET_STAR, TABLE_ORDER,
                                    Method, demo_tables, learned_methods, ocfnet_star, subset_size)
@@ -85,7 +86,7 @@ def slug(name: str) -> str:
 def training_tasks(tasks: tuple[int, ...], has_fine: bool, per_task: bool) -> dict[int, list[int]]:
     """training task -> the tasks its model is scored on. Shared: a 3-class model (task 3 / 4)
     also serves the GMO-only task of the same GMO labels (1 / 2)."""
-    tasks = tuple(t for t in tasks if has_fine or t == 1)
+    tasks = tuple(t for t in tasks if has_fine or not TASKS[t].fine)
     if per_task:
         return {t: [t] for t in tasks}
     plan: dict[int, list[int]] = {}
@@ -197,7 +198,7 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> dict[str, Any]:
         for method in methods:
             if not method.gmo_only:
                 runs.append((method, task, scored))
-            elif gmo_tasks := [t for t in scored if t in (1, 2)]:
+            elif gmo_tasks := [t for t in scored if TASKS[t].gmo_only]:
                 runs.append((method, gmo_tasks[0], gmo_tasks[:1]))
     say(clock, f"4/6 timing training steps of each method; then {len(runs)} training run(s) of the same "
                "number of steps, each followed by its forecast of the val split")

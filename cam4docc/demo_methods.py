@@ -19,7 +19,7 @@ class Method:
     """A learned method of the demo: its table row, experiment preset and how it is run.
 
     ``overrides``: dotted config overrides of every training run. ``gmo_only``: trained and
-    scored on the GMO-only tasks (1, 2) only, as the paper does for PowerBEV-3D. ``stages``:
+    scored on the GMO-only tasks (``tasks.GMO_ONLY_TASKS``) only, as the paper does for PowerBEV-3D. ``stages``:
     override sets of training stages run in order, each from the previous stage's checkpoint
     (``model.spc.init_from``), sharing the method's time slot; empty = one run. ``flow``:
     forecast flow (and 3D instances). ``vpq``: a row of the instance-prediction table."""
@@ -117,8 +117,7 @@ def demo_tables(results: dict[str, dict[int, Any]], instance_only: set[str]) -> 
     occupancy = {name: per_task for name, per_task in results.items() if name not in instance_only}
     tasks = sorted({task for per_task in occupancy.values() for task in per_task})
     parts = [task_table(occupancy, task) for task in tasks]
-    if any(t in (1, 2) for t in tasks):
-        parts.append(horizon_table(occupancy))
+    parts.append(horizon_table(occupancy, tuple(tasks)))
     vpq_tasks = sorted({t for per_task in results.values() for t, r in per_task.items() if "VPQ" in r})
     parts += [vpq_table(results, t) for t in vpq_tasks]
     return "\n\n".join(parts)

@@ -163,11 +163,6 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     )
 
 
-def relative_transform(global_from_a: np.ndarray, global_from_b: np.ndarray) -> np.ndarray:
-    """``a_from_b`` from the two frames' global poses."""
-    return invert_transform(global_from_a) @ np.asarray(global_from_b, dtype=np.float64)
-
-
 def transform_to_pose_vector(transform: np.ndarray) -> np.ndarray:
     """4 x 4 -> 6-DoF vector (tx, ty, tz [m], roll, pitch, yaw [rad]), rotation as intrinsic
     z-y-x (yaw, pitch, roll) Euler angles. Used for the pose channels of OCFNet."""

@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from cam4docc.tasks import TASKS
 from cam4docc import geometry, io
 from cam4docc.builder.assemble import SceneContext, build_sequence
 from cam4docc.builder.config import BuildConfig
@@ -224,7 +225,7 @@ def test_four_task_merges_on_built_fine_labels(tmp_path):
     built = build(scene(frames, ego=ego, occupancy=occupancy), present=2, with_fine=True)
     out = tmp_path / "root"
     seq = write_and_read(out, built)
-    labels = {task: io.read_labels(out, seq, task) for task in io.TASKS}
+    labels = {task: io.read_labels(out, seq, task) for task in TASKS}
     for t in range(5):
         # the present frame at key frame 2 is at x = 0.4; the global box centre sits at -0.4 in it
         car = GRID.point_to_index(np.array([[-0.4, 0.0, 0.0]]))[0]

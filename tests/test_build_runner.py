@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
+from cam4docc.tasks import TASKS
 from cam4docc import geometry, io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import BuildError, run_build
@@ -61,10 +62,10 @@ def test_build_and_read_back(tiny, tmp_path):
     np.testing.assert_allclose(camera.lidar_from_camera, expected, atol=1e-9)
     assert camera.channel == "CAM_FRONT_RIGHT" and (tiny / camera.path).is_file()
 
-    labels = {task: io.read_labels(out, "scene-0001_0003", task) for task in io.TASKS}
+    labels = {task: io.read_labels(out, "scene-0001_0003", task) for task in TASKS}
     car_voxel = tuple(io.SequenceLabels(out, "scene-0001_0003").index.grid.point_to_index(
         np.array([[-3.0, 7.1, -1.3]]))[0])
-    for task in io.TASKS:
+    for task in TASKS:
         assert labels[task][0][car_voxel] == io.GMO
     assert (labels[4] == io.GSO).sum() == 5  # the road voxel under the ego, once per output frame
     flows = io.read_flow(out, "scene-0001_0003")

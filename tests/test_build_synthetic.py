@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from cam4docc.tasks import TASKS
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import run_build
@@ -37,7 +38,7 @@ def test_mini_world_builds_and_reads_back(mini_world, built_mini):
             assert all((mini_world.dataroot / camera.path).is_file() for camera in frame.cameras)
         if n:
             continue  # dense checks on one sequence: 4 tasks x 5 x 10.5 M voxels each
-        dense = {task: io.read_labels(out, sequence_id, task) for task in io.TASKS}
+        dense = {task: io.read_labels(out, sequence_id, task) for task in TASKS}
         assert all(d.shape == (5, 512, 512, 40) for d in dense.values())
         assert (dense[1] == io.GMO).sum() == len(labels.gmo.index) > 0
         assert (dense[4] == io.GSO).sum() > 0 and (dense[3] == io.GSO).sum() > 0

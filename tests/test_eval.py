@@ -5,10 +5,11 @@ import pytest
 
 from cam4docc import io
 from cam4docc.cli import main
-from cam4docc.engine.evaluate import EvaluationError, evaluate, format_table
+from cam4docc.engine.evaluate import EvaluationError, evaluate
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.metrics import VPQ, OccupancyIoU
+from cam4docc.viz.tables import evaluation_report
 
 GRID = VoxelGrid((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), 0.2)  # 20 x 20 x 10
 NUM_FUTURE = 2
@@ -94,7 +95,7 @@ def test_perfect_predictions_score_100(tmp_path, task):
         assert set(result[key]) == ({"GMO", "mean"} if task < 3 else {"GMO", "GSO", "mean"})
         assert all(v == pytest.approx(100.0) for v in result[key].values())
     assert result["VPQ"] == pytest.approx(100.0)
-    table = format_table(result)
+    table = evaluation_report({"forecast": result})
     assert "IoU~_f" in table and "0.5 s" in table and "1.0 s" in table and "VPQ" in table
 
 
@@ -139,7 +140,7 @@ def test_missing_prediction_names_the_sequence_or_counts_as_empty(tmp_path, caps
     result = evaluate(tmp_path / "gt", tmp_path / "pred", 1, split="val", allow_missing=True, vpq=True, progress=False)
     assert result["missing"] == 1 and result["missing_ids"] == ["seq_b"] and result["sequences"] == 2
     assert result["IoU_c"]["GMO"] == pytest.approx(50.0)  # same GT in both, one empty
-    assert "1 missing" in format_table(result)
+    assert "1 missing" in evaluation_report({"forecast": result})
     code = main(
         [
             "eval",
@@ -189,7 +190,7 @@ def test_absent_class_is_reported_undefined(tmp_path):
     io.write_prediction(tmp_path / "pred2", "seq_e", io.read_labels(empty_root, "seq_e", 3))
     result = evaluate(empty_root, tmp_path / "pred2", 3, progress=False)
     assert result["IoU_c"] == {"GMO": 100.0, "GSO": None, "mean": None} and result["undefined"] == 3
-    table = format_table(result)
+    table = evaluation_report({"forecast": result})
     assert "n/a" in table and "3" in table.splitlines()[-1]
 
 

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from cam4docc.tasks import TASKS
 from cam4docc import io
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.sparse import SparseFrames, delta_decode, delta_encode
@@ -50,13 +51,13 @@ def test_labels_round_trip_bit_exact_and_task_merge(tmp_path):
     np.testing.assert_array_equal(labels.fine.values["cls"], fine.values["cls"])
     np.testing.assert_array_equal(labels.centres, centres)
 
-    dense = {task: io.read_labels(tmp_path, "scene-0001_0002", task) for task in io.TASKS}
+    dense = {task: io.read_labels(tmp_path, "scene-0001_0002", task) for task in TASKS}
     for task, array in dense.items():
         assert array.shape == (3, 20, 20, 10) and array.dtype == np.uint8
     for t in range(3):
         g, _ = gmo.frame(t)
         f, v = fine.frame(t)
-        flat = {task: dense[task][t].reshape(-1) for task in io.TASKS}
+        flat = {task: dense[task][t].reshape(-1) for task in TASKS}
         assert (flat[1] == io.GMO).sum() == len(g) and set(np.unique(flat[1])) <= {0, 1}
         np.testing.assert_array_equal(flat[2][f[v["cls"] == 4]], io.GMO)
         np.testing.assert_array_equal(flat[2][f[v["cls"] == 255]], io.IGNORE)

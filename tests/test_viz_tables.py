@@ -1,4 +1,4 @@
-from cam4docc.viz.tables import all_tables, horizon_table, task_table, vpq_table
+from cam4docc.viz.tables import UNDEFINED, all_tables, horizon_table, task_table, vpq_table
 
 
 def _result(task, gmo, gso=None, vpq=None):
@@ -36,4 +36,4 @@ def test_horizon_vpq_and_missing_entries():
     vpq = vpq_table(RESULTS, 1)
     assert "OCFNet (tiny)" in vpq and "10.00" in vpq and "static-oracle" not in vpq
     everything = all_tables({"a": {2: _result(2, None)}})
-    assert "Task 2" in everything and "--" in everything and "3D instance" not in everything
+    assert "Task 2" in everything and UNDEFINED in everything and "3D instance" not in everything

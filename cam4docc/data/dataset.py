@@ -19,6 +19,7 @@ from cam4docc.data.config import DataConfig, DataError
 from cam4docc.data.images import apply_transform, choose_transform, load_image
 from cam4docc.data.targets import depth_image, downsample_flow, downsample_labels, read_lidar_points
 from cam4docc.geometry import invert_transform, transform_to_pose_vector
+from cam4docc.tasks import TASKS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,9 +70,9 @@ class OccupancyDataset(torch.utils.data.Dataset):
         self.config = config or DataConfig()
         self.train = train
         self.index = io.read_index(self.root)
-        if task not in io.TASKS:
-            raise DataError(f"task must be one of {io.TASKS}, got {task}")
-        if task in (2, 3, 4) and not self.index.has_fine:
+        if task not in TASKS:
+            raise DataError(f"task must be one of {tuple(TASKS)}, got {task}")
+        if TASKS[task].fine and not self.index.has_fine:
             raise DataError(f"{self.root}: task {task} needs fine-grained labels, but the root was built without them")
         if (self.index.num_past, self.index.num_future) != (spec.num_past, spec.num_future):
             raise DataError(

@@ -15,9 +15,7 @@ from cam4docc.config import ConfigError
 from cam4docc.data.config import DataConfig
 from cam4docc.data.dataset import InputSpec
 from cam4docc.models.config import ModelConfig
-
-#: Classes the model predicts per task: free/other + GMO (+ GSO).
-TASK_NUM_CLASSES = {1: 2, 2: 2, 3: 3, 4: 3}
+from cam4docc.tasks import TASKS
 
 
 @dataclasses.dataclass
@@ -68,6 +66,10 @@ class TrainerConfig:
     # BatchNorm statistics over the whole batch of every process (torch's SyncBatchNorm, GPUs
     # only), as the reference trains: with one sample per GPU, plain BatchNorm sees one volume.
     sync_batchnorm: bool = False
+    # Checkpoints: OUT/checkpoints/last.ckpt every this many optimizer steps (0: at epoch ends
+    # only) and at every epoch end, plus the `keep` best epochs by val/total (-1: every epoch).
+    checkpoint_every_n_steps: int = 100
+    keep: int = 1
     seed: int = 0
     deterministic: bool = False
     progress_bar: bool = True
@@ -77,6 +79,8 @@ class TrainerConfig:
             raise ConfigError(f"trainer.max_minutes: must be > 0, got {self.max_minutes}")
         if self.precise_bn_batches < 0:
             raise ConfigError(f"trainer.precise_bn_batches: must be >= 0, got {self.precise_bn_batches}")
+        if self.checkpoint_every_n_steps < 0 or self.keep < -1:
+            raise ConfigError("trainer.checkpoint_every_n_steps must be >= 0 and trainer.keep >= -1")
         if self.accumulate < 1 or self.num_nodes < 1:
             raise ConfigError("trainer.accumulate and trainer.num_nodes must be >= 1")
         if self.sync_batchnorm and self.accelerator == "cpu":
@@ -100,8 +104,8 @@ class ExperimentConfig:
     trainer: TrainerConfig = dataclasses.field(default_factory=TrainerConfig)
 
     def __post_init__(self) -> None:
-        if self.task not in TASK_NUM_CLASSES:
-            raise ConfigError(f"task: must be one of {sorted(TASK_NUM_CLASSES)}, got {self.task}")
+        if self.task not in TASKS:
+            raise ConfigError(f"task: must be one of {tuple(TASKS)}, got {self.task}")
 
     def input_spec(self) -> InputSpec:
         """What the data loader must produce for this model."""
@@ -118,9 +122,9 @@ def load_experiment(path: str | os.PathLike | None, overrides: list[str] | None 
     override = parse_overrides(overrides)
     task = override.get("task", data.get("task", 1))
     asked = (override.get("model") or {}).get("num_classes")
-    if asked is not None and task in TASK_NUM_CLASSES and asked != TASK_NUM_CLASSES[task]:
+    if asked is not None and task in TASKS and asked != TASKS[task].num_classes:
         raise ConfigError(
-            f"model.num_classes: task {task} has {TASK_NUM_CLASSES[task]} classes, got {asked} "
+            f"model.num_classes: task {task} has {TASKS[task].num_classes} classes, got {asked} "
             "(leave it out: it follows the task)"
         )
     data = merge_dicts(data, override)
@@ -134,10 +138,10 @@ def from_mapping(data: dict) -> ExperimentConfig:
 
     data = dict(data)
     task = data.get("task", 1)
-    if task not in TASK_NUM_CLASSES:
-        raise ConfigError(f"task: must be one of {sorted(TASK_NUM_CLASSES)}, got {task!r}")
+    if task not in TASKS:
+        raise ConfigError(f"task: must be one of {tuple(TASKS)}, got {task!r}")
     model = dict(data.get("model") or {})
-    expected = TASK_NUM_CLASSES[task]
+    expected = TASKS[task].num_classes
     if model.get("num_classes", expected) != expected:
         raise ConfigError(
             f"model.num_classes: task {task} has {expected} classes, got {model['num_classes']} "

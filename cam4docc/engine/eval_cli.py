@@ -6,7 +6,7 @@ import argparse
 import os
 
 from cam4docc.errors import UserError
-from cam4docc.engine.evaluate import EvaluationError, evaluate, evaluate_methods, format_methods_table, format_table
+from cam4docc.engine.evaluate import EvaluationError, evaluate, evaluate_methods
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.metrics import NORMALISATIONS
 
@@ -79,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
         )
     except EvaluationError as error:
         raise UserError(str(error)) from None
-    print(format_table(result))
+    from cam4docc.viz.tables import evaluation_report
+
+    print(evaluation_report({"forecast": result}))
     if args.json:
         atomic_write_json(args.json, result)
         print(f"wrote {args.json}")
@@ -96,7 +98,9 @@ def run_methods(args: argparse.Namespace, named: dict[str, str]) -> int:
         )
     except EvaluationError as error:
         raise UserError(str(error)) from None
-    print(format_methods_table(results))
+    from cam4docc.viz.tables import evaluation_report
+
+    print(evaluation_report(results))
     if args.json:
         atomic_write_json(args.json, {"task": args.task, "methods": results})
         print(f"wrote {args.json}")

@@ -2,7 +2,7 @@
 
 ``evaluate(gt_root, pred_dir, task)`` reads every sequence of the built root (one split or
 all), the prediction file of the same id (``cam4docc.io.write_prediction``), and feeds the
-metric objects of ``cam4docc.metrics``; ``format_table`` prints the result like the paper.
+metric objects of ``cam4docc.metrics``; ``cam4docc.viz.tables`` prints the results like the paper.
 """
 
 from __future__ import annotations
@@ -18,19 +18,11 @@ import numpy as np
 from tqdm import tqdm
 
 from cam4docc import io
-from cam4docc.io.labels import IGNORE, TASK_CLASSES
+from cam4docc.tasks import IGNORE, TASKS
 from cam4docc.io.predictions import prediction_path
 from cam4docc.metrics import NORMALISATIONS, MetricInputError, occupancy_counts, sequence_panoptic_counts, summarise
 from cam4docc.metrics.counts import check_pair
 from cam4docc.metrics.vpq import CONSISTENCY, summarise_vpq
-
-TASK_TITLES = {
-    1: "inflated GMO",
-    2: "fine-grained GMO",
-    3: "inflated GMO, fine-grained GSO, free space",
-    4: "fine-grained GMO, fine-grained GSO, free space",
-}
-
 
 class EvaluationError(ValueError):
     """Ground truth and predictions cannot be evaluated together; the message names the sequence."""
@@ -97,7 +89,7 @@ def score_sequence(job: _Job) -> tuple[np.ndarray, np.ndarray | None, bool]:
         )
     try:
         check_pair(gt, pred, job.num_frames)
-        iou_counts = occupancy_counts(gt, pred, TASK_CLASSES[job.task])
+        iou_counts = occupancy_counts(gt, pred, TASKS[job.task].classes)
         vpq_counts = None
         if job.vpq:
             if "instance" not in pred.values:
@@ -135,8 +127,8 @@ def evaluate(
     ``missing``, ``undefined``, ``counts``, ``config``; and ``VPQ`` (+ ``VPQ_per_step``,
     counts) if ``vpq``. The numbers are those of ``OccupancyIoU`` / ``VPQ`` over the sequences.
     """
-    if task not in TASK_CLASSES:
-        raise EvaluationError(f"task must be one of {tuple(TASK_CLASSES)}, got {task!r}")
+    if task not in TASKS:
+        raise EvaluationError(f"task must be one of {tuple(TASKS)}, got {task!r}")
     if vpq_normalisation not in NORMALISATIONS:
         raise EvaluationError(f"VPQ normalisation must be one of {tuple(NORMALISATIONS)}, got {vpq_normalisation!r}")
     if vpq_consistency not in CONSISTENCY:
@@ -144,7 +136,7 @@ def evaluate(
     if int(workers) < 1:
         raise EvaluationError(f"workers must be >= 1, got {workers!r}")
     index = io.read_index(gt_root)
-    if task != 1 and not index.has_fine:
+    if TASKS[task].fine and not index.has_fine:
         raise EvaluationError(f"{gt_root}: task {task} needs fine-grained labels; this root was built without them")
     pred_dir = Path(pred_dir)
     if not pred_dir.is_dir():
@@ -157,7 +149,7 @@ def evaluate(
         _Job(str(gt_root), str(pred_dir), sequence_id, task, steps, vpq, allow_missing, iou_threshold, vpq_consistency)
         for sequence_id in sequences
     ]
-    iou_total = np.zeros((3, len(TASK_CLASSES[task]), steps), np.int64)
+    iou_total = np.zeros((3, len(TASKS[task].classes), steps), np.int64)
     vpq_total = np.zeros((4, steps))
     missing: list[str] = []
     bar = tqdm(total=len(jobs), desc=f"eval task {task}", unit="seq", disable=not progress)
@@ -175,7 +167,7 @@ def evaluate(
                 missing.append(job.sequence_id)
             bar.update()
     bar.close()
-    classes = TASK_CLASSES[task]
+    classes = TASKS[task].classes
     result = {"task": task, **summarise(classes, *iou_total), "sequences": len(sequences)}
     result["horizons_s"] = [round(index.frame_interval * t, 6) for t in range(1, index.num_future + 1)]
     result["missing"] = len(missing)
@@ -198,54 +190,6 @@ def evaluate(
     return result
 
 
-def _seconds(value: float) -> str:
-    text = f"{value:g}"
-    return f"{text}.0 s" if "." not in text and "e" not in text else f"{text} s"
-
-
-def _cell(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.2f}"
-
-
-def format_table(result: dict[str, Any]) -> str:
-    """The paper's tables of one ``evaluate`` result as text (values in percent, n/a = undefined)."""
-    horizons = result.get("horizons_s") or [
-        float(t) for t in range(1, len(next(iter(result["IoU_per_step"].values()))) + 1)
-    ]
-    last = _seconds(horizons[-1])
-    names = list(result["IoU_c"])
-    width = max(6, *(len(n) for n in names))
-    title = TASK_TITLES.get(result["task"], "")
-    lines = [f"Task {result['task']} ({title}): {result['sequences']} sequences"]
-    header = f"{'class':<{width}}  {'IoU_c':>8}  {'IoU_f (' + last + ')':>14}  {'IoU~_f':>8}"
-    lines += [header, "-" * len(header)]
-    for name in names:
-        lines.append(
-            f"{name:<{width}}  {_cell(result['IoU_c'][name]):>8}  {_cell(result['IoU_f'][name]):>14}  "
-            f"{_cell(result['wIoU_f'][name]):>8}"
-        )
-    lines.append("")
-    steps = "  ".join(f"{_seconds(h):>7}" for h in horizons)
-    header = f"{'IoU_f':<{width}}  {steps}"
-    lines += [header, "-" * len(header)]
-    for name in names:
-        lines.append(f"{name:<{width}}  " + "  ".join(f"{_cell(v):>7}" for v in result["IoU_per_step"][name]))
-    if "VPQ" in result:
-        options = result.get("VPQ_options", {})
-        lines += [
-            "",
-            f"VPQ (t = 0..{len(result['VPQ_per_step']) - 1}, IoU > {options.get('iou_threshold', 0.2):g}, "
-            f"normalisation {options.get('normalisation', 'mean')}): {_cell(result['VPQ'])}",
-            "VPQ_t  " + "  ".join(_cell(v) for v in result["VPQ_per_step"]),
-        ]
-    lines += [
-        "",
-        f"sequences: {result['sequences']} evaluated, {result.get('missing', 0)} missing (counted as empty); "
-        f"undefined per-class step IoUs (class absent in ground truth and prediction): {result.get('undefined', 0)}",
-    ]
-    return "\n".join(lines)
-
-
 def evaluate_methods(gt_root: str | os.PathLike, predictions: dict[str, str | os.PathLike], task: int,
                      **options: Any) -> dict[str, dict[str, Any]]:
     """``evaluate`` of several methods' forecasts over the same built root: ``predictions``
@@ -254,27 +198,3 @@ def evaluate_methods(gt_root: str | os.PathLike, predictions: dict[str, str | os
     if not predictions:
         raise EvaluationError("no prediction folders to evaluate")
     return {name: evaluate(gt_root, folder, task, **options) for name, folder in predictions.items()}
-
-
-def format_methods_table(results: dict[str, dict[str, Any]]) -> str:
-    """One row per method (values in percent): IoU_c, IoU_f, IoU~_f of each class and, when
-    computed, VPQ; the paper's instance-prediction table is the VPQ column (task 1)."""
-    first = next(iter(results.values()))
-    names = list(first["IoU_c"])
-    if len(names) == 2:  # one class and its "mean": the same numbers
-        names = names[:1]
-    columns = [f"{metric} {name}" for name in names for metric in ("IoU_c", "IoU_f", "IoU~_f")]
-    with_vpq = any("VPQ" in result for result in results.values())
-    columns += ["VPQ"] if with_vpq else []
-    width = max(6, *(len(method) for method in results))
-    header = f"{'method':<{width}}  " + "  ".join(f"{c:>{max(8, len(c))}}" for c in columns)
-    lines = [f"Task {first['task']} ({TASK_TITLES.get(first['task'], '')}): {first['sequences']} sequences",
-             header, "-" * len(header)]
-    for method, result in results.items():
-        cells = []
-        for name in names:
-            cells += [_cell(result[key].get(name)) for key in ("IoU_c", "IoU_f", "wIoU_f")]
-        if with_vpq:
-            cells.append(_cell(result.get("VPQ")))
-        lines.append(f"{method:<{width}}  " + "  ".join(f"{v:>{max(8, len(c))}}" for v, c in zip(cells, columns)))
-    return "\n".join(lines)

@@ -1,5 +1,5 @@
 """Reference forecasters with no learning: upper bounds for camera methods, and a cross-check
-of the evaluation (``cam4docc predict --reference static-oracle|constant-velocity``).
+of the evaluation (``cam4docc predict --reference static-oracle|constant-velocity|coarse-oracle``).
 
 - ``static-oracle``: the ground-truth present (t = 0) copied to every future step; each
   instance stays where it is.
@@ -11,13 +11,22 @@ of the evaluation (``cam4docc predict --reference static-oracle|constant-velocit
   (``InstanceMeta.boxes``); without them, and for fine-grained GMO (tasks 2, 4), the instance's
   t = 0 voxels are shifted by the motion rounded to whole voxels.
 
-GSO (tasks 3, 4) is the present GSO copied to every step; moving GMO voxels win where they
+- ``coarse-oracle``: the ceiling of a model's grid. The ground truth of every frame t = 0..Nf,
+  pooled into the model's voxels (``model.voxel_factor``) by the training block rule
+  (``data.block_rule``, ``cam4docc.data.targets``), its block-mean flow, and both upsampled to
+  the full grid exactly as a model's forecast is (``engine.predict.forecast_to_sparse``: the
+  one-hot block classes trilinearly, then argmax; 3D instances tracked from the flow). A model
+  on that grid that forecast its training targets perfectly would score this. Blocks the rule
+  labels IGNORE are forecast free. It needs the experiment preset (``--config``) of the grid.
+
+GSO (tasks 3, 4) of the first two is the present GSO copied to every step; moving GMO voxels win where they
 overlap it. Voxels the ground truth ignores at t = 0 are left free. Both forecasters write
 instance ids and the 3D backward centripetal flow (metres) of what they forecast.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 from pathlib import Path
@@ -30,9 +39,11 @@ from cam4docc import io
 from cam4docc.builder.voxelise import voxelise_boxes
 from cam4docc.geometry import VoxelGrid, quaternion_to_matrix
 from cam4docc.io.atomic import atomic_write_json
-from cam4docc.io.labels import GMO, GSO, IGNORE, TASK_CLASSES
+from cam4docc.tasks import GMO, GSO, IGNORE, TASKS
 
-KINDS = ("static-oracle", "constant-velocity")
+#: The forecasters that move the ground-truth present (``reference_forecast``), and all kinds.
+PRESENT_KINDS = ("static-oracle", "constant-velocity")
+KINDS = PRESENT_KINDS + ("coarse-oracle",)
 
 
 class ReferenceError(ValueError):
@@ -78,12 +89,13 @@ def _box_of(instance: io.InstanceMeta, t: int) -> dict[str, Any] | None:
 
 def reference_forecast(labels: io.SequenceLabels, meta: io.SequenceMeta, kind: str, task: int) -> io.SparseFrames:
     """The forecast of one sequence: SparseFrames over t = 0..Nf with payloads ``label``
-    (uint8 GMO/GSO), ``instance`` (int32, 0 = none) and ``flow`` (float32 M x 3, metres)."""
-    if kind not in KINDS:
-        raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(KINDS)})")
+    (uint8 GMO/GSO), ``instance`` (int32, 0 = none) and ``flow`` (float32 M x 3, metres).
+    ``kind``: one of ``PRESENT_KINDS`` (the coarse oracle is ``coarse_oracle_forecast``)."""
+    if kind not in PRESENT_KINDS:
+        raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(PRESENT_KINDS)})")
     grid, num_past, num_future = labels.index.grid, labels.index.num_past, labels.index.num_future
     index, label, gmo_index, gmo_ids, gmo_flow = _present(labels, task)
-    gso = index[label == GSO] if GSO in TASK_CLASSES[task] else np.zeros(0, np.int64)
+    gso = index[label == GSO] if GSO in TASKS[task].classes else np.zeros(0, np.int64)
     centres = labels.centres.astype(np.float64)  # (Np + Nf + 1) x (K + 1) x 3, what flow points to
     centre_now = centres[num_past]
     velocity = centres[num_past] - centres[num_past - 1] if num_past >= 1 else np.zeros_like(centre_now)
@@ -115,6 +127,37 @@ def reference_forecast(labels: io.SequenceLabels, meta: io.SequenceMeta, kind: s
     return io.SparseFrames.from_frames(grid.shape, frames)
 
 
+def coarse_targets(labels: io.SequenceLabels, task: int, config) -> tuple[np.ndarray, np.ndarray]:
+    """The training targets of one sequence as forecast scores: one-hot block classes
+    float32 ``(Nf+1) x C x X' x Y' x Z'`` (C = the task's classes + free; IGNORE blocks and
+    classes the task does not score are free) and the block-mean GMO flow float32
+    ``(Nf+1) x 3 x X' x Y' x Z'`` (model-voxel units), on the grid of ``config``
+    (an ExperimentConfig: ``model.voxel_factor``, ``data.block_rule``)."""
+    from cam4docc.data.targets import downsample_flow, downsample_labels
+
+    grid, factor = labels.index.grid, config.model.voxel_factor
+    blocks = downsample_labels(labels.sparse_labels(task), grid, factor, config.data.block_rule)
+    scores = np.stack([blocks == c for c in range(TASKS[task].num_classes)], axis=1)
+    scores[:, 0] = ~scores[:, 1:].any(axis=1)
+    return scores.astype(np.float32), downsample_flow(labels.flow(task), grid, factor)
+
+
+def coarse_oracle_forecast(labels: io.SequenceLabels, task: int, config, with_flow: bool = True,
+                           instance_config=None) -> io.SparseFrames:
+    """The coarse-oracle forecast of one sequence (module docstring): ``coarse_targets``
+    upsampled to the full grid by ``engine.predict.forecast_to_sparse`` (the model's path), with
+    3D instances tracked from the flow by ``instance_config`` (None: the defaults). Returns
+    SparseFrames with payloads ``label`` (+ ``instance``, ``flow`` in metres with ``with_flow``)."""
+    import torch
+
+    from cam4docc.engine.predict import forecast_to_sparse
+
+    scores, flow = coarse_targets(labels, task, config)
+    flow_tensor = torch.from_numpy(flow) if with_flow else None
+    return forecast_to_sparse(torch.from_numpy(scores), flow_tensor, config, labels.index.grid,
+                              instance_config=instance_config)
+
+
 def _dense(forecast: io.SparseFrames, with_flow: bool) -> dict[str, np.ndarray]:
     """Dense arrays for ``io.write_prediction``: occupancy, instances, flow T x 3 x X x Y x Z."""
     arrays = {
@@ -139,24 +182,36 @@ def predict_reference(
     split: str | None = None,
     with_flow: bool = True,
     progress: bool = True,
+    config=None,
 ) -> list[str]:
     """Write the ``kind`` reference forecast of every sequence of ``gt_root`` (one split or
     all) to ``out_dir`` via ``io.write_prediction`` (occupancy of the task's classes,
     instances, and flow unless ``with_flow`` is False), plus ``out_dir/reference.json``
-    (what was run, how many sequences, seconds). Returns the sequence ids written."""
+    (what was run, how many sequences, seconds). Returns the sequence ids written.
+    ``config``: the ExperimentConfig whose model grid and block rule the coarse oracle uses
+    (required for it, unused by the others)."""
     if kind not in KINDS:
         raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(KINDS)})")
-    if task not in TASK_CLASSES:
-        raise ReferenceError(f"task must be one of {tuple(TASK_CLASSES)}, got {task!r}")
+    if kind == "coarse-oracle" and config is None:
+        raise ReferenceError("the coarse oracle needs the experiment preset of the model grid (--config NAME)")
+    if task not in TASKS:
+        raise ReferenceError(f"task must be one of {tuple(TASKS)}, got {task!r}")
     index = io.read_index(gt_root)
-    if task != 1 and not index.has_fine:
+    if TASKS[task].fine and not index.has_fine:
         raise ReferenceError(f"{gt_root}: task {task} needs fine-grained labels; this root was built without them")
     sequences = io.list_sequences(gt_root, split)
     if not sequences:
         raise ReferenceError(f"{gt_root}: no sequences{f' in split {split!r}' if split else ''}")
+    if kind == "coarse-oracle":
+        from cam4docc.engine.train import adopt_built_grid
+
+        config = adopt_built_grid(copy.deepcopy(config), gt_root)
     start = time.perf_counter()
     for sequence_id in tqdm(sequences, desc=kind, unit="seq", disable=not progress):
         labels = io.SequenceLabels(gt_root, sequence_id)
+        if kind == "coarse-oracle":
+            io.write_sparse_prediction(out_dir, sequence_id, coarse_oracle_forecast(labels, task, config, with_flow))
+            continue
         forecast = reference_forecast(labels, io.read_meta(gt_root, sequence_id), kind, task)
         io.write_prediction(out_dir, sequence_id, **_dense(forecast, with_flow))
     atomic_write_json(
@@ -167,6 +222,8 @@ def predict_reference(
             "gt_root": str(gt_root),
             "split": split,
             "with_flow": with_flow,
+            **({"voxel_factor": config.model.voxel_factor, "block_rule": config.data.block_rule}
+               if kind == "coarse-oracle" else {}),
             "sequences": len(sequences),
             "seconds": round(time.perf_counter() - start, 3),
         },

@@ -11,8 +11,6 @@ from cam4docc.io.labels import (
     GMO,
     GSO,
     IGNORE,
-    TASK_CLASSES,
-    TASKS,
     CameraMeta,
     DatasetIndex,
     FrameMeta,

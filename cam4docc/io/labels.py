@@ -36,16 +36,10 @@ import numpy as np
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, atomic_write_json, atomic_write_text
 from cam4docc.io.sparse import SparseFrames
+from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
 FORMAT_NAME = "cam4docc-labels"
 FORMAT_VERSION = 1
-
-# Class ids of built labels.
-FREE, GMO, GSO, IGNORE = 0, 1, 2, 255
-CLASS_NAMES = {GMO: "GMO", GSO: "GSO"}
-#: The classes each task scores.
-TASK_CLASSES = {1: (GMO,), 2: (GMO,), 3: (GMO, GSO), 4: (GMO, GSO)}
-TASKS = tuple(TASK_CLASSES)
 
 # nuScenes-Occupancy (OpenOccupancy) class ids.
 OCC_NOISE = 0
@@ -272,8 +266,7 @@ class SequenceLabels:
     def sparse_labels(self, task: int) -> SparseFrames:
         """The task's labels as SparseFrames with payload ``label`` (GMO, GSO or IGNORE;
         voxels not listed are FREE/other)."""
-        if task not in TASK_CLASSES:
-            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        get_task(task)
         frames = []
         for t in range(self.gmo.num_frames):
             gmo_index, _ = self.gmo.frame(t)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torchmetrics import Metric
 
-from cam4docc.io.labels import CLASS_NAMES, TASK_CLASSES
+from cam4docc.tasks import CLASS_NAMES, get_task
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.metrics.counts import (
     MetricInputError,
@@ -45,13 +45,11 @@ class OccupancyIoU(Metric):
 
     def __init__(self, task: int, num_future: int, **kwargs: Any):
         super().__init__(**kwargs)
-        if task not in TASK_CLASSES:
-            raise ValueError(f"task must be one of {tuple(TASK_CLASSES)}, got {task!r}")
         if int(num_future) < 1:
             raise ValueError(f"num_future must be >= 1, got {num_future!r}")
         self.task = int(task)
         self.num_future = int(num_future)
-        self.classes = TASK_CLASSES[self.task]
+        self.classes = get_task(task).classes
         shape = (len(self.classes), self.num_future + 1)
         for name in ("intersection", "predicted", "target"):
             self.add_state(name, default=torch.zeros(shape, dtype=torch.int64), dist_reduce_fx="sum")

@@ -16,6 +16,7 @@ import numpy as np
 
 from cam4docc import io
 from cam4docc.geometry import VoxelGrid
+from cam4docc.tasks import TASKS
 
 #: The camera layout of the figures: front row, back row (nuScenes / Lyft channel names).
 CAMERA_LAYOUT = (
@@ -56,7 +57,7 @@ def load_ground_truth(root: str | os.PathLike, sequence_id: str, task: int = 1) 
     instances = labels.sparse_instances(task)
     flows = labels.flow(task)
     context = None
-    if task in (1, 2) and labels.fine is not None:
+    if TASKS[task].gmo_only and labels.fine is not None:
         context = labels.sparse_labels(4)
     gmo, instance, flow, gso = [], [], [], []
     for t in range(sparse.num_frames):
@@ -125,17 +126,6 @@ def resolve_dataroot(root: str | os.PathLike, dataroot: str) -> Path:
         return path
     beside = Path(root) / path
     return beside if beside.is_dir() else path
-
-
-def camera_paths(root: str | os.PathLike, sequence_id: str, t: int = 0) -> dict[str, Path]:
-    """channel -> image path of the cameras of output frame ``t`` (0 = present) of a sequence."""
-    index = io.read_index(root)
-    meta = io.read_meta(root, sequence_id)
-    frames = {frame.t: frame for frame in meta.frames}
-    if t not in frames:
-        raise io.LabelFormatError(f"sequence {sequence_id!r}: no frame t={t} in its metadata")
-    base = resolve_dataroot(root, index.dataroot)
-    return {camera.channel: base / camera.path for camera in frames[t].cameras}
 
 
 def load_camera_images(paths: dict[str, Path], max_width: int = 480) -> dict[str, np.ndarray]:

@@ -271,7 +271,13 @@ class OccupancyDataModule(L.LightningDataModule):
         return bool(io.list_sequences(self.root, split)) if (self.root / split).is_dir() else False
 
     def train_dataloader(self):
-        return make_loader(self.dataset(self.config.data.train_split, train=True), self.config.data, shuffle=True)
+        from cam4docc.engine.resume import EpochShuffle, batches_done
+
+        dataset = self.dataset(self.config.data.train_split, train=True)
+        # the order of each epoch follows (seed, epoch); an epoch resumed mid-way skips its trained batches
+        order = EpochShuffle(len(dataset), self.config.data.batch_size, self.config.trainer.seed,
+                             lambda: batches_done(self.trainer))
+        return make_loader(dataset, self.config.data, shuffle=True, sampler=order)
 
     def val_dataloader(self):
         return make_loader(self.dataset(self.config.data.val_split, train=False), self.config.data, shuffle=False)

@@ -25,6 +25,7 @@ from cam4docc import io
 from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule, PreciseBatchNorm
+from cam4docc.engine.resume import checkpoint_callbacks
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -121,10 +122,8 @@ def train(
     has_val = data.has_split(config.data.val_split) and config.trainer.limit_val_batches != 0
     module = OCFNetModule(config, model=model, loss=loss)
     tc = config.trainer
-    checkpoint = L.pytorch.callbacks.ModelCheckpoint(
-        dirpath=checkpoint_dir, filename="epoch{epoch:03d}", auto_insert_metric_name=False,
-        save_top_k=-1, every_n_epochs=1, save_last=True, save_on_train_epoch_end=True,
-    )
+    checkpoints = checkpoint_callbacks(checkpoint_dir, tc.keep, tc.checkpoint_every_n_steps,
+                                       monitor="val/total" if has_val else None)
     if tc.logger == "tensorboard":
         logger = L.pytorch.loggers.TensorBoardLogger(out, name="logs")  # logs/version_N: a resume adds one
     else:
@@ -152,7 +151,7 @@ def train(
         default_root_dir=out,
         logger=logger,
         callbacks=[
-            checkpoint, L.pytorch.callbacks.LearningRateMonitor("step"),
+            *checkpoints, L.pytorch.callbacks.LearningRateMonitor("step"),
             *([PreciseBatchNorm(tc.precise_bn_batches)] if tc.precise_bn_batches else []), *callbacks,
         ],
     )

@@ -1,0 +1,74 @@
+"""Exact resume and checkpoint retention.
+
+Exact resume: every epoch's training order is a function of (seed, epoch) alone
+(``EpochShuffle``), and an epoch resumed from a checkpoint written inside it skips the batches
+that checkpoint had already trained on (Lightning restores its loop counters; the sampler reads
+them). With the model, optimizer, schedule and loop state in the checkpoint, a run killed at
+any step and resumed from its last checkpoint gives the same losses at every later step as a
+run that went through (CPU, ``trainer.deterministic``, no augmentation; docs/training.md).
+
+Retention (``checkpoint_callbacks``): ``last.ckpt`` (every ``every_n_steps`` optimizer steps
+and at every epoch end) plus the ``keep`` best epoch checkpoints by validation loss (the newest
+ones without validation).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Iterator
+
+import warnings
+
+import lightning as L
+import torch
+
+# Lightning warns on every mid-epoch resume that the order cannot be restored: EpochShuffle restores it
+warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch ended")
+
+
+class EpochShuffle(torch.utils.data.Sampler[int]):
+    """A random permutation of ``range(size)`` seeded by ``seed + epoch`` (Lightning calls
+    ``set_epoch`` before every epoch, also on resume). ``batches_done()``: how many batches of
+    the current epoch were already trained (its first ``batches_done() x batch_size`` indices
+    are skipped); read when the epoch's iteration starts."""
+
+    def __init__(self, size: int, batch_size: int, seed: int, batches_done: Callable[[], int] = lambda: 0):
+        self.size, self.batch_size, self.seed = size, batch_size, seed
+        self.batches_done = batches_done
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.size  # the whole epoch: Lightning counts the batches of an epoch from it
+
+    def __iter__(self) -> Iterator[int]:
+        order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch))
+        yield from order[self.batches_done() * self.batch_size:].tolist()
+
+
+def batches_done(trainer: L.Trainer | None) -> int:
+    """Batches of the current training epoch already trained when its iteration starts: 0 in
+    a fresh epoch, the checkpoint's count in an epoch resumed mid-way (one process only: under
+    DDP Lightning's distributed sampler re-splits the order, and the epoch restarts)."""
+    if trainer is None or trainer.world_size > 1:
+        return 0
+    return int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
+
+
+def checkpoint_callbacks(checkpoint_dir: str | Path, keep: int, every_n_steps: int, monitor: str | None,
+                         ) -> list[L.pytorch.callbacks.ModelCheckpoint]:
+    """``last.ckpt`` every ``every_n_steps`` steps (0: at epoch ends only) and at epoch ends, and
+    ``epochNNN.ckpt`` for the ``keep`` best epochs by ``monitor`` (lowest; None: the newest
+    epochs; -1 keeps every epoch, 0 none)."""
+    callbacks = [L.pytorch.callbacks.ModelCheckpoint(
+        dirpath=checkpoint_dir, filename="epoch{epoch:03d}", auto_insert_metric_name=False,
+        monitor=monitor, mode="min", save_top_k=keep if monitor or keep <= 0 else 1,
+        every_n_epochs=1, save_last=True, save_on_train_epoch_end=monitor is None,
+    )]
+    if every_n_steps:
+        callbacks.append(L.pytorch.callbacks.ModelCheckpoint(
+            dirpath=checkpoint_dir, save_top_k=0, save_last=True, every_n_train_steps=every_n_steps,
+        ))
+    return callbacks

@@ -1,0 +1,88 @@
+"""Faults in training: a run killed at any step and resumed gives the uninterrupted run's
+losses at every later step (several batches per epoch; kills inside an epoch, at its last batch,
+during validation, after it); checkpoint retention (last + best)."""
+
+from __future__ import annotations
+
+import lightning as L
+import pytest
+import torch
+
+from test_data import make_built_root
+from test_engine import ENGINE_GRID, StepLosses, _train, engine_config
+
+STEPS = 9  # 3 epochs of 3 batches
+
+
+class Killed(Exception):
+    """Stands for a SIGKILL: nothing after it runs (no final checkpoint)."""
+
+
+class KillAt(L.Callback):
+    """Raises ``Killed`` when ``hook`` is reached with ``global_step == step``."""
+
+    def __init__(self, hook: str, step: int):
+        self.hook, self.step = hook, step
+
+    def _check(self, trainer, hook):
+        if hook == self.hook and trainer.global_step == self.step:
+            raise Killed(f"{hook} at step {self.step}")
+
+    def on_train_batch_start(self, trainer, *args):
+        self._check(trainer, "on_train_batch_start")
+
+    def on_validation_start(self, trainer, *args):
+        self._check(trainer, "on_validation_start")
+
+    def on_train_epoch_end(self, trainer, *args):
+        self._check(trainer, "on_train_epoch_end")
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    built = tmp_path_factory.mktemp("resume") / "built"
+    make_built_root(built, num_sequences=3, grid=ENGINE_GRID, box_size=(2.0, 2.4, 1.2))
+    return built
+
+
+def _config(every: int = 1, *overrides):
+    return engine_config(f"trainer.max_steps={STEPS}", "trainer.max_epochs=-1", "optim.warmup_steps=3",
+                         f"trainer.checkpoint_every_n_steps={every}", "trainer.deterministic=true", *overrides)
+
+
+@pytest.fixture(scope="module")
+def full_losses(root, tmp_path_factory):
+    losses = StepLosses()
+    result = _train(_config(), root, tmp_path_factory.mktemp("full"), callbacks=[losses])
+    assert result["global_step"] == STEPS and sorted(losses.losses) == list(range(1, STEPS + 1))
+    return losses.losses
+
+
+@pytest.mark.parametrize("hook, step, every, saved", [
+    ("on_train_batch_start", 4, 1, 4),  # inside epoch 2, after its first batch
+    ("on_train_batch_start", 5, 2, 4),  # inside an epoch, the newest checkpoint two steps back
+    ("on_validation_start", 3, 1, 3),  # after an epoch's last batch, before its validation
+    ("on_train_epoch_end", 6, 0, 6),  # epoch checkpoints only: saved after validation, killed before the epoch ends
+    ("on_train_batch_start", 6, 1, 6),  # after an epoch ended, before the next one's first batch
+])
+def test_killed_and_resumed_run_has_the_same_losses(root, full_losses, tmp_path, hook, step, every, saved):
+    with pytest.raises(Killed):
+        _train(_config(every), root, tmp_path, callbacks=[KillAt(hook, step)])
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == saved
+    resumed = StepLosses()
+    result = _train(_config(every), root, tmp_path, resume="last", callbacks=[resumed])
+    assert result["global_step"] == STEPS
+    assert sorted(resumed.losses) == list(range(saved + 1, STEPS + 1))
+    for later in resumed.losses:
+        assert resumed.losses[later] == pytest.approx(full_losses[later], rel=1e-6, abs=1e-7), later
+
+
+def test_retention_keeps_last_and_best(root, tmp_path):
+    _train(_config(0), root, tmp_path / "default")
+    kept = sorted(p.name for p in (tmp_path / "default" / "checkpoints").iterdir())
+    assert len(kept) == 2 and "last.ckpt" in kept and kept[0].startswith("epoch")
+    _train(_config(0, "trainer.keep=2"), root, tmp_path / "two")
+    assert len(list((tmp_path / "two" / "checkpoints").glob("epoch*.ckpt"))) == 2
+    _train(_config(0, "trainer.keep=-1"), root, tmp_path / "all")
+    assert len(list((tmp_path / "all" / "checkpoints").glob("epoch*.ckpt"))) == 3

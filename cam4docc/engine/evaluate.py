@@ -22,6 +22,7 @@ from cam4docc.tasks import IGNORE, TASKS
 from cam4docc.io.predictions import prediction_path
 from cam4docc.metrics import NORMALISATIONS, MetricInputError, occupancy_counts, sequence_panoptic_counts, summarise
 from cam4docc.metrics.counts import check_pair
+from cam4docc.metrics.motion import held_counts, summarise_motion
 from cam4docc.metrics.vpq import CONSISTENCY, summarise_vpq
 
 class EvaluationError(ValueError):
@@ -71,9 +72,10 @@ class _Job:
     vpq_consistency: str
 
 
-def score_sequence(job: _Job) -> tuple[np.ndarray, np.ndarray | None, bool]:
+def score_sequence(job: _Job) -> tuple[np.ndarray, np.ndarray | None, bool, np.ndarray]:
     """Counts of one sequence: (occupancy counts 3 x C x T, VPQ counts 4 x T or None,
-    whether its forecast was missing). Errors name the sequence."""
+    whether its forecast was missing, occupancy counts 3 x C x T of its own t = 0 frame held
+    still: ``metrics.motion``). Errors name the sequence."""
     labels = io.SequenceLabels(job.gt_root, job.sequence_id)
     gt = labels.sparse_labels(job.task)
     path = prediction_path(job.pred_dir, job.sequence_id)
@@ -90,6 +92,7 @@ def score_sequence(job: _Job) -> tuple[np.ndarray, np.ndarray | None, bool]:
     try:
         check_pair(gt, pred, job.num_frames)
         iou_counts = occupancy_counts(gt, pred, TASKS[job.task].classes)
+        present_counts = held_counts(gt, pred, TASKS[job.task].classes)
         vpq_counts = None
         if job.vpq:
             if "instance" not in pred.values:
@@ -100,7 +103,7 @@ def score_sequence(job: _Job) -> tuple[np.ndarray, np.ndarray | None, bool]:
             )  # fmt: skip
     except MetricInputError as error:
         raise EvaluationError(f"sequence {job.sequence_id!r} ({path}): {error}") from None
-    return iou_counts, vpq_counts, missing
+    return iou_counts, vpq_counts, missing, present_counts
 
 
 def evaluate(
@@ -126,6 +129,8 @@ def evaluate(
     value, None = undefined}), ``horizons_s`` (seconds of the per-step entries), ``sequences``,
     ``missing``, ``undefined``, ``counts``, ``config``; and ``VPQ`` (+ ``VPQ_per_step``,
     counts) if ``vpq``. The numbers are those of ``OccupancyIoU`` / ``VPQ`` over the sequences.
+    ``held_IoU_f`` and ``motion_gain`` (per class) score the forecast's own t = 0 frame held
+    still for t = 1..Nf (``cam4docc.metrics.motion``).
     """
     if task not in TASKS:
         raise EvaluationError(f"task must be one of {tuple(TASKS)}, got {task!r}")
@@ -151,6 +156,7 @@ def evaluate(
     ]
     iou_total = np.zeros((3, len(TASKS[task].classes), steps), np.int64)
     vpq_total = np.zeros((4, steps))
+    held_total = np.zeros_like(iou_total)
     missing: list[str] = []
     bar = tqdm(total=len(jobs), desc=f"eval task {task}", unit="seq", disable=not progress)
     with contextlib.ExitStack() as stack:
@@ -159,8 +165,9 @@ def evaluate(
             results = pool.map(score_sequence, jobs, chunksize=max(1, min(16, len(jobs) // (4 * int(workers)))))
         else:
             results = map(score_sequence, jobs)
-        for job, (iou_counts, vpq_counts, was_missing) in zip(jobs, results):
+        for job, (iou_counts, vpq_counts, was_missing, present_counts) in zip(jobs, results):
             iou_total += iou_counts
+            held_total += present_counts
             if vpq_counts is not None:
                 vpq_total += vpq_counts
             if was_missing:
@@ -169,6 +176,7 @@ def evaluate(
     bar.close()
     classes = TASKS[task].classes
     result = {"task": task, **summarise(classes, *iou_total), "sequences": len(sequences)}
+    result.update(summarise_motion(classes, iou_total, held_total))  # held_IoU_f, motion_gain
     result["horizons_s"] = [round(index.frame_interval * t, 6) for t in range(1, index.num_future + 1)]
     result["missing"] = len(missing)
     result["missing_ids"] = missing

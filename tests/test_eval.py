@@ -37,7 +37,8 @@ def _box(lo, hi):
     return GRID.flatten(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
 
 
-def write_root(root, frame_interval=0.5, sequences=(("seq_a", "val"), ("seq_b", "val"), ("seq_c", "train"))):
+def write_root(root, frame_interval=0.5, sequences=(("seq_a", "val"), ("seq_b", "val"), ("seq_c", "train")),
+               centre=np.nan):
     """Each sequence: instance 1 = a 4 x 4 x 2 box moving +1 voxel in x per step; instance 2 static;
     fine labels: a GSO floor with one ignored voxel, GMO voxels inside instance 1's box."""
     io.write_index(
@@ -67,7 +68,7 @@ def write_root(root, frame_interval=0.5, sequences=(("seq_a", "val"), ("seq_b", 
             cls[0] = 255
             instance = np.concatenate([np.zeros(len(floor)), np.ones(len(fine_gmo))]).astype(np.uint16)
             fine_frames.append((np.concatenate([floor, fine_gmo]), {"cls": cls, "instance": instance}))
-        centres = np.full((NUM_FUTURE + 2, 3, 3), np.nan, np.float32)
+        centres = np.full((NUM_FUTURE + 2, 3, 3), centre, np.float32)
         io.write_sequence(
             root,
             _meta(sequence_id, split),
@@ -110,7 +111,7 @@ def test_static_world_baseline_has_known_iou_and_cli_writes_json(tmp_path):
     code = main(
         [
             "eval",
-            "--gt",
+            "--data",
             str(tmp_path / "gt"),
             "--pred",
             str(tmp_path / "pred"),
@@ -128,8 +129,39 @@ def test_static_world_baseline_has_known_iou_and_cli_writes_json(tmp_path):
     assert result["IoU_per_step"]["GMO"] == pytest.approx([100 * s for s in step])
     assert result["IoU_f"]["mean"] == pytest.approx(100 * np.mean(step))
     assert result["wIoU_f"]["GMO"] == pytest.approx(100 * (step[0] + (step[0] + step[1]) / 2) / 2)
-    assert result["horizons_s"] == [0.2, 0.4] and result["sequences"] == 3
-    assert result["config"]["task"] == 1
+    assert result["horizons_s"] == [0.2, 0.4] and result["sequences"] == 2  # the default split: val
+    assert result["config"]["task"] == 1 and result["config"]["split"] == "val" and result["IoU_f_mode"] == "mean"
+
+
+def test_predict_then_eval_with_their_defaults_on_a_root_with_train_and_val(tmp_path):
+    """The README's sequence: predict (default split val) then eval with no --split scores the same
+    sequences; --split all asks for every split (here the train one has no forecast)."""
+    write_root(tmp_path / "gt", centre=0.0)  # finite instance centres: a finite oracle flow
+    assert main(["predict", "--reference", "static-oracle", "--data", str(tmp_path / "gt"),
+                 "--out", str(tmp_path / "pred")]) == 0
+    out = tmp_path / "r.json"
+    assert main(["eval", "--data", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1", "--vpq",
+                 "--json", str(out), "--no-progress"]) == 0
+    result = json.loads(out.read_text())
+    assert result["sequences"] == 2 and result["missing"] == 0 and result["IoU_c"]["GMO"] == pytest.approx(100.0)
+    assert main(["eval", "--data", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1",
+                 "--split", "all", "--no-progress"]) == 2  # seq_c (train) has no forecast
+
+
+def test_iou_f_pooled_is_one_confusion_matrix_over_the_future_frames(tmp_path):
+    write_root(tmp_path / "gt", frame_interval=0.2)
+    for sequence_id in ("seq_a", "seq_b"):
+        present = io.read_labels(tmp_path / "gt", sequence_id, 1)[0]
+        io.write_prediction(tmp_path / "pred", sequence_id, np.repeat(present[None], NUM_FUTURE + 1, axis=0))
+    mean = evaluate(tmp_path / "gt", tmp_path / "pred", 1, split="val", progress=False)
+    pooled = evaluate(tmp_path / "gt", tmp_path / "pred", 1, split="val", iou_f="pooled", progress=False)
+    counts = pooled["counts"]["GMO"]
+    i, p, g = (np.sum(counts[k][1:]) for k in ("intersection", "predicted", "gt"))
+    assert pooled["IoU_f"]["GMO"] == pytest.approx(100 * i / (p + g - i)) and pooled["IoU_f_mode"] == "pooled"
+    assert pooled["IoU_f"]["GMO"] != pytest.approx(mean["IoU_f"]["GMO"])
+    assert pooled["IoU_per_step"] == mean["IoU_per_step"] and pooled["wIoU_f"] == mean["wIoU_f"]
+    with pytest.raises(EvaluationError, match="iou_f"):
+        evaluate(tmp_path / "gt", tmp_path / "pred", 1, iou_f="median", progress=False)
 
 
 def test_missing_prediction_names_the_sequence_or_counts_as_empty(tmp_path, capsys):
@@ -144,7 +176,7 @@ def test_missing_prediction_names_the_sequence_or_counts_as_empty(tmp_path, caps
     code = main(
         [
             "eval",
-            "--gt",
+            "--data",
             str(tmp_path / "gt"),
             "--pred",
             str(tmp_path / "pred"),

@@ -5,21 +5,30 @@ from __future__ import annotations
 import argparse
 import os
 
+from cam4docc.arguments import add_data
 from cam4docc.errors import UserError
-from cam4docc.engine.evaluate import EvaluationError, evaluate, evaluate_methods
+from cam4docc.engine.evaluate import EvalConfig, EvaluationError, evaluate, evaluate_methods
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.metrics import NORMALISATIONS
+from cam4docc.metrics.counts import IOU_F_MODES
+
+
+EXAMPLE = "cam4docc eval --data built --pred pred --task 1 --split val --vpq --json result.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--gt", required=True, help="built label root (cam4docc build output, with index.json)")
+    add_data(parser, help="built label root (cam4docc build output, with index.json)")
     parser.add_argument(
         "--pred", required=True, action="append", metavar="[NAME=]DIR",
         help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction); repeat as NAME=DIR "
         "to print one row per method (e.g. --pred PowerBEV-3D=p1 --pred OCFNet*=p2 --vpq)",
     )
     parser.add_argument("--task", type=int, required=True, choices=(1, 2, 3, 4), help="evaluation task (paper: 1-4)")
-    parser.add_argument("--split", default=None, help="split of the built root to score (e.g. val); default: all")
+    parser.add_argument("--split", default="val",
+                        help="split of the built root to score, or 'all' (default: val, as cam4docc predict)")
+    parser.add_argument("--iou-f", default="mean", choices=IOU_F_MODES,
+                        help="IoU_f: mean of the per-step IoUs (the paper's formula, default) or pooled over "
+                        "every future frame (the reference code's)")
     parser.add_argument("--vpq", action="store_true", help="also compute 3D VPQ (predictions must store instance ids)")
     parser.add_argument(
         "--vpq-threshold", type=float, default=0.2, help="IoU above which a match is a TP (default 0.2)"
@@ -59,26 +68,28 @@ def named_predictions(values: list[str]) -> dict[str, str] | None:
     return named
 
 
+def eval_config(args: argparse.Namespace) -> EvalConfig:
+    """The ``EvalConfig`` of the command line (``--split all``: every split)."""
+    try:
+        return EvalConfig(
+            task=args.task, split=None if args.split == "all" else args.split, vpq=args.vpq,
+            iou_threshold=args.vpq_threshold, vpq_normalisation=args.vpq_normalisation,
+            vpq_consistency=args.vpq_consistency, iou_f=args.iou_f, allow_missing=args.allow_missing,
+            workers=args.workers, progress=not args.no_progress,
+        )
+    except EvaluationError as error:
+        raise UserError(str(error)) from error
+
+
 def run(args: argparse.Namespace) -> int:
     named = named_predictions(args.pred)
     if named is not None:
         return run_methods(args, named)
     try:
-        result = evaluate(
-            args.gt,
-            next(iter(args.pred)) if isinstance(args.pred, list) else args.pred,
-            args.task,
-            vpq=args.vpq,
-            split=args.split,
-            allow_missing=args.allow_missing,
-            iou_threshold=args.vpq_threshold,
-            vpq_normalisation=args.vpq_normalisation,
-            vpq_consistency=args.vpq_consistency,
-            progress=not args.no_progress,
-            workers=args.workers,
-        )
+        result = evaluate(args.data, next(iter(args.pred)) if isinstance(args.pred, list) else args.pred,
+                          eval_config(args))
     except EvaluationError as error:
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     from cam4docc.viz.tables import evaluation_report
 
     print(evaluation_report({"forecast": result}))
@@ -91,13 +102,9 @@ def run(args: argparse.Namespace) -> int:
 def run_methods(args: argparse.Namespace, named: dict[str, str]) -> int:
     """Several methods over the same ground truth: one table row per method."""
     try:
-        results = evaluate_methods(
-            args.gt, named, args.task, vpq=args.vpq, split=args.split, allow_missing=args.allow_missing,
-            iou_threshold=args.vpq_threshold, vpq_normalisation=args.vpq_normalisation,
-            vpq_consistency=args.vpq_consistency, progress=not args.no_progress, workers=args.workers,
-        )
+        results = evaluate_methods(args.data, named, eval_config(args))
     except EvaluationError as error:
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     from cam4docc.viz.tables import evaluation_report
 
     print(evaluation_report(results))

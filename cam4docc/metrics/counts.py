@@ -183,6 +183,16 @@ def iou_from_counts(intersection: np.ndarray, predicted: np.ndarray, target: np.
         return np.where(union > 0, intersection / np.where(union > 0, union, 1.0), np.nan)
 
 
+#: How IoU_f combines the future steps t = 1..Nf (docs/protocol.md).
+IOU_F_MODES = ("mean", "pooled")
+
+
+def pooled_future_iou(intersection: np.ndarray, predicted: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """IoU_f with one confusion matrix over every future step: counts ``C x (Nf + 1)`` summed over
+    t = 1..Nf, then I / (P + G - I) (the reference code's IoU_f). Returns C fractions, NaN = undefined."""
+    return iou_from_counts(*(np.asarray(c)[..., 1:].sum(axis=-1) for c in (intersection, predicted, target)))
+
+
 def future_mean(per_step: np.ndarray) -> np.ndarray:
     """IoU_f = (1/Nf) sum_{t=1..Nf} IoU_t over the last axis (t = 0..Nf); NaN if any term is."""
     per_step = np.asarray(per_step, dtype=np.float64)

@@ -5,6 +5,8 @@ The metric accumulates, per class and per step t = 0..Nf, the voxel counts
 states summed across processes (torchmetrics ``dist_reduce_fx="sum"``), so the IoU of a
 distributed run is exactly the IoU of one process over the whole dataset. Percentages are
 formed only in ``compute`` (pooled over the dataset, as the reference implementation does).
+IoU_f is the mean of the per-step IoUs (the paper's formula) or, with ``iou_f="pooled"``, the IoU
+of the counts pooled over t = 1..Nf (the reference code's); docs/protocol.md.
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ from cam4docc.metrics.counts import (
     check_pair,
     dense_batch_to_sparse,
     future_mean,
+    IOU_F_MODES,
     iou_from_counts,
     occupancy_counts,
+    pooled_future_iou,
     to_percent,
     weighted_future_mean,
 )
@@ -43,8 +47,11 @@ class OccupancyIoU(Metric):
     is_differentiable = False
     higher_is_better = True
 
-    def __init__(self, task: int, num_future: int, **kwargs: Any):
+    def __init__(self, task: int, num_future: int, iou_f: str = "mean", **kwargs: Any):
         super().__init__(**kwargs)
+        if iou_f not in IOU_F_MODES:
+            raise ValueError(f"iou_f must be one of {IOU_F_MODES}, got {iou_f!r}")
+        self.iou_f = iou_f
         if int(num_future) < 1:
             raise ValueError(f"num_future must be >= 1, got {num_future!r}")
         self.task = int(task)
@@ -78,13 +85,16 @@ class OccupancyIoU(Metric):
             self.intersection.cpu().numpy(),
             self.predicted.cpu().numpy(),
             self.target.cpu().numpy(),
+            iou_f=self.iou_f,
         ) | {"task": self.task, "sequences": int(self.num_sequences)}
 
 
-def summarise(classes, intersection: np.ndarray, predicted: np.ndarray, target: np.ndarray) -> dict[str, Any]:
+def summarise(classes, intersection: np.ndarray, predicted: np.ndarray, target: np.ndarray,
+              iou_f: str = "mean") -> dict[str, Any]:
     """Pooled counts ``C x (Nf + 1)`` -> the result dictionary (percent, None = undefined).
 
-    Keys: ``IoU_c``, ``IoU_f``, ``wIoU_f`` ({class name or "mean": value}), ``IoU_per_step``
+    Keys: ``IoU_c``, ``IoU_f``, ``wIoU_f`` ({class name or "mean": value}), ``IoU_f_mode``
+    (``iou_f``: ``mean`` of the per-step IoUs or ``pooled`` over t = 1..Nf), ``IoU_per_step``
     ({name: [IoU_t for t = 1..Nf]}), ``counts`` ({class: {intersection, predicted, gt}: lists
     over t = 0..Nf}) and ``undefined`` (how many per-class, per-step IoUs are undefined).
     The mean over classes is the mean of the per-class values (undefined if one is).
@@ -94,12 +104,19 @@ def summarise(classes, intersection: np.ndarray, predicted: np.ndarray, target: 
     per_step_all = np.concatenate([per_step, per_step.mean(axis=0, keepdims=True)])
     keys = names + [MEAN]
     current = per_step_all[:, 0]
-    future = future_mean(per_step_all)
+    if iou_f == "pooled":
+        pooled = pooled_future_iou(intersection, predicted, target)
+        future = np.concatenate([pooled, [pooled.mean()]])
+    elif iou_f == "mean":
+        future = future_mean(per_step_all)
+    else:
+        raise ValueError(f"iou_f must be one of {IOU_F_MODES}, got {iou_f!r}")
     weighted = weighted_future_mean(per_step_all)
     return {
         "IoU_c": {k: to_percent(v) for k, v in zip(keys, current)},
         "IoU_f": {k: to_percent(v) for k, v in zip(keys, future)},
         "wIoU_f": {k: to_percent(v) for k, v in zip(keys, weighted)},
+        "IoU_f_mode": iou_f,
         "IoU_per_step": {k: [to_percent(v) for v in row[1:]] for k, row in zip(keys, per_step_all)},
         "counts": {
             name: {

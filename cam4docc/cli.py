@@ -1,7 +1,8 @@
 """``cam4docc``: one command with sub-commands.
 
-Each sub-command lives in its own module, which defines ``add_arguments(parser)`` and
-``run(args) -> int``; modules are imported only when their command runs, so
+Each sub-command lives in its own module, which defines ``add_arguments(parser)``,
+``run(args) -> int`` and ``EXAMPLE`` (shown by its ``--help``), following the conventions of
+``cam4docc.arguments``; modules are imported only when their command runs, so
 ``cam4docc --help`` stays fast. Errors that are the user's (bad input, missing files) are
 raised as ``UserError`` (or the package's format/config errors) and printed as one line.
 """
@@ -13,6 +14,7 @@ import importlib
 import os
 import sys
 
+from cam4docc.arguments import check_overrides
 from cam4docc.errors import UserError
 
 #: name -> (module, one-line help). Order is the order of ``--help``.
@@ -48,23 +50,32 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     chosen = next((a for a in argv if a in COMMANDS), None)
     for name, (module_name, help_text) in COMMANDS.items():
-        sub = subparsers.add_parser(name, help=help_text, description=help_text)
+        sub = subparsers.add_parser(name, help=help_text, description=help_text,
+                                    formatter_class=argparse.RawDescriptionHelpFormatter)
         sub.set_defaults(_module=module_name)
-        sub.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+        sub.add_argument("--debug", action="store_true", help="show full tracebacks (with their causes) on errors")
         if name == chosen:
-            importlib.import_module(module_name).add_arguments(sub)
+            module = importlib.import_module(module_name)
+            module.add_arguments(sub)
+            sub.epilog = "example:\n  " + module.EXAMPLE
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # argparse takes one run of positionals; overrides may also sit between options
+    if extra and hasattr(args, "override_sections") and not any(e.startswith("-") for e in extra):
+        args.overrides = [*args.overrides, *extra]
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if not args.command:
         parser.print_help()
         return 0
     module = importlib.import_module(args._module)
     try:
+        check_overrides(getattr(args, "overrides", []), getattr(args, "override_sections", ()))
         return int(module.run(args) or 0)
     except BrokenPipeError:
         # Output piped into `head` and closed early: not an error of ours; silence the flush.

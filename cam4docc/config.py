@@ -60,16 +60,27 @@ class SequenceConfig:
 
 
 # --------------------------------------------------------------------------- loading
+#: Folders of the experiment presets, searched in this order for a bare name.
+EXPERIMENT_PRESET_DIRS = ("ocfnet", "baselines")
+
+
+def preset_names() -> list[str]:
+    """The experiment presets ``--config`` accepts by name (``tiny``, ``paper``, ``spc``, ...)."""
+    return sorted(p.stem for folder in EXPERIMENT_PRESET_DIRS for p in (PRESET_DIR / folder).glob("*.yaml"))
+
+
 def resolve_config_path(name_or_path: str | os.PathLike) -> Path:
-    """A preset name (``tiny``, ``ocfnet/tiny``, ``baselines/spc``) or a YAML path -> a path."""
+    """An experiment preset name (``tiny``, ``paper``, ``efficient``, ``powerbev3d``, ``spc``,
+    ...; also ``ocfnet/tiny``, ``models/tiny``) or a YAML path -> a path."""
     path = Path(name_or_path)
     if path.is_file():
         return path
-    candidates = [PRESET_DIR / f"{name_or_path}.yaml", PRESET_DIR / "ocfnet" / f"{name_or_path}.yaml"]
-    for candidate in candidates:
+    candidates = [PRESET_DIR / folder / f"{name_or_path}.yaml" for folder in EXPERIMENT_PRESET_DIRS]
+    for candidate in candidates + [PRESET_DIR / f"{name_or_path}.yaml"]:
         if candidate.is_file():
             return candidate
-    raise ConfigError(f"config {str(name_or_path)!r}: no such file, and no preset of that name in {PRESET_DIR}")
+    raise ConfigError(f"config {str(name_or_path)!r}: no such file, and no preset of that name "
+                      f"(presets: {', '.join(preset_names())})")
 
 
 def read_yaml(path: str | os.PathLike) -> dict[str, Any]:
@@ -109,7 +120,10 @@ def parse_overrides(overrides: list[str] | None) -> dict[str, Any]:
         parts = key.strip().split(".")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
-        node[parts[-1]] = yaml.safe_load(text) if text != "" else ""
+        try:
+            node[parts[-1]] = yaml.safe_load(text) if text != "" else ""
+        except yaml.YAMLError as error:
+            raise ConfigError(f"override {item!r}: cannot parse the value: {error}") from error
     return nested
 
 

@@ -417,6 +417,9 @@ def report_markdown(config: DemoConfig, record: dict[str, Any], tables: str) -> 
 
 
 # --------------------------------------------------------------------------- command line
+EXAMPLE = "cam4docc demo --out demo --minutes 15"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = DemoConfig()
     parser.add_argument("--out", default=d.out, help=f"output folder (default: ./{d.out})")

@@ -114,12 +114,12 @@ def test_missing_camera_and_occupancy_files(tiny, tmp_path):
 def test_cli_build_and_one_line_errors(tiny, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["build", "--dataroot", str(tiny), "--version", VERSION, "--out", str(out), "--no-progress",
-                 "--set", "build.box_mode=hull", "--shard", "0/1"]) == 0
+                 "build.box_mode=hull", "--shard", "0/1"]) == 0
     assert json.loads(capsys.readouterr().out.splitlines()[0])["sequences_written"] == 3
     assert io.read_index(out).options["box_mode"] == "hull"
     assert main(["build", "--dataroot", str(tmp_path / "none"), "--version", VERSION, "--out", str(out)]) == 2
     assert "no such folder" in capsys.readouterr().err
     assert main(["build", "--dataroot", str(tiny), "--version", VERSION, "--out", str(out), "--shard", "3/2"]) == 2
     assert main(["build", "--dataroot", str(tiny), "--version", VERSION, "--out", str(out),
-                 "--set", "build.range_rule=sometimes"]) == 2
+                 "build.range_rule=sometimes"]) == 2
     assert "range_rule" in capsys.readouterr().err

@@ -119,5 +119,5 @@ def test_instance_options_reach_the_tracking(tmp_path, capsys):
     with pytest.raises(ValueError, match="instances.window"):
         instance_config_from_options(["window=4"])
     code = main(["predict", "--ckpt", str(tmp_path / "none.ckpt"), "--data", str(tmp_path), "--out", str(tmp_path / "p"),
-                 "--instances", "bogus=1"])
+                 "instances.bogus=1"])
     assert code == 2 and "instances.bogus" in capsys.readouterr().err

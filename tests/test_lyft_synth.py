@@ -11,12 +11,12 @@ from cam4docc.cli import main
 from cam4docc.sources import lyft
 from cam4docc.synthetic.lyft import LYFT_VERSION
 
-SMALL = ["--scenes", "2", "--frames", "8", "--image-size", "45", "80", "--option", "lidar_azimuth_steps=256",
-         "--option", "num_lane_agents=6", "--option", "num_parked=4", "--option", "num_pedestrians=4",
-         "--option", "num_cross_agents=1", "--option", "static_density=0.3"]
+SMALL = ["--scenes", "2", "--frames", "8", "--image-size", "45", "80", "world.lidar_azimuth_steps=256",
+         "world.num_lane_agents=6", "world.num_parked=4", "world.num_pedestrians=4",
+         "world.num_cross_agents=1", "world.static_density=0.3"]
 #: a 128 x 128 x 10 label grid of 0.4 m keeps the dense ground-truth "forecasts" small
-GRID = ["--set", "build.grid.lower=[-25.6, -25.6, -2.0]", "--set", "build.grid.upper=[25.6, 25.6, 2.0]",
-        "--set", "build.grid.voxel_size=0.4"]
+GRID = ["build.grid.lower=[-25.6, -25.6, -2.0]", "build.grid.upper=[25.6, 25.6, 2.0]",
+        "build.grid.voxel_size=0.4"]
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_eval_reports_the_lyft_horizons(lyft_built, tmp_path, capsys):
                             instances=io.read_instances(lyft_built, sequence_id, 1))
     out = tmp_path / "eval.json"
     capsys.readouterr()
-    assert main(["eval", "--gt", str(lyft_built), "--pred", str(pred), "--task", "1", "--vpq",
+    assert main(["eval", "--data", str(lyft_built), "--pred", str(pred), "--task", "1", "--vpq",
                  "--json", str(out), "--no-progress"]) == 0
     table = capsys.readouterr().out
     assert "IoU_f (0.8 s)" in table and "0.2 s" in table and "0.6 s" in table

@@ -123,7 +123,7 @@ def test_build_and_eval_give_5hz_horizons(world, tmp_path, capsys):
     for sequence_id in sequences:
         io.write_prediction(pred, sequence_id, io.read_labels(built, sequence_id, 1))
     result_path = tmp_path / "eval.json"
-    assert main(["eval", "--gt", str(built), "--pred", str(pred), "--task", "1", "--json", str(result_path),
+    assert main(["eval", "--data", str(built), "--pred", str(pred), "--task", "1", "--json", str(result_path),
                  "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "IoU_f (0.8 s)" in printed
@@ -138,14 +138,14 @@ def test_build_cli_passes_lyft_options(world, tmp_path, capsys):
     built = tmp_path / "built"
     grid = [f"--set=build.grid.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_GRID.items()]
     code = main(["build", "--source", "lyft", "--dataroot", str(out), "--version", LYFT_VERSION, "--out", str(built),
-                 "--no-progress", "--set", "lyft.visibility=none", *grid])
+                 "--no-progress", "lyft.visibility=none", *grid])
     assert code == 0, capsys.readouterr().err
     assert io.read_index(built).options["source_options"]["visibility"] == "none"
     assert main(["build", "--source", "lyft", "--dataroot", str(out), "--version", LYFT_VERSION, "--out",
-                 str(tmp_path / "x"), "--set", "lyft.visibility=camera"]) == 2
+                 str(tmp_path / "x"), "lyft.visibility=camera"]) == 2
     assert "visibility" in capsys.readouterr().err
     assert main(["build", "--source", "nuscenes", "--dataroot", str(out), "--version", LYFT_VERSION, "--out",
-                 str(tmp_path / "y"), "--set", "nuscenes.foo=1"]) == 2
+                 str(tmp_path / "y"), "nuscenes.foo=1"]) == 2
     assert "takes no options" in capsys.readouterr().err
 
 

@@ -119,7 +119,7 @@ def test_ocfnet_star_takes_the_good_flow_and_keeps_ocfnet_occupancy(built_world,
         sparse.values["instance"] = ids.values["instance"]
         io.write_sparse_prediction(ocfnet_only, sequence_id, sparse)
     json_path = tmp_path / "table.json"
-    assert main(["eval", "--gt", str(built_world), "--pred", f"OCFNet={ocfnet_only}",
+    assert main(["eval", "--data", str(built_world), "--pred", f"OCFNet={ocfnet_only}",
                  "--pred", f"OCFNet*={tmp_path / 'star'}", "--task", "1", "--split", "val", "--vpq", "--no-progress",
                  "--json", str(json_path)]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -145,6 +145,6 @@ def test_missing_and_mismatched_inputs_name_the_problem(built_world, tmp_path, c
         combine_ocfnet_star(tmp_path / "ocfnet", tmp_path / "powerbev", tmp_path / "star")
     with pytest.raises(CombineError, match="no forecasts"):
         combine_ocfnet_star(tmp_path / "powerbev", tmp_path / "powerbev", tmp_path / "star", data_root=built_world)
-    assert main(["eval", "--gt", str(built_world), "--pred", str(tmp_path / "ocfnet"), "--pred", "x",
+    assert main(["eval", "--data", str(built_world), "--pred", str(tmp_path / "ocfnet"), "--pred", "x",
                  "--task", "1"]) == 2
     assert "NAME=DIR" in capsys.readouterr().err

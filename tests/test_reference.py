@@ -148,7 +148,7 @@ def test_cli_predict_reference_then_eval(tmp_path, capsys):
             "--split", "val", "--task", "1"]
     assert main(argv) == 0
     assert "1 constant-velocity predictions" in capsys.readouterr().out
-    assert main(["eval", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1", "--vpq",
+    assert main(["eval", "--data", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1", "--vpq",
                  "--json", str(tmp_path / "result.json"), "--no-progress"]) == 0
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["IoU_f"]["GMO"] == pytest.approx(100.0) and result["VPQ"] == pytest.approx(100.0)

@@ -124,14 +124,14 @@ def test_cli_refuses_non_empty_directory_and_bad_parameters(tmp_path, capsys):
     (tmp_path / "busy" / "keep.txt").write_text("mine")
     assert main(["synth", "--out", str(tmp_path / "busy"), "--scenes", "1", "--frames", "1"]) == 2
     assert "not empty" in capsys.readouterr().err
-    for bad in (["--scenes", "0"], ["--frames", "0"], ["--image-size", "4", "4"], ["--option", "nonsense=1"],
-                ["--option", "gap_fraction=2"], ["--seed", "-3"], ["--option", "frames_per_scene=abc"]):
+    for bad in (["--scenes", "0"], ["--frames", "0"], ["--image-size", "4", "4"], ["world.nonsense=1"],
+                ["world.gap_fraction=2"], ["--seed", "-3"], ["world.frames_per_scene=abc"]):
         assert main(["synth", "--out", str(tmp_path / "new")] + bad) == 2
         error = capsys.readouterr().err
         assert error.startswith("cam4docc synth: error:") and "Traceback" not in error and len(error.splitlines()) == 1
         assert not (tmp_path / "new").exists()
     args = ["synth", "--out", str(tmp_path / "busy"), "--scenes", "1", "--frames", "1", "--image-size", "18", "32",
-            "--option", "lidar_azimuth_steps=64", "--overwrite"]
+            "world.lidar_azimuth_steps=64", "--overwrite"]
     assert main(args) == 0
     assert (tmp_path / "busy" / "keep.txt").read_text() == "mine"  # only our own outputs are replaced
     assert json.loads((tmp_path / "busy" / "synth_result.json").read_text())["key_frames"] == 1

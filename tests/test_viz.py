@@ -196,15 +196,15 @@ def test_empty_scene_without_cameras_renders(tmp_path):
 def test_cli_writes_config_and_json_and_reports_bad_input(tmp_path, capsys):
     root, out = tmp_path / "built", tmp_path / "out"
     write_root(root)
-    assert main(["viz", "--gt", str(root), "--sequence", SEQ, "--task", "4", "--out", str(out), "--dpi", "40"]) == 0
+    assert main(["viz", "--data", str(root), "--sequence", SEQ, "--task", "4", "--out", str(out), "--dpi", "40"]) == 0
     result = json.loads((out / "viz.json").read_text())
     assert (out / "viz_config.yaml").is_file() and set(result["files"][SEQ]) == {"figure", "bev_gt"}
-    assert main(["viz", "--gt", str(root), "--sequence", "nope", "--out", str(out)]) == 2
+    assert main(["viz", "--data", str(root), "--sequence", "nope", "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err
     (root / "data" / "samples" / "CAM_BACK" / "frame2.jpg").unlink()
-    assert main(["viz", "--gt", str(root), "--sequence", SEQ, "--out", str(out)]) == 2
+    assert main(["viz", "--data", str(root), "--sequence", SEQ, "--out", str(out)]) == 2
     assert "CAM_BACK" in capsys.readouterr().err
-    assert main(["viz", "--gt", str(root), "--sequence", SEQ, "--out", str(out), "--no-cameras", "--dpi", "40"]) == 0
+    assert main(["viz", "--data", str(root), "--sequence", SEQ, "--out", str(out), "--no-cameras", "--dpi", "40"]) == 0
 
 
 def test_forecast_on_another_grid_is_refused(tmp_path):

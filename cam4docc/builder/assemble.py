@@ -89,7 +89,7 @@ class SceneContext:
             try:
                 self._occupancy[frame.index] = load_occupancy(frame.occupancy_path, self.occupancy_grid)
             except OccupancyError as error:
-                raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: {error}") from None
+                raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: {error}") from error
         return self._occupancy[frame.index]
 
 

@@ -1,17 +1,15 @@
-"""``cam4docc build``: build Cam4DOcc labels from nuScenes (+ nuScenes-Occupancy) or Lyft.
-
-Example::
-
-    cam4docc build --dataroot /data/nuscenes --version v1.0-trainval \\
-        --occ-root /data/nuScenes-Occupancy --out /data/cam4docc --workers 8
-"""
+"""``cam4docc build``: build Cam4DOcc labels from nuScenes (+ nuScenes-Occupancy) or Lyft."""
 
 from __future__ import annotations
 
 import argparse
 import json
 
+from cam4docc.arguments import add_override_renames, add_overrides
 from cam4docc.errors import UserError
+
+EXAMPLE = ("cam4docc build --dataroot /data/nuscenes --version v1.0-trainval --occ-root /data/nuScenes-Occupancy "
+           "--out /data/cam4docc --workers 8 build.box_mode=hull")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,10 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip sequences with bad input (listed in the summary) instead of stopping")
     parser.add_argument("--config", default=None, help="YAML file with a `build:` section (BuildConfig) and, for "
                         "--source lyft, a `lyft:` section (LyftOptions, docs/lyft.md)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="build.KEY=VALUE",
-                        help="override a BuildConfig option, e.g. build.range_rule=frame, or a "
-                        "Lyft option, e.g. lyft.visibility=lidar_points (repeatable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_overrides(parser, ("build", "lyft"), "build.range_rule=frame lyft.visibility=lidar_points")
+    add_override_renames(parser, ("--set",), "build.box_mode=hull")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,14 +44,14 @@ def run(args: argparse.Namespace) -> int:
         shard = parse_shard(args.shard)
         config = load_section(BuildConfig, args.config, "build", args.overrides)
     except ValueError as error:
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     try:
         options = source_options(args.source, args.config, args.overrides)
         source = open_source(args.source, args.dataroot, args.version, args.occ_root, options)
         summary = run_build(source, args.out, config, workers=args.workers, shard=shard,
                             skip_bad=args.skip_bad, progress=not args.no_progress)
     except (SourceError, BuildError, UnknownSourceError) as error:
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     brief = {k: summary[k] for k in ("sequences", "sequences_written", "sequences_existing", "sequences_skipped",
                                     "instances", "seconds", "sequences_per_second")}
     print(json.dumps(brief))

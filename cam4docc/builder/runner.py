@@ -152,7 +152,7 @@ def _write_or_check_index(out: Path, source, config: BuildConfig) -> None:
         try:
             old = read_index(out).to_json()
         except LabelFormatError as error:
-            raise BuildError(f"{out}: holds a broken or foreign index.json ({error}); use a new --out") from None
+            raise BuildError(f"{out}: holds a broken or foreign index.json ({error}); use a new --out") from error
         if old != index.to_json():
             keys = sorted(k for k in index.to_json() if old.get(k) != index.to_json()[k])
             raise BuildError(
@@ -164,7 +164,7 @@ def _write_or_check_index(out: Path, source, config: BuildConfig) -> None:
 
 def _bad(state: _State, result: dict, scene: str, sequences: list[str], error: Exception) -> None:
     if not state.skip_bad:
-        raise BuildError(str(error)) from None
+        raise BuildError(str(error)) from error
     result["skipped"].append({"scene": scene, "sequences": len(sequences), "ids": sequences, "reason": str(error)})
 
 

@@ -29,7 +29,7 @@ class UnknownSourceError(ValueError):
 
 def source_options(name: str, config_path=None, overrides=None) -> dict:
     """The source's own named options: the ``<name>:`` section of the ``--config`` YAML, updated
-    by ``--set <name>.KEY=VALUE`` (e.g. ``--set lyft.visibility=lidar_points``)."""
+    by ``<name>.KEY=VALUE`` overrides (e.g. ``lyft.visibility=lidar_points``)."""
     from cam4docc.config import merge_dicts, parse_overrides, read_yaml, resolve_config_path
 
     data = read_yaml(resolve_config_path(config_path)).get(name, {}) if config_path is not None else {}
@@ -47,7 +47,7 @@ def open_source(name: str, dataroot, version: str, occ_root=None, options: dict 
     except ModuleNotFoundError as error:
         if error.name != module_name:
             raise
-        raise UnknownSourceError(f"source {name!r}: module {module_name} is not available in this install") from None
+        raise UnknownSourceError(f"source {name!r}: module {module_name} is not available in this install") from error
     if options and name != "lyft":
         raise UnknownSourceError(f"source {name!r} takes no options (got {', '.join(sorted(options))})")
     extra = {"options": options} if options else {}
@@ -90,7 +90,7 @@ class LyftBuildSource:
         try:
             return self.lyft_source.read_scene(self.lyft_source.lyft.get("scene", token))
         except ValueError as error:  # LyftSourceError and geometry errors, named by the adapter
-            raise SourceError(str(error)) from None
+            raise SourceError(str(error)) from error
 
 
 def open_lyft_source(dataroot, version: str, occ_root=None, options: dict | None = None) -> LyftBuildSource:
@@ -110,4 +110,4 @@ def open_lyft_source(dataroot, version: str, occ_root=None, options: dict | None
 
         return LyftBuildSource(LyftSource(dataroot, version, from_dict(LyftOptions, options or {}, "lyft.")))
     except ValueError as error:
-        raise SourceError(str(error)) from None
+        raise SourceError(str(error)) from error

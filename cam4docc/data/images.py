@@ -66,7 +66,7 @@ def load_image(path: str | Path, expected: tuple[int, int] | None = None) -> Ima
     except FileNotFoundError:
         raise DataError(f"{path}: camera image not found (is data.dataroot right?)") from None
     except OSError as error:
-        raise DataError(f"{path}: cannot read camera image: {error}") from None
+        raise DataError(f"{path}: cannot read camera image: {error}") from error
     if expected is not None and (image.height, image.width) != tuple(expected):
         raise DataError(
             f"{path}: image is {image.height} x {image.width}, metadata says {expected[0]} x {expected[1]}"

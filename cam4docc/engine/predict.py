@@ -20,12 +20,15 @@ import torch
 from tqdm import tqdm
 
 from cam4docc import io
-from cam4docc.config import save_config
+from cam4docc.arguments import add_data, add_override_renames, add_overrides
+from cam4docc.config import load_section, save_config
 from cam4docc.data import OccupancyDataset, make_loader
 from cam4docc.engine.config import ExperimentConfig
 from cam4docc.engine.module import load_checkpoint
-from cam4docc.instances import InstanceConfig, instance_config_from_options, track_flat
+from cam4docc.instances import InstanceConfig, track_flat
 from cam4docc.io.atomic import atomic_write_json
+
+EXAMPLE = "cam4docc predict --ckpt runs/tiny/checkpoints/last.ckpt --data built --out pred --split val instances.min_mass=5"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,8 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-flow", action="store_true", help="store occupancy only")
     parser.add_argument("--max-sequences", type=int, default=None, help="forecast only the first N sequences")
     parser.add_argument("--chunk-size", type=int, default=32, help="x-slab size of the full-grid upsampling")
-    parser.add_argument("--instances", nargs="+", default=[], metavar="KEY=VALUE",
-                        help="3D instance options (cam4docc.instances.InstanceConfig), e.g. min_mass=5 window=3")
+    # model.* / data.*: the --config of --reference coarse-oracle
+    add_overrides(parser, ("instances", "model", "data"), "instances.min_mass=5 instances.window=3")
+    add_override_renames(parser, ("--instances",), "instances.min_mass=5")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,10 +71,10 @@ def run(args: argparse.Namespace) -> int:
             args.ckpt, args.data, args.out, split=args.split, device=args.device, batch_size=args.batch_size,
             workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
             max_sequences=args.max_sequences, chunk_size=args.chunk_size,
-            instance_config=instance_config_from_options(args.instances),
+            instance_config=load_section(InstanceConfig, None, "instances", args.overrides),
         )
     except ValueError as error:  # DataError and friends from the data layer
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     print(f"wrote {result['sequences']} predictions to {args.out} ({result['seconds_per_sequence']:.3f} s/sequence)")
     return 0
 

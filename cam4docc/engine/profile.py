@@ -23,8 +23,14 @@ PAPER_GFLOPS = 6434.0  # as printed in the paper; most likely multiply-accumulat
 AUTO_STEP_GFLOPS = 50.0
 
 
+EXAMPLE = "cam4docc profile --config efficient --no-train-step --json efficient.json"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="model preset (paper | tiny | efficient) or a YAML with model:")
+    from cam4docc.arguments import add_overrides
+
+    parser.add_argument("--config", required=True,
+                        help="experiment preset (paper | tiny | efficient | ...) or a YAML; its model: is counted")
     parser.add_argument("--json", metavar="FILE", help="also write the result (and the resolved config) as JSON")
     parser.add_argument("--batch-size", type=int, default=1, help="samples per forward (default 1, as the paper)")
     step = parser.add_mutually_exclusive_group()
@@ -34,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="device of the training step (cpu, cuda, cuda:1, ...)")
     parser.add_argument("--threads", type=int, help="torch CPU threads for the training step (default: torch's)")
     parser.add_argument("--steps", type=int, default=1, help="timed training steps after one warm-up (default 1)")
-    parser.add_argument("overrides", nargs="*", metavar="model.KEY=VALUE", help="config overrides")
+    add_overrides(parser, ("model",), "model.voxel_channels_per_frame=[4,8,16,32]")
 
 
 def synthetic_batch(cfg, batch_size: int, device: Any = "cpu", seed: int = 0) -> dict:
@@ -210,18 +216,19 @@ def run(args: argparse.Namespace) -> int:
     from cam4docc.errors import UserError
     from cam4docc.config import to_dict
     from cam4docc.io.atomic import atomic_write_json
-    from cam4docc.models import load_model_config, model_preset_path
+    from cam4docc.config import load_section, resolve_config_path
+    from cam4docc.models import ModelConfig
 
     if args.batch_size < 1 or args.steps < 1:
         raise UserError("--batch-size and --steps must be >= 1")
-    overrides = [o if o.startswith("model.") else f"model.{o}" for o in args.overrides]
-    cfg = load_model_config(args.config, overrides)
+    path = resolve_config_path(args.config)
+    cfg = load_section(ModelConfig, path, "model", args.overrides)
     options = {"device": args.device, "threads": args.threads, "steps": args.steps}
     try:
         report = profile(cfg, args.batch_size, args.train_step, **options)
     except (RuntimeError, ValueError) as error:  # e.g. an unknown part name, or no such device
         raise UserError(str(error)) from error
-    name = os.path.splitext(os.path.basename(str(model_preset_path(args.config))))[0]
+    name = path.stem
     report = {"config_name": name, **report, "config": to_dict(cfg)}
     if args.json:
         atomic_write_json(args.json, report)

@@ -10,6 +10,7 @@ resolved config) and ``OUT/result.json``. See docs/training.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import logging
 import os
@@ -22,6 +23,7 @@ import torch
 from torch import nn
 
 from cam4docc import io
+from cam4docc.arguments import add_data, add_overrides
 from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule, PreciseBatchNorm
@@ -38,14 +40,16 @@ class _NoLightningAdverts(logging.Filter):
 
 logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_NoLightningAdverts())
 
+EXAMPLE = "cam4docc train --config tiny --data built --out runs/tiny trainer.max_minutes=5 task=3"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="tiny", help="experiment preset (paper, tiny, efficient) or YAML path")
-    parser.add_argument("--data", required=True, help="built root (cam4docc build)")
+    add_data(parser)
     parser.add_argument("--out", default=None, help="run folder (default: runs/<config>-<time>)")
     parser.add_argument("--resume", nargs="?", const="last", default=None, metavar="CKPT",
                         help="continue from a checkpoint (no value: OUT/checkpoints/last.ckpt)")
-    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. trainer.max_minutes=5")
+    add_overrides(parser, [f.name for f in dataclasses.fields(ExperimentConfig)], "trainer.max_minutes=5")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,9 +60,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = train(config, args.data, out, resume=args.resume)
     except NonFiniteLossError as error:
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     except ValueError as error:  # DataError, LabelFormatError, ... from the data layer
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     print(f"{result['status']}: {result['global_step']} steps, {result['epochs']} epochs; "
           f"checkpoint {result['checkpoint']}; result {out / 'result.json'}")
     return 0

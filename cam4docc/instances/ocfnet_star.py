@@ -24,8 +24,10 @@ import numpy as np
 from tqdm import tqdm
 
 from cam4docc import io
+from cam4docc.arguments import add_data, add_override_renames, add_overrides
+from cam4docc.config import load_section
 from cam4docc.geometry import VoxelGrid
-from cam4docc.instances.centres import InstanceConfig, instance_config_from_options
+from cam4docc.instances.centres import InstanceConfig
 from cam4docc.instances.tracking import track_flat
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.io.predictions import prediction_path
@@ -146,15 +148,18 @@ def combine_ocfnet_star(
 
 
 # --------------------------------------------------------------------------- command line
+EXAMPLE = "cam4docc ocfnet-star --ocfnet pred/ocfnet --powerbev pred/powerbev3d --out pred/ocfnet-star --data built"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ocfnet", required=True, help="OCFNet (dagger) forecasts with flow (cam4docc predict)")
     parser.add_argument("--powerbev", required=True, help="PowerBEV-3D forecasts with flow of the same sequences")
     parser.add_argument("--out", required=True, help="folder for the OCFNet* forecasts (with instance ids)")
-    parser.add_argument("--data", required=True, help="built root the forecasts are on (for the grid)")
+    add_data(parser, help="built root the forecasts are on (for the grid)")
     parser.add_argument("--no-flow", action="store_true", help="store occupancy and instances only")
     parser.add_argument("--device", default="cpu", help="device of the instance association (cpu, cuda)")
-    parser.add_argument("--instances", nargs="+", default=[], metavar="KEY=VALUE",
-                        help="3D instance options (cam4docc.instances.InstanceConfig), e.g. min_mass=5 window=3")
+    add_overrides(parser, ("instances",), "instances.min_mass=5 instances.window=3")
+    add_override_renames(parser, ("--instances",), "instances.min_mass=5")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -162,10 +167,10 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = combine_ocfnet_star(args.ocfnet, args.powerbev, args.out, data_root=args.data,
-                                     instance_config=instance_config_from_options(args.instances),
+                                     instance_config=load_section(InstanceConfig, None, "instances", args.overrides),
                                      with_flow=not args.no_flow, device=args.device)
     except ValueError as error:
-        raise UserError(str(error)) from None
+        raise UserError(str(error)) from error
     share = result["voxels_with_powerbev_flow"] / max(result["gmo_voxels"], 1)
     print(f"wrote {result['sequences']} OCFNet* forecasts to {args.out} "
           f"({100 * share:.1f} % of GMO voxels take PowerBEV-3D's flow)")

@@ -111,7 +111,7 @@ def split_scenes(
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as error:
-        raise LyftSourceError(f"lyft split file {path}: cannot read: {error}") from None
+        raise LyftSourceError(f"lyft split file {path}: cannot read: {error}") from error
     if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
         raise LyftSourceError(f"lyft split file {path}: expected a mapping {{split: [scene names]}}")
     known, result = set(names), {}
@@ -320,7 +320,7 @@ class LyftSource:
         try:
             return pose_record_to_transform(self._get(table, token, what), table)
         except GeometryError as error:
-            raise LyftSourceError(f"{what}: {error}") from None
+            raise LyftSourceError(f"{what}: {error}") from error
 
     def _check_interval(self, scene: Mapping, frames: list[KeyFrameRecord]) -> None:
         if len(frames) < 2:
@@ -341,10 +341,10 @@ def open_lyft(data_path: str | os.PathLike, json_path: str | os.PathLike):
         with contextlib.redirect_stdout(io.StringIO()):
             return LyftDataset(data_path=str(data_path), json_path=str(json_path), verbose=False)
     except FileNotFoundError as error:
-        raise LyftSourceError(f"lyft tables in {json_path}: {error.strerror}: {error.filename}") from None
+        raise LyftSourceError(f"lyft tables in {json_path}: {error.strerror}: {error.filename}") from error
     except json.JSONDecodeError as error:
-        raise LyftSourceError(f"lyft tables in {json_path}: broken JSON: {error}") from None
+        raise LyftSourceError(f"lyft tables in {json_path}: broken JSON: {error}") from error
     except AssertionError as error:  # the SDK asserts that each map file exists
-        raise LyftSourceError(f"lyft {data_path}: {error}") from None
+        raise LyftSourceError(f"lyft {data_path}: {error}") from error
     except (KeyError, IndexError) as error:  # a dangling token in the reverse index
-        raise LyftSourceError(f"lyft tables in {json_path}: a record refers to a missing token {error}") from None
+        raise LyftSourceError(f"lyft tables in {json_path}: a record refers to a missing token {error}") from error

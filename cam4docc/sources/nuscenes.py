@@ -54,7 +54,7 @@ def read_splits_file(path: str | os.PathLike) -> dict[str, list[str]]:
     try:
         data = json.loads(Path(path).read_text())
     except json.JSONDecodeError as error:
-        raise SourceError(f"{path}: broken JSON: {error}") from None
+        raise SourceError(f"{path}: broken JSON: {error}") from error
     if not isinstance(data, dict) or not all(
         isinstance(v, list) and all(isinstance(n, str) for n in v) for v in data.values()
     ):
@@ -112,7 +112,7 @@ class NuScenesSource:
         except json.JSONDecodeError:
             raise SourceError(self._broken_table(table_root)) from None
         except (KeyError, AssertionError, IndexError, TypeError, ValueError, OSError) as error:
-            raise SourceError(f"{table_root}: cannot load the nuScenes tables: {type(error).__name__}: {error}") from None
+            raise SourceError(f"{table_root}: cannot load the nuScenes tables: {type(error).__name__}: {error}") from error
 
     @staticmethod
     def _broken_table(table_root: Path) -> str:
@@ -146,9 +146,9 @@ class NuScenesSource:
                 sample = nusc.get("sample", sample_token)
                 frames.append(self._key_frame(sample, len(frames), scene))
             except KeyError as error:
-                raise SourceError(f"scene {scene['name']}, sample {sample_token}: missing record {error}") from None
+                raise SourceError(f"scene {scene['name']}, sample {sample_token}: missing record {error}") from error
             except geometry.GeometryError as error:
-                raise SourceError(f"scene {scene['name']}, sample {sample_token}: {error}") from None
+                raise SourceError(f"scene {scene['name']}, sample {sample_token}: {error}") from error
             sample_token = sample["next"]
         return SceneRecord(token=token, name=scene["name"], split=self._split_of.get(scene["name"]), frames=tuple(frames))
 

@@ -6,7 +6,10 @@ import argparse
 import json
 import os
 
-import yaml
+from cam4docc.arguments import add_override_renames, add_overrides
+from cam4docc.config import parse_overrides
+
+EXAMPLE = "cam4docc synth --out world --scenes 6 world.num_pedestrians=5"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,23 +25,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", default="nuscenes", choices=["nuscenes", "lyft"], help="dataset format")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="processes rendering scenes in parallel (default: up to 2)")
-    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                        help="any world option, e.g. constant_velocity=true, num_pedestrians=5 (repeatable)")
     parser.add_argument("--overwrite", action="store_true", help="replace a synthetic world already in --out")
+    add_overrides(parser, ("world",), "world.num_pedestrians=5 world.constant_velocity=true")
+    add_override_renames(parser, ("--option",), "world.num_pedestrians=5")
 
 
 def run(args: argparse.Namespace) -> int:
     from cam4docc.errors import UserError
 
-    options = {}
-    for item in args.option:
-        key, sep, text = item.partition("=")
-        if not sep or not key.strip():
-            raise UserError(f"--option {item!r}: expected KEY=VALUE")
-        try:
-            options[key.strip()] = yaml.safe_load(text)
-        except yaml.YAMLError as error:
-            raise UserError(f"--option {item!r}: cannot parse the value: {error}") from error
+    try:
+        options = parse_overrides(args.overrides).get("world", {})
+    except ValueError as error:
+        raise UserError(str(error)) from error
     if args.frames is not None:
         options["frames_per_scene"] = args.frames
     if args.image_size is not None:

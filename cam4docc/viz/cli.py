@@ -1,6 +1,6 @@
 """``cam4docc viz``: pictures of ground truth (and a forecast) for sequences of a built root.
 
-    cam4docc viz --gt BUILT [--pred PRED] --sequence ID [--sequence ID2 ...] [--task 1] [--out DIR] [--gif]
+    cam4docc viz --data BUILT [--pred PRED] --sequence ID [--sequence ID2 ...] [--task 1] [--out DIR] [--gif]
 
 Writes per sequence the figure PNG (cameras, BEV and 3D views of t = 1..Nf, dark to light,
 red motion arrows), raw one-pixel-per-voxel BEV PNGs, optionally a GIF; and into DIR the
@@ -15,12 +15,15 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from cam4docc.arguments import add_data
 from cam4docc.errors import UserError
+
+EXAMPLE = "cam4docc viz --data built --pred pred --sequence scene-0003_0004 --task 1 --gif --out viz"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = _defaults()
-    parser.add_argument("--gt", required=True, help="built root (cam4docc build output)")
+    add_data(parser)
     parser.add_argument("--pred", help="forecast folder (cam4docc predict output) to show beside the ground truth")
     parser.add_argument("--sequence", action="append", required=True, metavar="ID",
                         help="sequence id to draw (repeat for several)")
@@ -60,9 +63,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     written = {}
     for sequence_id in tqdm(args.sequence, desc="viz", unit="seq", disable=len(args.sequence) < 2):
-        written[sequence_id] = render_sequence(args.gt, sequence_id, out, pred_dir=args.pred, config=config)
+        written[sequence_id] = render_sequence(args.data, sequence_id, out, pred_dir=args.pred, config=config)
     save_config(config, out / "viz_config.yaml")
-    result = {"gt": str(args.gt), "pred": args.pred, "task": args.task, "files": written}
+    result = {"data": str(args.data), "pred": args.pred, "task": args.task, "files": written}
     atomic_write_json(out / "viz.json", result)
     for files in written.values():
         for path in files.values():

@@ -143,5 +143,5 @@ def load_camera_images(paths: dict[str, Path], max_width: int = 480) -> dict[str
                 image.thumbnail((max_width, max_width * 4))
                 images[channel] = np.asarray(image)
         except OSError as error:
-            raise io.LabelFormatError(f"camera image {path} ({channel}): cannot read: {error}") from None
+            raise io.LabelFormatError(f"camera image {path} ({channel}): cannot read: {error}") from error
     return images

@@ -6,7 +6,7 @@
 # BEV cells at 1.6 m, where the band is the one model voxel [-1.8, -0.2) m); bound it with
 # trainer.max_minutes=N.
 # Paper size (ResNet-50 + FPN, 896 x 1600, 128 x 128 cells at 0.8 m, band [-1.8, 0.6) m):
-#   cam4docc train --config ocfnet/paper --data BUILT model.name=powerbev3d model.loss.depth_weight=0
+#   cam4docc train --config paper --data BUILT model.name=powerbev3d model.loss.depth_weight=0
 base: ../ocfnet/tiny.yaml
 model:
   name: powerbev3d

@@ -110,7 +110,7 @@ class SPC(nn.Module):
         try:
             self.load_state_dict(state)
         except RuntimeError as error:
-            raise ConfigError(f"model.spc.init_from: {path} is not an SPC checkpoint of this configuration: {error}") from None
+            raise ConfigError(f"model.spc.init_from: {path} is not an SPC checkpoint of this configuration: {error}") from error
 
     # ------------------------------------------------------------------ stages
     def _grad(self, part: str):

@@ -35,6 +35,7 @@ import numpy as np
 
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
@@ -145,13 +146,18 @@ def read_index(root: str | os.PathLike) -> DatasetIndex:
         raise LabelFormatError(f"{path}: not found; is {root} a built Cam4DOcc root (cam4docc build)?") from None
     except json.JSONDecodeError as error:
         raise LabelFormatError(f"{path}: broken JSON: {error}") from None
+    if not isinstance(data, dict):
+        raise LabelFormatError(f"{path}: expected a JSON object, got {type(data).__name__}")
     if data.get("format") != FORMAT_NAME:
         raise LabelFormatError(f"{path}: not a {FORMAT_NAME} index (format={data.get('format')!r})")
     if data.get("format_version") != FORMAT_VERSION:
         raise LabelFormatError(f"{path}: format_version {data.get('format_version')} != {FORMAT_VERSION}")
-    grid = VoxelGrid(tuple(data["grid"]["lower"]), tuple(data["grid"]["upper"]), data["grid"]["voxel_size"])
     fields = {f.name for f in dataclasses.fields(DatasetIndex)}
-    return DatasetIndex(**{**{k: v for k, v in data.items() if k in fields}, "grid": grid})
+    try:
+        grid = VoxelGrid(tuple(data["grid"]["lower"]), tuple(data["grid"]["upper"]), data["grid"]["voxel_size"])
+        return DatasetIndex(**{**{k: v for k, v in data.items() if k in fields}, "grid": grid})
+    except (KeyError, TypeError, ValueError) as error:
+        raise LabelFormatError(f"{path}: malformed index ({type(error).__name__}: {error})") from error
 
 
 def list_sequences(root: str | os.PathLike, split: str | None = None) -> list[str]:
@@ -165,7 +171,9 @@ def list_sequences(root: str | os.PathLike, split: str | None = None) -> list[st
 def sequence_path(root: str | os.PathLike, sequence_id: str, suffix: str = ".npz") -> Path:
     """Path of a sequence's file (any split); LabelFormatError if there is none."""
     root = Path(root)
-    matches = sorted(root.glob(f"*/{sequence_id}{suffix}"))
+    name = safe_name(f"{sequence_id}{suffix}", f"sequence {sequence_id!r}")
+    # no glob: a sequence id is a name, never a pattern
+    matches = sorted(path for path in (split / name for split in root.iterdir() if split.is_dir()) if path.is_file())
     if not matches:
         raise LabelFormatError(f"sequence {sequence_id!r}: no {sequence_id}{suffix} under {root}")
     return matches[0]
@@ -173,7 +181,7 @@ def sequence_path(root: str | os.PathLike, sequence_id: str, suffix: str = ".npz
 
 def sequence_exists(root: str | os.PathLike, split: str, sequence_id: str) -> bool:
     """True when both files of a finished sequence are on disk (used to resume builds)."""
-    base = Path(root) / split / sequence_id
+    base = Path(root) / safe_name(split, "split") / safe_name(sequence_id, "sequence id")
     return base.with_suffix(".npz").is_file() and base.with_suffix(".json").is_file()
 
 
@@ -187,7 +195,8 @@ def write_sequence(
 ) -> None:
     """Write one sequence's labels and metadata atomically (npz first, then json: a sequence
     counts as finished only when its json exists)."""
-    base = Path(root) / meta.split / meta.sequence_id
+    base = Path(root) / safe_name(meta.split, f"scene {meta.scene_name!r}: split") / safe_name(
+        meta.sequence_id, f"scene {meta.scene_token}: sequence id")
     arrays = {"centres": np.asarray(centres, dtype=np.float32), **gmo.encode("gmo")}
     if fine is not None:
         arrays.update(fine.encode("fine"))
@@ -222,7 +231,7 @@ def read_meta(root: str | os.PathLike, sequence_id: str) -> SequenceMeta:
     path = sequence_path(root, sequence_id, ".json")
     try:
         return SequenceMeta.from_dict(json.loads(path.read_text()))
-    except (json.JSONDecodeError, TypeError, KeyError) as error:
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError, AttributeError) as error:
         raise LabelFormatError(f"{path}: malformed sequence metadata: {error}") from None
 
 
@@ -231,8 +240,15 @@ def _load_arrays(path: Path, prefixes: tuple[str, ...]) -> dict[str, np.ndarray]
     try:
         with np.load(path) as npz:
             return {key: npz[key] for key in npz.files if key.startswith(prefixes)}
-    except (OSError, ValueError) as error:
-        raise LabelFormatError(f"{path}: cannot read labels: {error}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise LabelFormatError(f"{path}: cannot read labels: {type(error).__name__}: {error}") from None
+
+
+def _decode(path: Path, arrays: dict[str, np.ndarray], prefix: str, shape: tuple[int, int, int]) -> SparseFrames:
+    try:
+        return SparseFrames.decode(arrays, prefix, shape)
+    except (KeyError, ValueError) as error:
+        raise LabelFormatError(f"{path}: malformed labels: {error}") from error
 
 
 class SequenceLabels:
@@ -244,7 +260,9 @@ class SequenceLabels:
         self.sequence_id = sequence_id
         self.path = sequence_path(root, sequence_id)
         arrays = _load_arrays(self.path, ("gmo/", "centres"))
-        self.gmo = SparseFrames.decode(arrays, "gmo", self.index.grid.shape)
+        self.gmo = _decode(self.path, arrays, "gmo", self.index.grid.shape)
+        if "centres" not in arrays:
+            raise LabelFormatError(f"{self.path}: malformed labels: no 'centres' array")
         self.centres = arrays["centres"]
 
     @functools.cached_property
@@ -253,7 +271,7 @@ class SequenceLabels:
         arrays = _load_arrays(self.path, ("fine/",))
         if "fine/offsets" not in arrays:
             return None
-        return SparseFrames.decode(arrays, "fine", self.index.grid.shape)
+        return _decode(self.path, arrays, "fine", self.index.grid.shape)
 
     def _require_fine(self, task: int) -> SparseFrames:
         if self.fine is None:

@@ -6,18 +6,31 @@ Layout (``docs/format.md``)::
 
 Only voxels whose class is not FREE are stored, with payloads ``label`` (uint8 task class
 ids), ``instance`` (int32, when given) and ``flow`` (float32 x 3 metres, when given).
+
+``PRED/writer.json`` records who wrote the folder (method, checkpoint or reference, task;
+``claim_folder``); every file written after it carries that writer's id, so that a folder mixed
+from two writers is refused (``check_one_writer``) instead of scored.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import zipfile
+from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from cam4docc.io.atomic import atomic_path
-from cam4docc.io.labels import FREE, IGNORE, LabelFormatError
+from cam4docc.errors import UserError
+from cam4docc.io.atomic import atomic_path, atomic_write_json
+from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
+from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import SparseFrames
+
+WRITER_FILE = "writer.json"
 
 
 def write_prediction(
@@ -69,10 +82,12 @@ def write_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str, predi
     if "flow" in prediction.values:
         values["flow"] = prediction.values["flow"].astype(np.float32).reshape(-1, 3)
     sparse = SparseFrames(prediction.shape, prediction.offsets, prediction.index, values)
-    path = Path(pred_dir) / f"{sequence_id}.npz"
+    path = prediction_path(pred_dir, sequence_id)
+    writer = read_writer(pred_dir)
+    stamp = {"writer": np.asarray(writer_id(writer))} if writer else {}
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, shape=np.asarray(prediction.shape, np.int64), **sparse.encode("pred"))
+            np.savez_compressed(handle, shape=np.asarray(prediction.shape, np.int64), **stamp, **sparse.encode("pred"))
     return path
 
 
@@ -84,7 +99,7 @@ def _check(array: np.ndarray, shape: tuple, name: str, sequence_id: str) -> np.n
 
 
 def prediction_path(pred_dir: str | os.PathLike, sequence_id: str) -> Path:
-    return Path(pred_dir) / f"{sequence_id}.npz"
+    return Path(pred_dir) / f"{safe_name(sequence_id, 'sequence id')}.npz"
 
 
 def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> SparseFrames:
@@ -95,9 +110,19 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> Spa
     try:
         with np.load(path) as npz:
             arrays = {key: npz[key] for key in npz.files}
-        return SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()))
-    except (OSError, ValueError, KeyError) as error:
-        raise LabelFormatError(f"{path}: cannot read prediction: {error}") from None
+        sparse = SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+        what = f"no array {error}" if isinstance(error, KeyError) else f"{type(error).__name__}: {error}"
+        raise LabelFormatError(f"{path}: cannot read prediction: {what}") from error
+    if "label" not in sparse.values:
+        raise LabelFormatError(f"{path}: cannot read prediction: no array 'pred/label'")
+    bad = np.setdiff1d(np.unique(sparse.values["label"]), (GMO, GSO))
+    if len(bad):  # FREE is never listed, IGNORE (255) is the ground truth's alone (docs/format.md)
+        raise LabelFormatError(f"{path}: labels {bad.tolist()} are not forecast classes ({GMO} GMO, {GSO} GSO)")
+    if "flow" in sparse.values and not np.all(np.isfinite(sparse.values["flow"])):
+        count = int(np.sum(~np.isfinite(sparse.values["flow"]).all(axis=-1)))
+        raise LabelFormatError(f"{path}: {count} voxels with a non-finite flow")
+    return sparse
 
 
 def read_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> dict[str, np.ndarray]:
@@ -112,3 +137,70 @@ def read_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> dict[str, 
             (index, values["flow"]) for index, values in (sparse.frame(t) for t in range(sparse.num_frames))
         ]
     return result
+
+
+# --------------------------------------------------------------------------- who wrote a folder
+def writer_id(writer: dict[str, Any]) -> str:
+    """A short stable id of a writer record (stored in every file it writes)."""
+    return hashlib.sha256(json.dumps(writer, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def read_writer(pred_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """``PRED/writer.json`` (None when there is none)."""
+    path = Path(pred_dir) / WRITER_FILE
+    if not path.is_file():
+        return None
+    try:
+        writer = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise LabelFormatError(f"{path}: broken JSON: {error}") from error
+    if not isinstance(writer, dict):
+        raise LabelFormatError(f"{path}: expected a JSON object")
+    return writer
+
+
+def describe_writer(writer: dict[str, Any]) -> str:
+    return ", ".join(f"{key} {value}" for key, value in writer.items() if value is not None)
+
+
+def claim_folder(pred_dir: str | os.PathLike, writer: dict[str, Any], overwrite: bool = False) -> Path:
+    """Make ``pred_dir`` the folder of ``writer`` (e.g. {"method": "ocfnet", "checkpoint": ...,
+    "task": 1}) before writing into it. Refused (UserError) when it holds forecasts of another
+    writer, or forecasts without a writer record; ``overwrite`` deletes its forecasts first."""
+    pred_dir = Path(pred_dir)
+    existing = read_writer(pred_dir)
+    files = sorted(pred_dir.glob("*.npz")) if pred_dir.is_dir() else []
+    if overwrite:
+        for path in files + [pred_dir / WRITER_FILE]:
+            path.unlink(missing_ok=True)
+    elif existing is not None and existing != writer:
+        raise UserError(f"{pred_dir}: holds forecasts of {describe_writer(existing)}, not of {describe_writer(writer)}; "
+                        "use another --out, or --overwrite to replace them")
+    elif existing is None and files:
+        raise UserError(f"{pred_dir}: holds {len(files)} forecasts of an unknown writer (no {WRITER_FILE}); "
+                        "use another --out, or --overwrite to replace them")
+    pred_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(pred_dir / WRITER_FILE, writer)
+    return pred_dir
+
+
+def check_one_writer(pred_dir: str | os.PathLike, sequence_ids: list[str] | None = None) -> None:
+    """LabelFormatError when the forecasts of ``pred_dir`` (those of ``sequence_ids``, or all)
+    come from more than one writer (a file without a writer id counts as one more writer)."""
+    pred_dir = Path(pred_dir)
+    paths = sorted(pred_dir.glob("*.npz")) if sequence_ids is None else [
+        path for path in (prediction_path(pred_dir, s) for s in sequence_ids) if path.is_file()]
+    writers: Counter = Counter()
+    example = {}
+    for path in paths:
+        try:
+            with np.load(path) as npz:
+                stamp = str(npz["writer"]) if "writer" in npz.files else "none"
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+            raise LabelFormatError(f"{path}: cannot read prediction: {type(error).__name__}: {error}") from error
+        writers[stamp] += 1
+        example.setdefault(stamp, path.name)
+    if len(writers) > 1:
+        parts = ", ".join(f"{count} by writer {stamp} (e.g. {example[stamp]})" for stamp, count in writers.items())
+        raise LabelFormatError(f"{pred_dir}: forecasts of different writers are mixed: {parts}; "
+                               "write each method into its own folder")

@@ -88,12 +88,21 @@ class SparseFrames:
     def decode(cls, arrays, prefix: str, shape: tuple[int, int, int]) -> "SparseFrames":
         """Inverse of ``encode``; ``arrays`` is an open npz or a dict."""
         offsets = np.asarray(arrays[f"{prefix}/offsets"], dtype=np.int64)
-        index = delta_decode(arrays[f"{prefix}/delta"], offsets)
+        delta = np.asarray(arrays[f"{prefix}/delta"])
+        if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or np.any(np.diff(offsets) < 0) \
+                or offsets[-1] != len(delta):
+            raise ValueError(f"{prefix}: offsets are not 0 .. {len(delta)}, increasing")
+        index = delta_decode(delta, offsets)
+        if len(index) and (index.min() < 0 or index.max() >= int(np.prod(shape))):
+            raise ValueError(f"{prefix}: voxel indices outside the {tuple(shape)} grid")
         start = f"{prefix}/"
         values = {
             key[len(start):]: np.asarray(arrays[key])
             for key in arrays.keys() if key.startswith(start) and key[len(start):] not in ("offsets", "delta")
         }
+        for name, value in values.items():
+            if len(value) != len(index) or value.dtype.kind not in "biuf":
+                raise ValueError(f"{prefix}/{name}: {len(value)} {value.dtype} values for {len(index)} voxels")
         return cls(tuple(int(s) for s in shape), offsets, index, values)
 
 

@@ -1,0 +1,46 @@
+"""Is a built root complete? ``cam4docc build`` writes ``build_summary.json`` (one per shard:
+``build_summary_shard{i}of{n}.json``) only when it ran to the end; a build that stopped on an
+error leaves none, and one run with ``--skip-bad`` lists the sequences it could not build."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+from cam4docc.io.labels import LabelFormatError
+
+SUMMARY = "build_summary.json"
+_SHARD = re.compile(r"build_summary_shard(\d+)of(\d+)\.json")
+
+
+def _failed(path: Path) -> int:
+    """Sequences a summary lists as not built because their input was bad (``--skip-bad``)."""
+    try:
+        summary = json.loads(path.read_text())
+        return sum(int(item.get("sequences", 0)) for item in summary.get("skipped", []) if "ids" in item)
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, TypeError, ValueError) as error:
+        raise LabelFormatError(f"{path}: broken build summary: {error}") from error
+
+
+def check_complete_build(root: str | os.PathLike, allow_partial: bool = False) -> None:
+    """LabelFormatError unless ``root`` holds a finished build without failed sequences (all
+    shards of a sharded build); ``allow_partial`` accepts any root with an index on purpose."""
+    root = Path(root)
+    if allow_partial:
+        return
+    advice = "finish it (run the same cam4docc build again), or pass --allow-partial to use it as it is"
+    summaries = [root / SUMMARY] if (root / SUMMARY).is_file() else []
+    if not summaries:  # a sharded build: every shard's summary
+        names = os.listdir(root) if root.is_dir() else []
+        shards = {(int(m[1]), int(m[2])) for m in map(_SHARD.fullmatch, names) if m}
+        counts = {count for _, count in shards}
+        if len(counts) != 1 or {index for index, _ in shards} != set(range(max(counts))):
+            raise LabelFormatError(f"{root}: no {SUMMARY}, so the build did not finish (or this is no built root); "
+                                   f"{advice}")
+        summaries = [root / f"build_summary_shard{index}of{count}.json" for index, count in sorted(shards)]
+    failed = sum(_failed(path) for path in summaries)
+    if failed:
+        raise LabelFormatError(f"{root}: the build skipped {failed} sequences with bad input (listed in "
+                               f"{summaries[0].name}); {advice}")

@@ -27,6 +27,7 @@ from cam4docc.builder.voxelise import (
     occupancy_to_present,
 )
 from cam4docc.io.labels import IGNORE, CameraMeta, FrameMeta, InstanceMeta, SequenceMeta
+from cam4docc.io.paths import safe_child
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.sources.records import KeyFrameRecord, SceneRecord
 
@@ -71,9 +72,10 @@ class SceneContext:
     def check_inputs(self, window: Window) -> None:
         """InputError naming the first camera, LiDAR or occupancy file of the window that is missing."""
         for frame in (self.scene.frames[k] for k in window.frame_indices):
+            where = f"scene {self.scene.name}, sample {frame.sample_token}"
             for path in [camera.path for camera in frame.cameras] + [frame.lidar_path]:
-                if not (self.dataroot / path).is_file():
-                    raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: missing file {self.dataroot / path}")
+                if not safe_child(self.dataroot, path, f"{where}: file name").is_file():
+                    raise InputError(f"{where}: missing file {self.dataroot / path}")
             if self.with_fine and frame.index >= window.present:
                 if frame.occupancy_path is None or not Path(frame.occupancy_path).is_file():
                     raise InputError(

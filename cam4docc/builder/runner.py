@@ -23,6 +23,7 @@ from cam4docc.builder.sequences import scene_windows, shard_of
 from cam4docc.config import save_config, to_dict
 from cam4docc.geometry import GeometryError, VoxelGrid
 from cam4docc.io.atomic import atomic_write_json
+from cam4docc.io.paths import safe_name
 from cam4docc.io.labels import DatasetIndex, LabelFormatError, read_index, sequence_exists, write_index, write_sequence
 
 
@@ -62,6 +63,10 @@ def run_build(
     infos = sorted(source.scenes(), key=lambda info: info.name)
     skipped: list[dict[str, Any]] = []
     todo, num_sequences = [], 0
+    for info in infos:  # every name becomes a file name under `out`: refuse the whole build before writing any
+        safe_name(info.name, f"scene {info.token}: scene name (scene.json)")
+        if info.split is not None:
+            safe_name(info.split, f"scene {info.name}: split name")
     for info in shard_of(infos, shard):
         windows = scene_windows(info.name, info.num_frames, config.sequence.num_past, config.sequence.num_future)
         if info.split is None:

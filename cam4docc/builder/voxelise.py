@@ -123,6 +123,8 @@ def load_occupancy(path, occupancy_grid: geometry.VoxelGrid) -> tuple[np.ndarray
         raise OccupancyError(f"occupancy file {path}: not found") from None
     except (OSError, ValueError) as error:
         raise OccupancyError(f"occupancy file {path}: cannot read: {error}") from error
+    if array.dtype.kind not in "iuf":  # np.isfinite on strings or objects is a TypeError
+        raise OccupancyError(f"occupancy file {path}: expected numbers, got dtype {array.dtype}")
     if array.ndim != 2 or array.shape[1] not in (4, 7):
         raise OccupancyError(f"occupancy file {path}: expected N x 4 or N x 7 rows, got shape {array.shape}")
     if not np.all(np.isfinite(array)):

@@ -19,6 +19,7 @@ from cam4docc.data.config import DataConfig, DataError
 from cam4docc.data.images import apply_transform, choose_transform, load_image
 from cam4docc.data.targets import depth_image, downsample_flow, downsample_labels, read_lidar_points
 from cam4docc.geometry import invert_transform, transform_to_pose_vector
+from cam4docc.io.paths import safe_child
 from cam4docc.tasks import TASKS
 
 
@@ -120,7 +121,8 @@ class OccupancyDataset(torch.utils.data.Dataset):
                     )
                 transform = transforms[camera.channel]
                 image = self._cached(("image", camera.path),
-                                     lambda: load_image(self.dataroot / camera.path, (camera.height, camera.width)))
+                                     lambda: load_image(safe_child(self.dataroot, camera.path, f"{sequence_id}: camera file"),
+                                                        (camera.height, camera.width)))
                 frame_images.append(apply_transform(image, transform, self.config.mean, self.config.std))
                 frame_k.append(transform.intrinsic_matrix() @ np.asarray(camera.intrinsic, np.float64))
                 frame_e.append(np.asarray(camera.lidar_from_camera, np.float64))
@@ -171,7 +173,8 @@ class OccupancyDataset(torch.utils.data.Dataset):
         return [by_channel[c] for c in self.spec.cameras]
 
     def _depth(self, frame: io.FrameMeta, intrinsics: np.ndarray, lidar_from_camera: np.ndarray) -> torch.Tensor:
-        points = self._cached(("lidar", frame.lidar_path), lambda: read_lidar_points(self.dataroot / frame.lidar_path))
+        points = self._cached(("lidar", frame.lidar_path), lambda: read_lidar_points(
+            safe_child(self.dataroot, frame.lidar_path, f"sample {frame.sample_token}: LiDAR file")))
         maps = [
             depth_image(points, extrinsic, intrinsic, self.spec.image_size, self.config.min_depth)
             for intrinsic, extrinsic in zip(intrinsics, lidar_from_camera)

@@ -161,4 +161,8 @@ def read_lidar_points(path) -> np.ndarray:
         raise DataError(f"{path}: LIDAR_TOP point cloud not found (is data.dataroot right?)") from None
     if raw.size % 5:
         raise DataError(f"{path}: {raw.size} floats is not a multiple of 5 (x y z intensity ring)")
-    return raw.reshape(-1, 5)[:, :3]
+    points = raw.reshape(-1, 5)[:, :3]
+    bad = int(np.sum(~np.isfinite(points).all(axis=1)))
+    if bad:  # NaN points would project nowhere and leave a silent, empty depth target
+        raise DataError(f"{path}: {bad} of {len(points)} LiDAR points are not finite")
+    return points

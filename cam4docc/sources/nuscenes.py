@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -53,12 +54,18 @@ def read_splits_file(path: str | os.PathLike) -> dict[str, list[str]]:
     """``splits.json`` {"train": [scene names], "val": [...]} -> dict; SourceError naming the file."""
     try:
         data = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise SourceError(f"{path}: broken JSON: {error}") from error
     if not isinstance(data, dict) or not all(
         isinstance(v, list) and all(isinstance(n, str) for n in v) for v in data.values()
     ):
         raise SourceError(f"{path}: expected {{split: [scene names]}}")
+    seen: dict[str, str] = {}
+    for split, names in data.items():
+        for name in names:
+            if seen.setdefault(name, split) != split:  # the synthetic one-scene world lists its scene in both
+                warnings.warn(f"{path}: scene {name!r} is in both {seen[name]!r} and {split!r}; "
+                              f"it is built into {split!r} only", stacklevel=2)
     return {split: sorted(names) for split, names in data.items()}
 
 

@@ -5,6 +5,9 @@
 Writes per sequence the figure PNG (cameras, BEV and 3D views of t = 1..Nf, dark to light,
 red motion arrows), raw one-pixel-per-voxel BEV PNGs, optionally a GIF; and into DIR the
 resolved settings (``viz_config.yaml``) and a JSON list of what was written (``viz.json``).
+
+With ``--html OUT.html`` it writes instead one self-contained page, the interactive 4D viewer
+of the sequences (``cam4docc.viz.html``; docs/viz.md).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="task whose labels are drawn (default 1; 2-4 need fine labels)")
     parser.add_argument("--out", default="viz", help="output folder (default: ./viz)")
     parser.add_argument("--gif", action="store_true", help="also write an animated GIF of t = 0..Nf")
+    parser.add_argument("--html", metavar="OUT.html",
+                        help="write the interactive 4D viewer of the sequences to this one file instead of pictures")
     parser.add_argument("--no-cameras", action="store_true", help="leave the camera images out")
     parser.add_argument("--bev-range", type=float, default=defaults.bev_range, metavar="M",
                         help=f"BEV half-width in metres (default {defaults.bev_range})")
@@ -56,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--bev-range, --crop-3d and --dpi must be positive")
     if args.pred is not None and not Path(args.pred).is_dir():
         raise UserError(f"--pred {args.pred}: not a folder")
+    if args.html:
+        return _write_viewer(args)
     config = dataclasses.replace(
         VizConfig(), task=args.task, bev_range=args.bev_range, crop_3d=args.crop_3d, min_motion=args.min_motion,
         dpi=args.dpi, cameras=not args.no_cameras, gif=args.gif,
@@ -70,4 +77,14 @@ def run(args: argparse.Namespace) -> int:
     for files in written.values():
         for path in files.values():
             print(path)
+    return 0
+
+
+def _write_viewer(args: argparse.Namespace) -> int:
+    """``--html``: the viewer of every ``--sequence``, beside the ``--pred`` forecast when given."""
+    from cam4docc.viz.html import ViewerConfig, write_html
+
+    config = dataclasses.replace(ViewerConfig(), task=args.task, min_motion=args.min_motion, cameras=not args.no_cameras)
+    forecasts = {Path(args.pred).name: args.pred} if args.pred else {}
+    print(write_html(args.data, args.sequence, args.html, forecasts=forecasts, config=config))
     return 0

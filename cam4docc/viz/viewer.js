@@ -41,9 +41,10 @@
     return cubes.decoded;
   }
 
-  // The cubes frame t shows: centres x, y, z and their values (Float32Array each).
+  // The cubes frame t shows: centres x, y, z and their values (Float32Array each), kept once made.
   function frameCubes(cubes, grid, t) {
     const d = decodeCubes(cubes, grid);
+    if (d[t]) return d[t];
     const picked = [];
     const row = t * d.rowBytes;
     for (let i = 0; i < d.n; i++) if ((d.shown[row + (i >> 3)] >> (7 - (i & 7))) & 1) picked.push(i);
@@ -53,7 +54,7 @@
       out.x[j] = d.centres[0][i]; out.y[j] = d.centres[1][i]; out.z[j] = d.centres[2][i];
       out.values[j] = d.values ? d.values[i] : 0;
     });
-    return out;
+    return (d[t] = out);
   }
 
   // A marker size in pixels at which neighbouring cubes about touch in the initial view.

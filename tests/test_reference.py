@@ -176,3 +176,57 @@ def test_end_to_end_synthetic_constant_velocity_world(constant_velocity_world, t
     predict_reference(tmp_path / "built", tmp_path / "static", "static-oracle", 1, split="val", progress=False)
     static = evaluate(tmp_path / "built", tmp_path / "static", 1, split="val", progress=False)
     assert static["IoU_c"]["GMO"] == pytest.approx(100.0) and static["IoU_f"]["GMO"] < 90.0
+
+
+def coarse_config(factor: int, rule: str = "occupied"):
+    from cam4docc.engine.config import load_experiment
+
+    return load_experiment("tiny", [f"model.voxel_factor={factor}", f"data.block_rule={rule}"])
+
+
+def test_coarse_oracle_at_the_label_grid_is_the_ground_truth(tmp_path):
+    write_root(tmp_path / "gt", AGENTS)
+    predict_reference(tmp_path / "gt", tmp_path / "pred", "coarse-oracle", 3, progress=False, config=coarse_config(1))
+    result = evaluate(tmp_path / "gt", tmp_path / "pred", 3, vpq=True, progress=False)
+    for name in ("GMO", "GSO"):
+        assert result["IoU_c"][name] == pytest.approx(100.0) and result["IoU_f"][name] == pytest.approx(100.0)
+    assert result["motion_gain"]["GMO"] > 1.0  # the ground truth moves
+    assert json.loads((tmp_path / "pred" / "reference.json").read_text())["voxel_factor"] == 1
+
+
+@pytest.mark.parametrize("rule", ["occupied", "majority"])
+def test_coarse_oracle_is_the_block_targets_upsampled(tmp_path, rule):
+    from cam4docc.data.targets import downsample_labels
+    from cam4docc.engine.reference import coarse_targets
+
+    write_root(tmp_path / "gt", AGENTS)
+    labels = io.SequenceLabels(tmp_path / "gt", "scene-0001_0002")
+    config = coarse_config(2, rule)
+    scores, flow = coarse_targets(labels, 1, config)
+    blocks = downsample_labels(labels.sparse_labels(1), GRID, 2, rule)
+    assert scores.shape == (NF + 1, 2, 40, 40, 5) and flow.shape == (NF + 1, 3, 40, 40, 5)
+    np.testing.assert_array_equal(scores.argmax(1), np.where(blocks == io.GMO, 1, 0))  # IGNORE blocks: free
+    np.testing.assert_array_equal(scores.sum(1), 1.0)
+    assert np.abs(flow[1][:, blocks[1] == io.GMO]).max() > 0  # the moving agents' flow, model-voxel units
+    predict_reference(tmp_path / "gt", tmp_path / "pred", "coarse-oracle", 1, progress=False, config=config)
+    result = evaluate(tmp_path / "gt", tmp_path / "pred", 1, vpq=True, progress=False)
+    assert 20.0 < result["IoU_c"]["GMO"] < 100.0 and 20.0 < result["IoU_f"]["GMO"] < 100.0
+    stored = io.read_prediction(tmp_path / "pred", "scene-0001_0002")
+    gmo = np.pad(blocks[0] == io.GMO, 1)
+    interior = [b for b in np.argwhere(gmo[1:-1, 1:-1, 1:-1]) if gmo[tuple(slice(i, i + 3) for i in b)].all()]
+    assert interior  # blocks whose 26 neighbours are GMO too: all their voxels upsample to GMO
+    for block in interior:
+        assert np.all(stored["occupancy"][0][tuple(slice(2 * i, 2 * i + 2) for i in block)] == io.GMO)
+    assert stored["instances"][stored["occupancy"] == io.GMO].min() > 0  # instances tracked from the flow
+
+
+def test_coarse_oracle_needs_the_grid_preset(tmp_path, capsys):
+    from cam4docc.cli import main
+
+    write_root(tmp_path / "gt", AGENTS[:1])
+    with pytest.raises(ReferenceError, match="--config"):
+        predict_reference(tmp_path / "gt", tmp_path / "pred", "coarse-oracle", 1)
+    argv = ["predict", "--reference", "coarse-oracle", "--data", str(tmp_path / "gt"), "--out", str(tmp_path / "pred")]
+    assert main(argv) == 2 and "--config" in capsys.readouterr().err
+    assert main(argv + ["--config", "tiny", "model.voxel_factor=2"]) == 0
+    assert json.loads((tmp_path / "pred" / "reference.json").read_text())["voxel_factor"] == 2

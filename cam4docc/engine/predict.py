@@ -46,15 +46,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-flow", action="store_true", help="store occupancy only")
     parser.add_argument("--max-sequences", type=int, default=None, help="forecast only the first N sequences")
     parser.add_argument("--chunk-size", type=int, default=32, help="x-slab size of the full-grid upsampling")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the forecasts already in --out (by default a folder of another writer is refused)")
+    parser.add_argument("--allow-partial", action="store_true",
+                        help="accept a built root whose build did not finish or skipped sequences")
     # model.* / data.*: the --config of --reference coarse-oracle
     add_overrides(parser, ("instances", "model", "data"), "instances.min_mass=5 instances.window=3")
     add_override_renames(parser, ("--instances",), "instances.min_mass=5")
+
+
+def writer_of(ckpt: str | None = None, reference: str | None = None, task: int | None = None) -> dict[str, Any]:
+    """The writer record of a prediction folder (``io.predictions.claim_folder``)."""
+    if ckpt is not None:
+        return {"method": "checkpoint", "checkpoint": str(Path(ckpt).resolve())}
+    return {"method": "reference", "reference": reference, "task": task}
+
+
+def check_inputs(args: argparse.Namespace) -> None:
+    """Refuse, before any work: --ckpt with --reference, an unfinished build, a split the root
+    lacks, an --out folder that holds another writer's forecasts (unless --overwrite)."""
+    from cam4docc.errors import UserError
+    from cam4docc.io.build_check import check_complete_build
+
+    if args.ckpt and args.reference:
+        raise UserError("give --ckpt or --reference, not both (a reference forecast uses no checkpoint)")
+    check_complete_build(args.data, allow_partial=args.allow_partial)
+    split = io.paths.safe_name(args.split, "--split")
+    if not (Path(args.data) / split).is_dir() or not io.list_sequences(args.data, split):
+        splits = sorted(p.name for p in Path(args.data).iterdir() if p.is_dir())
+        raise UserError(f"--split {args.split!r}: {args.data} has no sequences in it (splits: {', '.join(splits)})")
+    writer = writer_of(args.ckpt, args.reference, args.task) if args.ckpt or args.reference else None
+    if writer:
+        io.predictions.claim_folder(args.out, writer, overwrite=args.overwrite)
 
 
 def run(args: argparse.Namespace) -> int:
     from cam4docc.errors import UserError
 
     if args.reference:
+        check_inputs(args)
         from cam4docc.engine.reference import predict_reference
 
         try:
@@ -66,12 +96,13 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.ckpt:
         raise UserError("give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity")
+    instance_config = load_section(InstanceConfig, None, "instances", args.overrides)
+    check_inputs(args)
     try:
         result = predict(
             args.ckpt, args.data, args.out, split=args.split, device=args.device, batch_size=args.batch_size,
             workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
-            max_sequences=args.max_sequences, chunk_size=args.chunk_size,
-            instance_config=load_section(InstanceConfig, None, "instances", args.overrides),
+            max_sequences=args.max_sequences, chunk_size=args.chunk_size, instance_config=instance_config,
         )
     except ValueError as error:  # DataError and friends from the data layer
         raise UserError(str(error)) from error
@@ -171,8 +202,7 @@ def predict(
         raise ValueError(
             f"{data_root}: grid {index.grid} differs from the checkpoint's model grid {config.model.grid}"
         )
-    out_path = Path(out)
-    out_path.mkdir(parents=True, exist_ok=True)
+    out_path = io.predictions.claim_folder(out, writer_of(ckpt))  # refused when another writer's files are there
     save_config(config, out_path / "config.yaml")
     started = time.time()
     count = 0

@@ -1,6 +1,8 @@
-"""Is a built root complete? ``cam4docc build`` writes ``build_summary.json`` (one per shard:
-``build_summary_shard{i}of{n}.json``) only when it ran to the end; a build that stopped on an
-error leaves none, and one run with ``--skip-bad`` lists the sequences it could not build."""
+"""Is a built root complete? ``cam4docc build`` writes ``build_config.yaml`` when it starts and
+``build_summary.json`` (one per shard: ``build_summary_shard{i}of{n}.json``) only when it ran to
+the end; a build that stopped on an error leaves no summary, and one run with ``--skip-bad``
+lists the sequences it could not build. A root written by other code (``io.write_sequence``,
+no ``build_config.yaml``) is taken as it is."""
 
 from __future__ import annotations
 
@@ -25,10 +27,10 @@ def _failed(path: Path) -> int:
 
 
 def check_complete_build(root: str | os.PathLike, allow_partial: bool = False) -> None:
-    """LabelFormatError unless ``root`` holds a finished build without failed sequences (all
-    shards of a sharded build); ``allow_partial`` accepts any root with an index on purpose."""
+    """LabelFormatError unless the build of ``root`` finished without failed sequences (all
+    shards of a sharded build); ``allow_partial`` accepts an unfinished one on purpose."""
     root = Path(root)
-    if allow_partial:
+    if allow_partial or not (root / "build_config.yaml").is_file():
         return
     advice = "finish it (run the same cam4docc build again), or pass --allow-partial to use it as it is"
     summaries = [root / SUMMARY] if (root / SUMMARY).is_file() else []
@@ -37,7 +39,7 @@ def check_complete_build(root: str | os.PathLike, allow_partial: bool = False) -
         shards = {(int(m[1]), int(m[2])) for m in map(_SHARD.fullmatch, names) if m}
         counts = {count for _, count in shards}
         if len(counts) != 1 or {index for index, _ in shards} != set(range(max(counts))):
-            raise LabelFormatError(f"{root}: no {SUMMARY}, so the build did not finish (or this is no built root); "
+            raise LabelFormatError(f"{root}: no {SUMMARY}, so its build did not finish; "
                                    f"{advice}")
         summaries = [root / f"build_summary_shard{index}of{count}.json" for index, count in sorted(shards)]
     failed = sum(_failed(path) for path in summaries)

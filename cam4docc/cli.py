@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("cam4docc.engine.eval_cli", "score forecasts against built labels: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ"),
     "ocfnet-star": ("cam4docc.instances.ocfnet_star", "combine OCFNet occupancy with PowerBEV-3D flow (OCFNet*) and predict instances"),
     "viz": ("cam4docc.viz.cli", "draw BEV / 3D pictures and GIFs of labels and forecasts"),
-    "demo": ("cam4docc.demo", "the whole benchmark end to end on a synthetic world: build, train, predict, eval, tables, figures"),
+    "demo": ("cam4docc.demo.cli", "the whole benchmark end to end on a synthetic world: build, train, predict, eval, tables, figures"),
     "profile": ("cam4docc.engine.profile", "count a model preset's parameters and FLOPs (vs the paper); time a training step"),
 }
 
@@ -36,7 +36,9 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from cam4docc.geometry import GeometryError
     from cam4docc.io.labels import LabelFormatError
 
-    return (UserError, ConfigError, GeometryError, LabelFormatError, FileNotFoundError, FileExistsError)
+    # PermissionError & co. name their file: "[Errno 13] Permission denied: 'out/index.json'"
+    return (UserError, ConfigError, GeometryError, LabelFormatError, FileNotFoundError, FileExistsError,
+            PermissionError, IsADirectoryError, NotADirectoryError)
 
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:

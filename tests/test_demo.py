@@ -3,39 +3,42 @@ from pathlib import Path
 
 import pytest
 
-from cam4docc import demo
 from cam4docc.cli import main
+from cam4docc.demo.methods import BUILTIN_METHODS, DEFAULT_METHOD_KEYS, NOT_DEFAULT, learned_methods, training_tasks
+from cam4docc.demo.pipeline import reference_kinds
+from cam4docc.demo.report import demo_tables
+from cam4docc.errors import UserError
 
 
 def test_training_plan_shares_models_per_gmo_label_kind():
-    assert demo.training_tasks((1, 2, 3, 4), has_fine=True, per_task=False) == {3: [1, 3], 4: [2, 4]}
-    assert demo.training_tasks((1, 2, 3, 4), has_fine=True, per_task=True) == {1: [1], 2: [2], 3: [3], 4: [4]}
-    assert demo.training_tasks((1, 2), has_fine=True, per_task=False) == {1: [1], 2: [2]}
-    assert demo.training_tasks((1, 3, 4), has_fine=False, per_task=False) == {1: [1]}  # boxes only: task 1
+    assert training_tasks((1, 2, 3, 4), has_fine=True, per_task=False) == {3: [1, 3], 4: [2, 4]}
+    assert training_tasks((1, 2, 3, 4), has_fine=True, per_task=True) == {1: [1], 2: [2], 3: [3], 4: [4]}
+    assert training_tasks((1, 2), has_fine=True, per_task=False) == {1: [1], 2: [2]}
+    assert training_tasks((1, 3, 4), has_fine=False, per_task=False) == {1: [1]}  # boxes only: task 1
 
 
 def test_the_paper_methods_are_built_in_and_the_costly_ones_are_left_out_with_a_reason():
     from cam4docc.engine.config import load_experiment
 
-    methods = demo.learned_methods()
+    methods = learned_methods()
     assert [m.name for m in methods] == ["OCFNet-dagger", "PowerBEV-3D", "OpenOccupancy-C (static world)"]
     assert [m.name for m in methods if m.vpq] == ["OCFNet-dagger", "PowerBEV-3D"]
     assert [m.key for m in methods if m.gmo_only] == ["powerbev3d"]
     assert [m.name for m in methods if not m.flow] == ["OpenOccupancy-C (static world)"]  # zero flow: no instances
     for key in ("spc", "ocfnet"):
-        assert key not in demo.DEFAULT_METHOD_KEYS and demo.NOT_DEFAULT[key]
-    everything = demo.learned_methods(tuple(m.key for m in demo.BUILTIN_METHODS))
+        assert key not in DEFAULT_METHOD_KEYS and NOT_DEFAULT[key]
+    everything = learned_methods(tuple(m.key for m in BUILTIN_METHODS))
     assert [m.name for m in everything] == ["OCFNet-dagger", "PowerBEV-3D", "OCFNet (1/6 data)",
                                             "OpenOccupancy-C (static world)", "SPC"]
-    for method in demo.BUILTIN_METHODS:  # every preset and stage override resolves
+    for method in BUILTIN_METHODS:  # every preset and stage override resolves
         for stage in method.stages or ((),):
             experiment = load_experiment(method.preset, list(method.overrides) + list(stage))
             assert experiment.model.name in ("ocfnet", "powerbev3d", "static_world", "spc")
     assert load_experiment("tiny", ["data.subset_fraction=0.1667"]).data.subset_fraction == pytest.approx(1 / 6, abs=1e-3)
-    assert [m.name for m in demo.learned_methods(("spc", "ocfnet-dagger"))] == ["OCFNet-dagger", "SPC"]
-    with pytest.raises(demo.UserError, match="unknown"):
-        demo.learned_methods(("ocfnet-tiny",))
-    assert set(demo.reference_kinds()) == {"static-oracle", "constant-velocity"}
+    assert [m.name for m in learned_methods(("spc", "ocfnet-dagger"))] == ["OCFNet-dagger", "SPC"]
+    with pytest.raises(UserError, match="unknown"):
+        learned_methods(("ocfnet-tiny",))
+    assert set(reference_kinds()) == {"static-oracle", "constant-velocity"}
 
 
 def test_ocfnet_star_appears_only_in_the_instance_table():
@@ -46,7 +49,7 @@ def test_ocfnet_star_appears_only_in_the_instance_table():
 
     results = {"PowerBEV-3D": {1: result(1, 10.0, 5.0)}, "OCFNet-dagger": {1: result(1, 20.0, 6.0)},
                "OCFNet*": {1: result(1, 20.0, 7.0)}, "OpenOccupancy-C (static world)": {1: result(1, 3.0)}}
-    tables = demo.demo_tables(results, instance_only={"OCFNet*"})
+    tables = demo_tables(results, instance_only={"OCFNet*"})
     occupancy, instance = tables.split("3D instance prediction")
     assert "OCFNet*" not in occupancy and "| OCFNet*" in instance and "7.00" in instance
     assert "OpenOccupancy-C" in occupancy and "OpenOccupancy-C" not in instance
@@ -106,7 +109,7 @@ def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_pa
 
     root = tmp_path / "built"
     write_root(root)
-    for kind in demo.reference_kinds():
+    for kind in reference_kinds():
         for own, shared in ((1, 3), (2, 4)):
             predict_reference(root, tmp_path / kind / str(own), kind, own, progress=False)
             predict_reference(root, tmp_path / kind / str(shared), kind, shared, progress=False)
@@ -119,7 +122,7 @@ def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_pa
 
 
 def test_every_method_gets_the_same_steps_and_the_last_runs_are_dropped_first():
-    from cam4docc.demo_budget import RunCost, equal_steps
+    from cam4docc.demo.budget import RunCost, equal_steps
 
     runs = [RunCost(1, 1.5, 10.0), RunCost(1, 0.5, 10.0)]
     # 2 set-ups of 15 s + 2 forecasts of 10 s, then (1.5 + 0.5) s per common step

@@ -16,23 +16,18 @@ last runs in priority order are left out (and reported) until the rest fit.
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 from typing import Sequence
 
-#: Seconds of a real training step per second of a timed synthetic one (measured on a 2-core
-#: machine with the data cache on: OCFNet tiny 1.42 / 1.06 s, static world 0.48 / 0.31 s; other
-#: runs on the same VM gave 0.65-1.3, so the demo re-admits left-out runs when the pace allows).
+# Measured on the demo world (docs/demo.md, "The budget's constants").
+#: Seconds of a real training step per second of a timed synthetic one (data loading, bookkeeping).
 DATA_STEP_OVERHEAD = 1.4
 #: Steps timed per method (after one warm-up step).
 TIMED_STEPS = 3
-#: Fewer steps than this is no training: runs are dropped instead. Measured on the demo world with
-#: BatchNorm: the tiny 3-class OCFNet forecast no GMO at all after 46-80 steps, and GMO IoU_f
-#: 7.4-8.8 after 111-131; with instance norm (the tiny preset now), task 1 from the task-3 model:
-#: OCFNet 1.0 after 60 steps and 8.9 after 100, the static world 9.8 and 7.6 (it learns its one
-#: frame sooner, so fewer steps would favour it).
+#: Fewer steps than this is no training (the tiny OCFNet forecasts no GMO yet): runs are dropped instead.
 MIN_STEPS = 100
-#: Seconds a training call spends outside its steps, until measured (set-up, first epoch's reads,
-#: last checkpoint; measured 5-15 s for the tiny presets on the demo world).
+#: Seconds a training call spends outside its steps (set-up, first epoch's reads, last checkpoint).
 SETUP_SECONDS = 15.0
 
 
@@ -70,6 +65,22 @@ def time_training_step(preset: str, overrides: Sequence[str], built: Path, threa
     from cam4docc.engine.train import adopt_built_grid
 
     config = adopt_built_grid(load_experiment(preset, list(overrides)), built)
-    # the mean of 3 steps after the warm-up: one step alone measured up to 2 x too slow
+    # the mean of several steps after the warm-up: one step alone is noisy
     measured = measure_train_step(config.model, threads=threads or None, steps=TIMED_STEPS)
     return measured["seconds_wall"] * DATA_STEP_OVERHEAD
+
+
+class Clock:
+    """Wall-clock budget of the run, and its log lines."""
+
+    def __init__(self, minutes: float):
+        self.start, self.total = time.monotonic(), minutes * 60.0
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.start
+
+    def left(self) -> float:
+        return self.total - self.elapsed()
+
+    def say(self, message: str) -> None:
+        print(f"[demo {self.elapsed() / 60:5.1f} min] {message}", flush=True)

@@ -1,17 +1,17 @@
-"""The learned methods of ``cam4docc demo`` (the paper's rows) and its tables.
+"""The learned methods of ``cam4docc demo`` (the paper's rows) and which runs train them.
 
 ``BUILTIN_METHODS``: OCFNet-dagger (all training sequences), OCFNet (a uniform 1/6 of them),
-the static world (OpenOccupancy-C), PowerBEV-3D (GMO tasks only) and SPC (4 training stages);
-``demo_tables``: tasks 1-4, per horizon and 3D instance prediction, OCFNet* in the last only.
+the static world (OpenOccupancy-C), PowerBEV-3D (GMO tasks only) and SPC (4 training stages).
+A new row is one more ``Method`` here.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any, Callable
 
 from cam4docc.errors import UserError
+from cam4docc.tasks import TASKS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -19,7 +19,7 @@ class Method:
     """A learned method of the demo: its table row, experiment preset and how it is run.
 
     ``overrides``: dotted config overrides of every training run. ``gmo_only``: trained and
-    scored on the GMO-only tasks (``tasks.GMO_ONLY_TASKS``) only, as the paper does for PowerBEV-3D. ``stages``:
+    scored on the GMO-only tasks only, as the paper does for PowerBEV-3D. ``stages``:
     override sets of training stages run in order, each from the previous stage's checkpoint
     (``model.spc.init_from``), sharing the method's time slot; empty = one run. ``flow``:
     forecast flow (and 3D instances). ``vpq``: a row of the instance-prediction table."""
@@ -39,12 +39,12 @@ class Method:
 #: needs first, so a tight budget drops the others.
 BUILTIN_METHODS = (
     Method("ocfnet-dagger", "OCFNet-dagger", "tiny", vpq=True),
-    Method("powerbev3d", "PowerBEV-3D", "baselines/powerbev3d", gmo_only=True, vpq=True),
+    Method("powerbev3d", "PowerBEV-3D", "powerbev3d", gmo_only=True, vpq=True),
     # repeat: epochs as long as OCFNet-dagger's, so per-epoch work (precise BN, checkpoint) costs the same
     Method("ocfnet", "OCFNet (1/6 data)", "tiny", ("data.subset_fraction=0.1667", "data.repeat=6"), vpq=True),
     # no flow (its flow is zero by definition), so no instances: it is not a row of the VPQ table
-    Method("static-world", "OpenOccupancy-C (static world)", "baselines/static_world", flow=False),
-    Method("spc", "SPC", "baselines/spc", flow=False, stages=(
+    Method("static-world", "OpenOccupancy-C (static world)", "static_world", flow=False),
+    Method("spc", "SPC", "spc", flow=False, stages=(
         ("model.spc.stage=depth",), ("model.spc.stage=forecast_range",),
         ("model.spc.stage=forecast_chamfer", "optim.lr=6e-4"), ("model.spc.stage=segment",),
     )),
@@ -55,10 +55,9 @@ DEFAULT_METHOD_KEYS = ("ocfnet-dagger", "powerbev3d", "static-world")
 NOT_DEFAULT = {
     "ocfnet": "left out of the default methods: on the demo world a 1/6 subset is 2 training sequences, and its "
               "runs cost as much as OCFNet-dagger's, so every method would train a third fewer steps in the default "
-              "budget (too few for OCFNet to leave 'all free' on 2 cores); add it with --methods ... ocfnet",
+              "budget; add it with --methods ... ocfnet",
     "spc": "left out of the default methods: it trains in 4 stages, i.e. 4 training runs per model, each "
-           "paying the set-up (measured on 2 cores, 1 step per stage: 78 s per model vs 25-35 s for a "
-           "one-stage method), which a fair share of the default budget cannot pay; add it with --methods ... spc",
+           "paying the set-up, which a fair share of the default budget cannot pay; add it with --methods ... spc",
 }
 #: Row order of the tables (the paper's), then OCFNet*, then the reference forecasters.
 TABLE_ORDER = ("OpenOccupancy-C (static world)", "SPC", "PowerBEV-3D", "OCFNet (1/6 data)", "OCFNet-dagger")
@@ -82,42 +81,38 @@ def subset_size(built: Path) -> int:
     return len(select_subset(io.list_sequences(built, "train"), 0.1667, "uniform"))
 
 
-def ocfnet_star(built: Path, folder: Path, learned: dict[str, dict[int, Path]], methods: list[Method],
-                record: dict[str, Any], log: Callable[[str], None] = print) -> dict[str, dict[int, Path]]:
-    """OCFNet* of task 1 from the OCFNet-dagger and PowerBEV-3D task-1 forecasts (the
-    supplementary's instance-prediction baseline), written to ``folder``: {OCFNET_STAR: {1: folder}},
-    or {} with the reason in ``record["not_run"]`` when either forecast is missing."""
-    keys = {m.key: m.name for m in methods}
-    if "ocfnet-dagger" not in keys and "powerbev3d" not in keys:
-        return {}
-    have = [keys.get(k) for k in ("ocfnet-dagger", "powerbev3d")]
-    if not all(name and 1 in learned.get(name, {}) for name in have):
-        record["not_run"][OCFNET_STAR] = "needs the task-1 forecasts of both OCFNet-dagger and PowerBEV-3D"
-        return {}
-    from cam4docc.instances.ocfnet_star import combine_ocfnet_star
-
-    log("  OCFNet*: OCFNet-dagger occupancy + PowerBEV-3D flow on their shared GMO voxels (task 1)")
-    try:
-        combined = combine_ocfnet_star(learned[have[0]][1], learned[have[1]][1], folder, data_root=built,
-                                       progress=False)
-    except ValueError as error:
-        record["not_run"][OCFNET_STAR] = f"{type(error).__name__}: {error}"
-        log(f"  OCFNet*: FAILED: {error}")
-        return {}
-    record["steps"]["ocfnet_star_s"] = combined["seconds"]
-    record["ocfnet_star"] = {k: combined[k] for k in ("sequences", "gmo_voxels", "voxels_with_powerbev_flow")}
-    return {OCFNET_STAR: {1: folder}}
+def training_tasks(tasks: tuple[int, ...], has_fine: bool, per_task: bool) -> dict[int, list[int]]:
+    """training task -> the tasks its model is scored on. Shared: a 3-class model (task 3 / 4)
+    also serves the GMO-only task of the same GMO labels (1 / 2)."""
+    tasks = tuple(t for t in tasks if has_fine or not TASKS[t].fine)
+    if per_task:
+        return {t: [t] for t in tasks}
+    plan: dict[int, list[int]] = {}
+    for gmo_only, with_gso in ((1, 3), (2, 4)):
+        group = [t for t in (gmo_only, with_gso) if t in tasks]
+        if group:
+            plan[max(group)] = group
+    return plan
 
 
-def demo_tables(results: dict[str, dict[int, Any]], instance_only: set[str]) -> str:
-    """The paper's tables: tasks 1-4 and the per-horizon table without the ``instance_only``
-    rows (OCFNet*: OCFNet-dagger's occupancy, so the same IoUs), then the VPQ table with them."""
-    from cam4docc.viz.tables import horizon_table, task_table, vpq_table
+@dataclasses.dataclass(frozen=True)
+class PlannedRun:
+    """One training run: ``method`` trained on ``task``, its forecast scored on ``scored``."""
 
-    occupancy = {name: per_task for name, per_task in results.items() if name not in instance_only}
-    tasks = sorted({task for per_task in occupancy.values() for task in per_task})
-    parts = [task_table(occupancy, task) for task in tasks]
-    parts.append(horizon_table(occupancy, tuple(tasks)))
-    vpq_tasks = sorted({t for per_task in results.values() for t, r in per_task.items() if "VPQ" in r})
-    parts += [vpq_table(results, t) for t in vpq_tasks]
-    return "\n\n".join(parts)
+    method: Method
+    task: int
+    scored: tuple[int, ...]
+
+
+def planned_runs(plan: dict[int, list[int]], methods: list[Method]) -> list[PlannedRun]:
+    """The runs of ``methods`` over the training ``plan`` in priority order: the first label
+    kind's runs (tasks 1 / 3) first, methods in order. A GMO-only method trains on the GMO-only
+    task of each label kind."""
+    runs = []
+    for task, scored in plan.items():
+        for method in methods:
+            if not method.gmo_only:
+                runs.append(PlannedRun(method, task, tuple(scored)))
+            elif gmo_tasks := [t for t in scored if TASKS[t].gmo_only]:
+                runs.append(PlannedRun(method, gmo_tasks[0], (gmo_tasks[0],)))
+    return runs

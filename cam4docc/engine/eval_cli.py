@@ -49,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, metavar="FILE", help="write the result (percent) and its config here")
     parser.add_argument("--workers", type=int, default=1, help="processes scoring sequences in parallel (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--allow-partial", action="store_true",
+                        help="accept a built root whose build did not finish or skipped sequences")
 
 
 def named_predictions(values: list[str]) -> dict[str, str] | None:
@@ -82,6 +84,12 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cam4docc.io.build_check import check_complete_build
+    from cam4docc.io.paths import check_writable
+
+    check_complete_build(args.data, allow_partial=args.allow_partial)
+    if args.json:
+        check_writable(args.json, "--json")
     named = named_predictions(args.pred)
     if named is not None:
         return run_methods(args, named)

@@ -63,6 +63,8 @@ class EvalConfig:
                 raise EvaluationError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if int(self.workers) < 1:
             raise EvaluationError(f"workers must be >= 1, got {self.workers!r}")
+        if not 0 <= self.iou_threshold < 1:
+            raise EvaluationError(f"the VPQ IoU threshold must be in [0, 1), got {self.iou_threshold!r}")
 
 
 def empty_prediction(shape: tuple[int, int, int], num_frames: int, with_instances: bool) -> io.SparseFrames:
@@ -154,6 +156,7 @@ def _check_inputs(data_root, pred_dir, config: EvalConfig) -> tuple[io.DatasetIn
     sequences = io.list_sequences(data_root, config.split)
     if not sequences:
         raise EvaluationError(f"{data_root}: no sequences{f' in split {config.split!r}' if config.split else ''}")
+    io.predictions.check_one_writer(pred_dir, sequences)  # a folder mixed from two methods is not one forecast
     return index, sequences
 
 

@@ -50,3 +50,16 @@ def safe_child(root: str | os.PathLike, name: object, what: str) -> Path:
     if problem:
         raise UnsafePathError(f"{what}: {name!r} {problem}; refusing a path outside {root}")
     return Path(root) / name
+
+
+def check_writable(path: str | os.PathLike, what: str) -> None:
+    """UserError unless a file can be created at ``path`` (checked before the work whose result
+    it will hold, so that the result is not lost): its nearest existing folder must be writable."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path}: is a folder, not a file")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"{what} {path}: cannot write in {folder}")

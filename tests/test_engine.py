@@ -262,6 +262,20 @@ def test_precise_batch_norm_averages_batch_statistics():
     assert recompute_batch_norm_statistics(nn.Linear(2, 2), batches, lambda b: None) == 0
 
 
+def test_precise_batch_norm_forwards_build_no_autograd_graph():
+    from cam4docc.engine.module import recompute_batch_norm_statistics
+
+    model = nn.Sequential(nn.Conv3d(2, 3, 1), nn.BatchNorm3d(3))
+    seen = []
+
+    def forward(batch):
+        output = model(batch)
+        seen.append((torch.is_grad_enabled(), output.requires_grad))
+
+    assert recompute_batch_norm_statistics(model, [torch.randn(2, 2, 4, 4, 3)] * 2, forward) == 2
+    assert seen == [(False, False)] * 2 and torch.is_grad_enabled()
+
+
 def test_forecast_to_grid_gives_metres_on_predicted_gmo_only():
     from cam4docc.engine.predict import forecast_to_grid
 

@@ -196,12 +196,12 @@ class OCFNetModule(L.LightningModule):
         self.skipped_batches = int(checkpoint.get(CHECKPOINT_KEY, {}).get("skipped_batches", 0))
 
 
-@torch.no_grad()
 def batch_norms(model: nn.Module) -> list[nn.Module]:
     """The BatchNorm layers of ``model`` that keep running statistics."""
     return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
 
 
+@torch.no_grad()  # statistics only: the forwards below build no autograd graph
 def recompute_batch_norm_statistics(model: nn.Module, batches, forward: Callable[[Any], Any]) -> int:
     """"Precise BN": replace every BatchNorm's running mean / variance by their plain average
     over ``batches`` (forwarded in train mode with the current weights). Returns the number of

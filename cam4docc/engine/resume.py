@@ -72,3 +72,20 @@ def checkpoint_callbacks(checkpoint_dir: str | Path, keep: int, every_n_steps: i
             dirpath=checkpoint_dir, save_top_k=0, save_last=True, every_n_train_steps=every_n_steps,
         ))
     return callbacks
+
+
+def check_resume_checkpoint(path: str | Path, module: L.LightningModule, task: int) -> None:
+    """ConfigError naming ``path`` unless it is a readable cam4docc checkpoint of ``task`` whose
+    tensors fit ``module`` (a truncated file or another task's would fail deep inside Lightning)."""
+    from cam4docc.config import ConfigError
+    from cam4docc.engine.module import load_checkpoint
+
+    saved, _, raw = load_checkpoint(path)
+    if saved.task != task:
+        raise ConfigError(f"--resume {path}: a checkpoint of task {saved.task}, this run trains task {task}")
+    expected = {name: tuple(value.shape) for name, value in module.state_dict().items()}
+    stored = {name: tuple(value.shape) for name, value in raw["state_dict"].items()}
+    for name in sorted(set(expected) | set(stored)):
+        if expected.get(name) != stored.get(name):
+            raise ConfigError(f"--resume {path}: its {name} has shape {stored.get(name)}, this run's model "
+                              f"{expected.get(name)} (resume with the config it was trained with)")

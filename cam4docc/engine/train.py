@@ -27,7 +27,7 @@ from cam4docc.arguments import add_data, add_overrides
 from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule, PreciseBatchNorm
-from cam4docc.engine.resume import checkpoint_callbacks
+from cam4docc.engine.resume import check_resume_checkpoint, checkpoint_callbacks
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -49,13 +49,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="run folder (default: runs/<config>-<time>)")
     parser.add_argument("--resume", nargs="?", const="last", default=None, metavar="CKPT",
                         help="continue from a checkpoint (no value: OUT/checkpoints/last.ckpt)")
+    parser.add_argument("--allow-partial", action="store_true",
+                        help="accept a built root whose build did not finish or skipped sequences")
     add_overrides(parser, [f.name for f in dataclasses.fields(ExperimentConfig)], "trainer.max_minutes=5")
 
 
 def run(args: argparse.Namespace) -> int:
     from cam4docc.errors import UserError
 
+    from cam4docc.io.build_check import check_complete_build
+
     config = load_experiment(args.config, args.overrides)
+    check_complete_build(args.data, allow_partial=args.allow_partial)
     out = Path(args.out) if args.out else Path("runs") / f"{Path(str(args.config)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         result = train(config, args.data, out, resume=args.resume)
@@ -125,6 +130,8 @@ def train(
         raise UserError(f"{data_root}: no sequences in split {config.data.train_split!r}")
     has_val = data.has_split(config.data.val_split) and config.trainer.limit_val_batches != 0
     module = OCFNetModule(config, model=model, loss=loss)
+    if ckpt_path is not None:
+        check_resume_checkpoint(ckpt_path, module, config.task)
     tc = config.trainer
     checkpoints = checkpoint_callbacks(checkpoint_dir, tc.keep, tc.checkpoint_every_n_steps,
                                        monitor="val/total" if has_val else None)

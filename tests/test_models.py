@@ -308,6 +308,33 @@ def test_pretrained_weights_load_from_a_local_file(tmp_path):
         TrunkFPNEncoder("mobilenet_v3_small", 8, 8, pretrained_path=str(tmp_path / "wrong.pth"))
 
 
+def test_pretrained_imagenet_reads_the_torch_cache_and_never_downloads_in_tests(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    import torchvision
+
+    from cam4docc.engine.config import load_experiment
+
+    def no_download(url, *args, **kwargs):
+        raise OSError(f"tests never download ({url})")
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    monkeypatch.setattr(torch.hub, "download_url_to_file", no_download)
+    weights = torchvision.models.MobileNet_V3_Small_Weights.IMAGENET1K_V1
+    with pytest.raises(PretrainedWeightsError, match="pretrained=imagenet: cannot fetch .*pretrained_path"):
+        TrunkFPNEncoder("mobilenet_v3_small", 8, 8, pretrained="imagenet")
+    source = torchvision.models.mobilenet_v3_small()  # stands in for the ImageNet file in the cache
+    cached = tmp_path / "hub" / "checkpoints" / Path(weights.url).name
+    cached.parent.mkdir(parents=True, exist_ok=True)  # torch.hub made it on the failed try
+    torch.save(source.state_dict(), cached)
+    encoder = TrunkFPNEncoder("mobilenet_v3_small", 8, 8, pretrained="imagenet")
+    torch.testing.assert_close(encoder.trunk.features[0][0].weight, source.features[0][0].weight)
+    assert load_experiment("paper").model.pretrained == "imagenet" and load_model_config("paper").pretrained is None
+    assert load_experiment("efficient").model.pretrained == "imagenet"
+    with pytest.raises(ConfigError, match="model.pretrained"):
+        load_model_config("tiny", ["model.pretrained=imagenet21k"])
+
+
 def test_ocfnet_under_bfloat16_autocast_keeps_geometry_in_float32():
     cfg = small_config()
     model = build_model(cfg)

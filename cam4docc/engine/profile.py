@@ -86,7 +86,7 @@ def count_model(cfg, batch_size: int = 1) -> dict[str, Any]:
 
     from cam4docc.models import build_model, expected_input_shapes
 
-    cfg = dataclasses.replace(cfg, pretrained_path=None)  # counting needs no weights
+    cfg = dataclasses.replace(cfg, pretrained_path=None, pretrained=None)  # counting needs no weights
     with torch.device("meta"):
         model = build_model(cfg)
         batch = {k: torch.empty(s) for k, s in expected_input_shapes(cfg, batch_size).items()}
@@ -183,7 +183,8 @@ def profile(cfg, batch_size: int = 1, train_step: bool | None = None, **step_opt
     report["parameters_vs_paper"] = counts["parameters"] / PAPER_PARAMETERS
     report["gmacs_vs_paper_gflops"] = counts["gmacs"] / (PAPER_GFLOPS * batch_size)
     paper_cfg = load_model_config("paper")
-    same = dataclasses.replace(cfg, pretrained_path=None) == dataclasses.replace(paper_cfg, pretrained_path=None)
+    unweighted = {"pretrained_path": None, "pretrained": None}
+    same = dataclasses.replace(cfg, **unweighted) == dataclasses.replace(paper_cfg, **unweighted)
     paper_preset = counts if same else count_model(paper_cfg, batch_size)
     report["gflops_vs_paper_preset"] = counts["gflops_torch"] / paper_preset["gflops_torch"]
     return report

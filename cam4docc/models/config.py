@@ -133,6 +133,9 @@ class ModelConfig:
     image_encoder: str = "resnet50_fpn"
     fpn_channels: int = 128  # per FPN level; the 4 levels are concatenated at feature_stride
     pretrained_path: str | None = None  # a local torchvision ResNet state dict (.pth)
+    # "imagenet": the trunk starts from torchvision's ImageNet weights (IMAGENET1K_V1, through its
+    # weights API: downloaded into the torch cache on first use); pretrained_path, if set, wins
+    pretrained: str | None = None
     # ---- lifting (LSS)
     depth_net: str = "bevdepth"
     depth_net_channels: int = 512
@@ -174,6 +177,8 @@ class ModelConfig:
             fail("image_size", f"{list(self.image_size)} must be positive multiples of feature_stride {self.feature_stride}")
         if not self.cameras:
             fail("cameras", "at least one camera is needed")
+        if self.pretrained not in (None, "imagenet"):
+            fail("pretrained", f"must be imagenet or null, got {self.pretrained!r}")
         if self.num_past < 0 or self.num_future < 0:
             fail("num_past", f"num_past and num_future must be >= 0, got {self.num_past}, {self.num_future}")
         if self.num_classes < 2:

@@ -31,8 +31,8 @@ _MOBILENET_LEVEL_ENDS = (2, 4, 9, 13)
 
 
 class PretrainedWeightsError(ConfigError):
-    """``pretrained_path`` is missing, unreadable or does not fit the trunk (a ValueError, printed
-    by the CLI as one line)."""
+    """``pretrained_path`` is missing, unreadable or does not fit the trunk, or the ImageNet weights of
+    ``pretrained: imagenet`` cannot be fetched (a ValueError, printed by the CLI as one line)."""
 
 
 def load_trunk_weights(trunk: nn.Module, path: str | os.PathLike) -> None:
@@ -40,23 +40,41 @@ def load_trunk_weights(trunk: nn.Module, path: str | os.PathLike) -> None:
 
     The classifier (``fc.*``, ``classifier.*``) is ignored; any other missing or extra key is an error naming the
     file. Nothing is ever downloaded."""
-    state = load_weights_file(path, "pretrained_path", PretrainedWeightsError)
+    load_trunk_state(trunk, load_weights_file(path, "pretrained_path", PretrainedWeightsError), f"pretrained_path {path}")
+
+
+def imagenet_state_dict(trunk_name: str) -> dict[str, torch.Tensor]:
+    """torchvision's ImageNet weights of ``trunk_name`` (``IMAGENET1K_V1``, the weights of the paper's
+    era) through its weights API: read from the torch cache (``$TORCH_HOME/hub/checkpoints``),
+    downloaded there on first use."""
+    weights = torchvision.models.get_model_weights(trunk_name)["IMAGENET1K_V1"]
+    try:
+        return weights.get_state_dict(progress=True, check_hash=True)
+    except (OSError, RuntimeError) as error:  # no network, a truncated file, ...
+        raise PretrainedWeightsError(
+            f"model.pretrained=imagenet: cannot fetch {weights.url} ({error}); download it once and set "
+            "model.pretrained_path to the file"
+        ) from error
+
+
+def load_trunk_state(trunk: nn.Module, state, source: str) -> None:
+    """Load a torchvision state dict ``state`` (possibly wrapped in ``state_dict`` / ``model``, keys
+    possibly prefixed ``module.``) into ``trunk``, ignoring the classifier; ``source`` names it in errors."""
     for wrapper in ("state_dict", "model"):
         if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
             state = state[wrapper]
     if not isinstance(state, dict):
-        raise PretrainedWeightsError(f"pretrained_path {path}: expected a state dict, got {type(state).__name__}")
+        raise PretrainedWeightsError(f"{source}: expected a state dict, got {type(state).__name__}")
     heads = ("fc.", "classifier.")
     state = {k.removeprefix("module."): v for k, v in state.items() if not k.removeprefix("module.").startswith(heads)}
     try:
         result = trunk.load_state_dict(state, strict=False)
     except RuntimeError as error:  # tensor shapes differ: weights of another trunk
-        raise PretrainedWeightsError(f"pretrained_path {path}: does not fit the trunk: {error}") from error
+        raise PretrainedWeightsError(f"{source}: does not fit the trunk: {error}") from error
     missing = [k for k in result.missing_keys if not k.startswith(heads)]
     if missing or result.unexpected_keys:
         raise PretrainedWeightsError(
-            f"pretrained_path {path}: does not fit the trunk (missing {missing[:3]}..., "
-            f"unexpected {result.unexpected_keys[:3]}...)"
+            f"{source}: does not fit the trunk (missing {missing[:3]}..., unexpected {result.unexpected_keys[:3]}...)"
         )
 
 
@@ -65,12 +83,15 @@ class TrunkFPNEncoder(nn.Module):
     (``s`` = feature_stride): torchvision trunk levels at strides 4..32 -> FPN -> each level
     resampled to stride s (area average when finer, bilinear when coarser) -> concatenated."""
 
-    def __init__(self, trunk_name: str, fpn_channels: int, feature_stride: int, pretrained_path: str | None = None):
+    def __init__(self, trunk_name: str, fpn_channels: int, feature_stride: int, pretrained_path: str | None = None,
+                 pretrained: str | None = None):
         super().__init__()
         constructor, in_channels = _TRUNKS[trunk_name]
         self.trunk = constructor(weights=None)
-        if pretrained_path:
+        if pretrained_path:  # a local file wins: nothing is downloaded
             load_trunk_weights(self.trunk, pretrained_path)
+        elif pretrained == "imagenet":
+            load_trunk_state(self.trunk, imagenet_state_dict(trunk_name), "model.pretrained=imagenet")
         # classification heads: unused
         if trunk_name.startswith("resnet"):
             del self.trunk.fc, self.trunk.avgpool
@@ -109,7 +130,7 @@ class TrunkFPNEncoder(nn.Module):
 def _register(trunk_name: str) -> None:
     @IMAGE_ENCODERS.register(f"{trunk_name}_fpn")
     def build(cfg: ModelConfig) -> TrunkFPNEncoder:
-        return TrunkFPNEncoder(trunk_name, cfg.fpn_channels, cfg.feature_stride, cfg.pretrained_path)
+        return TrunkFPNEncoder(trunk_name, cfg.fpn_channels, cfg.feature_stride, cfg.pretrained_path, cfg.pretrained)
 
 
 for _name in _TRUNKS:

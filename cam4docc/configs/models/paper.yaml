@@ -18,6 +18,9 @@ model:
   image_encoder: resnet50_fpn
   fpn_channels: 128
   pretrained_path: null   # e.g. a local torchvision resnet50-11ad3fa6.pth; never downloaded
+  # The architecture presets start from random weights (profiling, tests); the training presets
+  # ocfnet/paper and ocfnet/efficient set `pretrained: imagenet` (the paper's ImageNet start).
+  pretrained: null
   depth_net: bevdepth
   depth_net_channels: 512
   depth_net_blocks: 3

@@ -2,6 +2,10 @@
 # FLOPs) trained with the paper's recipe (the same sections as paper.yaml).
 base: ../models/efficient.yaml
 task: 1
+model:
+  # the ResNet-18 trunk starts from torchvision's ImageNet weights, as the paper's ResNet-50 does (downloaded into
+  # the torch cache on first use; model.pretrained_path=FILE reads a local copy instead)
+  pretrained: imagenet
 data:
   batch_size: 1
   workers: 6

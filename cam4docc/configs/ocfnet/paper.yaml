@@ -6,6 +6,10 @@
 # cosine schedule with a 500-step warm-up, resize jitter (-0.06, 0.11).
 base: ../models/paper.yaml
 task: 1
+model:
+  # the trunk starts from torchvision's ImageNet ResNet-50 weights, as the paper's does (downloaded into
+  # the torch cache on first use; model.pretrained_path=FILE reads a local copy instead)
+  pretrained: imagenet
 data:
   batch_size: 1          # per GPU: 8 GPUs give the paper's batch of 8
   workers: 6

@@ -2,8 +2,14 @@
 
 Layers (data flows one way, a lower layer never imports a higher one)::
 
-    errors, geometry, config, io  ->  sources, synthetic  ->  builder  ->  data  ->  models
-        ->  instances  ->  metrics  ->  engine  ->  viz  ->  cli
+    errors, tasks, versions, geometry, config, io  ->  sources, synthetic  ->  builder  ->  data
+        ->  models  ->  instances  ->  metrics  ->  engine  ->  viz  ->  cli
+
+Importing it checks that the installed torch and torchvision are a pair (``versions``).
 """
 
+from cam4docc.versions import check_torch_pair
+
 __version__ = "0.1.0"
+
+check_torch_pair()

@@ -7,6 +7,7 @@ The browser tests need playwright (the ``test`` extra) and a system Chromium (De
 import base64
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -156,6 +157,15 @@ def test_cli_rejects_an_unknown_sequence(built, tmp_path, capsys):
     assert main(["viz", "--data", str(root), "--sequence", "nope", "--html", str(tmp_path / "x.html")]) != 0
     assert "nope" in capsys.readouterr().err
     assert not (tmp_path / "x.html").exists()
+
+
+def test_the_documented_python_example_runs(built, tmp_path, monkeypatch):
+    root, pred = built
+    (code,) = re.findall(r"```python\n(.*?)```", (Path(__file__).parents[1] / "docs" / "viz.md").read_text(), re.S)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code.replace('"built"', repr(str(root))).replace('"pred"', repr(str(pred)))
+                 .replace('"scene-0002_0002"', repr(SEQ)), "docs/viz.md", "exec"), {})
+    assert (tmp_path / "viewer.html").stat().st_size > 10**6
 
 
 # --------------------------------------------------------------------------- in the browser

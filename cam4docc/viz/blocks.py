@@ -18,7 +18,6 @@ from cam4docc.geometry import VoxelGrid
 
 #: Cube edges tried, in voxels, smallest first.
 CUBE_SIZES = (1, 2, 4, 8)
-_FACE_NEIGHBOURS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
 
 
 @dataclasses.dataclass
@@ -59,12 +58,13 @@ def surface(ids: np.ndarray, shape: np.ndarray) -> np.ndarray:
     if len(ids) == 0:
         return exposed
     index = np.stack(np.unravel_index(ids, tuple(shape)), axis=-1)
-    for offset in _FACE_NEIGHBOURS:
-        neighbour = index + offset
-        inside = np.all((neighbour >= 0) & (neighbour < shape), axis=1)
-        flat = np.ravel_multi_index(tuple(np.where(inside[:, None], neighbour, 0).T), tuple(shape))
-        position = np.minimum(np.searchsorted(ids, flat), len(ids) - 1)
-        exposed |= ~(inside & (ids[position] == flat))
+    strides = (shape[1] * shape[2], shape[2], 1)
+    for axis in range(3):
+        for step in (1, -1):
+            inside = (index[:, axis] + step >= 0) & (index[:, axis] + step < shape[axis])
+            neighbour = ids + step * strides[axis]  # sorted like ids, so the search runs in order
+            position = np.minimum(np.searchsorted(ids, neighbour), len(ids) - 1)
+            exposed |= ~(inside & (ids[position] == neighbour))
     return exposed
 
 
@@ -79,6 +79,9 @@ def merge_frames(frames: list[np.ndarray], grid: VoxelGrid, budget: int,
         shape = -(-np.asarray(grid.shape) // size)
         per_frame = []
         for t, flat in enumerate(frames):
+            if t and values is None and np.array_equal(flat, frames[t - 1]):  # static GSO: the same again
+                per_frame.append(per_frame[-1])
+                continue
             ids, first = cube_ids(np.asarray(flat, dtype=np.int64), grid, size)
             keep = surface(ids, shape)
             per_frame.append((ids[keep], None if values is None else np.asarray(values[t])[first[keep]]))

@@ -103,7 +103,8 @@
       return {range: [g.lower[k], g.upper[k]], title: {text: name + " (m)"}, autorange: false,
               backgroundcolor: "#ffffff", showbackground: true, gridcolor: "#dddddd"};
     };
-    return {domain: {x: domain, y: [0, 1]}, xaxis: axis(0, "x"), yaxis: axis(1, "y"), zaxis: axis(2, "z"),
+    return {domain: {x: domain, y: [0, 1]}, xaxis: axis(0, "x"), yaxis: axis(1, "y"),
+            zaxis: Object.assign(axis(2, "z"), {nticks: 3}),
             aspectmode: "manual",
             aspectratio: {x: 1, y: (g.upper[1] - g.lower[1]) / ex, z: (2 * (g.upper[2] - g.lower[2])) / ex},
             camera: state.top ? TOP_CAMERA : SIDE_CAMERA};

@@ -82,6 +82,7 @@ def combine_ocfnet_star(
     with_flow: bool = True,
     device: str = "cpu",
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Write the OCFNet* forecast of every sequence to ``out_dir`` (with instance ids).
 
@@ -103,7 +104,12 @@ def combine_ocfnet_star(
     if not sequence_ids:
         raise CombineError(f"{ocfnet_dir}: no forecasts (<sequence_id>.npz)")
     instance_config = instance_config or InstanceConfig()
-    out.mkdir(parents=True, exist_ok=True)
+    if len({ocfnet_dir.resolve(), powerbev_dir.resolve(), out.resolve()}) < 3:
+        raise CombineError(f"--ocfnet {ocfnet_dir}, --powerbev {powerbev_dir} and --out {out} must be three folders")
+    for folder in (ocfnet_dir, powerbev_dir):  # each input is one method's forecast
+        io.predictions.check_one_writer(folder, list(sequence_ids))
+    writer = {"method": "ocfnet-star", "ocfnet": str(ocfnet_dir.resolve()), "powerbev": str(powerbev_dir.resolve())}
+    io.predictions.claim_folder(out, writer, overwrite=overwrite)
     started = time.time()
     gmo_voxels = replaced_voxels = 0
     for sequence_id in tqdm(sequence_ids, desc="OCFNet*", unit="seq", disable=not progress):
@@ -158,6 +164,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data(parser, help="built root the forecasts are on (for the grid)")
     parser.add_argument("--no-flow", action="store_true", help="store occupancy and instances only")
     parser.add_argument("--device", default="cpu", help="device of the instance association (cpu, cuda)")
+    parser.add_argument("--overwrite", action="store_true", help="delete the forecasts already in --out")
     add_overrides(parser, ("instances",), "instances.min_mass=5 instances.window=3")
     add_override_renames(parser, ("--instances",), "instances.min_mass=5")
 
@@ -168,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = combine_ocfnet_star(args.ocfnet, args.powerbev, args.out, data_root=args.data,
                                      instance_config=load_section(InstanceConfig, None, "instances", args.overrides),
-                                     with_flow=not args.no_flow, device=args.device)
+                                     with_flow=not args.no_flow, device=args.device, overwrite=args.overwrite)
     except ValueError as error:
         raise UserError(str(error)) from error
     share = result["voxels_with_powerbev_flow"] / max(result["gmo_voxels"], 1)

@@ -81,6 +81,9 @@ def write_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str, predi
         values["instance"] = prediction.values["instance"].astype(np.int32)
     if "flow" in prediction.values:
         values["flow"] = prediction.values["flow"].astype(np.float32).reshape(-1, 3)
+        if not np.all(np.isfinite(values["flow"])):
+            raise ValueError(f"{sequence_id}: {int(np.sum(~np.isfinite(values['flow']).all(1)))} voxels with a "
+                             "non-finite flow")
     sparse = SparseFrames(prediction.shape, prediction.offsets, prediction.index, values)
     path = prediction_path(pred_dir, sequence_id)
     writer = read_writer(pred_dir)

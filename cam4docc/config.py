@@ -83,19 +83,26 @@ def resolve_config_path(name_or_path: str | os.PathLike) -> Path:
                       f"(presets: {', '.join(preset_names())})")
 
 
-def read_yaml(path: str | os.PathLike) -> dict[str, Any]:
+def _one_line(error: Exception) -> str:
+    """PyYAML's multi-line messages (with a caret drawing) as one line."""
+    return " ".join(str(error).split())
+
+
+def read_yaml(path: str | os.PathLike, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
     """Read a YAML mapping, following ``base:`` links; errors name the file."""
     path = Path(path)
+    if path.resolve() in _chain:
+        raise ConfigError(f"{path}: its base: chain comes back to itself ({' -> '.join(p.name for p in _chain)})")
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as error:
-        raise ConfigError(f"{path}: cannot read YAML: {error}") from error
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
+        raise ConfigError(f"{path}: cannot read YAML: {_one_line(error)}") from error
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
     base = data.pop("base", None)
     if base is None:
         return data
-    return merge_dicts(read_yaml(path.parent / base), data)
+    return merge_dicts(read_yaml(path.parent / base, _chain + (path.resolve(),)), data)
 
 
 def merge_dicts(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -120,10 +127,12 @@ def parse_overrides(overrides: list[str] | None) -> dict[str, Any]:
         parts = key.strip().split(".")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r}: {part} was set to a value by an earlier override")
         try:
             node[parts[-1]] = yaml.safe_load(text) if text != "" else ""
         except yaml.YAMLError as error:
-            raise ConfigError(f"override {item!r}: cannot parse the value: {error}") from error
+            raise ConfigError(f"override {item!r}: cannot parse the value: {_one_line(error)}") from error
     return nested
 
 

@@ -120,6 +120,8 @@ def load_experiment(path: str | os.PathLike | None, overrides: list[str] | None 
 
     data = read_yaml(resolve_config_path(path)) if path is not None else {}
     override = parse_overrides(overrides)
+    _check_sections(data, str(path))
+    _check_sections(override, "override")
     task = override.get("task", data.get("task", 1))
     asked = (override.get("model") or {}).get("num_classes")
     if asked is not None and task in TASKS and asked != TASKS[task].num_classes:
@@ -132,10 +134,20 @@ def load_experiment(path: str | os.PathLike | None, overrides: list[str] | None 
     return from_mapping(data)
 
 
+def _check_sections(data: dict, origin: str) -> None:
+    """ConfigError when a section (``trainer``, ``model``, ...) is given a value, not options."""
+    for field in dataclasses.fields(ExperimentConfig):
+        value = data.get(field.name)
+        if field.name != "task" and value is not None and not isinstance(value, dict):
+            raise ConfigError(f"{origin}: {field.name} is a section of options ({field.name}.KEY=VALUE), "
+                              f"not a value ({value!r})")
+
+
 def from_mapping(data: dict) -> ExperimentConfig:
     """An ExperimentConfig from a nested mapping (a YAML file's or a checkpoint's)."""
     from cam4docc.config import from_dict
 
+    _check_sections(data, "config")
     data = dict(data)
     task = data.get("task", 1)
     if task not in TASKS:

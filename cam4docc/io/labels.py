@@ -28,6 +28,7 @@ import functools
 import json
 import os
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -240,7 +241,7 @@ def _load_arrays(path: Path, prefixes: tuple[str, ...]) -> dict[str, np.ndarray]
     try:
         with np.load(path) as npz:
             return {key: npz[key] for key in npz.files if key.startswith(prefixes)}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
         raise LabelFormatError(f"{path}: cannot read labels: {type(error).__name__}: {error}") from None
 
 

@@ -116,7 +116,7 @@ class NuScenesSource:
                 raise SourceError(f"{table_root / (table + '.json')}: missing nuScenes table")
         try:
             return NuScenes(version=self.version, dataroot=str(self.dataroot), verbose=False)
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, UnicodeDecodeError):  # random bytes: not even text
             raise SourceError(self._broken_table(table_root)) from None
         except (KeyError, AssertionError, IndexError, TypeError, ValueError, OSError) as error:
             raise SourceError(f"{table_root}: cannot load the nuScenes tables: {type(error).__name__}: {error}") from error
@@ -127,7 +127,7 @@ class NuScenesSource:
             path = table_root / f"{table}.json"
             try:
                 json.loads(path.read_text())
-            except json.JSONDecodeError as error:
+            except (json.JSONDecodeError, UnicodeDecodeError) as error:
                 return f"{path}: broken JSON: {error}"
         return f"{table_root}: broken JSON in a nuScenes table"
 

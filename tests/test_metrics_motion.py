@@ -3,8 +3,8 @@
 import numpy as np
 
 from cam4docc.io.sparse import SparseFrames
-from cam4docc.metrics.motion import held_counts, held_present, motion_gain, summarise_motion
 from cam4docc.metrics.counts import occupancy_counts
+from cam4docc.metrics.motion import held_counts, held_present, motion_gain, summarise_motion
 from cam4docc.tasks import GMO, GSO, IGNORE
 
 SHAPE = (8, 1, 1)

@@ -8,8 +8,10 @@ name-sorted scene list, so n machines can share one output folder.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import multiprocessing
+import signal
 import time
 from collections import Counter
 from pathlib import Path
@@ -57,6 +59,9 @@ def run_build(
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if shard == (0, 1):  # a killed build's half-written files (other shards may be writing theirs right now)
+        for stale in out.glob("*/.*.tmp"):
+            stale.unlink(missing_ok=True)
     _write_or_check_index(out, source, config)
     save_config(config, out / "build_config.yaml")
 
@@ -84,7 +89,7 @@ def run_build(
     try:
         if workers > 1 and len(todo) > 1 and "fork" in multiprocessing.get_all_start_methods():
             # fork: workers share the parent's loaded devkit tables instead of re-reading them.
-            with multiprocessing.get_context("fork").Pool(min(workers, len(todo))) as pool:
+            with multiprocessing.get_context("fork").Pool(min(workers, len(todo)), _die_with_parent) as pool:
                 for result in pool.imap_unordered(_build_scene, todo):
                     existing += _collect(result, stats, skipped, bar)
         else:
@@ -122,6 +127,15 @@ def run_build(
     name = "build_summary.json" if shard == (0, 1) else f"build_summary_shard{shard[0]}of{shard[1]}.json"
     atomic_write_json(out / name, summary)
     return summary
+
+
+def _die_with_parent() -> None:
+    """Pool initializer: on Linux a worker gets SIGKILL when the build process dies, so a killed
+    build leaves no orphan that goes on writing (prctl PR_SET_PDEATHSIG; elsewhere a no-op)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
 
 
 def _group(stats: Counter, prefix: str) -> dict[str, int]:

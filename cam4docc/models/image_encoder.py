@@ -14,9 +14,9 @@ from torch import nn
 from torchvision.ops import FeaturePyramidNetwork
 
 from cam4docc.config import ConfigError
-from cam4docc.models.weights_file import load_weights_file
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.registry import IMAGE_ENCODERS
+from cam4docc.models.weights_file import load_weights_file
 
 #: torchvision constructor and the channels of the stride-4, 8, 16, 32 levels of each trunk.
 _TRUNKS = {
@@ -40,7 +40,8 @@ def load_trunk_weights(trunk: nn.Module, path: str | os.PathLike) -> None:
 
     The classifier (``fc.*``, ``classifier.*``) is ignored; any other missing or extra key is an error naming the
     file. Nothing is ever downloaded."""
-    load_trunk_state(trunk, load_weights_file(path, "pretrained_path", PretrainedWeightsError), f"pretrained_path {path}")
+    state = load_weights_file(path, "pretrained_path", PretrainedWeightsError)
+    load_trunk_state(trunk, state, f"pretrained_path {path}")
 
 
 def imagenet_state_dict(trunk_name: str) -> dict[str, torch.Tensor]:

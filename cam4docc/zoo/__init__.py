@@ -73,8 +73,10 @@ def machine() -> dict[str, Any]:
     return info
 
 
-def git_commit(where: str | os.PathLike = Path(__file__).resolve().parent) -> str | None:
-    """The commit of the source tree (``+dirty`` when it has uncommitted changes); None outside git."""
+def git_commit(where: str | os.PathLike | None = None) -> str | None:
+    """The commit of the source tree at ``where`` (default: this package's; ``+dirty`` when it has
+    uncommitted changes); None outside git."""
+    where = Path(__file__).resolve().parent if where is None else where
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, check=True)
         status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where,

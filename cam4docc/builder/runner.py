@@ -60,7 +60,7 @@ def run_build(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if shard == (0, 1):  # a killed build's half-written files (other shards may be writing theirs right now)
-        for stale in out.glob("*/.*.tmp"):
+        for stale in out.rglob(".*.tmp"):
             stale.unlink(missing_ok=True)
     _write_or_check_index(out, source, config)
     save_config(config, out / "build_config.yaml")

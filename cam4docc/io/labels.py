@@ -165,7 +165,7 @@ def list_sequences(root: str | os.PathLike, split: str | None = None) -> list[st
     """Sorted sequence ids of a built root, of one split (``train``, ``val``) or all."""
     root = Path(root)
     read_index(root)
-    splits = [split] if split else sorted(p.name for p in root.iterdir() if p.is_dir())
+    splits = [safe_name(split, "split")] if split else sorted(p.name for p in root.iterdir() if p.is_dir())
     return sorted(p.stem for s in splits for p in (root / s).glob("*.npz"))
 
 

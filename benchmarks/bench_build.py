@@ -27,7 +27,7 @@ from common import make_parser, report
 from cam4docc import geometry
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import run_build
-from cam4docc.sources.nuscenes import SceneInfo
+from cam4docc.sources import SceneInfo
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
 
 FRAMES = 40
@@ -36,7 +36,7 @@ KINDS = [("vehicle.car", (1.95, 4.6, 1.7), 70), ("vehicle.truck", (2.5, 7.0, 3.0
 
 
 class MemorySource:
-    """Deterministic synthetic scenes as records (``cam4docc.builder.sources`` contract)."""
+    """Deterministic synthetic scenes as records (the ``cam4docc.sources.Source`` contract)."""
 
     name, frame_interval = "nuscenes", 0.5
 
@@ -50,6 +50,9 @@ class MemorySource:
 
     def scenes(self):
         return [SceneInfo(f"tok{i}", f"scene-{i:04d}", "train", FRAMES) for i in range(self.num_scenes)]
+
+    def resolved_options(self) -> dict:
+        return {}
 
     def scene(self, token: str) -> SceneRecord:
         index = int(token[3:])

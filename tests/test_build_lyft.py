@@ -5,7 +5,7 @@ import pytest
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import run_build
-from cam4docc.builder.sources import UnknownSourceError, open_source
+from cam4docc.sources import SourceError, UnknownSourceError, open_source
 
 
 def test_lyft_world_builds_task1(tmp_path):
@@ -23,7 +23,7 @@ def test_lyft_world_builds_task1(tmp_path):
     assert (io.read_labels(tmp_path / "out", sequence_id, 1) == io.GMO).sum() > 0
     with pytest.raises(io.LabelFormatError, match="fine-grained"):
         io.read_labels(tmp_path / "out", sequence_id, 2)
-    with pytest.raises(UnknownSourceError, match="occupancy"):
+    with pytest.raises(SourceError, match="occupancy"):
         open_source("lyft", info.dataroot, version, occ_root=tmp_path)
     with pytest.raises(UnknownSourceError, match="unknown source"):
         open_source("waymo", info.dataroot, version)

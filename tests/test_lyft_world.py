@@ -12,7 +12,7 @@ import pytest
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import run_build
-from cam4docc.builder.sources import open_source
+from cam4docc.sources import open_source
 from cam4docc.cli import main
 from cam4docc.sources import lyft
 from cam4docc.synthetic.lyft import LYFT_VERSION, convert_to_lyft
@@ -71,7 +71,7 @@ def test_adapter_yields_records_at_5hz(world):
     assert len(source.scene_names()) == 3
     assert source.scene_names("train") == ["scene-0000", "scene-0002"]  # round(3 * 130/180) = 2, seeded
     assert source.scene_names("val") == ["scene-0001"]
-    scene = next(s for s in source.scenes("val"))
+    scene = next(s for s in source.scene_records("val"))
     assert scene.name == "scene-0001" and scene.split == "val" and len(scene.frames) == 8
     assert np.diff([f.timestamp for f in scene.frames]).tolist() == [200_000] * 7
     frame = scene.frames[3]
@@ -86,20 +86,20 @@ def test_adapter_yields_records_at_5hz(world):
 
 def test_visibility_rules_change_which_boxes_count(world):
     out, _ = world
-    image = next(lyft.LyftSource(out, options=lyft.LyftOptions(visibility="image_fraction")).scenes("val")).frames[0]
+    image = next(lyft.LyftSource(out, options=lyft.LyftOptions(visibility="image_fraction")).scene_records("val")).frames[0]
     # the tiny cameras see 7 degrees each: the car beside the ego is in none of them, the bus
     # behind the ego is partly in CAM_BACK's view
     levels = {b.category: b.visibility for b in image.boxes}
     assert levels["car"] == 1 and levels["pedestrian"] == 1 and levels["bus"] >= 1
-    assert {b.visibility for b in lyft.LyftSource(out, options=lyft.LyftOptions(visibility="none")).scenes("val").__next__().frames[0].boxes} == {None}
+    assert {b.visibility for b in lyft.LyftSource(out, options=lyft.LyftOptions(visibility="none")).scene_records("val").__next__().frames[0].boxes} == {None}
     strict = lyft.LyftOptions(visibility="lidar_points", min_lidar_points=6)
-    assert {b.visibility for b in next(lyft.LyftSource(out, options=strict).scenes("val")).frames[0].boxes} == {1}
+    assert {b.visibility for b in next(lyft.LyftSource(out, options=strict).scene_records("val")).frames[0].boxes} == {1}
 
 
 def test_wrong_frame_rate_is_an_error(world, tmp_path):
     out, _ = world
     with pytest.raises(lyft.LyftSourceError, match="0.200 s apart, not the expected 0.500 s"):
-        next(lyft.LyftSource(out, options=lyft.LyftOptions(frame_interval=0.5)).scenes())
+        next(lyft.LyftSource(out, options=lyft.LyftOptions(frame_interval=0.5)).scene_records())
 
 
 def test_build_and_eval_give_5hz_horizons(world, tmp_path, capsys):
@@ -136,7 +136,7 @@ def test_build_and_eval_give_5hz_horizons(world, tmp_path, capsys):
 def test_build_cli_passes_lyft_options(world, tmp_path, capsys):
     out, _ = world
     built = tmp_path / "built"
-    grid = [f"--set=build.grid.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_GRID.items()]
+    grid = [f"build.grid.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_GRID.items()]
     code = main(["build", "--source", "lyft", "--dataroot", str(out), "--version", LYFT_VERSION, "--out", str(built),
                  "--no-progress", "lyft.visibility=none", *grid])
     assert code == 0, capsys.readouterr().err
@@ -160,5 +160,5 @@ def test_lidar_rule_needs_point_counts(world, tmp_path):
     del rows[3]["num_lidar_pts"]
     table.write_text(json.dumps(rows))
     with pytest.raises(lyft.LyftSourceError, match=f"{rows[3]['token']} has no num_lidar_pts"):
-        list(lyft.LyftSource(copy).scenes())
-    assert len(list(lyft.LyftSource(copy, options=lyft.LyftOptions(visibility="none")).scenes())) == 3
+        list(lyft.LyftSource(copy).scene_records())
+    assert len(list(lyft.LyftSource(copy, options=lyft.LyftOptions(visibility="none")).scene_records())) == 3

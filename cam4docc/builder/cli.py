@@ -7,6 +7,7 @@ import json
 
 from cam4docc.arguments import add_override_renames, add_overrides
 from cam4docc.errors import UserError
+from cam4docc.sources.base import SOURCES
 
 EXAMPLE = ("cam4docc build --dataroot /data/nuscenes --version v1.0-trainval --occ-root /data/nuScenes-Occupancy "
            "--out /data/cam4docc --workers 8 build.box_mode=hull")
@@ -18,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--occ-root", default=None, help="nuScenes-Occupancy root (scene_<token>/occupancy/*.npy); "
                         "without it only inflated-GMO labels (task 1) are built")
     parser.add_argument("--out", required=True, help="output folder of the built labels")
-    parser.add_argument("--source", default="nuscenes", help="dataset source: nuscenes | lyft")
+    parser.add_argument("--source", default="nuscenes", choices=tuple(SOURCES), help="dataset source")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (over scenes)")
     parser.add_argument("--shard", default="0/1", help="build only part i of n (i/n, 0-based) of the scenes")
     parser.add_argument("--skip-bad", action="store_true",
@@ -26,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help="YAML file with a `build:` section (BuildConfig) and, for "
                         "--source lyft, a `lyft:` section (LyftOptions, docs/lyft.md)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_overrides(parser, ("build", "lyft"), "build.range_rule=frame lyft.visibility=lidar_points")
+    # a source's named options are the section of its name (sources.base.SOURCES)
+    add_overrides(parser, ("build", *SOURCES), "build.range_rule=frame lyft.visibility=lidar_points")
     add_override_renames(parser, ("--set",), "build.box_mode=hull")
 
 
@@ -34,9 +36,8 @@ def run(args: argparse.Namespace) -> int:
     from cam4docc.builder.config import BuildConfig
     from cam4docc.builder.runner import BuildError, run_build
     from cam4docc.builder.sequences import parse_shard
-    from cam4docc.builder.sources import UnknownSourceError, open_source, source_options
     from cam4docc.config import load_section
-    from cam4docc.sources.nuscenes import SourceError
+    from cam4docc.sources import SourceError, open_source, source_options
 
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         source = open_source(args.source, args.dataroot, args.version, args.occ_root, options)
         summary = run_build(source, args.out, config, workers=args.workers, shard=shard,
                             skip_bad=args.skip_bad, progress=not args.no_progress)
-    except (SourceError, BuildError, UnknownSourceError) as error:
+    except (SourceError, BuildError) as error:
         raise UserError(str(error)) from error
     brief = {k: summary[k] for k in ("sequences", "sequences_written", "sequences_existing", "sequences_skipped",
                                     "instances", "seconds", "sequences_per_second")}

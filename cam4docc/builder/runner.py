@@ -151,7 +151,7 @@ def _collect(result: dict[str, Any], stats: Counter, skipped: list, bar) -> int:
 
 def _source_options(source) -> dict:
     """A source's own resolved options (Lyft's visibility rule, ...), for index.json."""
-    options = getattr(source, "options", None)
+    options = source.resolved_options()
     return {"source_options": options} if options else {}
 
 
@@ -196,7 +196,7 @@ def _build_scene(info) -> dict[str, Any]:
     result = {"windows": len(windows), "existing": len(windows) - len(todo), "stats": Counter(), "skipped": []}
     if not todo:
         return result
-    from cam4docc.sources.nuscenes import SourceError
+    from cam4docc.sources import SourceError
 
     try:
         scene = state.source.scene(info.token)

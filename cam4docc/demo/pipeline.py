@@ -57,7 +57,7 @@ def build_labels(config: DemoConfig, info, out: Path, clock: Clock, record: Demo
     from cam4docc import io
     from cam4docc.builder.config import BuildConfig
     from cam4docc.builder.runner import run_build
-    from cam4docc.builder.sources import open_source
+    from cam4docc.sources import open_source
     from cam4docc.config import GridConfig
 
     clock.say("2/6 building the labels of all four tasks (GMO, fine GMO/GSO, instances, flow)")

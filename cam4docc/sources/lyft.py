@@ -18,7 +18,7 @@ What differs from nuScenes, and what this adapter does about it (``docs/lyft.md`
   ``none``: unknown (None), every box counts as visible.
   On the synthetic world, whose nuScenes-format twin has rendered (occlusion-aware) visibility,
   ``lidar_points`` agrees with "visibility >= 40 %" on 88 % of GMO boxes, ``image_fraction``
-  on 65 % (docs/lyft.md).
+  less often (docs/lyft.md measures both).
 - There is no official train/val split. ``split_scenes`` gives the paper's 130 / 50 scenes by a
   seeded permutation of the sorted scene names (or any list of names from a file).
 """
@@ -45,6 +45,7 @@ from cam4docc.geometry import (
     quaternion_to_matrix,
     transform_points,
 )
+from cam4docc.sources.base import SceneInfo, SourceError
 from cam4docc.sources.records import BoxRecord, CameraRecord, KeyFrameRecord, SceneRecord
 
 NAME = "lyft"
@@ -66,7 +67,7 @@ VisibilityRule = Literal["image_fraction", "lidar_points", "none"]
 VISIBILITY_RULES = ("image_fraction", "lidar_points", "none")
 
 
-class LyftSourceError(ValueError):
+class LyftSourceError(SourceError):
     """The Lyft download, a table record or an option is not usable; the message names it."""
 
 
@@ -180,8 +181,19 @@ def resolve_json_dir(data_path: str | os.PathLike, version: str, json_dir: str |
     return path
 
 
+def open_lyft_source(dataroot: str | os.PathLike, version: str = DEFAULT_VERSION,
+                     occ_root: str | os.PathLike | None = None, options: dict | None = None) -> LyftSource:
+    """The registry's opener (``sources.base.SOURCES``): ``options`` are ``LyftOptions`` fields
+    (visibility rule, split file, ...). Lyft has boxes only (task 1), so no ``occ_root``."""
+    from cam4docc.config import from_dict
+
+    if occ_root is not None:
+        raise SourceError("source 'lyft': has no occupancy labels; drop --occ-root (task 1 only)")
+    return LyftSource(dataroot, version, from_dict(LyftOptions, options or {}, "lyft."))
+
+
 class LyftSource:
-    """A Lyft Level 5 download, read with the official ``LyftDataset``.
+    """A Lyft Level 5 download, read with the official ``LyftDataset`` (a ``sources.base.Source``).
 
     ``data_path``: the folder holding ``images/``, ``lidar/``, ``maps/`` (sample_data and map
     filenames are relative to it); the JSON tables are in ``<data_path>/<version>`` unless the
@@ -189,7 +201,7 @@ class LyftSource:
     """
 
     name = NAME
-    has_fine = False  # no occupancy labels: task 1 only
+    has_occupancy = False  # boxes only: task 1
     frame_interval = FRAME_INTERVAL
 
     def __init__(self, data_path: str | os.PathLike, version: str = DEFAULT_VERSION, options: LyftOptions | None = None):
@@ -210,15 +222,28 @@ class LyftSource:
         return {**dataclasses.asdict(self.options), "cameras": list(self.options.cameras), "json_dir": str(self.json_path)}
 
     @property
-    def dataroot(self) -> str:
-        return str(self.data_path)
+    def dataroot(self) -> Path:
+        return self.data_path
+
+    @property
+    def splits(self) -> dict[str, list[str]]:
+        return {split: self.scene_names(split) for split in sorted(set(self._splits.values()))}
 
     def scene_names(self, split: str | None = None) -> list[str]:
         """Sorted names of the scenes of ``split`` (all assigned scenes when None)."""
         return sorted(n for n, s in self._splits.items() if split is None or s == split)
 
-    def scenes(self, split: str | None = None) -> Iterator[SceneRecord]:
-        """The scenes of ``split`` (``train`` / ``val`` / all when None), by name, as records."""
+    def scenes(self) -> list[SceneInfo]:
+        """Every scene of the tables, with its split (None: in no split), in table order."""
+        return [SceneInfo(s["token"], s["name"], self._splits.get(s["name"]), int(s["nbr_samples"]))
+                for s in self.lyft.scene]
+
+    def scene(self, token: str) -> SceneRecord:
+        """The scene of ``token`` with all its key frames."""
+        return self.read_scene(self._get("scene", token, "lyft"))
+
+    def scene_records(self, split: str | None = None) -> Iterator[SceneRecord]:
+        """The scenes of ``split`` (``train`` / ``val`` / all assigned when None), by name, as records."""
         by_name = {scene["name"]: scene for scene in self.lyft.scene}
         for name in self.scene_names(split):
             yield self.read_scene(by_name[name])

@@ -13,7 +13,6 @@ train/val otherwise). A scene in no split has split None.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import warnings
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cam4docc import geometry
+from cam4docc.sources.base import SceneInfo, SourceError, no_options
 from cam4docc.sources.records import BoxRecord, CameraRecord, KeyFrameRecord, SceneRecord
 
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -29,20 +29,6 @@ NUSCENES_TABLES = (
     "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
     "scene", "sample", "sample_data", "sample_annotation", "map",
 )
-
-
-class SourceError(ValueError):
-    """A dataset folder, table, file or record is missing or malformed; the message names it."""
-
-
-@dataclasses.dataclass(frozen=True)
-class SceneInfo:
-    """A scene as listed before it is read: ``num_frames`` key frames."""
-
-    token: str
-    name: str
-    split: str | None
-    num_frames: int
 
 
 def occupancy_path(occ_root: str | os.PathLike, scene_token: str, lidar_token: str) -> Path:
@@ -81,8 +67,16 @@ def official_splits(version: str) -> dict[str, list[str]]:
     return {"train": sorted(splits["train"]), "val": sorted(splits["val"])}
 
 
+def open_nuscenes(dataroot: str | os.PathLike, version: str, occ_root: str | os.PathLike | None = None,
+                  options: dict | None = None) -> NuScenesSource:
+    """The registry's opener (``sources.base.SOURCES``); nuScenes takes no named options."""
+    no_options("nuscenes", options)
+    return NuScenesSource(dataroot, version, occ_root)
+
+
 class NuScenesSource:
-    """A nuScenes dataset (and, with ``occ_root``, its nuScenes-Occupancy files) as records."""
+    """A nuScenes dataset (and, with ``occ_root``, its nuScenes-Occupancy files) as records
+    (a ``sources.base.Source``)."""
 
     name = "nuscenes"
     frame_interval = 0.5  # seconds: key frames at 2 Hz
@@ -106,6 +100,9 @@ class NuScenesSource:
     @property
     def has_occupancy(self) -> bool:
         return self.occ_root is not None
+
+    def resolved_options(self) -> dict:
+        return {}
 
     def _open_devkit(self):
         from nuscenes.nuscenes import NuScenes

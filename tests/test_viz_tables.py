@@ -24,9 +24,13 @@ def test_task_tables_have_one_row_per_method_and_the_paper_columns():
     assert lines[0] == "Task 1: inflated GMO"
     assert "IoU_f (2.0 s)" in lines[2] and "IoU~_f" in lines[2]
     assert "| OCFNet (tiny)" in text and "20.00" in text and "19.00" in text and "19.50" in text
+    assert lines[2].rstrip(" |").endswith("motion gain GMO")
+    gain = task_table({"m": {1: {**_result(1, 20.0), "motion_gain": {"GMO": 1.25}}}}, 1).splitlines()[-1]
+    assert gain.rstrip(" |").endswith("1.25")
     text3 = task_table(RESULTS, 3)
     row = next(line for line in text3.splitlines() if line.startswith("| static-oracle"))
-    assert [c.strip() for c in row.strip("|").split("|")][1:] == ["85.00", "99.00", "92.00", "84.00", "98.00", "91.00", "84.50"]
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    assert cells == ["85.00", "99.00", "92.00", "84.00", "98.00", "91.00", "84.50", UNDEFINED]  # no motion gain here
 
 
 def test_horizon_vpq_and_missing_entries():

@@ -47,7 +47,9 @@ def _horizon(results: Results, task: int) -> str:
 
 def task_table(results: Results, task: int) -> str:
     """The task's table: IoU_c, IoU_f (at the last horizon), IoU~_f for GMO (tasks 1, 2), or
-    GMO / GSO / mean for IoU_c and IoU_f and GMO IoU~_f (tasks 3, 4), as in the paper."""
+    GMO / GSO / mean for IoU_c and IoU_f and GMO IoU~_f (tasks 3, 4), as in the paper; then the
+    GMO motion gain (IoU_f over that of the method's own t = 0 forecast held still, a ratio;
+    ``cam4docc.metrics.motion``)."""
     horizon = _horizon(results, task)
     if TASKS[task].gmo_only:
         header = ["approach", "IoU_c", f"IoU_f ({horizon})", "IoU~_f"]
@@ -56,7 +58,9 @@ def task_table(results: Results, task: int) -> str:
         header = ["approach", "IoU_c GMO", "IoU_c GSO", "IoU_c mean", f"IoU_f ({horizon}) GMO", "IoU_f GSO",
                   "IoU_f mean", "IoU~_f GMO"]
         columns = [(key, c) for key in ("IoU_c", "IoU_f") for c in ("GMO", "GSO", "mean")] + [("wIoU_f", "GMO")]
-    rows = [[method] + [cell(per_task[task][key].get(c)) for key, c in columns]
+    header.append("motion gain GMO")
+    columns.append(("motion_gain", "GMO"))
+    rows = [[method] + [cell(per_task[task].get(key, {}).get(c)) for key, c in columns]
             for method, per_task in results.items() if task in per_task]
     return f"{TASKS[task].heading}\n\n" + markdown(header, rows)
 

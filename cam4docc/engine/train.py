@@ -115,12 +115,7 @@ def train(
 
     out = Path(out)
     config = adopt_built_grid(config, data_root)
-    checkpoint_dir = out / "checkpoints"
-    ckpt_path = None
-    if resume is not None:
-        ckpt_path = checkpoint_dir / "last.ckpt" if resume == "last" else Path(resume)
-        if not ckpt_path.is_file():
-            raise UserError(f"--resume: no checkpoint {ckpt_path}")
+    ckpt_path = resume_path(resume, out / "checkpoints")
     if is_global_zero():
         out.mkdir(parents=True, exist_ok=True)
         save_config(config, out / "config.yaml")
@@ -132,8 +127,40 @@ def train(
     module = OCFNetModule(config, model=model, loss=loss)
     if ckpt_path is not None:
         check_resume_checkpoint(ckpt_path, module, config.task)
+    trainer = make_trainer(config, out, has_val, callbacks)
+    started = time.time()
+    try:
+        # weights_only=True: our checkpoints hold only tensors and plain values, and resuming
+        # never unpickles code from a file
+        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True if ckpt_path else None)
+    except NonFiniteLossError as error:
+        _write_result(trainer, module, out, "nonfinite", started, message=str(error))
+        raise
+    status = "interrupted" if trainer.interrupted else "time_limit" if _time_is_up(trainer) else "finished"
+    last = out / "checkpoints" / "last.ckpt"
+    trainer.save_checkpoint(last, weights_only=False)  # the full newest state, also after a stop mid-epoch
+    return _write_result(trainer, module, out, status, started, checkpoint=str(last))
+
+
+def resume_path(resume: str | None, checkpoint_dir: Path) -> Path | None:
+    """The checkpoint to resume from (``"last"``: ``checkpoint_dir/last.ckpt``), None for a new run."""
+    from cam4docc.errors import UserError
+
+    if resume is None:
+        return None
+    path = checkpoint_dir / "last.ckpt" if resume == "last" else Path(resume)
+    if not path.is_file():
+        raise UserError(f"--resume: no checkpoint {path}")
+    return path
+
+
+def make_trainer(config: ExperimentConfig, out: Path, has_val: bool, callbacks: Sequence[L.Callback] = ()) -> L.Trainer:
+    """The Lightning Trainer of ``config.trainer``: checkpoints in ``out/checkpoints``, logs in
+    ``out/logs``, precise BN when asked, and ``callbacks``."""
+    from cam4docc.errors import UserError
+
     tc = config.trainer
-    checkpoints = checkpoint_callbacks(checkpoint_dir, tc.keep, tc.checkpoint_every_n_steps,
+    checkpoints = checkpoint_callbacks(out / "checkpoints", tc.keep, tc.checkpoint_every_n_steps,
                                        monitor="val/total" if has_val else None)
     if tc.logger == "tensorboard":
         logger = L.pytorch.loggers.TensorBoardLogger(out, name="logs")  # logs/version_N: a resume adds one
@@ -169,22 +196,7 @@ def train(
     if tc.sync_batchnorm and trainer.strategy.root_device.type == "cpu":
         raise UserError("trainer.sync_batchnorm: torch's SyncBatchNorm runs on GPUs only, and this run is on the CPU; "
                         "set trainer.sync_batchnorm=false")
-    started = time.time()
-    status = "finished"
-    try:
-        # weights_only=True: our checkpoints hold only tensors and plain values, and resuming
-        # never unpickles code from a file
-        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True if ckpt_path else None)
-    except NonFiniteLossError as error:
-        _write_result(trainer, module, out, "nonfinite", started, message=str(error))
-        raise
-    if trainer.interrupted:
-        status = "interrupted"
-    elif _time_is_up(trainer):
-        status = "time_limit"
-    last = checkpoint_dir / "last.ckpt"
-    trainer.save_checkpoint(last, weights_only=False)  # the full newest state, also after a stop mid-epoch
-    return _write_result(trainer, module, out, status, started, checkpoint=str(last))
+    return trainer
 
 
 def _time_is_up(trainer: L.Trainer) -> bool:

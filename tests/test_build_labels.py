@@ -11,8 +11,9 @@ from cam4docc.builder.assemble import SceneContext, build_sequence
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.tracks import DROP_FUTURE, DROP_RANGE, DROP_VISIBILITY, scene_tracks, window_instances
 from cam4docc.builder.sequences import Window, scene_windows
-from cam4docc.builder.voxelise import assign_fine_instances, occupancy_to_present, voxelise_boxes
+from cam4docc.builder.voxelise import assign_fine_instances, pool_voxels, voxelise_boxes
 from cam4docc.config import GridConfig, SequenceConfig
+from cam4docc.io.fine import frame_path, write_frame
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
 
 SMALL = GridConfig(lower=(-4.0, -4.0, -1.0), upper=(4.0, 4.0, 1.0), voxel_size=0.2)  # 40 x 40 x 10
@@ -50,6 +51,8 @@ def write_and_read(tmp_path, built, cfg=None):
     cfg = cfg or config()
     io.write_index(tmp_path, io.DatasetIndex(grid=GRID, num_past=2, num_future=4, source="test", version="v",
                                              dataroot=".", has_fine=built.fine is not None, frame_interval=0.5))
+    for name, frame in built.frames.items():
+        write_frame(frame_path(tmp_path, built.meta.split, name), frame)
     io.write_sequence(tmp_path, built.meta, built.gmo, built.centres, built.fine)
     return built.meta.sequence_id
 
@@ -191,17 +194,12 @@ def test_voxelise_boxes_matches_dense_reference():
     assert set(flat) <= set(hull)
 
 
-def test_occupancy_moves_into_present_frame_and_resolves_collisions():
-    # Three voxels land in one target voxel: classes car, car, road -> car (majority);
-    # two land in another: road, car -> car (tie, movable first).
-    points = GRID.index_to_centre(np.array([[5, 5, 5], [5, 5, 5], [5, 5, 5], [9, 9, 5], [9, 9, 5], [30, 30, 5]]))
-    cls = np.array([4, 4, 11, 11, 4, 16], np.uint8)
-    shift = geometry.make_transform(np.eye(3), [0.4, 0.0, 0.0])  # two voxels along +x
-    flat, out = occupancy_to_present(GRID, points.astype(np.float32), cls, shift)
-    np.testing.assert_array_equal(GRID.unflatten(flat), [[7, 5, 5], [11, 9, 5], [32, 30, 5]])
-    np.testing.assert_array_equal(out, [4, 4, 16])
-    far = geometry.make_transform(np.eye(3), [100.0, 0.0, 0.0])
-    assert len(occupancy_to_present(GRID, points.astype(np.float32), cls, far)[0]) == 0
+def test_a_voxel_listed_twice_takes_the_majority_then_the_movable_class():
+    # three rows of one voxel: car, car, road -> car (majority); two of another: road, car -> car (tie)
+    flat = GRID.flatten(np.array([[5, 5, 5], [5, 5, 5], [5, 5, 5], [9, 9, 5], [9, 9, 5], [30, 30, 5]]))
+    pooled, cls = pool_voxels(flat, np.array([4, 4, 11, 11, 4, 16], np.uint8))
+    np.testing.assert_array_equal(GRID.unflatten(pooled), [[5, 5, 5], [9, 9, 5], [30, 30, 5]])
+    np.testing.assert_array_equal(cls, [4, 4, 16])
 
 
 def _write_occupancy(path, indices_xyz, cls):
@@ -248,12 +246,12 @@ def test_assign_fine_instances_uses_margin_and_nearest_box():
     instances = sorted(valid.values(), key=lambda i: i.id)
     ijk = np.array([[13, 20, 5], [16, 20, 5], [20, 20, 5], [35, 35, 5]])  # x = -1.3, -0.7, 0.1, 3.1
     flat = GRID.flatten(ijk)
-    cls, ids = assign_fine_instances(GRID, flat, np.array([4, 15, 4, 4], np.uint8), instances, 0, margin=0.2)
+    boxes = [(i.id, i.boxes[0].centre, i.boxes[0].size, i.boxes[0].rotation) for i in instances]
+    ids = assign_fine_instances(GRID, flat, np.array([4, 15, 4, 4], np.uint8), boxes, margin=0.2)
     a, b = valid["a"].id, valid["b"].id
-    assert cls.tolist() == [4, 15, 4, 255]  # static keeps its class; the far car voxel is ignored
-    assert ids.tolist() == [a, 0, b, 0]  # -1.3: only in a's grown box; 0.1: in both, nearer b
-    cls, ids = assign_fine_instances(GRID, flat, np.array([4, 15, 4, 4], np.uint8), instances, 0, margin=0.0)
-    assert ids.tolist() == [0, 0, b, 0] and cls[0] == 255
+    assert ids.tolist() == [a, 0, b, 0]  # -1.3: only in a's grown box; 0.1: in both, nearer b; static: none
+    ids = assign_fine_instances(GRID, flat, np.array([4, 15, 4, 4], np.uint8), boxes, margin=0.0)
+    assert ids.tolist() == [0, 0, b, 0]
 
 
 def test_voxel_mean_flow_centre_is_the_mean_of_the_instance_voxels(tmp_path):
@@ -279,14 +277,13 @@ def test_no_past_frames_flow_at_present_points_to_own_centre(tmp_path):
     np.testing.assert_allclose(flow, -GRID.index_to_centre(index), atol=1e-5)  # centre at t = 0 is the origin
 
 
-def test_frames_to_sparse_equals_from_frames():
-    from cam4docc.builder.voxelise import frames_to_sparse
+def test_concatenate_equals_from_frames():
     from cam4docc.io.sparse import SparseFrames
 
     rng = np.random.default_rng(5)
     frames = [(np.unique(rng.integers(0, GRID.num_voxels, n)), None) for n in (0, 7, 50)]
     frames = [(f, {"instance": rng.integers(1, 9, len(f)).astype(np.uint16)}) for f, _ in frames]
-    fast, slow = frames_to_sparse(GRID.shape, frames), SparseFrames.from_frames(GRID.shape, frames)
+    fast, slow = SparseFrames.concatenate(GRID.shape, frames), SparseFrames.from_frames(GRID.shape, frames)
     np.testing.assert_array_equal(fast.offsets, slow.offsets)
     np.testing.assert_array_equal(fast.index, slow.index)
     np.testing.assert_array_equal(fast.values["instance"], slow.values["instance"])

@@ -59,7 +59,7 @@ def test_build_and_read_back(tiny, tmp_path):
     global_from_lidar = np.asarray(meta.frames[3].global_from_lidar)
     ego = geometry.make_transform(np.eye(3), [4.0 + 0.2, 0.0, 0.0])
     expected = geometry.invert_transform(global_from_lidar) @ ego @ np.asarray(_calibration(tiny, "CAM_FRONT_RIGHT"))
-    np.testing.assert_allclose(camera.lidar_from_camera, expected, atol=1e-9)
+    np.testing.assert_allclose(camera.lidar_from_camera, expected, atol=1e-6)  # stored to 1e-6
     assert camera.channel == "CAM_FRONT_RIGHT" and (tiny / camera.path).is_file()
 
     labels = {task: io.read_labels(out, "scene-0001_0003", task) for task in TASKS}

@@ -112,11 +112,13 @@ def test_write_sequence_is_byte_identical_when_repeated(tmp_path, monkeypatch):
     import time
 
     gmo, fine, centres = _write_root(tmp_path / "a", np.random.default_rng(4))
-    first = {p.name: p.read_bytes() for p in (tmp_path / "a" / "train").iterdir()}
+    files = lambda: {str(p): p.read_bytes() for p in (tmp_path / "a" / "train").rglob("*") if p.is_file()}  # noqa: E731
+    first = files()
+    assert any("/frames/" in name for name in first)  # the fine labels' key-frame files
     later = time.time() + 3600  # a rebuild an hour later: zip members must not carry the clock
     monkeypatch.setattr(time, "time", lambda: later)
     io.write_sequence(tmp_path / "a", _meta(), gmo, centres, fine)
-    assert {p.name: p.read_bytes() for p in (tmp_path / "a" / "train").iterdir()} == first
+    assert files() == first
 
 
 def test_sparse_prediction_writer_matches_dense_writer(tmp_path):

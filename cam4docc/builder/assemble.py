@@ -2,7 +2,8 @@
 
 ``SceneContext`` holds the per-scene work that the windows of a scene share (GMO tracks with
 gaps filled, nuScenes-Occupancy files already read); ``build_sequence`` turns one window into
-labels and metadata.
+labels and metadata. Fine labels stay in each key frame's own grid (``cam4docc.io.fine``): a
+window stores only which frames it uses, their transforms and its instances' voxels.
 """
 
 from __future__ import annotations
@@ -17,15 +18,9 @@ import numpy as np
 from cam4docc import geometry
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.tracks import scene_tracks, window_instances
-from cam4docc.builder.sequences import Window
-from cam4docc.builder.voxelise import (
-    OccupancyError,
-    assign_fine_instances,
-    frames_to_sparse,
-    gmo_labels,
-    load_occupancy,
-    occupancy_to_present,
-)
+from cam4docc.builder.sequences import Window, sequence_id
+from cam4docc.builder.voxelise import OccupancyError, assign_fine_instances, gmo_labels, load_occupancy
+from cam4docc.io.fine import FineFrame, FineLinks
 from cam4docc.io.labels import IGNORE, CameraMeta, FrameMeta, InstanceMeta, SequenceMeta
 from cam4docc.io.paths import safe_child
 from cam4docc.io.sparse import SparseFrames
@@ -49,8 +44,10 @@ class BuiltSequence:
     meta: SequenceMeta
     gmo: SparseFrames
     centres: np.ndarray  # float32 (Np + Nf + 1) x (K + 1) x 3, metres
-    fine: SparseFrames | None
+    fine: FineLinks | None
     stats: Counter
+    #: the key frames ``fine`` links to, by name (written once per root by the runner)
+    frames: dict[str, FineFrame] = dataclasses.field(default_factory=dict)
 
 
 class SceneContext:
@@ -67,7 +64,8 @@ class SceneContext:
         self.grid = geometry.VoxelGrid.from_config(config.grid)
         self.occupancy_grid = geometry.VoxelGrid.from_config(config.occupancy_grid)
         self.tracks = scene_tracks(scene, config.include_emergency)
-        self._occupancy: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._track_number = {id(track): n + 1 for n, track in enumerate(self.tracks)}
+        self._occupancy: dict[int, tuple[FineFrame, np.ndarray, np.ndarray]] = {}
 
     def check_inputs(self, window: Window) -> None:
         """InputError naming the first camera, LiDAR or occupancy file of the window that is missing."""
@@ -82,17 +80,30 @@ class SceneContext:
                         f"scene {self.scene.name}, sample {frame.sample_token}: missing occupancy file {frame.occupancy_path}"
                     )
 
-    def occupancy(self, frame: KeyFrameRecord, window: Window) -> tuple[np.ndarray, np.ndarray]:
-        """The frame's fine voxels (centres N x 3 float32 m in its LiDAR frame, classes N uint8),
-        read once per scene; frames before the window are forgotten (windows come in order)."""
+    def occupancy(self, frame: KeyFrameRecord, window: Window) -> tuple[FineFrame, np.ndarray, np.ndarray]:
+        """The frame's fine voxels in its own LiDAR grid (``occupancy_grid``) and the track of each
+        movable-class voxel (``assign_fine_instances`` over every GMO track's box at that key frame):
+        positions P into the voxels and track numbers P (1 + index into ``tracks``). Computed once
+        per scene; frames before the window are forgotten (windows come in order)."""
         for key in [k for k in self._occupancy if k < window.present]:
             del self._occupancy[key]
         if frame.index not in self._occupancy:
             try:
-                self._occupancy[frame.index] = load_occupancy(frame.occupancy_path, self.occupancy_grid)
+                flat, cls = load_occupancy(frame.occupancy_path, self.occupancy_grid)
             except OccupancyError as error:
                 raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: {error}") from error
+            lidar_from_global = geometry.invert_transform(frame.global_from_lidar)
+            boxes = [(n + 1, geometry.transform_points(lidar_from_global, box.centre[None])[0], box.size,
+                      lidar_from_global[:3, :3] @ box.rotation)
+                     for n, box in ((n, track.boxes.get(frame.index)) for n, track in enumerate(self.tracks)) if box]
+            track = assign_fine_instances(self.occupancy_grid, flat, cls, boxes, self.config.fine_instance_margin)
+            position = np.flatnonzero(track)
+            self._occupancy[frame.index] = FineFrame(self.occupancy_grid, flat, cls), position, track[position]
         return self._occupancy[frame.index]
+
+    def track_number(self, track) -> int:
+        """1 + the index of ``track`` in ``tracks``."""
+        return self._track_number[id(track)]
 
 
 def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
@@ -109,19 +120,9 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
     stats.update({f"dropped_instances/{reason}": n for reason, n in dropped.items()})
     stats.update(f"instances/{i.track.gmo_class}" for i in instances)
 
-    fine = None
+    fine, used = None, {}
     if context.with_fine:
-        fine_frames = []
-        for t, frame in enumerate(frames[window.num_past:]):
-            points, cls = context.occupancy(frame, window)
-            present_from_lidar = lidar_from_global @ frame.global_from_lidar
-            flat, cls = occupancy_to_present(grid, points, cls, present_from_lidar)
-            cls, instance = assign_fine_instances(grid, flat, cls, instances, t, config.fine_instance_margin)
-            fine_frames.append((flat, {"cls": cls, "instance": instance}))
-        fine = frames_to_sparse(grid.shape, fine_frames)
-        counts = np.bincount(fine.values["cls"], minlength=256)
-        stats.update({f"voxels/fine_{OCC_CLASS_NAMES[int(v)]}": int(counts[v]) for v in np.flatnonzero(counts)})
-        stats["voxels/fine_gmo_assigned"] += int(np.count_nonzero(fine.values["instance"]))
+        fine, used = _fine_links(context, window, frames[window.num_past:], lidar_from_global, instances, stats)
 
     meta = SequenceMeta(
         sequence_id=window.sequence_id,
@@ -134,7 +135,30 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
             for i, boxes in zip(instances, _boxes_meta(instances))
         ],
     )
-    return BuiltSequence(meta, gmo, centres, fine, stats)
+    return BuiltSequence(meta, gmo, centres, fine, stats, used)
+
+
+def _fine_links(context: SceneContext, window: Window, frames: list[KeyFrameRecord], lidar_from_global: np.ndarray,
+                instances: list, stats: Counter) -> tuple[FineLinks, dict[str, FineFrame]]:
+    """The window's fine labels as links to its output frames t = 0..Nf: a movable voxel takes the
+    window's id of its track when that track is a valid instance labelled at t, else none (ignored)."""
+    names, transforms, owners, used = [], [], [], {}
+    for t, frame in enumerate(frames):
+        fine, position, track = context.occupancy(frame, window)
+        window_id = np.zeros(len(context.tracks) + 1, np.uint16)
+        for instance in instances:
+            if t in instance.labelled:
+                window_id[context.track_number(instance.track)] = instance.id
+        ids = window_id[track]
+        owners.append((position[ids > 0], {"instance": ids[ids > 0]}))
+        names.append(sequence_id(context.scene.name, frame.index))
+        transforms.append(lidar_from_global @ frame.global_from_lidar)
+        used[names[-1]] = fine
+        counts = np.bincount(fine.cls, minlength=256)
+        stats.update({f"voxels/fine_{OCC_CLASS_NAMES[int(v)]}": int(counts[v]) for v in np.flatnonzero(counts)})
+        stats["voxels/fine_gmo_assigned"] += int(np.count_nonzero(ids))
+    links = FineLinks(names, np.stack(transforms), SparseFrames.concatenate((1 << 31, 1, 1), owners))
+    return links, used
 
 
 def _boxes_meta(instances: list) -> list[list[dict]]:
@@ -153,6 +177,12 @@ def _boxes_meta(instances: list) -> list[list[dict]]:
     return result
 
 
+def _rounded(matrix) -> list:
+    """A pose or intrinsic matrix for the JSON: 1e-6 (a micrometre, a microradian, a millionth of
+    a pixel) is far below any sensor's precision and halves the metadata."""
+    return np.round(np.asarray(matrix, dtype=np.float64), 6).tolist()
+
+
 def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) -> FrameMeta:
     global_from_lidar = frame.global_from_lidar
     lidar_from_global = geometry.invert_transform(global_from_lidar)
@@ -162,9 +192,9 @@ def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) 
             path=camera.path,
             width=int(camera.width),
             height=int(camera.height),
-            intrinsic=np.asarray(camera.intrinsic, dtype=np.float64).tolist(),
+            intrinsic=_rounded(camera.intrinsic),
             # Through the camera's own ego pose: the car moves between the LiDAR sweep and the exposure.
-            lidar_from_camera=geometry.compose(lidar_from_global, camera.global_from_ego, camera.ego_from_camera).tolist(),
+            lidar_from_camera=_rounded(geometry.compose(lidar_from_global, camera.global_from_ego, camera.ego_from_camera)),
         )
         for camera in frame.cameras
     ]
@@ -174,7 +204,7 @@ def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) 
         timestamp=int(frame.timestamp),
         lidar_token=frame.lidar_token,
         lidar_path=frame.lidar_path,
-        global_from_lidar=global_from_lidar.tolist(),
-        present_from_lidar=(present_from_global @ global_from_lidar).tolist(),
+        global_from_lidar=_rounded(global_from_lidar),
+        present_from_lidar=_rounded(present_from_global @ global_from_lidar),
         cameras=cameras,
     )

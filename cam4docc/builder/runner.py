@@ -1,7 +1,7 @@
 """The build run: every sequence of a source, in parallel over scenes, resumable, summarised.
 
-Resumable: a sequence whose two files exist (``io.sequence_exists``) is skipped; files are
-written atomically and deterministically, so a build killed and restarted ends with the same
+Resumable: a sequence whose two files exist (``io.sequence_exists``) is skipped, a key frame's
+fine-label file that exists is not written again; files are written atomically and deterministically, so a build killed and restarted ends with the same
 bytes as one that ran through. ``shard = (i, n)`` builds scenes i, i + n, i + 2n, ... of the
 name-sorted scene list, so n machines can share one output folder.
 """
@@ -25,6 +25,7 @@ from cam4docc.builder.sequences import scene_windows, shard_of
 from cam4docc.config import save_config, to_dict
 from cam4docc.geometry import GeometryError, VoxelGrid
 from cam4docc.io.atomic import atomic_write_json
+from cam4docc.io.fine import frame_path, write_frame
 from cam4docc.io.paths import safe_name
 from cam4docc.io.labels import DatasetIndex, LabelFormatError, read_index, sequence_exists, write_index, write_sequence
 
@@ -204,6 +205,7 @@ def _build_scene(info) -> dict[str, Any]:
     except (SourceError, GeometryError, ValueError) as error:
         _bad(state, result, info.name, [w.sequence_id for w in todo], error)
         return result
+    written: set[str] = set()  # key frames of this scene already on disk
     for window in todo:
         try:
             context.check_inputs(window)
@@ -211,8 +213,21 @@ def _build_scene(info) -> dict[str, Any]:
         except (InputError, GeometryError) as error:
             _bad(state, result, info.name, [window.sequence_id], error)
             continue
+        built.stats["bytes"] = _write_frames(state.out, info.split, built.frames, written)
         write_sequence(state.out, built.meta, built.gmo, built.centres, built.fine)
         base = state.out / info.split / window.sequence_id
-        built.stats["bytes"] = base.with_suffix(".npz").stat().st_size + base.with_suffix(".json").stat().st_size
+        built.stats["bytes"] += base.with_suffix(".npz").stat().st_size + base.with_suffix(".json").stat().st_size
         result["stats"].update(built.stats)
     return result
+
+
+def _write_frames(out: Path, split: str, frames: dict, written: set[str]) -> int:
+    """Write the key frames a sequence links to that are not on disk yet (a resumed build finds
+    those of its first run); returns the bytes written."""
+    size = 0
+    for name, frame in frames.items():
+        path = frame_path(out, split, name)
+        if name not in written and not path.is_file():
+            size += write_frame(path, frame)
+        written.add(name)
+    return size

@@ -1,5 +1,6 @@
 """Voxel labels of one sequence: inflated GMO from boxes, instance centres, and fine-grained
-nuScenes-Occupancy labels moved into the present frame.
+nuScenes-Occupancy voxels with the valid instance of each movable-class voxel (found in the
+voxels' own frame; ``cam4docc.io.fine`` moves them into the present frame when read).
 
 Every function works on sparse flat indices (``cam4docc.geometry.VoxelGrid`` order); no dense
 10 M-voxel array is made. Boxes are voxelised one at a time by ``VoxelGrid.voxels_in_box``,
@@ -15,8 +16,8 @@ from cam4docc.builder.tracks import WindowInstance
 from cam4docc.io.labels import IGNORE, OCC_MOVABLE, OCC_STATIC
 from cam4docc.io.sparse import SparseFrames
 
-#: Collision priority of fine classes when votes tie: movable > static > ignore (thin moving
-#: objects would otherwise vanish under the ground they stand on).
+#: Priority of fine classes when a voxel is listed twice with tied votes: movable > static >
+#: ignore (thin moving objects would otherwise vanish under the ground they stand on).
 FINE_PRIORITY = np.zeros(256, dtype=np.int64)
 FINE_PRIORITY[list(OCC_STATIC)] = 1
 FINE_PRIORITY[list(OCC_MOVABLE)] = 2
@@ -26,16 +27,6 @@ _VALID_FINE[list(OCC_STATIC) + list(OCC_MOVABLE) + [0, IGNORE]] = True
 
 class OccupancyError(ValueError):
     """A nuScenes-Occupancy file is missing or malformed; the message names the file."""
-
-
-def frames_to_sparse(shape: tuple[int, int, int], frames: list[tuple[np.ndarray, dict[str, np.ndarray]]]) -> SparseFrames:
-    """``SparseFrames.from_frames`` for frames whose flat indices are already sorted and unique
-    (as every function here returns them), without sorting them again."""
-    names = sorted(frames[0][1]) if frames else []
-    offsets = np.cumsum([0] + [len(index) for index, _ in frames]).astype(np.int64)
-    index = np.concatenate([f[0] for f in frames]).astype(np.int64) if frames else np.zeros(0, np.int64)
-    values = {name: np.concatenate([f[1][name] for f in frames]) for name in names}
-    return SparseFrames(tuple(int(v) for v in shape), offsets, index, values)
 
 
 # --------------------------------------------------------------------------- inflated GMO
@@ -107,7 +98,7 @@ def gmo_labels(
             boxes = [(i.id, i.boxes[t].centre, i.boxes[t].size, i.boxes[t].rotation) for i in labelled]
             flat, ids = voxelise_boxes(grid, boxes, box_mode)
             frames.append((flat, {"instance": ids}))
-    return frames_to_sparse(grid.shape, frames), centres
+    return SparseFrames.concatenate(grid.shape, frames), centres
 
 
 # --------------------------------------------------------------------------- fine labels
@@ -115,8 +106,9 @@ def load_occupancy(path, occupancy_grid: geometry.VoxelGrid) -> tuple[np.ndarray
     """Read one nuScenes-Occupancy file: rows [z, y, x, cls] (or [z, y, x, vx, vy, vz, cls]) of
     voxel indices in ``occupancy_grid`` (that frame's LiDAR frame).
 
-    Returns voxel centres N x 3 float32 (metres, LiDAR frame) and classes N uint8, with noise
-    (class 0) already mapped to ``IGNORE``. Raises OccupancyError naming the file."""
+    Returns sorted unique flat indices N (int64) of ``occupancy_grid`` and classes N uint8, with
+    noise (class 0) mapped to ``IGNORE`` and a voxel listed twice resolved by ``pool_voxels``.
+    Raises OccupancyError naming the file."""
     try:
         array = np.load(path, allow_pickle=False)
     except FileNotFoundError:
@@ -138,7 +130,7 @@ def load_occupancy(path, occupancy_grid: geometry.VoxelGrid) -> tuple[np.ndarray
         raise OccupancyError(f"occupancy file {path}: class ids outside 0..16 (and 255)")
     cls = cls.astype(np.uint8)
     cls[cls == 0] = IGNORE
-    return occupancy_grid.index_to_centre(index).astype(np.float32), cls
+    return pool_voxels(occupancy_grid.flatten(index), cls)
 
 
 def _in_grid(index: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
@@ -148,18 +140,10 @@ def _in_grid(index: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     return (unsigned[:, 0] < shape[0]) & (unsigned[:, 1] < shape[1]) & (unsigned[:, 2] < shape[2])
 
 
-def occupancy_to_present(
-    grid: geometry.VoxelGrid, points: np.ndarray, cls: np.ndarray, present_from_lidar: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Move fine voxels (centres N x 3 metres in their LiDAR frame, classes N uint8) into the
-    present frame and re-voxelise them on ``grid``.
-
-    Returns sorted unique flat indices M and classes M. When several voxels land in one,
-    the most frequent class wins; ties go to ``FINE_PRIORITY`` (movable > static > ignore)."""
-    index = grid.point_to_index(geometry.transform_points(present_from_lidar, points))
-    keep = _in_grid(index, grid.shape)
-    flat = grid.flatten(index[keep])
-    key, counts = np.unique(flat * 256 + cls[keep], return_counts=True)
+def pool_voxels(flat: np.ndarray, cls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices N (any order, repeats allowed) and classes N uint8 -> sorted unique flat
+    indices M and one class each: the most frequent class of a voxel, ties to ``FINE_PRIORITY``."""
+    key, counts = np.unique(np.asarray(flat, np.int64) * 256 + cls, return_counts=True)
     flat, cls = key >> 8, (key & 255).astype(np.uint8)
     if len(flat) and np.any(flat[1:] == flat[:-1]):
         order = np.lexsort((FINE_PRIORITY[cls], counts, flat))
@@ -170,34 +154,32 @@ def occupancy_to_present(
 
 
 def assign_fine_instances(
-    grid: geometry.VoxelGrid, flat: np.ndarray, cls: np.ndarray, instances: list[WindowInstance], t: int, margin: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Give each movable-class fine voxel of frame t the valid instance whose box (grown by
-    ``margin`` metres on every side) contains its centre, the nearest box centre when several
-    do. Movable voxels of no valid instance become ``IGNORE``.
+    grid: geometry.VoxelGrid, flat: np.ndarray, cls: np.ndarray, boxes: list[tuple], margin: float
+) -> np.ndarray:
+    """The valid instance of each movable-class fine voxel: the box (grown by ``margin`` metres on
+    every side) that contains its centre, the nearest box centre when several do; 0 for every
+    other voxel (a movable voxel of no valid instance is ignored when scored).
 
-    ``flat`` M sorted flat indices, ``cls`` M uint8 -> (cls M uint8, instance M uint16)."""
-    cls = cls.copy()
+    ``flat`` M sorted flat indices of ``grid``, ``cls`` M uint8, ``boxes`` [(id, centre (3,) m,
+    size (w, l, h) m, rotation 3 x 3)] in ``grid``'s frame. Returns instance ids M uint16."""
     movable = np.flatnonzero(np.isin(cls, OCC_MOVABLE))
     movable_flat = flat[movable]
     owner = np.zeros(len(movable), np.uint16)
-    boxes = [(i.id, i.boxes[t]) for i in instances if t in i.labelled]
     if boxes and len(movable):
-        box_centres = np.stack([b.centre for _, b in boxes])
+        box_centres = np.stack([b[1] for b in boxes])
         covered, which = grid.voxels_in_boxes(
-            box_centres, np.stack([b.size + 2 * margin for _, b in boxes]), np.stack([b.rotation for _, b in boxes])
+            box_centres, np.stack([np.asarray(b[2]) + 2 * margin for b in boxes]), np.stack([b[3] for b in boxes])
         )
         position = np.minimum(np.searchsorted(movable_flat, covered), len(movable_flat) - 1)
         hit = movable_flat[position] == covered
         position, which = position[hit], which[hit]
         distance = np.linalg.norm(grid.flat_to_centre(movable_flat[position]) - box_centres[which], axis=1)
         # nearest box per voxel: sort by (voxel, distance, id), keep the first of each voxel
-        ids = np.array([ident for ident, _ in boxes])[which]
+        ids = np.array([b[0] for b in boxes])[which]
         order = np.lexsort((ids, distance, position))
         position, ids = position[order], ids[order]
         first = np.concatenate([[True], position[1:] != position[:-1]]) if len(position) else np.zeros(0, bool)
         owner[position[first]] = ids[first]
     instance_ids = np.zeros(len(flat), np.uint16)
     instance_ids[movable] = owner
-    cls[movable[owner == 0]] = IGNORE
-    return cls, instance_ids
+    return instance_ids

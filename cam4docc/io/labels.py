@@ -5,14 +5,17 @@ Layout of a built root (documented in ``docs/format.md``)::
     ROOT/index.json                      dataset facts: grid, version, Np, Nf, source, options
     ROOT/<split>/<sequence_id>.npz       labels of one sequence (sparse, compressed)
     ROOT/<split>/<sequence_id>.json      its metadata: frames, poses, cameras, instances
+    ROOT/<split>/frames/<scene>_<k>.npz  nuScenes-Occupancy voxels of key frame k, in its own grid,
+                                         shared by every sequence that uses it (``io.fine``)
 
 Labels cover the Nf + 1 output frames t = 0..Nf, all in the present (t = 0) LIDAR_TOP frame:
 
 - ``gmo``  (SparseFrames): inflated GMO voxels (centre inside a valid box) with ``instance``
   (uint16, 1..K, stable over the sequence).
-- ``fine`` (SparseFrames, absent without nuScenes-Occupancy): occupied voxels with ``cls``
-  (uint8, OpenOccupancy ids 1..16; ``IGNORE`` = noise, or a movable-class voxel that belongs to
-  no valid instance) and ``instance`` (uint16, the valid instance of a movable-class voxel, else 0).
+- ``fine`` (SparseFrames, absent without nuScenes-Occupancy; the linked key frames moved into
+  the present frame when read): occupied voxels with ``cls`` (uint8, OpenOccupancy ids 1..16;
+  ``IGNORE`` = noise, or a movable-class voxel that belongs to no valid instance) and
+  ``instance`` (uint16, the valid instance of a movable-class voxel, else 0).
 - ``centres`` float32 (Np + Nf + 1) x (K + 1) x 3: instance centres (metres) at t = -Np..Nf,
   NaN where the instance is absent; row 0 is unused.
 
@@ -28,25 +31,29 @@ import functools
 import json
 import os
 import zipfile
-import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cam4docc.errors import damaged_file_errors
 from cam4docc.geometry import VoxelGrid
-from cam4docc.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from cam4docc.io.atomic import atomic_path, atomic_write_json, atomic_write_text, write_npz_deterministic  # noqa: F401
 from cam4docc.io.paths import safe_name
+from cam4docc.io.fine import FRAMES_DIR, FineFormatError, FineFrame, FineLinks, frame_path, read_frame, resample_to_present
+from cam4docc.io.fine import write_frame
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
 FORMAT_NAME = "cam4docc-labels"
-FORMAT_VERSION = 1
+#: 2: fine labels in shared key-frame files, moved into the present frame by inverse mapping.
+FORMAT_VERSION = 2
 
 # nuScenes-Occupancy (OpenOccupancy) class ids.
 OCC_NOISE = 0
 OCC_MOVABLE = (2, 3, 4, 5, 6, 7, 9, 10)  # bicycle bus car construction motorcycle pedestrian trailer truck
 OCC_STATIC = (1, 8, 11, 12, 13, 14, 15, 16)  # barrier cone driveable other-flat sidewalk terrain manmade vegetation
+MOVABLE = np.isin(np.arange(256), OCC_MOVABLE)  # class id -> movable?
 
 
 class LabelFormatError(ValueError):
@@ -146,13 +153,14 @@ def read_index(root: str | os.PathLike) -> DatasetIndex:
     except FileNotFoundError:
         raise LabelFormatError(f"{path}: not found; is {root} a built Cam4DOcc root (cam4docc build)?") from None
     except json.JSONDecodeError as error:
-        raise LabelFormatError(f"{path}: broken JSON: {error}") from None
+        raise LabelFormatError(f"{path}: broken JSON: {error}") from error
     if not isinstance(data, dict):
         raise LabelFormatError(f"{path}: expected a JSON object, got {type(data).__name__}")
     if data.get("format") != FORMAT_NAME:
         raise LabelFormatError(f"{path}: not a {FORMAT_NAME} index (format={data.get('format')!r})")
     if data.get("format_version") != FORMAT_VERSION:
-        raise LabelFormatError(f"{path}: format_version {data.get('format_version')} != {FORMAT_VERSION}")
+        raise LabelFormatError(f"{path}: built with format_version {data.get('format_version')}, this cam4docc reads "
+                               f"{FORMAT_VERSION}: rebuild the root with cam4docc build into a new --out")
     fields = {f.name for f in dataclasses.fields(DatasetIndex)}
     try:
         grid = VoxelGrid(tuple(data["grid"]["lower"]), tuple(data["grid"]["upper"]), data["grid"]["voxel_size"])
@@ -192,19 +200,36 @@ def write_sequence(
     meta: SequenceMeta,
     gmo: SparseFrames,
     centres: np.ndarray,
-    fine: SparseFrames | None = None,
+    fine: FineLinks | SparseFrames | None = None,
 ) -> None:
     """Write one sequence's labels and metadata atomically (npz first, then json: a sequence
-    counts as finished only when its json exists)."""
+    counts as finished only when its json exists). ``fine``: links to key frames already written
+    (``io.fine.write_frame``), or present-frame SparseFrames (payloads ``cls``, ``instance``),
+    stored as key frames of their own with identity transforms."""
     base = Path(root) / safe_name(meta.split, f"scene {meta.scene_name!r}: split") / safe_name(
         meta.sequence_id, f"scene {meta.scene_token}: sequence id")
     arrays = {"centres": np.asarray(centres, dtype=np.float32), **gmo.encode("gmo")}
+    if isinstance(fine, SparseFrames):
+        fine = _own_frames(root, meta, fine)
     if fine is not None:
-        arrays.update(fine.encode("fine"))
+        arrays.update(fine.encode())
     with atomic_path(base.with_suffix(".npz")) as tmp:
         write_npz_deterministic(tmp, arrays)
     # compact JSON: only then does json use its C encoder (indent forces the pure-Python one)
     atomic_write_text(base.with_suffix(".json"), json.dumps(_plain(meta), separators=(",", ":")) + "\n")
+
+
+def _own_frames(root: str | os.PathLike, meta: SequenceMeta, fine: SparseFrames) -> FineLinks:
+    """Present-frame fine labels written as the sequence's own key frames ``<id>_t<t>``."""
+    grid = read_index(root).grid
+    names, owners = [], []
+    for t in range(fine.num_frames):
+        index, values = fine.frame(t)
+        names.append(f"{meta.sequence_id}_t{t}")
+        write_frame(frame_path(root, meta.split, names[-1]), FineFrame(grid, index, values["cls"]))
+        position = np.flatnonzero(values["instance"])
+        owners.append((position, {"instance": values["instance"][position].astype(np.uint16)}))
+    return FineLinks(names, np.tile(np.eye(4), (fine.num_frames, 1, 1)), SparseFrames.from_frames((1 << 31, 1, 1), owners))
 
 
 def _plain(value: Any) -> Any:
@@ -216,24 +241,13 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
-    """Like ``np.savez_compressed``, but byte-identical for identical arrays: every member
-    gets a fixed timestamp (numpy stamps the current time), so a rebuilt file equals the old one."""
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for name, value in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with archive.open(info, "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
-
-
 # --------------------------------------------------------------------------- reading
 def read_meta(root: str | os.PathLike, sequence_id: str) -> SequenceMeta:
     path = sequence_path(root, sequence_id, ".json")
     try:
         return SequenceMeta.from_dict(json.loads(path.read_text()))
     except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError, AttributeError) as error:
-        raise LabelFormatError(f"{path}: malformed sequence metadata: {error}") from None
+        raise LabelFormatError(f"{path}: malformed sequence metadata: {error}") from error
 
 
 def _load_arrays(path: Path, prefixes: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -241,8 +255,8 @@ def _load_arrays(path: Path, prefixes: tuple[str, ...]) -> dict[str, np.ndarray]
     try:
         with np.load(path) as npz:
             return {key: npz[key] for key in npz.files if key.startswith(prefixes)}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
-        raise LabelFormatError(f"{path}: cannot read labels: {type(error).__name__}: {error}") from None
+    except damaged_file_errors() as error:
+        raise LabelFormatError(f"{path}: cannot read labels: {type(error).__name__}: {error}") from error
 
 
 def _decode(path: Path, arrays: dict[str, np.ndarray], prefix: str, shape: tuple[int, int, int]) -> SparseFrames:
@@ -268,11 +282,29 @@ class SequenceLabels:
 
     @functools.cached_property
     def fine(self) -> SparseFrames | None:
-        """Fine-grained labels (payloads ``cls``, ``instance``), or None when not built."""
-        arrays = _load_arrays(self.path, ("fine/",))
-        if "fine/offsets" not in arrays:
+        """Fine-grained labels in the present frame (payloads ``cls``, ``instance``), or None
+        when not built: each linked key frame moved by ``io.fine.resample_to_present``."""
+        arrays = _load_arrays(self.path, ("fine/", "fine_owner/"))
+        if "fine/frames" not in arrays:
             return None
-        return _decode(self.path, arrays, "fine", self.index.grid.shape)
+        try:
+            links = FineLinks.decode(arrays)
+        except (KeyError, ValueError) as error:
+            raise LabelFormatError(f"{self.path}: malformed fine-label links: {error}") from error
+        frames = []
+        for t, name in enumerate(links.frames):
+            try:
+                source = read_frame(self.path.parent / FRAMES_DIR / f"{safe_name(name, 'key frame')}.npz")
+            except FineFormatError as error:
+                raise LabelFormatError(f"sequence {self.sequence_id!r}: {error}") from error
+            flat, position = resample_to_present(self.index.grid, source.grid, source.flat, links.present_from_frame[t])
+            owned, values = links.owners.frame(t)
+            instance = np.zeros(len(source.flat), np.uint16)
+            instance[owned] = values["instance"]
+            cls, instance = source.cls[position], instance[position]
+            cls[(instance == 0) & MOVABLE[cls]] = IGNORE  # a movable voxel of no valid instance
+            frames.append((flat, {"cls": cls, "instance": instance}))
+        return SparseFrames.concatenate(self.index.grid.shape, frames)
 
     def _require_fine(self, task: int) -> SparseFrames:
         if self.fine is None:

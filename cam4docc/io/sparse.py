@@ -4,8 +4,9 @@ A ``SparseFrames`` holds T frames of a voxel grid; frame t's non-empty voxels ar
 ``index[offsets[t]:offsets[t+1]]`` (flat indices, strictly increasing inside a frame) with
 per-voxel payloads (class ids, instance ids, ...) in ``values``.
 
-On disk, indices are delta-encoded per frame (first index, then differences) before
-deflate: neighbouring voxels of one object differ by 1, so the stream compresses ~50x.
+On disk, indices are delta-encoded per frame (the first index apart, then differences in the
+smallest unsigned type) before deflate: neighbouring voxels of one object differ by 1, so the
+stream compresses ~50x.
 """
 
 from __future__ import annotations
@@ -67,6 +68,18 @@ class SparseFrames:
         )
 
     @classmethod
+    def concatenate(
+        cls, shape: tuple[int, int, int], frames: list[tuple[np.ndarray, dict[str, np.ndarray]]]
+    ) -> "SparseFrames":
+        """``from_frames`` for frames whose flat indices are already sorted and unique, without
+        sorting them again."""
+        names = sorted(frames[0][1]) if frames else []
+        offsets = np.cumsum([0] + [len(index) for index, _ in frames]).astype(np.int64)
+        index = np.concatenate([f[0] for f in frames]).astype(np.int64) if frames else np.zeros(0, np.int64)
+        values = {name: np.concatenate([f[1][name] for f in frames]) for name in names}
+        return cls(tuple(int(v) for v in shape), offsets, index, values)
+
+    @classmethod
     def from_dense(cls, dense: np.ndarray, name: str, background=0) -> "SparseFrames":
         """From a dense ``T x X x Y x Z`` array: voxels != ``background`` are kept."""
         frames = []
@@ -78,8 +91,16 @@ class SparseFrames:
 
     # ----------------------------------------------------------------------- encoding
     def encode(self, prefix: str) -> dict[str, np.ndarray]:
-        """Arrays to store in an npz under ``prefix`` (delta-coded indices)."""
-        arrays = {f"{prefix}/offsets": self.offsets, f"{prefix}/delta": delta_encode(self.index, self.offsets)}
+        """Arrays to store in an npz under ``prefix``: ``first`` (each frame's first flat index,
+        int64 T) and ``delta`` (the gaps after it, 0 at each frame's start, in the smallest
+        unsigned type that holds them: neighbouring voxels differ by 1, so mostly one byte)."""
+        delta = delta_encode(self.index, self.offsets)
+        starts = self.offsets[:-1][np.diff(self.offsets) > 0]
+        first = np.zeros(self.num_frames, np.int64)
+        first[np.diff(self.offsets) > 0] = delta[starts]
+        delta[starts] = 0
+        dtype = next(d for d in (np.uint8, np.uint16, np.uint32) if not len(delta) or delta.max() <= np.iinfo(d).max)
+        arrays = {f"{prefix}/offsets": self.offsets, f"{prefix}/first": first, f"{prefix}/delta": delta.astype(dtype)}
         for name, value in self.values.items():
             arrays[f"{prefix}/{name}"] = value
         return arrays
@@ -93,12 +114,17 @@ class SparseFrames:
                 or offsets[-1] != len(delta):
             raise ValueError(f"{prefix}: offsets are not 0 .. {len(delta)}, increasing")
         index = delta_decode(delta, offsets)
+        if f"{prefix}/first" in arrays:  # (files before the first index was stored apart have it in delta)
+            first = np.asarray(arrays[f"{prefix}/first"], dtype=np.int64)
+            if first.shape != (len(offsets) - 1,):
+                raise ValueError(f"{prefix}/first: {first.shape} entries for {len(offsets) - 1} frames")
+            index += np.repeat(first, np.diff(offsets))
         if len(index) and (index.min() < 0 or index.max() >= int(np.prod(shape))):
             raise ValueError(f"{prefix}: voxel indices outside the {tuple(shape)} grid")
         start = f"{prefix}/"
         values = {
             key[len(start):]: np.asarray(arrays[key])
-            for key in arrays.keys() if key.startswith(start) and key[len(start):] not in ("offsets", "delta")
+            for key in arrays.keys() if key.startswith(start) and key[len(start):] not in ("offsets", "first", "delta")
         }
         for name, value in values.items():
             if len(value) != len(index) or value.dtype.kind not in "biuf":

@@ -1,0 +1,171 @@
+"""Fine-grained (nuScenes-Occupancy) labels: stored once per key frame, moved into a sequence's
+present frame when read.
+
+A key frame's occupied voxels are written once, in that frame's own LiDAR grid
+(``ROOT/<split>/frames/<scene>_<index>.npz``), however many sequences use it (up to Nf + 1);
+a sequence stores only which frames it uses, the transform of each into its present frame,
+and the instance id of each movable-class voxel (``FineLinks``). ``resample_to_present``
+moves a frame by inverse mapping: every present-frame voxel takes the class of the source
+voxel under its centre, so a rotated surface stays closed (moving voxel centres forward and
+re-binning them leaves empty cells between them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from cam4docc.geometry import VoxelGrid
+from cam4docc.io.atomic import atomic_path, write_npz_deterministic
+from cam4docc.io.sparse import SparseFrames
+
+#: Folder of the shared key-frame files inside a split.
+FRAMES_DIR = "frames"
+
+
+class FineFormatError(ValueError):
+    """A key-frame file is missing or malformed; the message names it."""
+
+
+@dataclasses.dataclass
+class FineFrame:
+    """The occupied voxels of one key frame in its own LiDAR grid: ``flat`` N int64 sorted,
+    unique flat indices of ``grid``, ``cls`` N uint8 OpenOccupancy classes (255 = noise)."""
+
+    grid: VoxelGrid
+    flat: np.ndarray
+    cls: np.ndarray
+
+
+@dataclasses.dataclass
+class FineLinks:
+    """How a sequence's fine labels derive from key frames, for t = 0..Nf.
+
+    ``frames``: the key-frame file names (no suffix); ``present_from_frame``: float64
+    (Nf + 1) x 4 x 4, each frame's LiDAR frame -> the present one (metres); ``owners``:
+    SparseFrames whose "indices" are positions into frame t's voxel list (the voxels that belong
+    to a valid instance), payload ``instance`` uint16."""
+
+    frames: list[str]
+    present_from_frame: np.ndarray
+    owners: SparseFrames
+
+    def encode(self) -> dict[str, np.ndarray]:
+        return {"fine/frames": np.asarray(self.frames, dtype=str),
+                "fine/present_from_frame": np.asarray(self.present_from_frame, np.float64),
+                **self.owners.encode("fine_owner")}
+
+    @classmethod
+    def decode(cls, arrays) -> "FineLinks":
+        owners = SparseFrames.decode(arrays, "fine_owner", (1 << 31, 1, 1))
+        return cls([str(name) for name in arrays["fine/frames"]], np.asarray(arrays["fine/present_from_frame"]), owners)
+
+
+def frame_path(root: str | os.PathLike, split: str, name: str) -> Path:
+    return Path(root) / split / FRAMES_DIR / f"{name}.npz"
+
+
+def write_frame(path: str | os.PathLike, frame: FineFrame) -> int:
+    """Write one key frame atomically and byte-identically; returns its size in bytes."""
+    grid = np.asarray([*frame.grid.lower, *frame.grid.upper, frame.grid.voxel_size], np.float64)
+    flat = np.asarray(frame.flat, np.int64)
+    first = flat[:1].copy()
+    delta = np.diff(flat, prepend=first)  # 0, then the gaps: small, stored in the smallest type
+    if len(delta) > 1 and delta[1:].min() <= 0:
+        raise ValueError("write_frame: flat indices must be sorted and unique")
+    dtype = next(d for d in (np.uint8, np.uint16, np.uint32, np.uint64) if not len(delta) or delta.max() <= np.iinfo(d).max)
+    arrays = {"grid": grid, "first": first, "delta": delta.astype(dtype), "cls": np.asarray(frame.cls, np.uint8)}
+    with atomic_path(path) as tmp:
+        write_npz_deterministic(tmp, arrays)
+    return Path(path).stat().st_size
+
+
+def read_frame(path: str | os.PathLike) -> FineFrame:
+    """A key frame written by ``write_frame``; FineFormatError naming the file otherwise."""
+    try:
+        with np.load(path) as npz:
+            grid, first, delta, cls = npz["grid"], npz["first"], npz["delta"], npz["cls"]
+        flat = np.cumsum(delta, dtype=np.int64) + (int(first[0]) if len(first) else 0)
+        frame = FineFrame(VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6])), flat, cls)
+    except FileNotFoundError as error:
+        raise FineFormatError(f"{path}: key-frame file not found (was the build interrupted? run it again)") from error
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise FineFormatError(f"{path}: cannot read key-frame labels: {type(error).__name__}: {error}") from error
+    if len(frame.cls) != len(frame.flat) or (len(frame.flat) and frame.flat[-1] >= frame.grid.num_voxels):
+        raise FineFormatError(f"{path}: {len(frame.cls)} classes for {len(frame.flat)} voxels of {frame.grid.shape}")
+    return frame
+
+
+# --------------------------------------------------------------------------- inverse mapping
+_OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
+                        present_from_source: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-neighbour inverse mapping of a sparse frame into the present grid.
+
+    ``flat`` N sorted flat indices of occupied voxels of ``source``; ``present_from_source``
+    4 x 4 (metres). A voxel of ``grid`` is occupied when the point of ``source`` under its
+    centre lies in an occupied voxel: returns its sorted flat indices M (int64) and, for each,
+    the position (M, int64) of that source voxel in ``flat``. Each present voxel has one source
+    voxel, so no vote is needed (source voxels may be smaller than the grid's, not larger). Only the present voxels near a source voxel's image are tested
+    (the 1-2 per axis that the moved cube can cover), so the cost grows with N, not the grid."""
+    transform = np.asarray(present_from_source, np.float64)
+    if source.voxel_size > grid.voxel_size + 1e-9:
+        raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "
+                         f"({grid.voxel_size} m) are not supported")
+    if source == grid and np.array_equal(transform, np.eye(4)):
+        return np.asarray(flat, np.int64), np.arange(len(flat), dtype=np.int64)
+    scale = source.voxel_size / grid.voxel_size
+    # present continuous index u (voxel p spans [p, p + 1)) = A s + b for source integer index s
+    a = transform[:3, :3] * scale
+    b = (transform[:3, :3] @ (np.asarray(source.lower) + 0.5 * source.voxel_size) + transform[:3, 3]
+         - np.asarray(grid.lower)) / grid.voxel_size
+    a_inv = np.linalg.inv(a)
+    b_inv = -a_inv @ b + 0.5  # source index of present voxel p = floor(a_inv (p + 0.5) + b_inv)
+    half = 0.5 * np.abs(a).sum(axis=1) + 1e-6  # half extent of a moved source cube along each axis
+    s = _unflatten32(np.asarray(flat, np.int64), source.shape)
+    lower, count = [], []
+    for axis in range(3):  # present candidates: centres p + 0.5 within the cube's extent
+        q = a[axis, 0] * s[0] + a[axis, 1] * s[1] + a[axis, 2] * s[2] + (b[axis] - 0.5)
+        first = np.ceil(q - half[axis])
+        lower.append(first.astype(np.int32))
+        count.append((np.floor(q + half[axis]) - first).astype(np.int8))  # extra candidates: 0 or 1
+    keys = [_accepted(grid, lower, count, offset, s, a_inv, b_inv) for offset in _OFFSETS]
+    key = np.sort(np.concatenate(keys))  # (present flat << 32) | source position: unique per present voxel
+    return key >> 32, key & 0xFFFFFFFF
+
+
+def _unflatten32(flat: np.ndarray, shape: tuple[int, int, int]) -> list[np.ndarray]:
+    """Flat indices -> [x, y, z] float64 arrays (integral values)."""
+    _, ny, nz = shape
+    x, rest = np.divmod(flat, ny * nz)
+    y, z = np.divmod(rest, nz)
+    return [x.astype(np.float64), y.astype(np.float64), z.astype(np.float64)]
+
+
+def _accepted(grid: VoxelGrid, lower, count, offset, s, a_inv, b_inv) -> np.ndarray:
+    """Keys (present flat << 32 | source position) of the candidates ``lower + offset`` whose
+    centre maps back into their own source voxel and that lie inside ``grid``."""
+    if any(offset):
+        which = np.flatnonzero(np.logical_and.reduce([count[axis] >= 1 for axis in range(3) if offset[axis]]))
+    else:
+        which = slice(None)
+    p = [lower[axis][which] + offset[axis] for axis in range(3)]
+    ok = np.ones(len(p[0]), bool)
+    for axis, size in enumerate(grid.shape):
+        ok &= (p[axis] >= 0) & (p[axis] < size)
+    centre = [p[axis] + 0.5 for axis in range(3)]
+    for axis in range(3):
+        back = np.floor(a_inv[axis, 0] * centre[0] + a_inv[axis, 1] * centre[1] + a_inv[axis, 2] * centre[2]
+                        + b_inv[axis])
+        ok &= back == s[axis][which]
+    kept = np.flatnonzero(ok)
+    position = kept if isinstance(which, slice) else which[kept]
+    _, ny, nz = grid.shape
+    present = (p[0][kept].astype(np.int64) * ny + p[1][kept]) * nz + p[2][kept]
+    return (present << 32) | position.astype(np.int64)

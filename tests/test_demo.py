@@ -98,6 +98,8 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     assert figure["forecaster"] == "OCFNet-dagger" and len(list((out / "figures").glob("*.gif"))) == 1
     for path in (out / "demo_config.yaml", out / "results" / "ocfnet-dagger_task1.json", figure["figure"], figure["gif"]):
         assert Path(path).is_file()
+    page = (out / "report.html").read_text()  # the same tables, then the viewer of the figured sequence
+    assert "<table>" in page and "OCFNet-dagger" in page and 'id="cam4docc-data"' in page and figure["sequence"] in page
 
 
 def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_path):

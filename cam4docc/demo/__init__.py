@@ -6,8 +6,9 @@ the reference forecasts (static-oracle, constant-velocity), trains the learned m
 PowerBEV-3D on the GMO tasks; OCFNet on a uniform 1/6 and SPC with ``--methods``) for the same
 number of optimiser steps, as many as the time budget allows (``budget``), forecasts the val
 split, forms OCFNet* from the OCFNet-dagger and PowerBEV-3D forecasts, evaluates everything,
-prints the paper's tables and writes ``DIR/report.md`` (``report``), ``DIR/demo.json`` (the
-``record.DemoRecord``), ``DIR/demo_config.yaml`` and figures of a few sequences.
+prints the paper's tables and writes ``DIR/report.md`` (``report``), ``DIR/report.html`` (the
+same with the 4D viewer of the figured sequences), ``DIR/demo.json`` (the ``record.DemoRecord``),
+``DIR/demo_config.yaml`` and figures of a few sequences.
 
 To fit the budget, one model is trained per kind of GMO label by default: the task-3 model
 (inflated GMO + GSO) is also scored on task 1, the task-4 model on task 2 (their GMO output is

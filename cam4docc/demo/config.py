@@ -10,7 +10,7 @@ from cam4docc.tasks import TASK_IDS
 
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
 OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
-OUTPUT_FILES = ("report.md", "demo.json", "demo_config.yaml")
+OUTPUT_FILES = ("report.md", "report.html", "demo.json", "demo_config.yaml")
 #: Seconds reserved per drawn figure sequence (task 1 with a GIF, task 3).
 FIGURE_SECONDS = 12.0
 #: Share of the time left that the training plan may fill (the rest absorbs estimation errors).

@@ -135,8 +135,22 @@ def draw_figures(config: DemoConfig, built: Path, out: Path, val: list[str], for
                 built, sequence_id, out / "figures", pred_dir=forecasts[forecaster][task] if forecaster else None,
                 config=VizConfig(task=task, gif=(task == 1)), pred_name=forecaster or "forecast",
             )
-            figures[f"{sequence_id}_task{task}"] = {"forecaster": forecaster, **files}
+            figures[f"{sequence_id}_task{task}"] = {"forecaster": forecaster, "sequence": sequence_id,
+                                                    "task": str(task), **files}
     return figures
+
+
+def write_report_html(built: Path, out: Path, report: str, figures: dict[str, dict[str, str]],
+                      rows: Forecasts) -> None:
+    """``report.html`` beside report.md: the same text and tables, then the 4D viewer of the
+    figured sequences beside every table row's forecast of their task."""
+    from cam4docc.viz.html import write_report
+
+    entries = []
+    for files in figures.values():
+        task = int(files["task"])
+        entries.append((files["sequence"], task, {name: per[task] for name, per in rows.items() if task in per}))
+    write_report(out / "report.html", report, built, entries, title="Cam4DOcc demo report")
 
 
 def table_rows(record: DemoRecord, star: Forecasts, references: Forecasts) -> Forecasts:
@@ -184,7 +198,9 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
 
     tables = demo_tables(record.results, instance_only=set(star))
     print("\n" + tables + "\n", flush=True)
-    atomic_write_text(out / "report.md", report_markdown(config, record, tables))
+    report = report_markdown(config, record, tables)
+    atomic_write_text(out / "report.md", report)
+    write_report_html(built, out, report, record.figures, table_rows(record, star, references))
     atomic_write_json(out / "demo.json", record.to_json())
     clock.say(f"done: {out / 'report.md'}")
     return record

@@ -213,3 +213,21 @@ def write_html(root: str | os.PathLike, sequence_ids: list[str], out: str | os.P
     title = title or f"Cam4DOcc viewer: {', '.join(sequence_ids)} (task {config.task})"
     atomic_write_text(out, viewer_page(sequences, title, preamble))
     return Path(out)
+
+
+def write_report(out: str | os.PathLike, report_markdown: str, root: str | os.PathLike,
+                 entries: list[tuple[str, int, Mapping[str, str | os.PathLike]]], title: str,
+                 config: ViewerConfig | None = None) -> Path:
+    """A report as one page: ``report_markdown`` (tables, relative image links) as HTML, then the
+    viewer of ``entries``, each (sequence id, task, forecasts: name -> prediction folder)."""
+    import markdown
+
+    config = config or ViewerConfig()
+    sequences = [sequence_payload(root, sequence_id, forecasts, dataclasses.replace(config, task=task))
+                 for sequence_id, task, forecasts in entries]
+    body = markdown.markdown(report_markdown, extensions=["tables"])
+    if sequences:
+        body += "\n<h2>4D viewer</h2>\n<p>Ground truth beside each forecast of the figured sequences: " \
+                "choose the sequence and forecast, step or play through time, turn the views (docs/viz.md).</p>"
+    atomic_write_text(out, viewer_page(sequences, title, preamble=body))
+    return Path(out)

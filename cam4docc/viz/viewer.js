@@ -86,6 +86,9 @@
     });
     const common = {type: "scatter3d", mode: "markers", scene: sceneName, hoverinfo: "skip", showlegend: false};
     return [
+      // the ego at the origin, as in the figures (it also keeps an empty forecast's axes drawn)
+      Object.assign({}, common, {name: "ego", x: [0], y: [0], z: [0],
+        marker: {symbol: "diamond", size: 5, color: "#000000"}}),
       Object.assign({}, common, {name: "GSO", x: gso.x, y: gso.y, z: gso.z, visible: state.gso,
         marker: {symbol: "square", size: markerSize(layer.gso, grid, sceneWidth), opacity: 1, color: gso.values,
                  colorscale: [[0, "rgb(0,0,0)"], [1, "rgb(255,255,255)"]], cmin: 0, cmax: 255, showscale: false}}),
@@ -220,6 +223,11 @@
 
   function build() {
     const first = DATA.sequences[0];
+    if (!first) {
+      root.textContent = "(no sequences to show)";
+      api.firstRender = performance.now();
+      return;
+    }
     const sequenceChoice = DATA.sequences.length > 1
       ? "<label>sequence <select id='sequence'>" + DATA.sequences.map(function (s, i) {
           return option(i, s.id + " (task " + s.task + ")");

@@ -11,8 +11,8 @@ from pathlib import Path
 from cam4docc.cli import main
 from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes
 
-#: A 25.6 x 25.6 x 4 m label grid (128 x 128 x 20): the tiny world's car stays inside it.
-GRID = ["build.grid.lower=[-12.8, -12.8, -2.0]", "build.grid.upper=[12.8, 12.8, 2.0]"]
+#: A 51.2 x 51.2 x 4 m label grid (256 x 256 x 20): the tiny world's car stays inside it.
+GRID = ["build.grid.lower=[-25.6, -25.6, -2.0]", "build.grid.upper=[25.6, 25.6, 2.0]"]
 
 
 def write_source(root: Path) -> Path:
@@ -46,7 +46,7 @@ def one_line_error(capsys, argv: list[str], pattern: str) -> str:
     """Run ``cam4docc argv``: it must exit 2 with one stderr line (no traceback) matching ``pattern``."""
     capsys.readouterr()
     code = main(argv)
-    err = capsys.readouterr().err.strip()
+    err = "\n".join(line for line in capsys.readouterr().err.splitlines() if "%|" not in line).strip()  # not tqdm's bar
     assert code == 2, f"exit {code}: {err}"
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err
     assert re.search(pattern, err), err

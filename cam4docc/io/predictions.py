@@ -17,15 +17,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import zipfile
-import zlib
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cam4docc.errors import UserError
+from cam4docc.errors import UserError, damaged_file_errors
 from cam4docc.io.atomic import atomic_path, atomic_write_json
 from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
 from cam4docc.io.paths import safe_name
@@ -115,7 +113,7 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> Spa
         with np.load(path) as npz:
             arrays = {key: npz[key] for key in npz.files}
         sparse = SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()))
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+    except damaged_file_errors() as error:
         what = f"no array {error}" if isinstance(error, KeyError) else f"{type(error).__name__}: {error}"
         raise LabelFormatError(f"{path}: cannot read prediction: {what}") from error
     if "label" not in sparse.values:
@@ -200,7 +198,7 @@ def check_one_writer(pred_dir: str | os.PathLike, sequence_ids: list[str] | None
         try:
             with np.load(path) as npz:
                 stamp = str(npz["writer"]) if "writer" in npz.files else "none"
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+        except damaged_file_errors() as error:
             raise LabelFormatError(f"{path}: cannot read prediction: {type(error).__name__}: {error}") from error
         writers[stamp] += 1
         example.setdefault(stamp, path.name)

@@ -171,12 +171,10 @@ def _statics(rng, road: RoadLayout, opts: WorldOptions, zone: list) -> tuple[lis
     return kinds, np.array(centres).reshape(-1, 3), np.array(sizes).reshape(-1, 3), np.array(yaws)
 
 
-def build_world(seed: int, index: int, opts: WorldOptions, name: str) -> SceneWorld:
-    """The world of scene ``index`` for ``seed``; see the module docstring."""
-    rng = np.random.default_rng([seed, index, 0x5EED])
-    constant = opts.constant_velocity
-    times = np.arange(-2.0, opts.duration + 2.0 + DT / 2, DT)
-    # Ego: speed knots every 3 s in 5-12 m/s, capped so lateral acceleration stays under 2.5 m/s^2.
+def _ego_route(rng, times: np.ndarray, constant: bool) -> tuple[RoadLayout, Trajectory, np.ndarray, tuple]:
+    """The road and the ego's drive along it: speed knots every 3 s in 5-12 m/s, capped so the
+    lateral acceleration stays under 2.5 m/s^2. Returns road, ego trajectory, ego speed (m/s)
+    and the road positions the ego drives through (first, last; metres)."""
     cruise = rng.uniform(6, 10)
     knots = np.arange(times[0], times[-1] + 3, 3.0)
     target = np.full_like(times, cruise) if constant else np.interp(times, knots, rng.uniform(5, 12, len(knots)))
@@ -191,9 +189,146 @@ def build_world(seed: int, index: int, opts: WorldOptions, name: str) -> SceneWo
     ego = _along_road(road, times, 0.0, 1, ego_speed, EGO_LATERAL)
     low, high = ego.xy.min(0) - 110, ego.xy.max(0) + 110  # where sensors look at the ground
     road.focus = (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
-    s_range = (s_ego[0], s_ego[-1])
+    return road, ego, ego_speed, (s_ego[0], s_ego[-1])
 
-    # Construction zone beside the road ahead of the ego: barriers, cones, a vehicle and a worker.
+
+class _Population:
+    """Places the agents of one scene on its road, each only where it overlaps nothing placed
+    before (``_Placer``). ``s_range``: the road positions the ego drives through (metres)."""
+
+    def __init__(self, rng, times: np.ndarray, road: RoadLayout, placer: _Placer, s_range: tuple[float, float],
+                 constant: bool):
+        self.rng, self.times, self.road, self.placer = rng, times, road, placer
+        self.s_range, self.constant = s_range, constant
+
+    def lane_agent(self, kind, s0=None, lane=None, speed=None, stop=0.3):
+        rng, times, road = self.rng, self.times, self.road
+        lateral, direction = LANES[rng.integers(4)] if lane is None else lane
+        s0 = rng.uniform(self.s_range[0] - 50, self.s_range[1] + 90) if s0 is None else s0
+        cruise = rng.uniform(*KINDS[kind].speed) if speed is None else speed
+        speed_t = _speed_profile(rng, times, cruise, self.constant, stop)
+        size = _size(rng, kind)
+        agent = Agent(kind, size, _along_road(road, times, s0, direction, speed_t, lateral), "lane",
+                      float(rng.uniform(0.75, 1.1)))
+        if kind == "truck" and (rng.random() < 0.4 or not any(a.kind == "trailer" for a in self.placer.agents)):
+            trailer_size = _size(rng, "trailer")
+            gap = direction * (size[1] / 2 + trailer_size[1] / 2 + 0.4)
+            towed = Agent("trailer", trailer_size, _along_road(road, times, s0 - gap, direction, speed_t, lateral),
+                          "towed", float(rng.uniform(0.75, 1.1)))
+            return self.placer.add(agent, towed)
+        return self.placer.add(agent)
+
+    def parked_agent(self, kind, s0=None, on_sidewalk=False):
+        rng, times = self.rng, self.times
+        sign = rng.choice([-1, 1])
+        lateral = sign * (ROAD_HALF_WIDTH + 0.8 if on_sidewalk else ROAD_HALF_WIDTH - 1.1)
+        s0 = rng.uniform(self.s_range[0] - 40, self.s_range[1] + 60) if s0 is None else s0
+        xy, heading = self.road.pose_at(s0, lateral)
+        yaw = heading + (0 if sign < 0 else np.pi)
+        traj = Trajectory(times, np.repeat(xy[None], len(times), 0), np.full_like(times, yaw))
+        return self.placer.add(Agent(kind, _size(rng, kind), traj, "parked", float(rng.uniform(0.75, 1.1))))
+
+    def pedestrian(self, kind="pedestrian", crossing=False, s0=None):
+        rng, times = self.rng, self.times
+        s0 = rng.uniform(self.s_range[0] - 30, self.s_range[1] + 50) if s0 is None else s0
+        sign = rng.choice([-1, 1])
+        speed = rng.uniform(*KINDS[kind].speed) * (rng.random() < 0.8)
+        if crossing:
+            xy, heading = self.road.pose_at(s0, sign * (ROAD_HALF_WIDTH + 1.0))
+            traj = _straight(times, xy, float(heading - sign * np.pi / 2), np.full_like(times, speed))
+            return self.placer.add(Agent(kind, _size(rng, kind), traj, "straight"))
+        lateral = sign * (ROAD_HALF_WIDTH + rng.uniform(0.6, SIDEWALK_WIDTH - 0.6))
+        speed_t = _speed_profile(rng, times, speed, self.constant, 0.2)
+        traj = _along_road(self.road, times, s0, rng.choice([-1, 1]), speed_t, lateral)
+        return self.placer.add(Agent(kind, _size(rng, kind), traj, "lane" if speed else "parked"))
+
+    def cross_agent(self, kind):
+        rng, road = self.rng, self.road
+        if not len(road.cross):
+            return False
+        cx, cy, heading, half_length, _ = road.cross[rng.integers(len(road.cross))]
+        direction = rng.choice([-1, 1])
+        lateral = -1.75 * direction
+        along = -direction * rng.uniform(10, half_length - 10)
+        normal = np.array([-np.sin(heading), np.cos(heading)])
+        start = np.array([cx, cy]) + along * np.array([np.cos(heading), np.sin(heading)]) + lateral * normal
+        speed_t = _speed_profile(rng, self.times, rng.uniform(*KINDS[kind].speed), self.constant, 0.5)
+        traj = _straight(self.times, start, float(heading + (0 if direction > 0 else np.pi)), speed_t)
+        return self.placer.add(Agent(kind, _size(rng, kind), traj, "straight", float(rng.uniform(0.75, 1.1))))
+
+    def zone_workers(self, side: int, s_zone: float) -> None:
+        """The construction zone's slow vehicle and its worker (a few tries each to find room)."""
+        rng, times = self.rng, self.times
+        xy, heading = self.road.pose_at(s_zone + 8, side * (ROAD_HALF_WIDTH + SIDEWALK_WIDTH + 4.5))
+        for _ in range(20):
+            speed = 0.0 if rng.random() < 0.4 else rng.uniform(*KINDS["construction"].speed)
+            traj = _straight(times, xy + rng.normal(0, 1.0, 2), float(heading), np.full_like(times, speed))
+            if self.placer.add(Agent("construction", _size(rng, "construction"), traj, "straight", 1.0)):
+                break
+        for _ in range(10):
+            wxy, wheading = self.road.pose_at(s_zone + rng.uniform(0, 16),
+                                              side * (ROAD_HALF_WIDTH + SIDEWALK_WIDTH + 1.0))
+            traj = _straight(times, wxy, float(wheading), np.full_like(times, rng.uniform(0.0, 0.8)))
+            if self.placer.add(Agent("worker", _size(rng, "worker"), traj, "straight")):
+                break
+
+    def every_gmo_kind(self) -> None:
+        """At least one agent of each of the eight GMO kinds near the ego route."""
+        for kind in GMO_KINDS:
+            for _ in range(60):
+                if any(agent.kind == kind for agent in self.placer.agents):
+                    break
+                near = self.rng.uniform(self.s_range[0] - 10, self.s_range[1] + 40)
+                if kind == "pedestrian":
+                    self.pedestrian(s0=near)
+                elif kind == "trailer":
+                    self.lane_agent("truck", s0=near, stop=0.0)
+                elif kind == "construction":
+                    self.parked_agent(kind, s0=near)
+                else:
+                    self.lane_agent(kind, s0=near, stop=0.0)
+
+    def traffic(self, opts: WorldOptions, ego_speed: np.ndarray) -> None:
+        """Lane traffic, parked vehicles, pedestrians and cross traffic up to the option counts."""
+        rng = self.rng
+        lane_kinds = ["car"] * 14 + ["truck"] * 2 + ["bus", "motorcycle", "bicycle"]
+        lane_speed = np.r_[ego_speed.mean(), rng.uniform(6, 13, 3)]
+
+        def lane_traffic():
+            kind = lane_kinds[rng.integers(len(lane_kinds))]
+            if kind == "bicycle":  # bicycles ride at the kerb, with the traffic
+                side = rng.choice([-1, 1])
+                return self.lane_agent(kind, lane=(side * 7.0, -side))
+            lane = int(rng.integers(4))
+            low, high = KINDS[kind].speed  # each lane flows at its own pace, so few catch up
+            speed = float(np.clip(lane_speed[lane] * rng.uniform(0.92, 1.08), low, high))
+            return self.lane_agent(kind, lane=LANES[lane], speed=speed)
+
+        parked_kinds = ["car"] * 10 + ["truck", "motorcycle", "bicycle"]
+
+        def parked():
+            kind = parked_kinds[rng.integers(len(parked_kinds))]
+            return self.parked_agent(kind, on_sidewalk=kind == "bicycle")
+
+        cross_kinds = ["car", "car", "car", "truck", "motorcycle", "bus"]
+        _fill(opts.num_lane_agents, lane_traffic)
+        _fill(opts.num_parked, parked)
+        _fill(opts.num_pedestrians,
+              lambda: self.pedestrian("child" if rng.random() < 0.1 else "pedestrian", crossing=rng.random() < 0.15))
+        _fill(opts.num_cross_agents, lambda: self.cross_agent(cross_kinds[rng.integers(6)]))
+
+
+def _fill(target: int, place) -> None:
+    """Call ``place()`` until ``target`` of them succeeded (or 5 x target attempts)."""
+    placed = 0
+    for _ in range(5 * target):
+        placed += bool(place())
+        if placed >= target:
+            break
+
+
+def _construction_zone(rng, road: RoadLayout, s_range: tuple[float, float]) -> tuple[int, float, list]:
+    """Barriers and cones beside the road ahead of the ego: (side, road position, zone items)."""
     side = rng.choice([-1, 1])
     s_zone = rng.uniform(s_range[0] + 15, s_range[1] + 40)
     zone = []
@@ -203,130 +338,37 @@ def build_world(seed: int, index: int, opts: WorldOptions, name: str) -> SceneWo
     for k in range(5):
         xy, heading = road.pose_at(s_zone + 3.5 * k - 2, side * (ROAD_HALF_WIDTH - 1.0))
         zone.append(("cone", xy, float(heading), _size(rng, "cone")))
+    return side, s_zone, zone
+
+
+def _in_range(agents: list[Agent], ego: Trajectory, opts: WorldOptions) -> list[Agent]:
+    """The agents within ``opts.range_margin`` (|x|, |y| in the ego frame) at every key frame."""
+    key_times = np.arange(opts.frames_per_scene) * opts.key_frame_interval
+    ego_xy, ego_yaw = ego.at(key_times)
+    c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+    kept = []
+    for agent in agents:
+        offset = agent.trajectory.at(key_times)[0] - ego_xy
+        local = np.stack([c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]], 1)
+        if np.abs(local).max() < opts.range_margin:
+            kept.append(agent)
+    return kept
+
+
+def build_world(seed: int, index: int, opts: WorldOptions, name: str) -> SceneWorld:
+    """The world of scene ``index`` for ``seed``; see the module docstring. The steps draw from
+    one generator in a fixed order, so a seed gives the same world."""
+    rng = np.random.default_rng([seed, index, 0x5EED])
+    times = np.arange(-2.0, opts.duration + 2.0 + DT / 2, DT)
+    road, ego, ego_speed, s_range = _ego_route(rng, times, opts.constant_velocity)
+    side, s_zone, zone = _construction_zone(rng, road, s_range)
     static_kinds, static_centres, static_sizes, static_yaws = _statics(rng, road, opts, zone)
     placer = _Placer((static_centres, static_sizes, static_yaws), ego, check_every=2)
-
-    def lane_agent(kind, s0=None, lane=None, speed=None, stop=0.3):
-        lateral, direction = LANES[rng.integers(4)] if lane is None else lane
-        s0 = rng.uniform(s_range[0] - 50, s_range[1] + 90) if s0 is None else s0
-        cruise = rng.uniform(*KINDS[kind].speed) if speed is None else speed
-        speed_t = _speed_profile(rng, times, cruise, constant, stop)
-        size = _size(rng, kind)
-        agent = Agent(kind, size, _along_road(road, times, s0, direction, speed_t, lateral), "lane",
-                      float(rng.uniform(0.75, 1.1)))
-        if kind == "truck" and (rng.random() < 0.4 or not any(a.kind == "trailer" for a in placer.agents)):
-            trailer_size = _size(rng, "trailer")
-            gap = direction * (size[1] / 2 + trailer_size[1] / 2 + 0.4)
-            towed = Agent("trailer", trailer_size, _along_road(road, times, s0 - gap, direction, speed_t, lateral),
-                          "towed", float(rng.uniform(0.75, 1.1)))
-            return placer.add(agent, towed)
-        return placer.add(agent)
-
-    def parked_agent(kind, s0=None, on_sidewalk=False):
-        sign = rng.choice([-1, 1])
-        lateral = sign * (ROAD_HALF_WIDTH + 0.8 if on_sidewalk else ROAD_HALF_WIDTH - 1.1)
-        s0 = rng.uniform(s_range[0] - 40, s_range[1] + 60) if s0 is None else s0
-        xy, heading = road.pose_at(s0, lateral)
-        yaw = heading + (0 if sign < 0 else np.pi)
-        traj = Trajectory(times, np.repeat(xy[None], len(times), 0), np.full_like(times, yaw))
-        return placer.add(Agent(kind, _size(rng, kind), traj, "parked", float(rng.uniform(0.75, 1.1))))
-
-    def pedestrian(kind="pedestrian", crossing=False, s0=None):
-        s0 = rng.uniform(s_range[0] - 30, s_range[1] + 50) if s0 is None else s0
-        sign = rng.choice([-1, 1])
-        speed = rng.uniform(*KINDS[kind].speed) * (rng.random() < 0.8)
-        if crossing:
-            xy, heading = road.pose_at(s0, sign * (ROAD_HALF_WIDTH + 1.0))
-            traj = _straight(times, xy, float(heading - sign * np.pi / 2), np.full_like(times, speed))
-            return placer.add(Agent(kind, _size(rng, kind), traj, "straight"))
-        lateral = sign * (ROAD_HALF_WIDTH + rng.uniform(0.6, SIDEWALK_WIDTH - 0.6))
-        speed_t = _speed_profile(rng, times, speed, constant, 0.2)
-        traj = _along_road(road, times, s0, rng.choice([-1, 1]), speed_t, lateral)
-        return placer.add(Agent(kind, _size(rng, kind), traj, "lane" if speed else "parked"))
-
-    def cross_agent(kind):
-        if not len(road.cross):
-            return False
-        cx, cy, heading, half_length, _ = road.cross[rng.integers(len(road.cross))]
-        direction = rng.choice([-1, 1])
-        lateral = -1.75 * direction
-        along = -direction * rng.uniform(10, half_length - 10)
-        normal = np.array([-np.sin(heading), np.cos(heading)])
-        start = np.array([cx, cy]) + along * np.array([np.cos(heading), np.sin(heading)]) + lateral * normal
-        speed_t = _speed_profile(rng, times, rng.uniform(*KINDS[kind].speed), constant, 0.5)
-        traj = _straight(times, start, float(heading + (0 if direction > 0 else np.pi)), speed_t)
-        return placer.add(Agent(kind, _size(rng, kind), traj, "straight", float(rng.uniform(0.75, 1.1))))
-
-    # The construction vehicle works slowly (straight back and forth is not needed: a slow pass).
-    xy, heading = road.pose_at(s_zone + 8, side * (ROAD_HALF_WIDTH + SIDEWALK_WIDTH + 4.5))
-    for attempt in range(20):
-        speed = 0.0 if rng.random() < 0.4 else rng.uniform(*KINDS["construction"].speed)
-        traj = _straight(times, xy + rng.normal(0, 1.0, 2), float(heading), np.full_like(times, speed))
-        if placer.add(Agent("construction", _size(rng, "construction"), traj, "straight", 1.0)):
-            break
-    for attempt in range(10):
-        wxy, wheading = road.pose_at(s_zone + rng.uniform(0, 16), side * (ROAD_HALF_WIDTH + SIDEWALK_WIDTH + 1.0))
-        traj = _straight(times, wxy, float(wheading), np.full_like(times, rng.uniform(0.0, 0.8)))
-        if placer.add(Agent("worker", _size(rng, "worker"), traj, "straight")):
-            break
-    # Guarantee all eight GMO kinds near the ego route, then fill to the requested counts.
-    for kind in GMO_KINDS:
-        for attempt in range(60):
-            if any(agent.kind == kind for agent in placer.agents):
-                break
-            near = rng.uniform(s_range[0] - 10, s_range[1] + 40)
-            if kind == "pedestrian":
-                pedestrian(s0=near)
-            elif kind == "trailer":
-                lane_agent("truck", s0=near, stop=0.0)
-            elif kind == "construction":
-                parked_agent(kind, s0=near)
-            else:
-                lane_agent(kind, s0=near, stop=0.0)
-    def fill(target: int, place) -> None:
-        """Call ``place()`` until ``target`` of them succeeded (or 5 x target attempts)."""
-        placed = 0
-        for _ in range(5 * target):
-            placed += bool(place())
-            if placed >= target:
-                break
-
-    lane_kinds = ["car"] * 14 + ["truck"] * 2 + ["bus", "motorcycle", "bicycle"]
-
-    def lane_traffic():
-        kind = lane_kinds[rng.integers(len(lane_kinds))]
-        if kind == "bicycle":  # bicycles ride at the kerb, with the traffic
-            side = rng.choice([-1, 1])
-            return lane_agent(kind, lane=(side * 7.0, -side))
-        lane = int(rng.integers(4))
-        low, high = KINDS[kind].speed  # each lane flows at its own pace, so few catch up
-        speed = float(np.clip(lane_speed[lane] * rng.uniform(0.92, 1.08), low, high))
-        return lane_agent(kind, lane=LANES[lane], speed=speed)
-
-    lane_speed = np.r_[ego_speed.mean(), rng.uniform(6, 13, 3)]
-    fill(opts.num_lane_agents, lane_traffic)
-    parked_kinds = ["car"] * 10 + ["truck", "motorcycle", "bicycle"]
-
-    def parked():
-        kind = parked_kinds[rng.integers(len(parked_kinds))]
-        return parked_agent(kind, on_sidewalk=kind == "bicycle")
-
-    fill(opts.num_parked, parked)
-    fill(opts.num_pedestrians,
-         lambda: pedestrian("child" if rng.random() < 0.1 else "pedestrian", crossing=rng.random() < 0.15))
-    fill(opts.num_cross_agents, lambda: cross_agent(["car", "car", "car", "truck", "motorcycle", "bus"][rng.integers(6)]))
-    agents = placer.agents
-    if opts.keep_in_range:
-        key_times = np.arange(opts.frames_per_scene) * opts.key_frame_interval
-        ego_xy, ego_yaw = ego.at(key_times)
-
-        def in_range(agent: Agent) -> bool:  # |x|, |y| in the ego frame at every key frame
-            offset = agent.trajectory.at(key_times)[0] - ego_xy
-            c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-            local = np.stack([c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]], 1)
-            return bool(np.abs(local).max() < opts.range_margin)
-
-        agents = [agent for agent in agents if in_range(agent)]
+    population = _Population(rng, times, road, placer, s_range, opts.constant_velocity)
+    population.zone_workers(side, s_zone)
+    population.every_gmo_kind()
+    population.traffic(opts, ego_speed)
+    agents = _in_range(placer.agents, ego, opts) if opts.keep_in_range else placer.agents
     start = 1533151603547590 + index * 3_600_000_000 + int(rng.integers(0, 1_000_000))
     return SceneWorld(
         name=name, index=index, location=LOCATIONS[index % len(LOCATIONS)], start_timestamp=start, options=opts,

@@ -10,10 +10,15 @@ first drawn picture and the mean time to draw a slider step.
 
 from __future__ import annotations
 
+import base64
+import json
+import re
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from cam4docc.viz.html import ViewerConfig, write_html
 
@@ -65,19 +70,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def cube_counts(page: Path) -> dict[str, str]:
     """Per layer: the cube edge and the most cubes a frame shows, GMO and GSO, read back from the page."""
-    import json
-    import re
-
-    import numpy as np
-
     text = page.read_text()
     data = json.loads(re.search(r'id="cam4docc-data">(.*?)</script>', text, re.S).group(1).replace("<\\/", "</"))
     counts = {}
     for layer in data["sequences"][0]["layers"]:
         for kind in ("gmo", "gso"):
             cubes = layer[kind]
-            import base64
-
             shown = np.unpackbits(np.frombuffer(base64.b64decode(cubes["shown"]), np.uint8)).reshape(
                 -1, (cubes["count"] + 7) // 8 * 8)
             counts[f"{layer['name']} {kind}"] = f"{int(shown.sum(axis=1).max())} cubes of {cubes['size']} voxel(s)"

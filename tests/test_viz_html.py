@@ -45,7 +45,8 @@ def write_root(root):
         centres[NP + t, 1], centres[NP + t, 2] = SLAB[0], car_centre(t)
         if t < 0:
             continue
-        slab, car = GRID.voxels_in_box(SLAB[0], SLAB[1], np.eye(3)), GRID.voxels_in_box(car_centre(t), CAR_SIZE, np.eye(3))
+        slab = GRID.voxels_in_box(SLAB[0], SLAB[1], np.eye(3))
+        car = GRID.voxels_in_box(car_centre(t), CAR_SIZE, np.eye(3))
         index, first = np.unique(np.concatenate([slab, car]), return_index=True)
         instance = np.concatenate([np.full(len(slab), 1), np.full(len(car), 2)]).astype(np.uint16)[first]
         gmo_frames.append((index, {"instance": instance}))
@@ -193,17 +194,17 @@ def test_viewer_in_chromium(built, tmp_path):
     browser = _browser()
     root, pred = built
     path = write_html(root, [SEQ], tmp_path / "viewer.html", forecasts={"held": pred})
-    with browser.open_viewer(path) as (page, errors):
+    with browser.open_viewer(path, width=1000, height=800) as (page, errors):
         first = browser.screenshot(page, "#plot")
+        assert (np.abs(first.astype(int) - 255).sum(axis=2) > 30).mean() > 0.05, "the 3D view is blank"
         np.testing.assert_allclose(_scene_centre(first, 0, 2), _colour(PRESENT_COLOUR), atol=12,
                                    err_msg="t=0: the slab's colour")
-        assert (np.abs(first.astype(int) - 255).sum(axis=2) > 30).mean() > 0.05, "the 3D view is blank"
-        browser.set_frame(page, NF)
-        assert (np.abs(browser.screenshot(page, "#plot").astype(int) - first).sum(axis=2) > 30).sum() > 200, \
-            "moving the slider did not change the picture"
         browser.click(page, "#view")  # top view: the slab covers the centre of both 3D views
+        present = browser.screenshot(page, "#plot")
         browser.set_frame(page, 2)
         pixels = browser.screenshot(page, "#plot")
+        assert (np.abs(pixels.astype(int) - present).sum(axis=2) > 30).sum() > 200, \
+            "moving the slider did not change the picture"
         for scene in (0, 1):
             np.testing.assert_allclose(_scene_centre(pixels, scene, 2), _colour(time_colours(NF)[1]), atol=12,
                                        err_msg=f"t=2, view {scene}: the slab's colour")

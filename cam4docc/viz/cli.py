@@ -84,7 +84,7 @@ def _write_viewer(args: argparse.Namespace) -> int:
     """``--html``: the viewer of every ``--sequence``, beside the ``--pred`` forecast when given."""
     from cam4docc.viz.html import ViewerConfig, write_html
 
-    config = dataclasses.replace(ViewerConfig(), task=args.task, min_motion=args.min_motion, cameras=not args.no_cameras)
+    config = ViewerConfig(task=args.task, min_motion=args.min_motion, cameras=not args.no_cameras)
     forecasts = {Path(args.pred).name: args.pred} if args.pred else {}
     print(write_html(args.data, args.sequence, args.html, forecasts=forecasts, config=config))
     return 0

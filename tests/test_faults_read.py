@@ -186,3 +186,17 @@ def test_yaml_whose_base_is_itself(built, tmp_path, capsys):
     (tmp_path / "loop.yaml").write_text("base: loop.yaml\ntask: 1\n")
     one_line_error(capsys, ["train", "--config", str(tmp_path / "loop.yaml"), "--data", str(built)],
                    r"loop\.yaml: its base: chain comes back to itself")
+
+
+def test_nan_lidar_is_refused_naming_the_file(built, tmp_path):
+    """R30: an all-NaN LiDAR file trained silently with depth loss 0."""
+    from cam4docc.data import DataConfig, DataError, InputSpec, OccupancyDataset
+    from cam4docc.sources.nuscenes import CAMERA_CHANNELS
+
+    raw = copy(built.parent / "nuscenes", tmp_path / "nuscenes")
+    present = next(f for f in io.read_meta(built, VAL).frames if f.t == 0)
+    np.full((10, 5), np.nan, np.float32).tofile(raw / present.lidar_path)
+    spec = InputSpec((32, 64), CAMERA_CHANNELS, 2, 4, 4)
+    dataset = OccupancyDataset(built, "val", 1, spec, DataConfig(dataroot=str(raw), augment=False))
+    with pytest.raises(DataError, match=r"scene-0002-s2\.pcd\.bin: 10 of 10 LiDAR points are not finite"):
+        dataset[0]

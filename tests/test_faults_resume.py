@@ -86,3 +86,24 @@ def test_retention_keeps_last_and_best(root, tmp_path):
     assert len(list((tmp_path / "two" / "checkpoints").glob("epoch*.ckpt"))) == 2
     _train(_config(0, "trainer.keep=-1"), root, tmp_path / "all")
     assert len(list((tmp_path / "all" / "checkpoints").glob("epoch*.ckpt"))) == 3
+
+
+def test_resume_from_a_bad_checkpoint_is_one_clear_error(root, tmp_path):
+    """T1-T3: a truncated checkpoint, another task's, another model's: one line naming the file."""
+    from cam4docc.config import ConfigError
+
+    _train(_config(0, "trainer.max_steps=1"), root, tmp_path / "run")
+    good = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    raw = torch.load(good, map_location="cpu", weights_only=True)
+    raw["cam4docc"]["config"]["task"] = 3
+    raw["cam4docc"]["config"]["model"]["num_classes"] = 3
+    torch.save(raw, tmp_path / "task3.ckpt")
+    for path, pattern in ((truncated, "truncated.ckpt: cannot read it"),
+                          (tmp_path / "task3.ckpt", "a checkpoint of task 3, this run trains task 1")):
+        with pytest.raises(ConfigError, match=pattern):
+            _train(_config(0), root, tmp_path / "resumed", resume=str(path))
+    with pytest.raises(ConfigError, match=r"last.ckpt: its model.flow has shape \(3, 3, 8, 8, 2\), this run's model "
+                                          r"\(3, 3, 4, 4, 1\)"):
+        _train(_config(0, "model.voxel_factor=8"), root, tmp_path / "run", resume="last")

@@ -66,23 +66,7 @@ def run_build(
     _write_or_check_index(out, source, config)
     save_config(config, out / "build_config.yaml")
 
-    infos = sorted(source.scenes(), key=lambda info: info.name)
-    skipped: list[dict[str, Any]] = []
-    todo, num_sequences = [], 0
-    for info in infos:  # every name becomes a file name under `out`: refuse the whole build before writing any
-        safe_name(info.name, f"scene {info.token}: scene name (scene.json)")
-        if info.split is not None:
-            safe_name(info.split, f"scene {info.name}: split name")
-    for info in shard_of(infos, shard):
-        windows = scene_windows(info.name, info.num_frames, config.sequence.num_past, config.sequence.num_future)
-        if info.split is None:
-            skipped.append({"scene": info.name, "sequences": len(windows), "reason": "scene is in no split"})
-        elif not windows:
-            skipped.append({"scene": info.name, "sequences": 0, "reason": f"only {info.num_frames} key frames"})
-        else:
-            todo.append(info)
-            num_sequences += len(windows)
-
+    todo, num_sequences, skipped = _plan_scenes(source, config, shard)
     _STATE = _State(source, out, config, skip_bad)
     stats: Counter = Counter()
     existing = 0
@@ -128,6 +112,28 @@ def run_build(
     name = "build_summary.json" if shard == (0, 1) else f"build_summary_shard{shard[0]}of{shard[1]}.json"
     atomic_write_json(out / name, summary)
     return summary
+
+
+def _plan_scenes(source, config: BuildConfig, shard: tuple[int, int]) -> tuple[list, int, list[dict[str, Any]]]:
+    """The scenes of ``shard`` to build, their number of sequences, and the skipped scenes with
+    the reason (in no split, too short)."""
+    infos = sorted(source.scenes(), key=lambda info: info.name)
+    for info in infos:  # every name becomes a file name under `out`: refuse the whole build before writing any
+        safe_name(info.name, f"scene {info.token}: scene name (scene.json)")
+        if info.split is not None:
+            safe_name(info.split, f"scene {info.name}: split name")
+    skipped: list[dict[str, Any]] = []
+    todo, num_sequences = [], 0
+    for info in shard_of(infos, shard):
+        windows = scene_windows(info.name, info.num_frames, config.sequence.num_past, config.sequence.num_future)
+        if info.split is None:
+            skipped.append({"scene": info.name, "sequences": len(windows), "reason": "scene is in no split"})
+        elif not windows:
+            skipped.append({"scene": info.name, "sequences": 0, "reason": f"only {info.num_frames} key frames"})
+        else:
+            todo.append(info)
+            num_sequences += len(windows)
+    return todo, num_sequences, skipped
 
 
 def _die_with_parent() -> None:

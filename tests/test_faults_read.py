@@ -200,3 +200,18 @@ def test_nan_lidar_is_refused_naming_the_file(built, tmp_path):
     dataset = OccupancyDataset(built, "val", 1, spec, DataConfig(dataroot=str(raw), augment=False))
     with pytest.raises(DataError, match=r"scene-0002-s2\.pcd\.bin: 10 of 10 LiDAR points are not finite"):
         dataset[0]
+
+
+def test_nan_pose_in_metadata_is_refused(built, tmp_path):
+    """R31: a NaN pose in a sequence's metadata (the build checks the dataset's own poses)."""
+    from cam4docc.data import DataConfig, DataError, InputSpec, OccupancyDataset
+    from cam4docc.sources.nuscenes import CAMERA_CHANNELS
+
+    data = copy(built, tmp_path / "built")
+    path = data / "val" / f"{VAL}.json"
+    meta = json.loads(path.read_text())
+    meta["frames"][0]["present_from_lidar"][0][3] = float("nan")
+    path.write_text(json.dumps(meta))
+    dataset = OccupancyDataset(data, "val", 1, InputSpec((32, 64), CAMERA_CHANNELS, 2, 4, 4), DataConfig(augment=False))
+    with pytest.raises(DataError, match=f"sequence '{VAL}': non-finite poses"):
+        dataset[0]

@@ -130,6 +130,9 @@ class OccupancyDataset(torch.utils.data.Dataset):
             intrinsics.append(np.stack(frame_k))
             lidar_from_camera.append(np.stack(frame_e))
         present_from_lidar = np.stack([np.asarray(f.present_from_lidar, np.float64) for f in frames])
+        geometry = (np.stack(intrinsics), np.stack(lidar_from_camera), present_from_lidar)
+        if not all(np.all(np.isfinite(values)) for values in geometry):  # NaN would reach every voxel feature
+            raise DataError(f"sequence {sequence_id!r}: non-finite poses or camera calibration in its metadata")
         relative = np.zeros((len(frames), 6))
         for t in range(1, len(frames)):
             previous_from_current = invert_transform(present_from_lidar[t - 1]) @ present_from_lidar[t]

@@ -13,11 +13,8 @@ model:
   depth_net_blocks: 1
   context_channels: 8
   voxel_channels_per_frame: [2, 4, 8, 16]
-  # 4 channels per output frame never left "all free" in 130 steps; 8 learn (demo world, task 1:
-  # GMO IoU_f 0.0 -> 10.3 after 3 min on one core)
-  decoder_channels_per_frame: 8
+  decoder_channels_per_frame: 8  # 4 never learned to leave "all free" (cam4docc/models/README.md)
   occupancy_prior: [0.95, 0.03, 0.02]  # start from "mostly free": short CPU runs learn the scene sooner
-  # One sample per batch: BatchNorm's running averages describe no single volume, and its test-time
-  # forecasts lost the future GMO (demo world, task 4, 122 steps: GMO IoU_f 5.1 with batch, 8.7
-  # with instance; docs/training.md, "Normalisation at small batches")
+  # one sample per batch: BatchNorm's running averages describe no single volume
+  # (docs/training.md, "Normalisation at small batches")
   norm_3d: instance

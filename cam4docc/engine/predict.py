@@ -210,6 +210,8 @@ def predict(
         inputs = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         outputs = model(inputs)
         for b, sequence_id in enumerate(batch["sequence_id"]):
+            if not all(bool(torch.isfinite(outputs[key][b]).all()) for key in ("occupancy_logits", "flow")):
+                raise ValueError(f"{ckpt}: non-finite occupancy logits or flow on sequence {sequence_id!r}")
             # Sparse: classes on the full grid, flow and 3D instances (cam4docc.instances) only
             # at the predicted GMO voxels; the same files as the dense forecast_to_grid path.
             forecast = forecast_to_sparse(

@@ -34,10 +34,7 @@ class LossConfig:
     flow_weight: float = 0.05
     depth_weight: float = 0.5
     #: Cross-entropy weight of class id k (0 free/other, 1 GMO, 2 GSO); the first num_classes are
-    #: used. The reference weights every occupied class 5 x (GSO too, in tasks 3 / 4); we keep GSO
-    #: at 1: GSO holds ~10-20 % of the coarse voxels, and at 5 x it leaves GMO ~0.2 % of the loss
-    #: (the tiny 3-class OCFNet forecast no GMO at all after 111 steps on the demo world; at 1 x,
-    #: GMO IoU_f 7.4).
+    #: used. GSO stays at 1, not the reference's 5: at 5 it starves GMO (docs/training.md, "Class weights").
     class_weights: tuple[float, ...] = (1.0, 5.0, 1.0)
     ignore_index: int = 255
     #: Smooth-L1 transition point, in model-voxel units.

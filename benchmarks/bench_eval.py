@@ -6,14 +6,16 @@ boxes per frame (inflated labels with instance ids) and ~300k fine-grained voxel
 voxel or two per step and perturbs a fifth of the fine voxels. Timed:
 
 - ``metric``: ``OccupancyIoU.update`` per task and ``VPQ.update`` on in-memory SparseFrames;
-- ``end-to-end``: ``cam4docc.engine.evaluate.evaluate`` over a written root (file decoding,
-  task label assembly and metrics), per sequence.
+- ``end-to-end``: ``cam4docc.engine.evaluate.evaluate`` over a written root (file decoding, the
+  fine voxels moved from their key frames into the present frame, task label assembly and
+  metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes).
 
 The last line is the headline: the CPU time of the four tasks' IoU + task-1 VPQ for one sequence.
 """
 
 from __future__ import annotations
 
+import resource
 import sys
 import tempfile
 import time
@@ -25,8 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import make_parser, report  # noqa: E402
 
 from cam4docc import io  # noqa: E402
-from cam4docc.engine.evaluate import evaluate  # noqa: E402
-from cam4docc.geometry import VoxelGrid, yaw_to_matrix  # noqa: E402
+from cam4docc.engine.evaluate import EvalConfig, evaluate  # noqa: E402
+from cam4docc.geometry import VoxelGrid, make_transform, yaw_to_matrix  # noqa: E402
+from cam4docc.io.fine import FineFrame, FineLinks, frame_path, write_frame  # noqa: E402
 from cam4docc.io.labels import OCC_STATIC  # noqa: E402
 from cam4docc.io.sparse import SparseFrames  # noqa: E402
 from cam4docc.metrics import VPQ, OccupancyIoU  # noqa: E402
@@ -108,15 +111,44 @@ class _Labels(io.SequenceLabels):
         self.gmo, self.fine, self.sequence_id = gmo, fine, "bench"
 
 
+def write_files(folder: Path, data) -> tuple[Path, dict[int, Path]]:
+    """A built root and a prediction folder per task of the sequences: the fine voxels as key
+    frames in their own LiDAR frames (the ego turns 2 degrees and drives 4 m per step), moved into
+    the present frame when read, as in a built nuScenes root; the forecasts (task 1: inflated GMO
+    with instance ids, task 4: fine GMO and GSO) through the package's writer."""
+    root, pred_dirs = folder / "gt", {task: folder / f"pred{task}" for task in (1, 4)}
+    io.write_index(root, io.DatasetIndex(GRID, 2, NUM_FUTURE, "bench", "v", ".", True, 0.5))
+    for k, (gmo, fine, pred_gmo, pred_fine) in enumerate(data):
+        names, transforms, owners = [], [], []
+        for t in range(fine.num_frames):
+            index, values = fine.frame(t)
+            names.append(f"scene{k}_{t:04d}")
+            write_frame(frame_path(root, "val", names[-1]), FineFrame(GRID, index, values["cls"]))
+            transforms.append(make_transform(yaw_to_matrix(np.radians(2.0 * t)), [4.0 * t, 0.3 * t, 0.0]))
+            owned = np.flatnonzero(values["instance"])
+            owners.append((owned, {"instance": values["instance"][owned]}))
+        links = FineLinks(names, np.stack(transforms), SparseFrames.concatenate((1 << 31, 1, 1), owners))
+        meta = io.SequenceMeta(f"seq{k}", "val", "tok", "scene", [], [])
+        io.write_sequence(root, meta, gmo, np.zeros((NUM_FUTURE + 3, 41, 3), np.float32), links)
+        for task, pred_dir in pred_dirs.items():
+            io.write_sparse_prediction(pred_dir, f"seq{k}", prediction_for(task, pred_gmo, pred_fine))
+    return root, pred_dirs
+
+
+def _cpu_seconds() -> float:
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def time_call(function, repeats):
-    """Median (wall ms, CPU ms) of ``repeats`` calls. CPU time is this process's own: on a
-    shared, loaded machine it is the fairer figure (wall time includes waiting for a core)."""
+    """Median (wall ms, CPU ms) of ``repeats`` calls. CPU time is this process's and its finished
+    workers': on a shared, loaded machine it is the fairer figure (wall time includes waiting for a core)."""
     wall, cpu = [], []
     for _ in range(repeats):
-        start, start_cpu = time.perf_counter(), time.process_time()
+        start, start_cpu = time.perf_counter(), _cpu_seconds()
         function()
         wall.append(time.perf_counter() - start)
-        cpu.append(time.process_time() - start_cpu)
+        cpu.append(_cpu_seconds() - start_cpu)
     return 1000 * float(np.median(wall)), 1000 * float(np.median(cpu))
 
 
@@ -148,21 +180,15 @@ def main() -> None:
         for name, measured in ((f"task{task}_iou", times), (f"task{task}_vpq", vpq_times)):
             if measured:
                 figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = np.mean(measured, axis=0).tolist()
-    # end-to-end over files, task 1 + VPQ and task 4
+    # end-to-end over files, task 1 + VPQ and task 4, in one process and in two
     with tempfile.TemporaryDirectory() as tmp:
-        root, pred_dir = Path(tmp) / "gt", Path(tmp) / "pred"
-        io.write_index(root, io.DatasetIndex(GRID, 2, NUM_FUTURE, "bench", "v", ".", True, 0.5))
-        for k, (gmo, fine, pred_gmo, pred_fine) in enumerate(data):
-            meta = io.SequenceMeta(f"seq{k}", "val", "tok", "scene", [], [])
-            io.write_sequence(root, meta, gmo, np.zeros((NUM_FUTURE + 3, 41, 3), np.float32), fine)
-            pred = prediction_for(3, pred_gmo, pred_fine)  # inflated GMO + GSO: valid for every task
-            path = pred_dir / f"seq{k}.npz"
-            pred_dir.mkdir(exist_ok=True)
-            np.savez_compressed(path, shape=np.asarray(GRID.shape), **pred.encode("pred"))
-        for task, vpq in ((1, True), (4, False)):
-            wall, cpu = time_call(lambda: evaluate(root, pred_dir, task, vpq=vpq, progress=False), 1)
-            name = f"end_to_end_task{task}{'_vpq' if vpq else ''}"
+        root, pred_dirs = write_files(Path(tmp), data)
+        for task, vpq, workers in ((1, True, 1), (4, False, 1), (4, False, 2)):
+            config = EvalConfig(task=task, vpq=vpq, workers=workers, progress=False)
+            wall, cpu = time_call(lambda: evaluate(root, pred_dirs[task], config), 1)
+            name = f"end_to_end_task{task}{'_vpq' if vpq else ''}{f'_workers{workers}' if workers > 1 else ''}"
             figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(data), cpu / len(data)
+    figures["workers2_speed_up_wall"] = figures["end_to_end_task4_wall_ms"] / figures["end_to_end_task4_workers2_wall_ms"]
     headline = sum(figures[f"task{t}_iou_cpu_ms"] for t in (1, 2, 3, 4)) + figures["task1_vpq_cpu_ms"]
     rounded = {name: round(value, 1) for name, value in {**voxels, **figures}.items()}
     report("eval_four_tasks_plus_vpq_cpu", round(headline, 1), "ms/sequence", rounded, args.json)

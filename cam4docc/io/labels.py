@@ -318,12 +318,12 @@ class SequenceLabels:
         """The task's labels as SparseFrames with payload ``label`` (GMO, GSO or IGNORE;
         voxels not listed are FREE/other)."""
         get_task(task)
+        if task == 1:
+            return SparseFrames(self.gmo.shape, self.gmo.offsets, self.gmo.index,
+                                {"label": np.full(len(self.gmo.index), GMO, np.uint8)})
         frames = []
         for t in range(self.gmo.num_frames):
             gmo_index, _ = self.gmo.frame(t)
-            if task == 1:
-                frames.append((gmo_index, {"label": np.full(len(gmo_index), GMO, np.uint8)}))
-                continue
             fine_index, fine = self._require_fine(task).frame(t)
             cls, instance = fine["cls"], fine["instance"]
             fine_label = np.full(len(fine_index), IGNORE, np.uint8)
@@ -337,10 +337,10 @@ class SequenceLabels:
             else:  # task 3: inflated GMO over fine GSO; fine GMO outside the boxes is ambiguous
                 fine_label[fine_label == GMO] = IGNORE
                 outside = ~np.isin(fine_index, gmo_index, assume_unique=True)
-                index = np.concatenate([gmo_index, fine_index[outside]])
-                label = np.concatenate([np.full(len(gmo_index), GMO, np.uint8), fine_label[outside]])
-                frames.append((index, {"label": label}))
-        return SparseFrames.from_frames(self.gmo.shape, frames)
+                # both sorted and disjoint: one sort of (index, label) keys merges them
+                key = np.sort(np.concatenate([gmo_index << 8 | GMO, fine_index[outside] << 8 | fine_label[outside]]))
+                frames.append((key >> 8, {"label": (key & 255).astype(np.uint8)}))
+        return SparseFrames.concatenate(self.gmo.shape, frames)
 
     def sparse_instances(self, task: int) -> SparseFrames:
         """GMO voxels of the task with payload ``instance`` (uint16 ids)."""
@@ -352,7 +352,7 @@ class SequenceLabels:
             index, values = fine.frame(t)
             keep = values["instance"] > 0
             frames.append((index[keep], {"instance": values["instance"][keep]}))
-        return SparseFrames.from_frames(fine.shape, frames)
+        return SparseFrames.concatenate(fine.shape, frames)
 
     def flow(self, task: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per output frame t = 0..Nf: (flat indices M of GMO voxels, flow M x 3 in metres),

@@ -77,7 +77,9 @@ def write_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str, predi
         raise ValueError(f"{sequence_id}: list only occupied voxels (no {FREE} or ignore label {IGNORE})")
     values = {"label": label.astype(np.uint8)}
     if "instance" in prediction.values:
-        values["instance"] = prediction.values["instance"].astype(np.int32)
+        ids = prediction.values["instance"].astype(np.int32)
+        # ids that fit in two bytes are stored in two (half the bytes to inflate when read)
+        values["instance"] = ids.astype(np.uint16) if not len(ids) or 0 <= ids.min() <= ids.max() < 1 << 16 else ids
     if "flow" in prediction.values:
         values["flow"] = prediction.values["flow"].astype(np.float32).reshape(-1, 3)
         if not np.all(np.isfinite(values["flow"])):

@@ -49,6 +49,13 @@ HOSTILE = {  # case -> (make the source hostile, what the one-line error must sa
     "B6 a table of random bytes": (lambda s, t: table(s, "sample").write_bytes(b"\xff\xfe" + bytes(range(64))),
                                    r"sample\.json: broken JSON"),
     "B7 occupancy file of strings": (_string_occupancy, r"occupancy file .*\.npy: expected numbers"),
+    "H1 a missing camera file": (lambda s, t: (s / "samples" / "CAM_BACK" / "scene-0001-s0.jpg").unlink(),
+                                 r"sample scene-0001-s0: missing file .*CAM_BACK"),
+    "H2 a zero box quaternion": (lambda s, t: edit_table(s, "sample_annotation", lambda rows: [
+        {**r, "rotation": [0, 0, 0, 0]} if i == 0 else r for i, r in enumerate(rows)]), r"ann-car1-scene-0001-s0"),
+    "H3 a NaN ego pose": (lambda s, t: edit_table(s, "ego_pose", lambda rows: [
+        {**r, "translation": [float("nan"), 0, 0]} if i == 0 else r for i, r in enumerate(rows)]),
+                          r"ego_pose scene-0001-s0-pose-LIDAR_TOP"),
 }
 
 

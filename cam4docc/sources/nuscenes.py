@@ -209,7 +209,10 @@ class NuScenesSource:
             np.all(np.isfinite(translation)) and np.all(np.isfinite(size)) and np.all(size > 0)
         ):
             raise SourceError(f"sample_annotation {record['token']}: translation/size/rotation malformed or not finite")
-        geometry.quaternion_to_matrix(rotation)  # GeometryError for a zero or non-finite quaternion
+        try:
+            geometry.quaternion_to_matrix(rotation)
+        except geometry.GeometryError as error:  # a zero or non-finite quaternion: name the annotation
+            raise SourceError(f"sample_annotation {record['token']}: {error}") from error
         visibility = record.get("visibility_token")
         return BoxRecord(
             annotation_token=record["token"],

@@ -97,6 +97,21 @@ def test_resume_and_shards_give_identical_files(tiny, tmp_path):
         run_build(source, full, BuildConfig(range_rule="frame"), progress=False)
 
 
+def test_shards_built_apart_are_one_build_byte_for_byte(tiny, tmp_path):
+    """A SLURM array: shard i of 3 on its own machine and folder, fine labels included; the
+    union of the shards' files (summaries aside) is the one-machine build, byte for byte."""
+    source = NuScenesSource(tiny, VERSION, tiny / "occ")
+    run_build(source, tmp_path / "one", BuildConfig(), workers=2, progress=False)
+    reference = _files(tmp_path / "one")
+    assert any("/frames/" in name for name in reference)  # the fine labels' key frames
+    union: dict[str, bytes] = {}
+    for i in range(3):
+        run_build(source, tmp_path / f"shard{i}", BuildConfig(), shard=(i, 3), progress=False)
+        for name, data in _files(tmp_path / f"shard{i}").items():
+            assert union.setdefault(name, data) == data  # shared files (index.json, config) agree
+    assert union == reference
+
+
 def test_missing_camera_and_occupancy_files(tiny, tmp_path):
     (tiny / "samples" / "CAM_BACK" / "scene-0001-s7.jpg").unlink()
     (tiny / "occ" / "scene_tok-scene-0003" / "occupancy" / "scene-0003-s4-LIDAR_TOP.npy").write_bytes(b"junk")

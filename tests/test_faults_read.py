@@ -118,7 +118,7 @@ def test_unfinished_build_is_refused_unless_allowed(built, oracle, tmp_path, cap
 
 
 def test_prediction_folders_are_never_mixed(built, oracle, tmp_path, capsys):
-    """R16-R18: another method into a folder is refused (or --overwrite replaces it); a folder
+    """R16-R17: another method into a folder is refused (or --overwrite replaces it); a folder
     whose files come from two writers is not scored."""
     pred = copy(oracle, tmp_path / "pred")
     reference = ["predict", "--data", str(built), "--out", str(pred), "--reference", "constant-velocity"]
@@ -133,9 +133,9 @@ def test_prediction_folders_are_never_mixed(built, oracle, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, pattern", [
-    (["--ckpt", "x.ckpt", "--reference", "static-oracle"], "--ckpt or --reference, not both"),  # R19
-    (["--reference", "static-oracle", "--split", "nosuch"], r"--split 'nosuch'.*splits: train, val"),  # R20
-    (["--reference", "static-oracle", "--split", "../val"], r"--split: '\.\./val'"),  # R21
+    (["--ckpt", "x.ckpt", "--reference", "static-oracle"], "--ckpt or --reference, not both"),  # R18
+    (["--reference", "static-oracle", "--split", "nosuch"], r"--split 'nosuch'.*splits: train, val"),  # R19
+    (["--reference", "static-oracle", "--split", "../val"], r"--split: '\.\./val'"),  # R20
 ])
 def test_predict_refuses_bad_options(built, tmp_path, capsys, argv, pattern):
     one_line_error(capsys, ["predict", "--data", str(built), "--out", str(tmp_path / "p"), *argv], pattern)
@@ -143,22 +143,22 @@ def test_predict_refuses_bad_options(built, tmp_path, capsys, argv, pattern):
 
 
 @pytest.mark.parametrize("argv, pattern", [
-    (["--vpq-threshold", "1.5"], r"threshold must be in \[0, 1\)"),  # R22
-    (["--vpq-threshold", "-1"], r"threshold must be in \[0, 1\)"),  # R23
+    (["--vpq-threshold", "1.5"], r"threshold must be in \[0, 1\)"),  # R21
+    (["--vpq-threshold", "-1"], r"threshold must be in \[0, 1\)"),  # R22
 ])
 def test_eval_refuses_bad_options(built, oracle, capsys, argv, pattern):
     one_line_error(capsys, _eval(built, oracle, *argv), pattern)
 
 
 def test_json_checked_writable_before_the_work(built, oracle, tmp_path, capsys):
-    """R24: the result is not lost after the table: the unwritable --json is refused first."""
+    """R23: the result is not lost after the table: the unwritable --json is refused first."""
     (tmp_path / "file").write_text("")
     one_line_error(capsys, _eval(built, oracle, "--json", str(tmp_path / "file" / "r.json")), "--json .*cannot write")
     one_line_error(capsys, _eval(built, oracle, "--json", str(tmp_path)), "--json .*is a folder")
 
 
 def test_ocfnet_star_refuses_nan_flow(built, oracle, tmp_path, capsys):
-    """R25: NaN in PowerBEV-3D's flow files is refused (it made VPQ fall silently)."""
+    """R24: NaN in PowerBEV-3D's flow files is refused (it made VPQ fall silently)."""
     powerbev = copy(oracle, tmp_path / "powerbev")
     _rewrite(powerbev / f"{VAL}.npz", lambda a: a["pred/flow"].__setitem__(slice(0, 5), np.nan))
     one_line_error(capsys, ["ocfnet-star", "--ocfnet", str(oracle), "--powerbev", str(powerbev), "--out",
@@ -168,28 +168,28 @@ def test_ocfnet_star_refuses_nan_flow(built, oracle, tmp_path, capsys):
 
 
 def test_sequence_id_is_a_name_not_a_pattern(built):
-    """R26: a glob character in `viz --sequence` is taken literally."""
+    """R25: a glob character in `viz --sequence` is taken literally."""
     with pytest.raises(io.LabelFormatError, match=r"no scene-000\*\.npz"):
         io.labels.sequence_path(built, "scene-000*")
 
 
 @pytest.mark.parametrize("override, pattern", [
-    ("trainer=5", r"trainer is a section of options"),  # R27
-    ("optim.lr=[1", r"cannot parse the value"),  # R28
+    ("trainer=5", r"trainer is a section of options"),  # R26
+    ("optim.lr=[1", r"cannot parse the value"),  # R27
 ])
 def test_train_config_errors_are_one_line(built, tmp_path, capsys, override, pattern):
     one_line_error(capsys, ["train", "--data", str(built), "--out", str(tmp_path / "t"), override], pattern)
 
 
 def test_yaml_whose_base_is_itself(built, tmp_path, capsys):
-    """R29: `base:` pointing back at the file itself was a RecursionError."""
+    """R28: `base:` pointing back at the file itself was a RecursionError."""
     (tmp_path / "loop.yaml").write_text("base: loop.yaml\ntask: 1\n")
     one_line_error(capsys, ["train", "--config", str(tmp_path / "loop.yaml"), "--data", str(built)],
                    r"loop\.yaml: its base: chain comes back to itself")
 
 
 def test_nan_lidar_is_refused_naming_the_file(built, tmp_path):
-    """R30: an all-NaN LiDAR file trained silently with depth loss 0."""
+    """R29: an all-NaN LiDAR file trained silently with depth loss 0."""
     from cam4docc.data import DataConfig, DataError, InputSpec, OccupancyDataset
     from cam4docc.sources.nuscenes import CAMERA_CHANNELS
 
@@ -203,7 +203,7 @@ def test_nan_lidar_is_refused_naming_the_file(built, tmp_path):
 
 
 def test_nan_pose_in_metadata_is_refused(built, tmp_path):
-    """R31: a NaN pose in a sequence's metadata (the build checks the dataset's own poses)."""
+    """R30: a NaN pose in a sequence's metadata (the build checks the dataset's own poses)."""
     from cam4docc.data import DataConfig, DataError, InputSpec, OccupancyDataset
     from cam4docc.sources.nuscenes import CAMERA_CHANNELS
 

@@ -59,11 +59,11 @@ def full_losses(root, tmp_path_factory):
 
 
 @pytest.mark.parametrize("hook, step, every, saved", [
-    ("on_train_batch_start", 4, 1, 4),  # inside epoch 2, after its first batch
-    ("on_train_batch_start", 5, 2, 4),  # inside an epoch, the newest checkpoint two steps back
-    ("on_validation_start", 3, 1, 3),  # after an epoch's last batch, before its validation
-    ("on_train_epoch_end", 6, 0, 6),  # epoch checkpoints only: saved after validation, killed before the epoch ends
-    ("on_train_batch_start", 6, 1, 6),  # after an epoch ended, before the next one's first batch
+    pytest.param("on_train_batch_start", 4, 1, 4, id="T4 inside an epoch"),
+    pytest.param("on_train_batch_start", 5, 2, 4, id="T4 inside an epoch, last checkpoint two steps back"),
+    pytest.param("on_validation_start", 3, 1, 3, id="T5 after the last batch, before validation"),
+    pytest.param("on_train_epoch_end", 6, 0, 6, id="T6 after validation, before the epoch ends"),
+    pytest.param("on_train_batch_start", 6, 1, 6, id="T7 after the epoch ended"),
 ])
 def test_killed_and_resumed_run_has_the_same_losses(root, full_losses, tmp_path, hook, step, every, saved):
     with pytest.raises(Killed):
@@ -79,6 +79,7 @@ def test_killed_and_resumed_run_has_the_same_losses(root, full_losses, tmp_path,
 
 
 def test_retention_keeps_last_and_best(root, tmp_path):
+    """T8: last.ckpt and the trainer.keep best epochs, not every epoch."""
     _train(_config(0), root, tmp_path / "default")
     kept = sorted(p.name for p in (tmp_path / "default" / "checkpoints").iterdir())
     assert len(kept) == 2 and "last.ckpt" in kept and kept[0].startswith("epoch")

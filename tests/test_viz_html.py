@@ -216,3 +216,20 @@ def test_viewer_in_chromium(built, tmp_path):
         assert SEQ in legend and "held" in legend and "100.0" in legend
         assert page.locator("#cameras img").count() == 6
         assert not errors, errors
+
+
+# --------------------------------------------------------------------------- Rerun
+def test_cli_writes_a_rerun_recording(built, tmp_path):
+    pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install -e '.[rerun]')")
+    from rerun.chunk import RrdReader
+
+    root, pred = built
+    out = tmp_path / "sequence.rrd"
+    assert main(["viz", "--data", str(root), "--pred", str(pred), "--sequence", SEQ, "--rerun", str(out)]) == 0
+    chunks = list(RrdReader(out).stream().to_chunks())
+    entities = {chunk.entity_path for chunk in chunks}
+    base = f"/{SEQ}"
+    assert {f"{base}/ground_truth/gmo", f"{base}/ground_truth/gso", f"{base}/ground_truth/flow", f"{base}/pred/gmo",
+            f"{base}/cameras/CAM_FRONT", f"{base}/cameras/CAM_FRONT/image"} <= entities
+    gmo = [chunk for chunk in chunks if chunk.entity_path == f"{base}/ground_truth/gmo"]
+    assert all("t" in chunk.timeline_names for chunk in gmo) and sum(chunk.num_rows for chunk in gmo) == NF + 1

@@ -7,7 +7,8 @@ red motion arrows), raw one-pixel-per-voxel BEV PNGs, optionally a GIF; and into
 resolved settings (``viz_config.yaml``) and a JSON list of what was written (``viz.json``).
 
 With ``--html OUT.html`` it writes instead one self-contained page, the interactive 4D viewer
-of the sequences (``cam4docc.viz.html``; docs/viz.md).
+of the sequences (``cam4docc.viz.html``; docs/viz.md); with ``--rerun OUT.rrd`` a Rerun recording
+(``cam4docc.viz.rrd``).
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gif", action="store_true", help="also write an animated GIF of t = 0..Nf")
     parser.add_argument("--html", metavar="OUT.html",
                         help="write the interactive 4D viewer of the sequences to this one file instead of pictures")
+    parser.add_argument("--rerun", metavar="OUT.rrd",
+                        help="write the sequences as a Rerun recording instead of pictures (needs the rerun extra)")
     parser.add_argument("--no-cameras", action="store_true", help="leave the camera images out")
     parser.add_argument("--bev-range", type=float, default=defaults.bev_range, metavar="M",
                         help=f"BEV half-width in metres (default {defaults.bev_range})")
@@ -61,8 +64,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--bev-range, --crop-3d and --dpi must be positive")
     if args.pred is not None and not Path(args.pred).is_dir():
         raise UserError(f"--pred {args.pred}: not a folder")
-    if args.html:
-        return _write_viewer(args)
+    if args.html or args.rerun:
+        return _write_interactive(args)
     config = dataclasses.replace(
         VizConfig(), task=args.task, bev_range=args.bev_range, crop_3d=args.crop_3d, min_motion=args.min_motion,
         dpi=args.dpi, cameras=not args.no_cameras, gif=args.gif,
@@ -80,11 +83,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_viewer(args: argparse.Namespace) -> int:
-    """``--html``: the viewer of every ``--sequence``, beside the ``--pred`` forecast when given."""
+def _write_interactive(args: argparse.Namespace) -> int:
+    """``--html`` / ``--rerun``: the viewer page / the Rerun recording of every ``--sequence``, beside
+    the ``--pred`` forecast when given."""
     from cam4docc.viz.html import ViewerConfig, write_html
 
     config = ViewerConfig(task=args.task, min_motion=args.min_motion, cameras=not args.no_cameras)
     forecasts = {Path(args.pred).name: args.pred} if args.pred else {}
-    print(write_html(args.data, args.sequence, args.html, forecasts=forecasts, config=config))
+    if args.html:
+        print(write_html(args.data, args.sequence, args.html, forecasts=forecasts, config=config))
+    if args.rerun:
+        from importlib.util import find_spec
+
+        from cam4docc.viz.rrd import write_rrd
+
+        if find_spec("rerun") is None:
+            raise UserError("--rerun needs rerun-sdk: pip install -e '.[rerun]'")
+        print(write_rrd(args.data, args.sequence, args.rerun, forecasts=forecasts, config=config))
     return 0

@@ -178,7 +178,7 @@ def test_checkpoint_loads_weights_only_and_resume_gives_same_next_losses(root, t
     assert (tmp_path / "full" / "logs" / "version_0" / "metrics.csv").is_file()
     assert "val/IoU_c_GMO" in written["metrics"] and "train/total" in written["metrics"]
 
-    first = engine_config("trainer.max_epochs=4")
+    first = engine_config("trainer.max_epochs=4", "trainer.keep=-1")  # every epoch kept: epoch001 is read below
     _train(first, root, tmp_path / "resumed", callbacks=[StopAfter(2)])
     checkpoint = tmp_path / "resumed" / "checkpoints" / "epoch001.ckpt"
     raw = torch.load(checkpoint, map_location="cpu", weights_only=True)

@@ -199,7 +199,7 @@ def save_to_zoo(method: Method, run: dict[str, Any], world: dict[str, Any], zoo_
     provenance = {"command": " ".join(["python", "benchmarks/bench_forecast.py", *sys.argv[1:]]),
                   "world": {k: world[k] for k in ("preset", "seed", "scenes", "frames_per_scene", "image_size",
                                                    "train", "val")},
-                  "steps": run["global_step"], "minutes": round(run["elapsed_s"] / 60, 2),
+                  "steps": run["global_step"], "minutes": round(run["elapsed_s"] / 60, 2), "flow": method.flow,
                   "overrides": run["settings"], "val_scores": run["curve"][-1]}
     entry = zoo.save(model, config, method.key, method.name, provenance, **({"zoo_dir": zoo_dir} if zoo_dir else {}))
     return str(entry.weights)

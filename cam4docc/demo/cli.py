@@ -33,8 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=d.workers, help=f"processes (default {d.workers})")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--threads", type=int, default=d.threads,
-                        help="torch threads of the main process (default 0: torch's default, one per core; "
-                        "1 on a shared machine)")
+                        help="torch threads of the main process (default 0: the faster of 1 and one per core, "
+                        "measured at the start under the load present)")
     parser.add_argument("--grid-half-width", type=float, default=d.grid_half_width, metavar="M",
                         help=f"label grid x, y in [-M, M) metres (default {d.grid_half_width}; smaller is faster)")
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")

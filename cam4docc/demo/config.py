@@ -38,6 +38,6 @@ class DemoConfig:
     figures: int = 3
     workers: int = 2
     grid_half_width: float = 51.2  # metres: the label grid is x, y in [-w, w), z in [-5, 3) at 0.2 m
-    # torch intra-op threads of this process; 0: torch's default (one per core), 1 on a shared machine
+    # torch intra-op threads of this process; 0: measured at the start (demo.threads: 1 or one per core)
     threads: int = 0
     predict_seconds_per_sequence: float = 3.0  # reserved per forecast val sequence

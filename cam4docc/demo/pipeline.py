@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 from pathlib import Path
@@ -12,7 +13,9 @@ from cam4docc.demo.methods import (BUILTIN_METHODS, NOT_DEFAULT, OCFNET_STAR, TA
                                    planned_runs, training_tasks)
 from cam4docc.demo.record import DemoRecord
 from cam4docc.demo.report import demo_tables, report_markdown
+from cam4docc.demo.threads import choose_threads
 from cam4docc.demo.training import ocfnet_star, slug, time_methods, train_all
+from cam4docc.demo.zoo_rows import instance_rows, summary_line, zoo_forecasts
 from cam4docc.errors import UserError
 
 Forecasts = dict[str, dict[int, Path]]  # table row -> task -> forecast folder
@@ -153,11 +156,11 @@ def write_report_html(built: Path, out: Path, report: str, figures: dict[str, di
     write_report(out / "report.html", report, built, entries, title="Cam4DOcc demo report")
 
 
-def table_rows(record: DemoRecord, star: Forecasts, references: Forecasts) -> Forecasts:
-    """The table rows: the learned methods in the paper's order, OCFNet*, then the references."""
+def table_rows(record: DemoRecord, star: Forecasts, references: Forecasts, zoo: Forecasts | None = None) -> Forecasts:
+    """The table rows: the learned methods in the paper's order, the zoo's, OCFNet*, then the references."""
     order = {name: i for i, name in enumerate(TABLE_ORDER)}
     rows = dict(sorted(record.forecasts().items(), key=lambda item: order.get(item[0], len(order))))
-    return {**rows, **star, **references}
+    return {**rows, **(zoo or {}), **star, **references}
 
 
 def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
@@ -166,41 +169,46 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
     from cam4docc.config import save_config, to_dict
     from cam4docc.io.atomic import atomic_write_json, atomic_write_text
 
-    clock = Clock(config.minutes)
-    if config.threads > 0:
-        import torch
+    import torch
 
-        torch.set_num_threads(config.threads)
+    clock = Clock(config.minutes)
     out = Path(config.out)
     prepare_out(out, overwrite)
     save_config(config, out / "demo_config.yaml")
     record = DemoRecord(config=to_dict(config))
+    threads, record.threads = (config.threads, {"threads": config.threads}) if config.threads else choose_threads()
+    config = dataclasses.replace(config, threads=threads)
+    torch.set_num_threads(threads)
+    clock.say(f"torch threads: {threads}" + ("" if "probe_s" not in record.threads else
+              f" (timed at the start: {record.threads['probe_s']} s per probe by thread count)"))
     built = build_labels(config, synthesise(config, out, clock, record), out, clock, record)
     has_fine, val = io.read_index(built).has_fine, io.list_sequences(built, "val")
     references = reference_forecasts(config, built, out, has_fine, clock, record)
+    zoo = zoo_forecasts(config, built, out, has_fine, clock, record)
 
     methods = chosen_methods(config, record)
     runs = planned_runs(training_tasks(tuple(config.tasks), has_fine, config.train_per_task), methods)
     clock.say(f"4/6 timing training steps of each method; then {len(runs)} training run(s) of the same "
               "number of steps, each followed by its forecast of the val split")
     time_methods(config, built, runs, record)
-    scored_forecasts = sum(len(run.scored) for run in runs) + len(references) + 1  # + OCFNet*
+    scored_forecasts = sum(len(run.scored) for run in runs) + len(references) + len(zoo) + 1  # + OCFNet*
     reserve_s = FIGURE_SECONDS * min(config.figures, len(val)) + EVAL_SECONDS_PER_SEQUENCE * scored_forecasts * len(val)
     train_all(config, built, out, runs, len(val) * config.predict_seconds_per_sequence, reserve_s, clock, record)
     star = ocfnet_star(built, out / "pred" / slug(OCFNET_STAR) / "task1", methods, clock, record)
 
     clock.say("5/6 evaluating every forecast (IoU_c, IoU_f, IoU~_f, per-horizon IoU; VPQ on task 1)")
-    with_vpq = {m.name for m in methods if m.vpq} | set(star) | set(references)
-    evaluate_all(built, out, table_rows(record, star, references), with_vpq, record)
+    with_vpq = {m.name for m in methods if m.vpq} | set(star) | set(references) | instance_rows(record)
+    evaluate_all(built, out, table_rows(record, star, references, zoo), with_vpq, record)
     clock.say(f"6/6 figures of {min(config.figures, len(val))} val sequence(s)")
-    record.figures = draw_figures(config, built, out, val, {**record.forecasts(), **references}, has_fine)
+    # the zoo's forecasts first: trained longest, they are the figures' learned forecasts when there
+    record.figures = draw_figures(config, built, out, val, {**zoo, **record.forecasts(), **references}, has_fine)
     record.seconds["total_s"] = round(clock.elapsed(), 2)
 
     tables = demo_tables(record.results, instance_only=set(star))
     print("\n" + tables + "\n", flush=True)
     report = report_markdown(config, record, tables)
     atomic_write_text(out / "report.md", report)
-    write_report_html(built, out, report, record.figures, table_rows(record, star, references))
+    write_report_html(built, out, report, record.figures, table_rows(record, star, references, zoo))
     atomic_write_json(out / "demo.json", record.to_json())
-    clock.say(f"done: {out / 'report.md'}")
+    clock.say(summary_line(record, out / "report.md"))
     return record

@@ -55,6 +55,8 @@ class DemoRecord:
     ocfnet_star: dict[str, int] | None = None
     results: dict[str, dict[int, dict[str, Any]]] = dataclasses.field(default_factory=dict)
     figures: dict[str, dict[str, str]] = dataclasses.field(default_factory=dict)
+    zoo: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)  # zoo row -> entry, provenance
+    threads: dict[str, Any] = dataclasses.field(default_factory=dict)  # the torch threads chosen, and why
 
     def forecasts(self) -> dict[str, dict[int, Path]]:
         """row -> task -> forecast folder of the scored training runs."""

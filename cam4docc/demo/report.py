@@ -11,6 +11,7 @@ from typing import Any, Callable
 
 from cam4docc.demo.config import DemoConfig
 from cam4docc.demo.record import DemoRecord
+from cam4docc.demo.zoo_rows import zoo_section
 
 
 def demo_tables(results: dict[str, dict[int, Any]], instance_only: set[str]) -> str:
@@ -111,7 +112,7 @@ def _figures(config: DemoConfig, record: DemoRecord, tables: str) -> list[str]:
 
 #: The report's sections in order: (config, record, tables) -> Markdown lines ([] = left out).
 SECTIONS: list[Callable[[DemoConfig, DemoRecord, str], list[str]]] = [
-    _summary, _training_runs, _notes, _results, _figures,
+    _summary, _training_runs, zoo_section, _notes, _results, _figures,
 ]
 
 

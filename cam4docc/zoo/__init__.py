@@ -60,6 +60,11 @@ class ZooEntry:
         return int(self.provenance["config"]["task"])
 
 
+def _folder(zoo_dir: str | os.PathLike | None) -> Path:
+    """``zoo_dir``, or the shipped zoo (``ZOO_DIR``, read at call time) when None."""
+    return ZOO_DIR if zoo_dir is None else Path(zoo_dir)
+
+
 def entry_name(method_key: str, task: int) -> str:
     return f"{method_key}_task{int(task)}"
 
@@ -93,13 +98,13 @@ def half_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
 
 
 def save(model: nn.Module, config, method_key: str, method: str, provenance: dict[str, Any],
-         zoo_dir: str | os.PathLike = ZOO_DIR) -> ZooEntry:
+         zoo_dir: str | os.PathLike | None = None) -> ZooEntry:
     """Write ``model`` (trained with the ExperimentConfig ``config``) as the entry
     ``<method_key>_task<config.task>`` of ``zoo_dir``: ``NAME.pt`` and ``NAME.json`` (atomically).
     ``provenance``: command, world {seed, scenes, frames_per_scene}, steps, minutes (anything
     more is kept); the commit, machine, parameters and resolved config are added here."""
     name = entry_name(method_key, config.task)
-    zoo_dir = Path(zoo_dir)
+    zoo_dir = _folder(zoo_dir)
     weights = zoo_dir / f"{name}.pt"
     with atomic_path(weights) as tmp:
         torch.save(half_state_dict(model), tmp)
@@ -110,13 +115,13 @@ def save(model: nn.Module, config, method_key: str, method: str, provenance: dic
     return ZooEntry(name, weights, record)
 
 
-def list_entries(zoo_dir: str | os.PathLike = ZOO_DIR) -> list[ZooEntry]:
+def list_entries(zoo_dir: str | os.PathLike | None = None) -> list[ZooEntry]:
     """The entries of ``zoo_dir`` (sorted by name); a provenance file without weights, or one
     that is not a zoo record, is an error naming it."""
     import json
 
     entries = []
-    for record_path in sorted(Path(zoo_dir).glob("*.json")):
+    for record_path in sorted(_folder(zoo_dir).glob("*.json")):
         try:
             record = json.loads(record_path.read_text())
         except (OSError, ValueError) as error:
@@ -130,15 +135,15 @@ def list_entries(zoo_dir: str | os.PathLike = ZOO_DIR) -> list[ZooEntry]:
     return entries
 
 
-def find(name: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> ZooEntry:
+def find(name: str, zoo_dir: str | os.PathLike | None = None) -> ZooEntry:
     """The entry called ``name``; a ZooError listing the entries there are otherwise."""
     entries = {entry.name: entry for entry in list_entries(zoo_dir)}
     if name not in entries:
-        raise ZooError(f"no zoo entry {name!r} in {zoo_dir} (entries: {', '.join(entries) or 'none'})")
+        raise ZooError(f"no zoo entry {name!r} in {_folder(zoo_dir)} (entries: {', '.join(entries) or 'none'})")
     return entries[name]
 
 
-def load(entry: ZooEntry | str, zoo_dir: str | os.PathLike = ZOO_DIR):
+def load(entry: ZooEntry | str, zoo_dir: str | os.PathLike | None = None):
     """(ExperimentConfig, model in eval mode, float32 on the CPU) of a zoo entry, the weights
     loaded strictly into the model the current code builds from the entry's config."""
     from cam4docc.engine.config import from_mapping
@@ -161,7 +166,7 @@ def load(entry: ZooEntry | str, zoo_dir: str | os.PathLike = ZOO_DIR):
     return config, model.eval()
 
 
-def as_checkpoint(entry: ZooEntry | str, path: str | os.PathLike, zoo_dir: str | os.PathLike = ZOO_DIR) -> Path:
+def as_checkpoint(entry: ZooEntry | str, path: str | os.PathLike, zoo_dir: str | os.PathLike | None = None) -> Path:
     """Write a zoo entry as a training checkpoint (what ``engine.module.load_checkpoint`` reads)
     at ``path``, after loading it strictly; returns ``path``."""
     from cam4docc.engine.module import CHECKPOINT_KEY
@@ -174,6 +179,6 @@ def as_checkpoint(entry: ZooEntry | str, path: str | os.PathLike, zoo_dir: str |
     return Path(path)
 
 
-def zoo_bytes(zoo_dir: str | os.PathLike = ZOO_DIR) -> int:
+def zoo_bytes(zoo_dir: str | os.PathLike | None = None) -> int:
     """Bytes of every file in ``zoo_dir``."""
-    return sum(p.stat().st_size for p in Path(zoo_dir).glob("*") if p.is_file())
+    return sum(p.stat().st_size for p in _folder(zoo_dir).glob("*") if p.is_file())

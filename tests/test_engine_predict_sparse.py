@@ -101,7 +101,11 @@ def test_occupied_classes_sparse_equals_upsample_to_grid(monkeypatch, dense_frac
 
 def test_instance_options_reach_the_tracking(tmp_path, capsys):
     from cam4docc.cli import main
-    from cam4docc.instances import InstanceConfig, instance_config_from_options
+    from cam4docc.config import load_section
+    from cam4docc.instances import InstanceConfig
+
+    def instance_config(overrides):
+        return load_section(InstanceConfig, None, "instances", overrides)
 
     config, grid = small_config(3)
     torch.manual_seed(1)
@@ -111,13 +115,13 @@ def test_instance_options_reach_the_tracking(tmp_path, capsys):
     logits[:, 1, 5:7, 5:7] += 6
     flow = torch.randn(5, 3, *coarse)
     ids = {}
-    for name, options in (("default", []), ("one", ["max_instances=1"])):
-        forecast = forecast_to_sparse(logits, flow, config, grid, instance_config=instance_config_from_options(options))
+    for name, options in (("default", []), ("one", ["instances.max_instances=1"])):
+        forecast = forecast_to_sparse(logits, flow, config, grid, instance_config=instance_config(options))
         ids[name] = set(np.unique(forecast.values["instance"]).tolist()) - {0}
     assert len(ids["default"]) >= 2 and len(ids["one"]) == 1
-    assert instance_config_from_options(["min_mass=2.5", "window=3"]) == InstanceConfig(min_mass=2.5, window=3)
+    assert instance_config(["instances.min_mass=2.5", "instances.window=3"]) == InstanceConfig(min_mass=2.5, window=3)
     with pytest.raises(ValueError, match="instances.window"):
-        instance_config_from_options(["window=4"])
+        instance_config(["instances.window=4"])
     code = main(["predict", "--ckpt", str(tmp_path / "none.ckpt"), "--data", str(tmp_path), "--out", str(tmp_path / "p"),
                  "instances.bogus=1"])
     assert code == 2 and "instances.bogus" in capsys.readouterr().err

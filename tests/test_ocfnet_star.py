@@ -122,10 +122,11 @@ def test_ocfnet_star_takes_the_good_flow_and_keeps_ocfnet_occupancy(built_world,
     assert main(["eval", "--data", str(built_world), "--pred", f"OCFNet={ocfnet_only}",
                  "--pred", f"OCFNet*={tmp_path / 'star'}", "--task", "1", "--split", "val", "--vpq", "--no-progress",
                  "--json", str(json_path)]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    rows = {line.split()[0]: line.split() for line in lines if line.startswith("OCFNet")}
+    vpq_table = capsys.readouterr().out.split("3D instance prediction")[1]
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in vpq_table.splitlines()]
+    rows = {cells[0]: cells for cells in rows if len(cells) > 1 and cells[0].startswith("OCFNet")}
     assert set(rows) == {"OCFNet", "OCFNet*"}
-    assert float(rows["OCFNet*"][-1]) == pytest.approx(100.0, abs=0.01)
+    assert float(rows["OCFNet*"][1]) == pytest.approx(100.0, abs=0.01)  # the VPQ column
     table = json.loads(json_path.read_text())
     assert table["methods"]["OCFNet*"]["VPQ"] == pytest.approx(100.0)
     assert table["methods"]["OCFNet"]["VPQ"] < table["methods"]["OCFNet*"]["VPQ"]

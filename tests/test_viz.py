@@ -177,10 +177,9 @@ def test_forecast_without_instances_groups_by_bev_components(tmp_path):
         assert len(arrows) == 1
         np.testing.assert_allclose(arrows[0, 2:], [1.0, 0.0], atol=0.15)
     occupancy = io.read_labels(root, SEQ, 1)
-    flow = np.full((NF + 1, 3) + GRID.shape, np.nan, np.float32)  # a broken forecast: NaN flow
-    io.write_prediction(pred_dir, SEQ, occupancy, flow=flow)
-    broken = load_prediction(pred_dir, SEQ, GRID)
-    assert all(np.isfinite(f).all() for f in broken.flow) and len(motion_arrows(broken, 1)) == 0
+    flow = np.full((NF + 1, 3) + GRID.shape, np.nan, np.float32)  # a broken forecast: NaN flow is refused
+    with pytest.raises(ValueError, match="non-finite flow"):
+        io.write_prediction(pred_dir, SEQ, occupancy, flow=flow)
     write_forecast(pred_dir, root, with_flow=False)
     assert len(motion_arrows(load_prediction(pred_dir, SEQ, GRID), 2)) == 0
 
@@ -196,9 +195,12 @@ def test_empty_scene_without_cameras_renders(tmp_path):
 def test_cli_writes_config_and_json_and_reports_bad_input(tmp_path, capsys):
     root, out = tmp_path / "built", tmp_path / "out"
     write_root(root)
-    assert main(["viz", "--data", str(root), "--sequence", SEQ, "--task", "4", "--out", str(out), "--dpi", "40"]) == 0
+    assert main(["viz", "--data", str(root), "--sequence", SEQ, "--task", "4", "--out", str(out), "--dpi", "40",
+                 "viz.max_points_3d=100"]) == 0
     result = json.loads((out / "viz.json").read_text())
-    assert (out / "viz_config.yaml").is_file() and set(result["files"][SEQ]) == {"figure", "bev_gt"}
+    assert "max_points_3d: 100" in (out / "viz_config.yaml").read_text() and set(result["files"][SEQ]) == {"figure", "bev_gt"}
+    assert main(["viz", "--data", str(root), "--sequence", SEQ, "--out", str(out), "viz.colour=red"]) == 2
+    assert "viz.colour" in capsys.readouterr().err
     assert main(["viz", "--data", str(root), "--sequence", "nope", "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err
     (root / "data" / "samples" / "CAM_BACK" / "frame2.jpg").unlink()

@@ -67,14 +67,6 @@ class InstanceConfig:
             raise ValueError(f"instances.refine_iterations: must be >= 0, got {self.refine_iterations}")
 
 
-def instance_config_from_options(options: list[str] | None) -> InstanceConfig:
-    """``["min_mass=5", "window=3"]`` (the command lines' ``--instances``) -> InstanceConfig;
-    unknown keys and bad values raise ConfigError / ValueError naming them."""
-    from cam4docc.config import load_section
-
-    return load_section(InstanceConfig, None, "instances", [f"instances.{option}" for option in options or []])
-
-
 def _cell_keys(cells: torch.Tensor, extent: int) -> torch.Tensor:
     """Integer cells ``M x 3`` with coordinates in [0, extent) -> unique int64 keys ``M``."""
     return (cells[:, 0] * extent + cells[:, 1]) * extent + cells[:, 2]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from cam4docc.arguments import add_data
+from cam4docc.arguments import add_data, add_overrides
 from cam4docc.errors import UserError
 
 EXAMPLE = "cam4docc viz --data built --pred pred --sequence scene-0003_0004 --task 1 --gif --out viz"
@@ -47,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-motion", type=float, default=defaults.min_motion, metavar="M",
                         help=f"metres per frame below which an object gets no arrow (default {defaults.min_motion})")
     parser.add_argument("--dpi", type=int, default=defaults.dpi)
+    add_overrides(parser, ("viz",), "viz.max_points_3d=2000 viz.gif_seconds_per_frame=1.0")
 
 
 def _defaults():
@@ -56,7 +57,7 @@ def _defaults():
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.config import save_config
+    from cam4docc.config import from_dict, merge_dicts, parse_overrides, save_config, to_dict
     from cam4docc.io.atomic import atomic_write_json
     from cam4docc.viz import VizConfig, render_sequence
 
@@ -66,10 +67,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--pred {args.pred}: not a folder")
     if args.html or args.rerun:
         return _write_interactive(args)
-    config = dataclasses.replace(
-        VizConfig(), task=args.task, bev_range=args.bev_range, crop_3d=args.crop_3d, min_motion=args.min_motion,
-        dpi=args.dpi, cameras=not args.no_cameras, gif=args.gif,
-    )
+    flags = dict(task=args.task, bev_range=args.bev_range, crop_3d=args.crop_3d, min_motion=args.min_motion,
+                 dpi=args.dpi, cameras=not args.no_cameras, gif=args.gif)
+    try:  # the flags, then any VizConfig field as viz.KEY=VALUE
+        config = from_dict(VizConfig, merge_dicts(to_dict(VizConfig(**flags)), parse_overrides(args.overrides)
+                                                  .get("viz", {})), "viz.")
+    except ValueError as error:
+        raise UserError(str(error)) from error
     out = Path(args.out)
     written = {}
     for sequence_id in tqdm(args.sequence, desc="viz", unit="seq", disable=len(args.sequence) < 2):

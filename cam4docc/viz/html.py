@@ -22,6 +22,7 @@ import dataclasses
 import io as _io
 import json
 import os
+from html import escape
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
@@ -189,18 +190,12 @@ def viewer_page(sequences: list[dict[str, Any]], title: str, preamble: str = "")
     return "\n".join([
         "<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
-        f"<title>{_escape(title)}</title>", f"<style>{assets.joinpath('viewer.css').read_text()}</style>", "</head>",
-        "<body>", preamble, f"<h1>{_escape(title)}</h1>" if not preamble else "", '<div id="viewer"></div>',
+        f"<title>{escape(title)}</title>", f"<style>{assets.joinpath('viewer.css').read_text()}</style>", "</head>",
+        "<body>", preamble, f"<h1>{escape(title)}</h1>" if not preamble else "", '<div id="viewer"></div>',
         f"<script>{get_plotlyjs()}</script>",
         f'<script type="application/json" id="cam4docc-data">{data}</script>',
         f"<script>{assets.joinpath('viewer.js').read_text()}</script>", "</body>", "</html>", "",
     ])
-
-
-def _escape(text: str) -> str:
-    import html
-
-    return html.escape(text)
 
 
 def write_html(root: str | os.PathLike, sequence_ids: list[str], out: str | os.PathLike,

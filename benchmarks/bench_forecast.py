@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import resource
 import shutil
 import sys
 import time
@@ -60,6 +61,13 @@ METHODS = (
     Method("static-world", "OpenOccupancy-C (static world)", "baselines/static_world", flow=False),
     Method("powerbev3d", "PowerBEV-3D", "baselines/powerbev3d", gmo_only=True),
 )
+
+
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (data workers, synthesis): a cost
+    that other load on the machine changes less than wall time."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def method_overrides(overrides: list[str], keys: list[str]) -> dict[str, list[str]]:
@@ -160,8 +168,9 @@ def train_method(method: Method, task: int, steps: int, built: Path, out: Path, 
     config = load_experiment(method.preset, settings)
     print(f"{method.name}: training {steps} steps on task {task} ({method.preset} {' '.join(overrides)})", flush=True)
     checkpoints = StepCheckpoints(out / "curve", curve[:-1])  # the last point is the run's last checkpoint
+    cpu_started = cpu_seconds()
     result = train(config, built, out, callbacks=[checkpoints])
-    result.update(settings=settings, curve_seconds=checkpoints.seconds)
+    result.update(settings=settings, curve_seconds=checkpoints.seconds, cpu_s=round(cpu_seconds() - cpu_started, 1))
     return result
 
 
@@ -293,8 +302,11 @@ def main() -> None:
         run_dir = out / "runs" / f"{method.key}_task{task}"
         run = train_method(method, task, args.steps, built, run_dir, overrides[method.key], args.workers,
                            curve_steps(args.steps, args.evals))
+        cpu_started = cpu_seconds()
         run["curve"] = curves[method.name] = learning_curve(method, run, run_dir, built, out / "pred" / method.key)
-        runs[method.name] = {k: run[k] for k in ("status", "global_step", "epochs", "elapsed_s", "settings")}
+        run["scoring_cpu_s"] = round(cpu_seconds() - cpu_started, 1)
+        runs[method.name] = {k: run[k] for k in ("status", "global_step", "epochs", "elapsed_s", "cpu_s",
+                                                 "scoring_cpu_s", "settings")}
         if args.save_zoo:
             zoo_files[method.name] = save_to_zoo(method, run, world, args.zoo_dir)
 
@@ -306,7 +318,8 @@ def main() -> None:
     report(f"{first.key}_IoU_f_task{SCORED_TASK}", curves[first.name][-1]["IoU_f"], "%", {
         "world": world, "steps": args.steps, "task": args.task, "scored_task": SCORED_TASK, "ceiling": ceiling,
         "curves": curves, "runs": runs, "zoo": zoo_files, "png": str(png),
-        "minutes": round((time.monotonic() - started) / 60, 1), "threads": torch.get_num_threads(),
+        "minutes": round((time.monotonic() - started) / 60, 1), "cpu_minutes": round(cpu_seconds() / 60, 1),
+        "threads": torch.get_num_threads(),
     }, args.json)
 
 

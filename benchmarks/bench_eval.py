@@ -29,7 +29,7 @@ from common import make_parser, report  # noqa: E402
 from cam4docc import io  # noqa: E402
 from cam4docc.engine.evaluate import EvalConfig, evaluate  # noqa: E402
 from cam4docc.geometry import VoxelGrid, make_transform, yaw_to_matrix  # noqa: E402
-from cam4docc.io.fine import FineFrame, FineLinks, frame_path, write_frame  # noqa: E402
+from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks, frame_path, write_frame  # noqa: E402
 from cam4docc.io.labels import OCC_STATIC  # noqa: E402
 from cam4docc.io.sparse import SparseFrames  # noqa: E402
 from cam4docc.metrics import VPQ, OccupancyIoU  # noqa: E402
@@ -119,15 +119,14 @@ def write_files(folder: Path, data) -> tuple[Path, dict[int, Path]]:
     root, pred_dirs = folder / "gt", {task: folder / f"pred{task}" for task in (1, 4)}
     io.write_index(root, io.DatasetIndex(GRID, 2, NUM_FUTURE, "bench", "v", ".", True, 0.5))
     for k, (gmo, fine, pred_gmo, pred_fine) in enumerate(data):
-        names, transforms, owners = [], [], []
+        names, transforms, instances = [], [], []
         for t in range(fine.num_frames):
             index, values = fine.frame(t)
             names.append(f"scene{k}_{t:04d}")
             write_frame(frame_path(root, "val", names[-1]), FineFrame(GRID, index, values["cls"]))
             transforms.append(make_transform(yaw_to_matrix(np.radians(2.0 * t)), [4.0 * t, 0.3 * t, 0.0]))
-            owned = np.flatnonzero(values["instance"])
-            owners.append((owned, {"instance": values["instance"][owned]}))
-        links = FineLinks(names, np.stack(transforms), SparseFrames.concatenate((1 << 31, 1, 1), owners))
+            instances.append(values["instance"][MOVABLE[values["cls"]]])
+        links = FineLinks(names, np.stack(transforms), instances)
         meta = io.SequenceMeta(f"seq{k}", "val", "tok", "scene", [], [])
         io.write_sequence(root, meta, gmo, np.zeros((NUM_FUTURE + 3, 41, 3), np.float32), links)
         for task, pred_dir in pred_dirs.items():
@@ -188,7 +187,9 @@ def main() -> None:
             wall, cpu = time_call(lambda: evaluate(root, pred_dirs[task], config), 1)
             name = f"end_to_end_task{task}{'_vpq' if vpq else ''}{f'_workers{workers}' if workers > 1 else ''}"
             figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(data), cpu / len(data)
-    figures["workers2_speed_up_wall"] = figures["end_to_end_task4_wall_ms"] / figures["end_to_end_task4_workers2_wall_ms"]
+    figures["workers2_speed_up_wall"] = (
+        figures["end_to_end_task4_wall_ms"] / figures["end_to_end_task4_workers2_wall_ms"]
+    )
     headline = sum(figures[f"task{t}_iou_cpu_ms"] for t in (1, 2, 3, 4)) + figures["task1_vpq_cpu_ms"]
     rounded = {name: round(value, 1) for name, value in {**voxels, **figures}.items()}
     report("eval_four_tasks_plus_vpq_cpu", round(headline, 1), "ms/sequence", rounded, args.json)

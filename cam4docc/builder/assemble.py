@@ -17,10 +17,10 @@ import numpy as np
 
 from cam4docc import geometry
 from cam4docc.builder.config import BuildConfig
-from cam4docc.builder.tracks import scene_tracks, window_instances
 from cam4docc.builder.sequences import Window, sequence_id
+from cam4docc.builder.tracks import scene_tracks, window_instances
 from cam4docc.builder.voxelise import OccupancyError, assign_fine_instances, gmo_labels, load_occupancy
-from cam4docc.io.fine import FineFrame, FineLinks
+from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks
 from cam4docc.io.labels import IGNORE, CameraMeta, FrameMeta, InstanceMeta, SequenceMeta
 from cam4docc.io.paths import safe_child
 from cam4docc.io.sparse import SparseFrames
@@ -76,15 +76,14 @@ class SceneContext:
                     raise InputError(f"{where}: missing file {self.dataroot / path}")
             if self.with_fine and frame.index >= window.present:
                 if frame.occupancy_path is None or not Path(frame.occupancy_path).is_file():
-                    raise InputError(
-                        f"scene {self.scene.name}, sample {frame.sample_token}: missing occupancy file {frame.occupancy_path}"
-                    )
+                    raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: "
+                                     f"missing occupancy file {frame.occupancy_path}")
 
-    def occupancy(self, frame: KeyFrameRecord, window: Window) -> tuple[FineFrame, np.ndarray, np.ndarray]:
+    def occupancy(self, frame: KeyFrameRecord, window: Window) -> tuple[FineFrame, np.ndarray]:
         """The frame's fine voxels in its own LiDAR grid (``occupancy_grid``) and the track of each
-        movable-class voxel (``assign_fine_instances`` over every GMO track's box at that key frame):
-        positions P into the voxels and track numbers P (1 + index into ``tracks``). Computed once
-        per scene; frames before the window are forgotten (windows come in order)."""
+        of its movable-class voxels (``assign_fine_instances`` over every GMO track's box at that
+        key frame): uint16 1 + index into ``tracks``, 0 = none. Computed once per scene; frames
+        before the window are forgotten (windows come in order)."""
         for key in [k for k in self._occupancy if k < window.present]:
             del self._occupancy[key]
         if frame.index not in self._occupancy:
@@ -97,8 +96,7 @@ class SceneContext:
                       lidar_from_global[:3, :3] @ box.rotation)
                      for n, box in ((n, track.boxes.get(frame.index)) for n, track in enumerate(self.tracks)) if box]
             track = assign_fine_instances(self.occupancy_grid, flat, cls, boxes, self.config.fine_instance_margin)
-            position = np.flatnonzero(track)
-            self._occupancy[frame.index] = FineFrame(self.occupancy_grid, flat, cls), position, track[position]
+            self._occupancy[frame.index] = FineFrame(self.occupancy_grid, flat, cls), track[MOVABLE[cls]]
         return self._occupancy[frame.index]
 
     def track_number(self, track) -> int:
@@ -142,22 +140,22 @@ def _fine_links(context: SceneContext, window: Window, frames: list[KeyFrameReco
                 instances: list, stats: Counter) -> tuple[FineLinks, dict[str, FineFrame]]:
     """The window's fine labels as links to its output frames t = 0..Nf: a movable voxel takes the
     window's id of its track when that track is a valid instance labelled at t, else none (ignored)."""
-    names, transforms, owners, used = [], [], [], {}
+    names, transforms, ids_per_frame, used = [], [], [], {}
     for t, frame in enumerate(frames):
-        fine, position, track = context.occupancy(frame, window)
+        fine, track = context.occupancy(frame, window)
         window_id = np.zeros(len(context.tracks) + 1, np.uint16)
         for instance in instances:
             if t in instance.labelled:
                 window_id[context.track_number(instance.track)] = instance.id
         ids = window_id[track]
-        owners.append((position[ids > 0], {"instance": ids[ids > 0]}))
+        ids_per_frame.append(ids)
         names.append(sequence_id(context.scene.name, frame.index))
         transforms.append(lidar_from_global @ frame.global_from_lidar)
         used[names[-1]] = fine
         counts = np.bincount(fine.cls, minlength=256)
         stats.update({f"voxels/fine_{OCC_CLASS_NAMES[int(v)]}": int(counts[v]) for v in np.flatnonzero(counts)})
         stats["voxels/fine_gmo_assigned"] += int(np.count_nonzero(ids))
-    links = FineLinks(names, np.stack(transforms), SparseFrames.concatenate((1 << 31, 1, 1), owners))
+    links = FineLinks(names, np.stack(transforms), ids_per_frame)
     return links, used
 
 
@@ -194,7 +192,9 @@ def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) 
             height=int(camera.height),
             intrinsic=_rounded(camera.intrinsic),
             # Through the camera's own ego pose: the car moves between the LiDAR sweep and the exposure.
-            lidar_from_camera=_rounded(geometry.compose(lidar_from_global, camera.global_from_ego, camera.ego_from_camera)),
+            lidar_from_camera=_rounded(
+                geometry.compose(lidar_from_global, camera.global_from_ego, camera.ego_from_camera)
+            ),
         )
         for camera in frame.cameras
     ]

@@ -1,9 +1,10 @@
 """The build run: every sequence of a source, in parallel over scenes, resumable, summarised.
 
 Resumable: a sequence whose two files exist (``io.sequence_exists``) is skipped, a key frame's
-fine-label file that exists is not written again; files are written atomically and deterministically, so a build killed and restarted ends with the same
-bytes as one that ran through. ``shard = (i, n)`` builds scenes i, i + n, i + 2n, ... of the
-name-sorted scene list, so n machines can share one output folder.
+fine-label file that exists is not written again; files are written atomically and
+deterministically, so a build killed and restarted ends with the same bytes as one that ran
+through. ``shard = (i, n)`` builds scenes i, i + n, i + 2n, ... of the name-sorted scene list, so
+n machines can share one output folder.
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ from cam4docc.config import save_config, to_dict
 from cam4docc.geometry import GeometryError, VoxelGrid
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.io.fine import frame_path, write_frame
-from cam4docc.io.paths import safe_name
 from cam4docc.io.labels import DatasetIndex, LabelFormatError, read_index, sequence_exists, write_index, write_sequence
+from cam4docc.io.paths import safe_name
 
 
 class BuildError(ValueError):

@@ -21,10 +21,17 @@ import numpy as np
 
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, write_npz_deterministic
-from cam4docc.io.sparse import SparseFrames
+from cam4docc.io.sparse import as_smallest_unsigned
 
 #: Folder of the shared key-frame files inside a split.
 FRAMES_DIR = "frames"
+
+# nuScenes-Occupancy (OpenOccupancy) class ids.
+OCC_NOISE = 0
+OCC_MOVABLE = (2, 3, 4, 5, 6, 7, 9, 10)  # bicycle bus car construction motorcycle pedestrian trailer truck
+OCC_STATIC = (1, 8, 11, 12, 13, 14, 15, 16)  # barrier cone driveable other-flat sidewalk terrain manmade vegetation
+MOVABLE = np.isin(np.arange(256), OCC_MOVABLE)  # class id -> movable?
+IGNORE = 255
 
 
 class FineFormatError(ValueError):
@@ -46,23 +53,44 @@ class FineLinks:
     """How a sequence's fine labels derive from key frames, for t = 0..Nf.
 
     ``frames``: the key-frame file names (no suffix); ``present_from_frame``: float64
-    (Nf + 1) x 4 x 4, each frame's LiDAR frame -> the present one (metres); ``owners``:
-    SparseFrames whose "indices" are positions into frame t's voxel list (the voxels that belong
-    to a valid instance), payload ``instance`` uint16."""
+    (Nf + 1) x 4 x 4, each frame's LiDAR frame -> the present one (metres); ``instances``: per
+    frame, uint16 the instance id (0 = none) of each of its movable-class voxels, in the frame's
+    voxel order (the other voxels have none)."""
 
     frames: list[str]
     present_from_frame: np.ndarray
-    owners: SparseFrames
+    instances: list[np.ndarray]
 
     def encode(self) -> dict[str, np.ndarray]:
         return {"fine/frames": np.asarray(self.frames, dtype=str),
                 "fine/present_from_frame": np.asarray(self.present_from_frame, np.float64),
-                **self.owners.encode("fine_owner")}
+                "fine/instance_offsets": np.cumsum([0] + [len(ids) for ids in self.instances]).astype(np.int64),
+                "fine/instance": np.concatenate(self.instances).astype(np.uint16) if self.instances else
+                np.zeros(0, np.uint16)}
 
     @classmethod
     def decode(cls, arrays) -> "FineLinks":
-        owners = SparseFrames.decode(arrays, "fine_owner", (1 << 31, 1, 1))
-        return cls([str(name) for name in arrays["fine/frames"]], np.asarray(arrays["fine/present_from_frame"]), owners)
+        """From ``encode``'s arrays; ValueError or KeyError when they do not fit together."""
+        frames = [str(name) for name in arrays["fine/frames"]]
+        transforms, offsets = np.asarray(arrays["fine/present_from_frame"]), np.asarray(arrays["fine/instance_offsets"])
+        ids = np.asarray(arrays["fine/instance"])
+        if transforms.shape != (len(frames), 4, 4) or offsets.shape != (len(frames) + 1,) or offsets[-1] != len(ids):
+            raise ValueError(f"{len(frames)} frames, transforms {transforms.shape}, instance offsets {offsets.shape}")
+        return cls(frames, transforms, [ids[lo:hi] for lo, hi in zip(offsets[:-1], offsets[1:])])
+
+    def present_frame(self, t: int, grid: VoxelGrid, source: FineFrame) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Frame t in the present ``grid``: sorted flat indices M and payloads ``cls`` (uint8; a
+        movable-class voxel of no instance becomes 255) and ``instance`` (uint16, 0 = none)."""
+        movable = MOVABLE[source.cls]
+        if np.count_nonzero(movable) != len(self.instances[t]):
+            raise ValueError(f"frame {self.frames[t]}: {np.count_nonzero(movable)} movable-class voxels, "
+                             f"{len(self.instances[t])} instance ids")
+        instance = np.zeros(len(source.flat), np.uint16)
+        instance[movable] = self.instances[t]
+        flat, position = resample_to_present(grid, source.grid, source.flat, self.present_from_frame[t])
+        cls, instance = source.cls[position], instance[position]
+        cls[(instance == 0) & MOVABLE[cls]] = IGNORE
+        return flat, {"cls": cls, "instance": instance}
 
 
 def frame_path(root: str | os.PathLike, split: str, name: str) -> Path:
@@ -77,8 +105,8 @@ def write_frame(path: str | os.PathLike, frame: FineFrame) -> int:
     delta = np.diff(flat, prepend=first)  # 0, then the gaps: small, stored in the smallest type
     if len(delta) > 1 and delta[1:].min() <= 0:
         raise ValueError("write_frame: flat indices must be sorted and unique")
-    dtype = next(d for d in (np.uint8, np.uint16, np.uint32, np.uint64) if not len(delta) or delta.max() <= np.iinfo(d).max)
-    arrays = {"grid": grid, "first": first, "delta": delta.astype(dtype), "cls": np.asarray(frame.cls, np.uint8)}
+    arrays = {"grid": grid, "first": first, "delta": as_smallest_unsigned(delta),
+              "cls": np.asarray(frame.cls, np.uint8)}
     with atomic_path(path) as tmp:
         write_npz_deterministic(tmp, arrays)
     return Path(path).stat().st_size
@@ -112,8 +140,9 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     4 x 4 (metres). A voxel of ``grid`` is occupied when the point of ``source`` under its
     centre lies in an occupied voxel: returns its sorted flat indices M (int64) and, for each,
     the position (M, int64) of that source voxel in ``flat``. Each present voxel has one source
-    voxel, so no vote is needed (source voxels may be smaller than the grid's, not larger). Only the present voxels near a source voxel's image are tested
-    (the 1-2 per axis that the moved cube can cover), so the cost grows with N, not the grid."""
+    voxel, so no vote is needed (source voxels may be smaller than the grid's, not larger). Only
+    the present voxels near a source voxel's image are tested (the 1-2 per axis that the moved
+    cube can cover), so the cost grows with N, not the grid."""
     transform = np.asarray(present_from_source, np.float64)
     if source.voxel_size > grid.voxel_size + 1e-9:
         raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "

@@ -30,7 +30,6 @@ import dataclasses
 import functools
 import json
 import os
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +38,20 @@ import numpy as np
 from cam4docc.errors import damaged_file_errors
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, atomic_write_json, atomic_write_text, write_npz_deterministic  # noqa: F401
+from cam4docc.io.fine import (  # noqa: F401 (re-exported)
+    FRAMES_DIR,
+    MOVABLE,
+    OCC_MOVABLE,
+    OCC_NOISE,
+    OCC_STATIC,
+    FineFormatError,
+    FineFrame,
+    FineLinks,
+    frame_path,
+    read_frame,
+    write_frame,
+)
 from cam4docc.io.paths import safe_name
-from cam4docc.io.fine import FRAMES_DIR, FineFormatError, FineFrame, FineLinks, frame_path, read_frame, resample_to_present
-from cam4docc.io.fine import write_frame
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
@@ -49,11 +59,6 @@ FORMAT_NAME = "cam4docc-labels"
 #: 2: fine labels in shared key-frame files, moved into the present frame by inverse mapping.
 FORMAT_VERSION = 2
 
-# nuScenes-Occupancy (OpenOccupancy) class ids.
-OCC_NOISE = 0
-OCC_MOVABLE = (2, 3, 4, 5, 6, 7, 9, 10)  # bicycle bus car construction motorcycle pedestrian trailer truck
-OCC_STATIC = (1, 8, 11, 12, 13, 14, 15, 16)  # barrier cone driveable other-flat sidewalk terrain manmade vegetation
-MOVABLE = np.isin(np.arange(256), OCC_MOVABLE)  # class id -> movable?
 
 
 class LabelFormatError(ValueError):
@@ -138,7 +143,11 @@ class DatasetIndex:
 
     def to_json(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
-        data["grid"] = {"lower": list(self.grid.lower), "upper": list(self.grid.upper), "voxel_size": self.grid.voxel_size}
+        data["grid"] = {
+            "lower": list(self.grid.lower),
+            "upper": list(self.grid.upper),
+            "voxel_size": self.grid.voxel_size,
+        }
         return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **data}
 
 
@@ -222,14 +231,13 @@ def write_sequence(
 def _own_frames(root: str | os.PathLike, meta: SequenceMeta, fine: SparseFrames) -> FineLinks:
     """Present-frame fine labels written as the sequence's own key frames ``<id>_t<t>``."""
     grid = read_index(root).grid
-    names, owners = [], []
+    names, instances = [], []
     for t in range(fine.num_frames):
         index, values = fine.frame(t)
         names.append(f"{meta.sequence_id}_t{t}")
         write_frame(frame_path(root, meta.split, names[-1]), FineFrame(grid, index, values["cls"]))
-        position = np.flatnonzero(values["instance"])
-        owners.append((position, {"instance": values["instance"][position].astype(np.uint16)}))
-    return FineLinks(names, np.tile(np.eye(4), (fine.num_frames, 1, 1)), SparseFrames.from_frames((1 << 31, 1, 1), owners))
+        instances.append(values["instance"][MOVABLE[values["cls"]]].astype(np.uint16))
+    return FineLinks(names, np.tile(np.eye(4), (fine.num_frames, 1, 1)), instances)
 
 
 def _plain(value: Any) -> Any:
@@ -295,15 +303,9 @@ class SequenceLabels:
         for t, name in enumerate(links.frames):
             try:
                 source = read_frame(self.path.parent / FRAMES_DIR / f"{safe_name(name, 'key frame')}.npz")
-            except FineFormatError as error:
+                frames.append(links.present_frame(t, self.index.grid, source))
+            except (FineFormatError, ValueError) as error:
                 raise LabelFormatError(f"sequence {self.sequence_id!r}: {error}") from error
-            flat, position = resample_to_present(self.index.grid, source.grid, source.flat, links.present_from_frame[t])
-            owned, values = links.owners.frame(t)
-            instance = np.zeros(len(source.flat), np.uint16)
-            instance[owned] = values["instance"]
-            cls, instance = source.cls[position], instance[position]
-            cls[(instance == 0) & MOVABLE[cls]] = IGNORE  # a movable voxel of no valid instance
-            frames.append((flat, {"cls": cls, "instance": instance}))
         return SparseFrames.concatenate(self.index.grid.shape, frames)
 
     def _require_fine(self, task: int) -> SparseFrames:

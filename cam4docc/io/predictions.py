@@ -56,7 +56,9 @@ def write_prediction(
         index = np.flatnonzero(flat_occupancy[t] != FREE)
         values = {"label": flat_occupancy[t, index].astype(np.uint8)}
         if instances is not None:
-            values["instance"] = _check(instances, occupancy.shape, "instances", sequence_id)[t].reshape(-1)[index].astype(np.int32)
+            values["instance"] = (
+                _check(instances, occupancy.shape, "instances", sequence_id)[t].reshape(-1)[index].astype(np.int32)
+            )
         if flow is not None:
             frame_flow = _check(flow, (occupancy.shape[0], 3) + occupancy.shape[1:], "flow", sequence_id)[t]
             values["flow"] = frame_flow.reshape(3, -1)[:, index].T.astype(np.float32)
@@ -178,8 +180,10 @@ def claim_folder(pred_dir: str | os.PathLike, writer: dict[str, Any], overwrite:
         for path in files + [pred_dir / WRITER_FILE]:
             path.unlink(missing_ok=True)
     elif existing is not None and existing != writer:
-        raise UserError(f"{pred_dir}: holds forecasts of {describe_writer(existing)}, not of {describe_writer(writer)}; "
-                        "use another --out, or --overwrite to replace them")
+        raise UserError(
+            f"{pred_dir}: holds forecasts of {describe_writer(existing)}, not of {describe_writer(writer)}; "
+            "use another --out, or --overwrite to replace them"
+        )
     elif existing is None and files:
         raise UserError(f"{pred_dir}: holds {len(files)} forecasts of an unknown writer (no {WRITER_FILE}); "
                         "use another --out, or --overwrite to replace them")

@@ -99,8 +99,8 @@ class SparseFrames:
         first = np.zeros(self.num_frames, np.int64)
         first[np.diff(self.offsets) > 0] = delta[starts]
         delta[starts] = 0
-        dtype = next(d for d in (np.uint8, np.uint16, np.uint32) if not len(delta) or delta.max() <= np.iinfo(d).max)
-        arrays = {f"{prefix}/offsets": self.offsets, f"{prefix}/first": first, f"{prefix}/delta": delta.astype(dtype)}
+        arrays = {f"{prefix}/offsets": self.offsets, f"{prefix}/first": first,
+                  f"{prefix}/delta": as_smallest_unsigned(delta)}
         for name, value in self.values.items():
             arrays[f"{prefix}/{name}"] = value
         return arrays
@@ -130,6 +130,12 @@ class SparseFrames:
             if len(value) != len(index) or value.dtype.kind not in "biuf":
                 raise ValueError(f"{prefix}/{name}: {len(value)} {value.dtype} values for {len(index)} voxels")
         return cls(tuple(int(s) for s in shape), offsets, index, values)
+
+
+def as_smallest_unsigned(values: np.ndarray) -> np.ndarray:
+    """Non-negative integers in the smallest of uint8, uint16, uint32, uint64 that holds them all."""
+    top = int(values.max()) if len(values) else 0
+    return values.astype(next(d for d in (np.uint8, np.uint16, np.uint32, np.uint64) if top <= np.iinfo(d).max))
 
 
 def delta_encode(index: np.ndarray, offsets: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Draws docs/figures/fine_mapping.png: a dense ground plane moved into frames turned by 10 and
 30 degrees, forward (each voxel centre moved and binned: the old way) and by inverse mapping
-(each present voxel takes the source voxel under its centre: ``cam4docc.io.fine``).
+(each present voxel takes the source voxel under its centre: ``cam4docc.io.fine``), and prints
+the share of the plane's cells each leaves empty for 3, 10, 20 and 30 degrees.
 
     python docs/figures/fine_mapping.py
 """
@@ -62,6 +63,11 @@ def main() -> None:
             ax.set_xticks([]), ax.set_yticks([])
     figure.suptitle("a dense ground plane (40 x 40 voxels of 0.2 m) moved into the present frame", fontsize=9)
     figure.tight_layout()
+    for yaw in (3.0, 10.0, 20.0, 30.0):  # the share of the plane's cells that forward mapping leaves empty
+        transform = move(yaw)
+        cells = holes(np.zeros(GRID.shape[:2], bool), transform)
+        print(f"turned {yaw:g} deg: forward {100 * holes(forward(transform), transform) / cells:.1f} % empty, "
+              f"inverse {100 * holes(inverse(transform), transform) / cells:.1f} %")
     out = Path(__file__).with_suffix(".png")
     figure.savefig(out)
     print(f"wrote {out} ({out.stat().st_size // 1024} KB)")

@@ -147,6 +147,8 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     if source.voxel_size > grid.voxel_size + 1e-9:
         raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "
                          f"({grid.voxel_size} m) are not supported")
+    if max(grid.num_voxels, source.num_voxels) >= 1 << 31:
+        raise ValueError("resample_to_present: grids of 2**31 voxels or more are not supported")
     if source == grid and np.array_equal(transform, np.eye(4)):
         return np.asarray(flat, np.int64), np.arange(len(flat), dtype=np.int64)
     scale = source.voxel_size / grid.voxel_size
@@ -155,9 +157,9 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     b = (transform[:3, :3] @ (np.asarray(source.lower) + 0.5 * source.voxel_size) + transform[:3, 3]
          - np.asarray(grid.lower)) / grid.voxel_size
     a_inv = np.linalg.inv(a)
-    b_inv = -a_inv @ b + 0.5  # source index of present voxel p = floor(a_inv (p + 0.5) + b_inv)
+    b_inv = a_inv @ (0.5 - b) + 0.5  # source index of present voxel p = floor(a_inv p + b_inv)
     half = 0.5 * np.abs(a).sum(axis=1) + 1e-6  # half extent of a moved source cube along each axis
-    s = _unflatten32(np.asarray(flat, np.int64), source.shape)
+    s = _unflatten32(np.asarray(flat), source.shape)
     lower, count = [], []
     for axis in range(3):  # present candidates: centres p + 0.5 within the cube's extent
         q = a[axis, 0] * s[0] + a[axis, 1] * s[1] + a[axis, 2] * s[2] + (b[axis] - 0.5)
@@ -170,11 +172,11 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
 
 
 def _unflatten32(flat: np.ndarray, shape: tuple[int, int, int]) -> list[np.ndarray]:
-    """Flat indices -> [x, y, z] float64 arrays (integral values)."""
+    """Flat indices (of a grid under 2**31 voxels) -> [x, y, z] int32 arrays."""
     _, ny, nz = shape
-    x, rest = np.divmod(flat, ny * nz)
-    y, z = np.divmod(rest, nz)
-    return [x.astype(np.float64), y.astype(np.float64), z.astype(np.float64)]
+    x, rest = np.divmod(flat.astype(np.int32), np.int32(ny * nz))
+    y, z = np.divmod(rest, np.int32(nz))
+    return [x, y, z]
 
 
 def _accepted(grid: VoxelGrid, lower, count, offset, s, a_inv, b_inv) -> np.ndarray:
@@ -187,14 +189,12 @@ def _accepted(grid: VoxelGrid, lower, count, offset, s, a_inv, b_inv) -> np.ndar
     p = [lower[axis][which] + offset[axis] for axis in range(3)]
     ok = np.ones(len(p[0]), bool)
     for axis, size in enumerate(grid.shape):
-        ok &= (p[axis] >= 0) & (p[axis] < size)
-    centre = [p[axis] + 0.5 for axis in range(3)]
+        ok &= p[axis].view(np.uint32) < size  # negative indices wrap to huge unsigned ones
     for axis in range(3):
-        back = np.floor(a_inv[axis, 0] * centre[0] + a_inv[axis, 1] * centre[1] + a_inv[axis, 2] * centre[2]
-                        + b_inv[axis])
+        back = np.floor(a_inv[axis, 0] * p[0] + a_inv[axis, 1] * p[1] + a_inv[axis, 2] * p[2] + b_inv[axis])
         ok &= back == s[axis][which]
     kept = np.flatnonzero(ok)
     position = kept if isinstance(which, slice) else which[kept]
     _, ny, nz = grid.shape
-    present = (p[0][kept].astype(np.int64) * ny + p[1][kept]) * nz + p[2][kept]
-    return (present << 32) | position.astype(np.int64)
+    present = (p[0][kept] * np.int32(ny) + p[1][kept]) * np.int32(nz) + p[2][kept]  # < 2**31 voxels
+    return (present.astype(np.int64) << 32) | position

@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from common import make_parser, report
 
 from cam4docc import geometry
@@ -31,8 +30,12 @@ from cam4docc.sources import SceneInfo
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
 
 FRAMES = 40
-KINDS = [("vehicle.car", (1.95, 4.6, 1.7), 70), ("vehicle.truck", (2.5, 7.0, 3.0), 6), ("vehicle.bus.rigid", (2.9, 11.0, 3.4), 2),
-         ("human.pedestrian.adult", (0.65, 0.7, 1.75), 40)]
+KINDS = [
+    ("vehicle.car", (1.95, 4.6, 1.7), 70),
+    ("vehicle.truck", (2.5, 7.0, 3.0), 6),
+    ("vehicle.bus.rigid", (2.9, 11.0, 3.4), 2),
+    ("human.pedestrian.adult", (0.65, 0.7, 1.75), 40),
+]
 
 
 class MemorySource:
@@ -79,9 +82,20 @@ class MemorySource:
                 occupancy = str(self.occ_dir / f"{token}-{k}.npy")
                 if not Path(occupancy).exists():
                     np.save(occupancy, _occupancy(rng, boxes, ego_x))
-            frames.append(KeyFrameRecord(f"s{index}-{k}", k, 500_000 * k, f"l{index}-{k}", "lidar.bin",
-                                         geometry.make_transform(np.eye(3), [ego_x, 0.0, 0.0]), np.eye(4), (), tuple(boxes),
-                                         occupancy))
+            frames.append(
+                KeyFrameRecord(
+                    f"s{index}-{k}",
+                    k,
+                    500_000 * k,
+                    f"l{index}-{k}",
+                    "lidar.bin",
+                    geometry.make_transform(np.eye(3), [ego_x, 0.0, 0.0]),
+                    np.eye(4),
+                    (),
+                    tuple(boxes),
+                    occupancy,
+                )
+            )
         return SceneRecord(token, f"scene-{index:04d}", "train", tuple(frames))
 
 

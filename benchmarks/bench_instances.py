@@ -105,10 +105,15 @@ def main(argv: list[str] | None = None) -> int:
     grid, config = VoxelGrid(), InstanceConfig()
     frames = make_street(grid)
     rng = np.random.default_rng(1)
-    flows = [args.flow_scale * f + rng.normal(scale=args.flow_noise * grid.voxel_size, size=f.shape).astype(np.float32) for _, _, f in frames]
+    flows = [
+        args.flow_scale * f + rng.normal(scale=args.flow_noise * grid.voxel_size, size=f.shape).astype(np.float32)
+        for _, _, f in frames
+    ]
     flats = [f for f, _, _ in frames]
 
-    sparse_ms, sparse_cpu_ms, sparse = timed(lambda: track_flat(flats, flows, grid, config=config, device=args.device), args.repeat, args.device)
+    sparse_ms, sparse_cpu_ms, sparse = timed(
+        lambda: track_flat(flats, flows, grid, config=config, device=args.device), args.repeat, args.device
+    )
     sparse_ok = ids_correct(frames, [sparse.frame(t)[1]["instance"] for t in range(sparse.num_frames)])
 
     probability = torch.zeros((1, NUM_FUTURE + 1, grid.num_voxels), device=args.device)
@@ -119,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         flow[0, t, :, index] = torch.as_tensor(flow_t.T / grid.voxel_size, device=args.device)
     probability = probability.reshape((1, NUM_FUTURE + 1) + grid.shape)
     flow = flow.reshape((1, NUM_FUTURE + 1, 3) + grid.shape)
-    dense_ms, dense_cpu_ms, dense = timed(lambda: predict_instances(probability, flow, config), args.repeat, args.device)
+    dense_ms, dense_cpu_ms, dense = timed(
+        lambda: predict_instances(probability, flow, config), args.repeat, args.device
+    )
     dense_flat = dense[0].reshape(NUM_FUTURE + 1, -1).cpu()
     dense_ok = ids_correct(frames, [dense_flat[t, torch.as_tensor(f)].numpy() for t, f in enumerate(flats)])
 

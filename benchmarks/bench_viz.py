@@ -106,7 +106,9 @@ def make_street(root: Path, seed: int = 0) -> None:
             rotation = yaw_to_matrix(np.pi / 2 + yaw) @ np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)
             cameras.append(io.CameraMeta(channel, path, 1600, 900, [[1266, 0, 800], [0, 1266, 450], [0, 0, 1]],
                                          make_transform(rotation, [0, 0, 0]).tolist()))
-        frames.append(io.FrameMeta(t, f"s{t}", t * 500000, f"l{t}", "x", np.eye(4).tolist(), np.eye(4).tolist(), cameras))
+        frames.append(
+            io.FrameMeta(t, f"s{t}", t * 500000, f"l{t}", "x", np.eye(4).tolist(), np.eye(4).tolist(), cameras)
+        )
     instances = [io.InstanceMeta(k, f"i{k}", "vehicle.car", "car", -NP, NF) for k in range(1, len(agents) + 1)]
     meta = io.SequenceMeta(SEQUENCE, "val", "tok", "scene-street", frames, instances)
     io.write_sequence(root, meta, SparseFrames.from_frames(grid.shape, gmo_frames), centres,
@@ -134,8 +136,13 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         render_sequence(root, SEQUENCE, out, pred_dir=pred, config=VizConfig(task=args.task, gif=True))
         seconds = time.perf_counter() - start
-    report("viz_seconds_per_sequence", round(seconds, 2), "s",
-           {"grid": "512 x 512 x 40", "task": args.task, "outputs": "figure PNG, 2 BEV PNGs, GIF of 5 frames"}, args.json)
+    report(
+        "viz_seconds_per_sequence",
+        round(seconds, 2),
+        "s",
+        {"grid": "512 x 512 x 40", "task": args.task, "outputs": "figure PNG, 2 BEV PNGs, GIF of 5 frames"},
+        args.json,
+    )
     return 0
 
 

@@ -8,8 +8,9 @@ import re
 import shutil
 from pathlib import Path
 
-from cam4docc.cli import main
 from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes
+
+from cam4docc.cli import main
 
 #: A 51.2 x 51.2 x 4 m label grid (256 x 256 x 20): the tiny world's car stays inside it.
 GRID = ["build.grid.lower=[-25.6, -25.6, -2.0]", "build.grid.upper=[25.6, 25.6, 2.0]"]

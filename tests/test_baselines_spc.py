@@ -9,6 +9,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
+from test_engine import single_thread  # noqa: F401  (autouse fixture)
 
 from cam4docc import geometry, io
 from cam4docc.config import ConfigError
@@ -21,8 +22,6 @@ from cam4docc.models.baselines.spc_parts import (
     range_image_to_points,
     voxelise,
 )
-
-from test_engine import single_thread  # noqa: F401  (autouse fixture)
 
 CAMERAS = ("CAM_FRONT", "CAM_BACK")
 SMALL = [
@@ -50,7 +49,9 @@ def random_batch(cfg, batch_size: int = 2, seed: int = 0) -> dict:
         base = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)
         camera_to_lidar.append(geometry.make_transform(geometry.yaw_to_matrix(yaw) @ base, [0, 0, 0.5]))
     lidar_from_camera = torch.tensor(np.stack(camera_to_lidar), dtype=torch.float32)
-    labels = torch.randint(0, cfg.num_classes, (batch_size, cfg.num_output_frames, *cfg.voxel_grid().shape), generator=g)
+    labels = torch.randint(
+        0, cfg.num_classes, (batch_size, cfg.num_output_frames, *cfg.voxel_grid().shape), generator=g
+    )
     labels[:, :, 0] = 255
     return {
         "images": torch.randn(batch_size, t, n, 3, height, width, generator=g),
@@ -95,7 +96,9 @@ def test_range_image_keeps_the_nearest_point_and_round_trips():
             r, c, d = int(row[b, p]), int(column[b, p]), float(distance[b, p])
             expected[b, r, c] = d if expected[b, r, c] == 0 else min(expected[b, r, c], d)
     np.testing.assert_allclose(image.numpy(), expected, rtol=1e-6)
-    back = points_to_range_image(range_image_to_points(image, fov).flatten(1, 2), (image > 0).flatten(1), shape, fov, 9.0)
+    back = points_to_range_image(
+        range_image_to_points(image, fov).flatten(1, 2), (image > 0).flatten(1), shape, fov, 9.0
+    )
     np.testing.assert_allclose(back.numpy(), image.numpy(), rtol=1e-5)
 
 

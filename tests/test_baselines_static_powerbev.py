@@ -213,7 +213,9 @@ def built_world(mini_world, tmp_path_factory):
 
 # The initial class frequencies make a barely trained model predict a little GMO (so the checks
 # bite) but not so much that instance extraction of a random forecast dominates the test's time.
-@pytest.mark.parametrize("name,task,prior", [("static_world", 3, "[0.75, 0.2, 0.05]"), ("powerbev3d", 1, "[0.6, 0.36, 0.04]")])
+@pytest.mark.parametrize(
+    "name,task,prior", [("static_world", 3, "[0.75, 0.2, 0.05]"), ("powerbev3d", 1, "[0.6, 0.36, 0.04]")]
+)
 def test_train_predict_eval_on_the_synthetic_world(built_world, tmp_path, name, task, prior):
     from cam4docc.engine.evaluate import evaluate
     from cam4docc.engine.predict import predict

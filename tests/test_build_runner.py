@@ -1,18 +1,17 @@
 """The build run end to end on a tiny nuScenes folder: read-back, resume, shards, bad input, CLI."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
+from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes
 
-from cam4docc.tasks import TASKS
 from cam4docc import geometry, io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import BuildError, run_build
 from cam4docc.cli import main
 from cam4docc.sources.nuscenes import NuScenesSource
-from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes
+from cam4docc.tasks import TASKS
 
 
 @pytest.fixture()
@@ -52,7 +51,9 @@ def test_build_and_read_back(tiny, tmp_path):
     np.testing.assert_allclose(present.present_from_lidar, np.eye(4), atol=1e-12)
     # the car is at global (11, 3) at key frame 3; the present LiDAR is at (3.9, 0) turned by -90 deg
     (car,) = meta.instances
-    np.testing.assert_allclose(io.SequenceLabels(out, "scene-0001_0003").centres[2, car.id], [-3.0, 7.1, -1.3], atol=1e-5)
+    np.testing.assert_allclose(
+        io.SequenceLabels(out, "scene-0001_0003").centres[2, car.id], [-3.0, 7.1, -1.3], atol=1e-5
+    )
     assert car.boxes[2]["t"] == 0 and car.boxes[2]["centre"] == pytest.approx([-3.0, 7.1, -1.3])
     # a camera of frame t = 1 (key frame 4): LIDAR <- camera through that camera's own ego pose
     camera = meta.frames[3].cameras[1]

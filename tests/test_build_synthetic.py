@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from cam4docc.tasks import TASKS
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import run_build
 from cam4docc.sources.nuscenes import NuScenesSource
+from cam4docc.tasks import TASKS
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,9 @@ def test_mini_world_builds_and_reads_back(mini_world, built_mini):
     frames = mini_world.options.frames_per_scene
     per_scene = frames - 6
     assert summary["sequences_written"] == 2 * per_scene and not summary["skipped"]
-    assert io.list_sequences(out, "train") == [f"{mini_world.splits['train'][0]}_{p:04d}" for p in range(2, 2 + per_scene)]
+    assert io.list_sequences(out, "train") == [
+        f"{mini_world.splits['train'][0]}_{p:04d}" for p in range(2, 2 + per_scene)
+    ]
     assert json.loads((out / "build_summary.json").read_text())["instances"] == summary["instances"] > 0
     for n, sequence_id in enumerate(io.list_sequences(out)):
         meta = io.read_meta(out, sequence_id)

@@ -16,9 +16,22 @@ from PIL import Image
 from cam4docc import io
 from cam4docc.data import DataConfig, DataError, InputSpec, OccupancyDataset, collate, make_loader, select_subset
 from cam4docc.data.images import apply_transform, choose_transform
-from cam4docc.data.targets import (block_counts, depth_image, downsample_flow, downsample_labels, mode_from_counts,
-                                   occupied_from_counts)
-from cam4docc.geometry import VoxelGrid, invert_transform, make_transform, project_to_image, transform_points, yaw_to_matrix
+from cam4docc.data.targets import (
+    block_counts,
+    depth_image,
+    downsample_flow,
+    downsample_labels,
+    mode_from_counts,
+    occupied_from_counts,
+)
+from cam4docc.geometry import (
+    VoxelGrid,
+    invert_transform,
+    make_transform,
+    project_to_image,
+    transform_points,
+    yaw_to_matrix,
+)
 
 GRID = VoxelGrid((-1.6, -1.6, -0.8), (1.6, 1.6, 0.8), 0.2)  # 16 x 16 x 8
 SOURCE_HW = (24, 40)

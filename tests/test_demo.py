@@ -34,7 +34,9 @@ def test_the_paper_methods_are_built_in_and_the_costly_ones_are_left_out_with_a_
         for stage in method.stages or ((),):
             experiment = load_experiment(method.preset, list(method.overrides) + list(stage))
             assert experiment.model.name in ("ocfnet", "powerbev3d", "static_world", "spc")
-    assert load_experiment("tiny", ["data.subset_fraction=0.1667"]).data.subset_fraction == pytest.approx(1 / 6, abs=1e-3)
+    assert load_experiment("tiny", ["data.subset_fraction=0.1667"]).data.subset_fraction == pytest.approx(
+        1 / 6, abs=1e-3
+    )
     assert [m.name for m in learned_methods(("spc", "ocfnet-dagger"))] == ["OCFNet-dagger", "SPC"]
     with pytest.raises(UserError, match="unknown"):
         learned_methods(("ocfnet-tiny",))
@@ -96,7 +98,12 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     assert "Not run: SPC" in report and "Not run: OpenOccupancy-C" not in report  # chosen out by --methods
     figure = next(iter(record["figures"].values()))
     assert figure["forecaster"] == "OCFNet-dagger" and len(list((out / "figures").glob("*.gif"))) == 1
-    for path in (out / "demo_config.yaml", out / "results" / "ocfnet-dagger_task1.json", figure["figure"], figure["gif"]):
+    for path in (
+        out / "demo_config.yaml",
+        out / "results" / "ocfnet-dagger_task1.json",
+        figure["figure"],
+        figure["gif"],
+    ):
         assert Path(path).is_file()
     page = (out / "report.html").read_text()  # the same tables, then the viewer of the figured sequence
     assert "<table>" in page and "OCFNet-dagger" in page and 'id="cam4docc-data"' in page and figure["sequence"] in page

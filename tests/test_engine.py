@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from test_data import CAMERAS, make_built_root
 from torch import nn
 
 from cam4docc.config import ConfigError
@@ -21,8 +22,6 @@ from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, cosine_with_warmup, load_checkpoint
 from cam4docc.engine.train import train
 from cam4docc.geometry import VoxelGrid
-
-from test_data import CAMERAS, make_built_root
 
 ENGINE_GRID = VoxelGrid((-3.2, -3.2, -0.8), (3.2, 3.2, 0.8), 0.2)  # 32 x 32 x 8 -> 8 x 8 x 2 at factor 4
 

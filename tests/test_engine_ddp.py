@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import torch
-
 from test_data import make_built_root
 from test_engine import ENGINE_GRID
 

@@ -6,16 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from test_data import CAMERAS, SPEED, make_built_root
+from test_engine import ENGINE_GRID, single_thread  # noqa: F401  (autouse fixture)
 
 from cam4docc import io
 from cam4docc.engine.config import load_experiment
 from cam4docc.engine.evaluate import evaluate
-from cam4docc.engine.predict import predict
 from cam4docc.engine.module import default_model_and_loss
+from cam4docc.engine.predict import predict
 from cam4docc.engine.train import adopt_built_grid, train
-
-from test_data import CAMERAS, SPEED, make_built_root
-from test_engine import ENGINE_GRID, single_thread  # noqa: F401  (autouse fixture)
 
 STEPS = 50
 

@@ -122,6 +122,16 @@ def test_instance_options_reach_the_tracking(tmp_path, capsys):
     assert instance_config(["instances.min_mass=2.5", "instances.window=3"]) == InstanceConfig(min_mass=2.5, window=3)
     with pytest.raises(ValueError, match="instances.window"):
         instance_config(["instances.window=4"])
-    code = main(["predict", "--ckpt", str(tmp_path / "none.ckpt"), "--data", str(tmp_path), "--out", str(tmp_path / "p"),
-                 "instances.bogus=1"])
+    code = main(
+        [
+            "predict",
+            "--ckpt",
+            str(tmp_path / "none.ckpt"),
+            "--data",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "p"),
+            "instances.bogus=1",
+        ]
+    )
     assert code == 2 and "instances.bogus" in capsys.readouterr().err

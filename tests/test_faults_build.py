@@ -10,9 +10,9 @@ import os
 
 import numpy as np
 import pytest
+from fault_helpers import build_args, copy, edit_table, files_under, one_line_error, table, write_source
 
 from cam4docc.cli import main
-from fault_helpers import build_args, copy, edit_table, files_under, one_line_error, table, write_source
 
 
 @pytest.fixture(scope="module")
@@ -43,19 +43,39 @@ HOSTILE = {  # case -> (make the source hostile, what the one-line error must sa
     "B1 scene name ../../escaped": (lambda s, t: _rename_scene(s, "../../escaped"), r"scene tok-scene-0001.*'\.\.'"),
     "B2 absolute scene name": (lambda s, t: _rename_scene(s, str(t / "absolute")), r"absolute path"),
     "B3 split name ../../x": (lambda s, t: _rename_split(s, "../../x"), r"split name.*'\.\.'"),
-    "B4 camera file ../../x.jpg": (lambda s, t: _camera_file(s, "../../../outside.jpg"), r"sample scene-0001-s0.*'\.\.'"),
-    "B5 splits.json of random bytes": (lambda s, t: table(s, "splits").write_bytes(bytes(range(128, 192))),
-                                       r"splits\.json: broken JSON"),
-    "B6 a table of random bytes": (lambda s, t: table(s, "sample").write_bytes(b"\xff\xfe" + bytes(range(64))),
-                                   r"sample\.json: broken JSON"),
+    "B4 camera file ../../x.jpg": (
+        lambda s, t: _camera_file(s, "../../../outside.jpg"),
+        r"sample scene-0001-s0.*'\.\.'",
+    ),
+    "B5 splits.json of random bytes": (
+        lambda s, t: table(s, "splits").write_bytes(bytes(range(128, 192))),
+        r"splits\.json: broken JSON",
+    ),
+    "B6 a table of random bytes": (
+        lambda s, t: table(s, "sample").write_bytes(b"\xff\xfe" + bytes(range(64))),
+        r"sample\.json: broken JSON",
+    ),
     "B7 occupancy file of strings": (_string_occupancy, r"occupancy file .*\.npy: expected numbers"),
-    "H1 a missing camera file": (lambda s, t: (s / "samples" / "CAM_BACK" / "scene-0001-s0.jpg").unlink(),
-                                 r"sample scene-0001-s0: missing file .*CAM_BACK"),
-    "H2 a zero box quaternion": (lambda s, t: edit_table(s, "sample_annotation", lambda rows: [
-        {**r, "rotation": [0, 0, 0, 0]} if i == 0 else r for i, r in enumerate(rows)]), r"ann-car1-scene-0001-s0"),
-    "H3 a NaN ego pose": (lambda s, t: edit_table(s, "ego_pose", lambda rows: [
-        {**r, "translation": [float("nan"), 0, 0]} if i == 0 else r for i, r in enumerate(rows)]),
-                          r"ego_pose scene-0001-s0-pose-LIDAR_TOP"),
+    "H1 a missing camera file": (
+        lambda s, t: (s / "samples" / "CAM_BACK" / "scene-0001-s0.jpg").unlink(),
+        r"sample scene-0001-s0: missing file .*CAM_BACK",
+    ),
+    "H2 a zero box quaternion": (
+        lambda s, t: edit_table(
+            s,
+            "sample_annotation",
+            lambda rows: [{**r, "rotation": [0, 0, 0, 0]} if i == 0 else r for i, r in enumerate(rows)],
+        ),
+        r"ann-car1-scene-0001-s0",
+    ),
+    "H3 a NaN ego pose": (
+        lambda s, t: edit_table(
+            s,
+            "ego_pose",
+            lambda rows: [{**r, "translation": [float("nan"), 0, 0]} if i == 0 else r for i, r in enumerate(rows)],
+        ),
+        r"ego_pose scene-0001-s0-pose-LIDAR_TOP",
+    ),
 }
 
 

@@ -8,10 +8,10 @@ import zipfile
 
 import numpy as np
 import pytest
+from fault_helpers import build_args, copy, one_line_error, write_source
 
 from cam4docc import io
 from cam4docc.cli import main
-from fault_helpers import build_args, copy, one_line_error, write_source
 
 VAL = "scene-0002_0002"  # the val sequence
 
@@ -107,8 +107,11 @@ def test_unfinished_build_is_refused_unless_allowed(built, oracle, tmp_path, cap
     """R14-R15: no build_summary.json (the build stopped), or a summary that lists failures."""
     data = copy(built, tmp_path / "built")
     (data / "build_summary.json").unlink()
-    for argv in (_eval(data, oracle), ["predict", "--reference", "static-oracle", "--data", str(data), "--out",
-                                       str(tmp_path / "p")], ["train", "--data", str(data), "--out", str(tmp_path / "t")]):
+    for argv in (
+        _eval(data, oracle),
+        ["predict", "--reference", "static-oracle", "--data", str(data), "--out", str(tmp_path / "p")],
+        ["train", "--data", str(data), "--out", str(tmp_path / "t")],
+    ):
         one_line_error(capsys, argv, "build did not finish.*--allow-partial")
     assert main(_eval(data, oracle, "--allow-partial")) == 0
     summary = json.loads((built / "build_summary.json").read_text())
@@ -161,8 +164,21 @@ def test_ocfnet_star_refuses_nan_flow(built, oracle, tmp_path, capsys):
     """R24: NaN in PowerBEV-3D's flow files is refused (it made VPQ fall silently)."""
     powerbev = copy(oracle, tmp_path / "powerbev")
     _rewrite(powerbev / f"{VAL}.npz", lambda a: a["pred/flow"].__setitem__(slice(0, 5), np.nan))
-    one_line_error(capsys, ["ocfnet-star", "--ocfnet", str(oracle), "--powerbev", str(powerbev), "--out",
-                            str(tmp_path / "star"), "--data", str(built)], rf"powerbev/{VAL}\.npz: 5 voxels .*non-finite")
+    one_line_error(
+        capsys,
+        [
+            "ocfnet-star",
+            "--ocfnet",
+            str(oracle),
+            "--powerbev",
+            str(powerbev),
+            "--out",
+            str(tmp_path / "star"),
+            "--data",
+            str(built),
+        ],
+        rf"powerbev/{VAL}\.npz: 5 voxels .*non-finite",
+    )
     one_line_error(capsys, ["ocfnet-star", "--ocfnet", str(oracle), "--powerbev", str(oracle), "--out",
                             str(tmp_path / "star"), "--data", str(built)], "must be three folders")
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import lightning as L
 import pytest
 import torch
-
 from test_data import make_built_root
 from test_engine import ENGINE_GRID, StepLosses, _train, engine_config
 

@@ -237,7 +237,9 @@ def test_matrices_to_quaternions_matches_matrix_to_quaternion():
     from cam4docc import geometry as g
 
     rng = np.random.default_rng(3)
-    rotations = np.stack([g.quaternion_to_matrix(q) for q in rng.normal(size=(20, 4))] + [np.eye(3), g.yaw_to_matrix(np.pi)])
+    rotations = np.stack(
+        [g.quaternion_to_matrix(q) for q in rng.normal(size=(20, 4))] + [np.eye(3), g.yaw_to_matrix(np.pi)]
+    )
     batched = g.matrices_to_quaternions(rotations)
     for rotation, q in zip(rotations, batched):
         expected = g.matrix_to_quaternion(rotation)

@@ -55,7 +55,9 @@ def moving_car(start, velocity, yaw=0.0, size=(1.8, 4.2, 1.4), present=None, num
 def assert_same_partition(gt_frames, predicted):
     """Predicted ids equal ground-truth ids up to one renaming that holds for every frame."""
     mapping = {}
-    for t, ((flat, gt_ids, _), (index, values)) in enumerate(zip(gt_frames, (predicted.frame(t) for t in range(predicted.num_frames)))):
+    for t, ((flat, gt_ids, _), (index, values)) in enumerate(
+        zip(gt_frames, (predicted.frame(t) for t in range(predicted.num_frames)))
+    ):
         np.testing.assert_array_equal(index, flat)
         for gt_id, pred_id in zip(gt_ids.tolist(), values["instance"].tolist()):
             assert pred_id != 0, f"t={t}: a GMO voxel of instance {gt_id} got no id"
@@ -115,7 +117,9 @@ def test_empty_and_zero_instance_scenes():
 
 
 def test_non_finite_inputs_give_no_id_instead_of_crashing():
-    frames = gt_scene({1: moving_car((-2.0, 0.0, 0.0), (1.0, 0.0, 0.0)), 2: moving_car((3.0, 4.0, 0.0), (0.0, -0.5, 0.0))})
+    frames = gt_scene(
+        {1: moving_car((-2.0, 0.0, 0.0), (1.0, 0.0, 0.0)), 2: moving_car((3.0, 4.0, 0.0), (0.0, -0.5, 0.0))}
+    )
     flows = [w.copy() for _, _, w in frames]
     flows[2][:5] = np.nan
     probability = [np.ones(len(f)) for f, _, _ in frames]
@@ -127,7 +131,9 @@ def test_non_finite_inputs_give_no_id_instead_of_crashing():
 
 
 def test_dense_path_equals_sparse_path_and_batches():
-    frames = gt_scene({1: moving_car((-5.0, -2.0, 0.0), (2.0, 0.0, 0.0)), 2: moving_car((4.0, 3.0, 0.0), (-1.0, -1.0, 0.0), yaw=0.8)})
+    frames = gt_scene(
+        {1: moving_car((-5.0, -2.0, 0.0), (2.0, 0.0, 0.0)), 2: moving_car((4.0, 3.0, 0.0), (-1.0, -1.0, 0.0), yaw=0.8)}
+    )
     sparse = run_gt(frames).to_dense("instance", np.int64, 0)
     probability = np.zeros((5,) + GRID.shape, np.float32)
     flow = np.zeros((5, 3) + GRID.shape, np.float32)
@@ -135,7 +141,9 @@ def test_dense_path_equals_sparse_path_and_batches():
         probability[t].reshape(-1)[flat] = 1.0
         flow[t].reshape(3, -1)[:, flat] = (w / GRID.voxel_size).T
     probability[:, 0, 0, 0] = 0.3  # below the threshold: background
-    dense = predict_instances(torch.from_numpy(np.stack([probability, probability])), torch.from_numpy(np.stack([flow, flow])))
+    dense = predict_instances(
+        torch.from_numpy(np.stack([probability, probability])), torch.from_numpy(np.stack([flow, flow]))
+    )
     assert dense.shape == (2, 5) + GRID.shape and dense.dtype == torch.int32
     np.testing.assert_array_equal(dense[0].numpy(), sparse)
     np.testing.assert_array_equal(dense[1].numpy(), sparse)
@@ -164,7 +172,9 @@ def reference_find_centres(points, weights, config):
         if window_mass[cell] >= best and window_mass[cell] >= config.min_mass:
             peaks.append((window_mass[cell], window_moment[cell] / window_mass[cell]))
     peaks.sort(key=lambda p: -p[0])
-    kept = [p for i, p in enumerate(peaks) if not any(np.linalg.norm(q[1] - p[1]) < config.nms_radius for q in peaks[:i])]
+    kept = [
+        p for i, p in enumerate(peaks) if not any(np.linalg.norm(q[1] - p[1]) < config.nms_radius for q in peaks[:i])
+    ]
     return np.array([p[1] for p in kept]).reshape(-1, 3)[: config.max_instances]
 
 
@@ -201,7 +211,9 @@ def test_probability_heatmap_finds_peaked_blobs():
     distance = np.linalg.norm(coords[:, None] - centres_true[None], axis=-1).min(axis=1)
     probability = np.exp(-(distance**2) / 4.0)
     config = InstanceConfig(heatmap="probability", foreground_threshold=0.3, nms_radius=2.0, min_mass=2.0)
-    ids = track_instances([torch.from_numpy(coords)], [torch.from_numpy(probability).float()], [torch.zeros(len(coords), 3)], config)[0]
+    ids = track_instances(
+        [torch.from_numpy(coords)], [torch.from_numpy(probability).float()], [torch.zeros(len(coords), 3)], config
+    )[0]
     assert set(ids.unique().tolist()) == {0, 1, 2, 3}
     for centre in centres_true:
         near = np.linalg.norm(coords - centre, axis=1) < 1.5
@@ -231,7 +243,9 @@ def test_config_is_checked():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU")
 def test_gpu_matches_cpu():
-    frames = gt_scene({1: moving_car((-5.0, -1.1, 0.0), (3.0, 0.0, 0.0)), 2: moving_car((5.0, 1.1, 0.0), (-3.0, 0.0, 0.0))})
+    frames = gt_scene(
+        {1: moving_car((-5.0, -1.1, 0.0), (3.0, 0.0, 0.0)), 2: moving_car((5.0, 1.1, 0.0), (-3.0, 0.0, 0.0))}
+    )
     flats, flows = [f for f, _, _ in frames], [w for _, _, w in frames]
     cpu = track_flat(flats, flows, GRID).values["instance"]
     gpu = track_flat(flats, flows, GRID, device="cuda").values["instance"]
@@ -268,7 +282,9 @@ def test_ground_truth_through_pipeline_scores_vpq_100():
 def test_instances_from_stored_forecast_matches_sparse_path():
     from cam4docc.instances import instances_from_forecast
 
-    frames = gt_scene({1: moving_car((-5.0, -2.0, 0.0), (2.0, 0.0, 0.0)), 2: moving_car((4.0, 3.0, 0.0), (0.0, -1.0, 0.0))})
+    frames = gt_scene(
+        {1: moving_car((-5.0, -2.0, 0.0), (2.0, 0.0, 0.0)), 2: moving_car((4.0, 3.0, 0.0), (0.0, -1.0, 0.0))}
+    )
     occupancy = np.zeros((5,) + GRID.shape, np.uint8)
     flow = np.zeros((5, 3) + GRID.shape, np.float32)
     for t, (flat, _, w) in enumerate(frames):
@@ -291,12 +307,16 @@ def test_vpq_100_on_built_synthetic_world(mini_world, tmp_path):
     from cam4docc.metrics import VPQ
     from cam4docc.sources.nuscenes import NuScenesSource
 
-    run_build(NuScenesSource(mini_world.dataroot, mini_world.version), tmp_path / "built", BuildConfig(), progress=False)
+    run_build(
+        NuScenesSource(mini_world.dataroot, mini_world.version), tmp_path / "built", BuildConfig(), progress=False
+    )
     metric = VPQ(num_future=4)
     for sequence_id in io.list_sequences(tmp_path / "built"):
         labels = io.SequenceLabels(tmp_path / "built", sequence_id)
         flow = labels.flow(1)
-        metric.update(labels.sparse_instances(1), track_flat([f for f, _ in flow], [w for _, w in flow], labels.index.grid))
+        metric.update(
+            labels.sparse_instances(1), track_flat([f for f, _ in flow], [w for _, w in flow], labels.index.grid)
+        )
     result = metric.compute()
     assert sum(result["VPQ_counts"]["TP"]) > 0
     assert result["VPQ"] == pytest.approx(100.0)

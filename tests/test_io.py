@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from cam4docc.tasks import TASKS
 from cam4docc import io
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.sparse import SparseFrames, delta_decode, delta_encode
+from cam4docc.tasks import TASKS
 
 GRID = VoxelGrid((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), 0.2)  # 20 x 20 x 10
 
@@ -20,7 +20,7 @@ def _write_root(tmp_path, rng):
     io.write_index(tmp_path, io.DatasetIndex(grid=GRID, num_past=1, num_future=2, source="test", version="v",
                                              dataroot=".", has_fine=True, frame_interval=0.5))
     frames_gmo, frames_fine = [], []
-    for t in range(3):
+    for _t in range(3):
         gmo = rng.choice(GRID.num_voxels, 30, replace=False)
         frames_gmo.append((gmo, {"instance": rng.integers(1, 3, 30).astype(np.uint16)}))
         fine = np.setdiff1d(rng.choice(GRID.num_voxels, 60, replace=False), gmo)
@@ -52,7 +52,7 @@ def test_labels_round_trip_bit_exact_and_task_merge(tmp_path):
     np.testing.assert_array_equal(labels.centres, centres)
 
     dense = {task: io.read_labels(tmp_path, "scene-0001_0002", task) for task in TASKS}
-    for task, array in dense.items():
+    for _task, array in dense.items():
         assert array.shape == (3, 20, 20, 10) and array.dtype == np.uint8
     for t in range(3):
         g, _ = gmo.frame(t)

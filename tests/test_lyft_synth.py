@@ -53,7 +53,11 @@ def test_synth_writes_what_the_sdk_loads(lyft_world):
     points = np.fromfile(sdk.get_sample_data_path(sample["data"]["LIDAR_TOP"]), np.float32).reshape(-1, 5)
     assert len(points) > 100 and np.isfinite(points).all()
     result = json.loads((lyft_world / "synth_result.json").read_text())
-    assert result["scenes"] == 2 and result["key_frames"] == 16 and result["frame_interval"] == pytest.approx(0.2, abs=0.01)
+    assert (
+        result["scenes"] == 2
+        and result["key_frames"] == 16
+        and result["frame_interval"] == pytest.approx(0.2, abs=0.01)
+    )
     # a second write into the same folder needs --overwrite
     assert main(["synth", "--format", "lyft", "--out", str(lyft_world), *SMALL]) == 2
 

@@ -8,15 +8,14 @@ import json
 
 import numpy as np
 import pytest
+from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes
 
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import run_build
-from cam4docc.sources import open_source
 from cam4docc.cli import main
-from cam4docc.sources import lyft
+from cam4docc.sources import lyft, open_source
 from cam4docc.synthetic.lyft import LYFT_VERSION, convert_to_lyft
-from test_sources_nuscenes import VERSION, moving_car_scene, write_tiny_nuscenes
 
 SMALL_GRID = {"lower": (-25.6, -25.6, -2.0), "upper": (25.6, 25.6, 2.0), "voxel_size": 0.4}
 
@@ -86,14 +85,25 @@ def test_adapter_yields_records_at_5hz(world):
 
 def test_visibility_rules_change_which_boxes_count(world):
     out, _ = world
-    image = next(lyft.LyftSource(out, options=lyft.LyftOptions(visibility="image_fraction")).scene_records("val")).frames[0]
+    image = next(
+        lyft.LyftSource(out, options=lyft.LyftOptions(visibility="image_fraction")).scene_records("val")
+    ).frames[0]
     # the tiny cameras see 7 degrees each: the car beside the ego is in none of them, the bus
     # behind the ego is partly in CAM_BACK's view
     levels = {b.category: b.visibility for b in image.boxes}
     assert levels["car"] == 1 and levels["pedestrian"] == 1 and levels["bus"] >= 1
-    assert {b.visibility for b in lyft.LyftSource(out, options=lyft.LyftOptions(visibility="none")).scene_records("val").__next__().frames[0].boxes} == {None}
+    assert {
+        b.visibility
+        for b in lyft.LyftSource(out, options=lyft.LyftOptions(visibility="none"))
+        .scene_records("val")
+        .__next__()
+        .frames[0]
+        .boxes
+    } == {None}
     strict = lyft.LyftOptions(visibility="lidar_points", min_lidar_points=6)
-    assert {b.visibility for b in next(lyft.LyftSource(out, options=strict).scene_records("val")).frames[0].boxes} == {1}
+    assert {b.visibility for b in next(lyft.LyftSource(out, options=strict).scene_records("val")).frames[0].boxes} == {
+        1
+    }
 
 
 def test_wrong_frame_rate_is_an_error(world, tmp_path):

@@ -153,7 +153,7 @@ def test_values_at_blocked_and_binary_search_agree(monkeypatch, block):
     monkeypatch.setattr(counts, "_SCRATCH", __import__("threading").local())  # a scratch of this block size
     rng = np.random.default_rng(5)
     num_voxels = 4000
-    for trial in range(6):  # one scratch across trials: a lookup that left values behind would fail the next
+    for _trial in range(6):  # one scratch across trials: a lookup that left values behind would fail the next
         index = np.sort(rng.choice(num_voxels, rng.integers(0, 600), replace=False))
         query = np.sort(rng.choice(num_voxels, rng.integers(0, 600), replace=False))
         values = rng.integers(1, 256, len(index)).astype(np.uint8)

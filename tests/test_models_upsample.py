@@ -30,7 +30,9 @@ def test_chunked_equals_unchunked_bit_for_bit(chunk_size):
 
 def test_matches_torch_trilinear_interpolation():
     logits, flow = _inputs(seed=1)
-    reference = F.interpolate(logits.flatten(0, 1), size=FULL, mode="trilinear", align_corners=False).view(2, 5, 3, *FULL)
+    reference = F.interpolate(logits.flatten(0, 1), size=FULL, mode="trilinear", align_corners=False).view(
+        2, 5, 3, *FULL
+    )
     slab = _upsample_slab(logits, 0, FULL[0], FULL).movedim(-4, -3)  # ... x C x X x Y x Z
     torch.testing.assert_close(slab, reference, atol=1e-5, rtol=1e-5)
     result = upsample_to_grid(logits, FULL, chunk_size=5, flow=flow)
@@ -38,7 +40,9 @@ def test_matches_torch_trilinear_interpolation():
     clear = (top2[:, :, 0] - top2[:, :, 1]) > 1e-4  # argmax is decided (no near-tie)
     assert clear.float().mean() > 0.99
     assert torch.equal(result.classes[clear], reference.argmax(dim=2).to(torch.uint8)[clear])
-    flow_reference = F.interpolate(flow.flatten(0, 1), size=FULL, mode="trilinear", align_corners=False).view(2, 5, 3, *FULL)
+    flow_reference = F.interpolate(flow.flatten(0, 1), size=FULL, mode="trilinear", align_corners=False).view(
+        2, 5, 3, *FULL
+    )
     torch.testing.assert_close(result.flow, flow_reference, atol=1e-5, rtol=1e-5)
 
 

@@ -99,7 +99,7 @@ def test_ocfnet_star_takes_the_good_flow_and_keeps_ocfnet_occupancy(built_world,
         ocfnet = io.read_prediction(tmp_path / "ocfnet", sequence_id)
         assert np.array_equal(star["occupancy"], ocfnet["occupancy"])
         assert (star["instances"][star["occupancy"] == io.GMO] > 0).any()
-        for (index, flow), gt in zip(star["flow"], io.SequenceLabels(built_world, sequence_id).flow(1)):
+        for (_index, flow), gt in zip(star["flow"], io.SequenceLabels(built_world, sequence_id).flow(1)):
             order = np.argsort(gt[0])
             np.testing.assert_allclose(flow, np.asarray(gt[1])[order], atol=1e-6)
 

@@ -144,8 +144,19 @@ def test_cli_predict_reference_then_eval(tmp_path, capsys):
     from cam4docc.cli import main
 
     write_root(tmp_path / "gt", AGENTS)
-    argv = ["predict", "--reference", "constant-velocity", "--data", str(tmp_path / "gt"), "--out", str(tmp_path / "pred"),
-            "--split", "val", "--task", "1"]
+    argv = [
+        "predict",
+        "--reference",
+        "constant-velocity",
+        "--data",
+        str(tmp_path / "gt"),
+        "--out",
+        str(tmp_path / "pred"),
+        "--split",
+        "val",
+        "--task",
+        "1",
+    ]
     assert main(argv) == 0
     assert "1 constant-velocity predictions" in capsys.readouterr().out
     assert main(["eval", "--data", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1", "--vpq",

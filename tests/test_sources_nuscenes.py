@@ -41,12 +41,16 @@ def write_tiny_nuscenes(root, scenes, occ_root=None, splits=None):
         calibration = dict(LIDAR_CALIBRATION) if channel == "LIDAR_TOP" else {
             "translation": [1.0, 0.0, 1.5], "rotation": _camera_rotation(i * np.pi / 3), "camera_intrinsic": INTRINSIC}
         calibration.setdefault("camera_intrinsic", [])
-        tables["calibrated_sensor"].append({"token": f"cs-{channel}", "sensor_token": f"sensor-{channel}", **calibration})
+        tables["calibrated_sensor"].append(
+            {"token": f"cs-{channel}", "sensor_token": f"sensor-{channel}", **calibration}
+        )
     tables["log"] = [{"token": "log0", "logfile": "log0", "vehicle": "v", "date_captured": "2026-01-01",
                       "location": "singapore-onenorth"}]
     (root / "maps").mkdir(parents=True, exist_ok=True)
     iio.imwrite(root / "maps" / "map0.png", np.zeros((4, 4), np.uint8))
-    tables["map"] = [{"token": "map0", "log_tokens": ["log0"], "category": "semantic_prior", "filename": "maps/map0.png"}]
+    tables["map"] = [
+        {"token": "map0", "log_tokens": ["log0"], "category": "semantic_prior", "filename": "maps/map0.png"}
+    ]
     categories, instances = {}, {}
     image = np.full((48, 64, 3), 128, np.uint8)
     for name, frames in scenes.items():
@@ -88,10 +92,13 @@ def write_tiny_nuscenes(root, scenes, occ_root=None, splits=None):
                     "size": list(size), "rotation": list(geometry.yaw_to_quaternion(box_yaw)),
                     "num_lidar_pts": 5, "num_radar_pts": 0, "next": "", "prev": ""})
             if occ_root is not None:
-                global_from_lidar = (geometry.make_transform(geometry.yaw_to_matrix(yaw), [x, y, 0.0])
-                                     @ geometry.make_transform(LIDAR_CALIBRATION["rotation"], LIDAR_CALIBRATION["translation"]))
+                global_from_lidar = geometry.make_transform(
+                    geometry.yaw_to_matrix(yaw), [x, y, 0.0]
+                ) @ geometry.make_transform(LIDAR_CALIBRATION["rotation"], LIDAR_CALIBRATION["translation"])
                 grid = geometry.VoxelGrid()
-                points = [geometry.transform_points(geometry.invert_transform(global_from_lidar), np.array([[x, y, 0.1]]))[0]]
+                points = [
+                    geometry.transform_points(geometry.invert_transform(global_from_lidar), np.array([[x, y, 0.1]]))[0]
+                ]
                 points += [geometry.transform_points(geometry.invert_transform(global_from_lidar), np.array([b[2]]))[0]
                            for b in frame["boxes"]]
                 index = grid.point_to_index(np.array(points))
@@ -131,7 +138,10 @@ def tiny(tmp_path_factory):
 def test_records_carry_poses_cameras_and_boxes(tiny):
     source = NuScenesSource(tiny, VERSION, occ_root=tiny / "occ")
     infos = {info.name: info for info in source.scenes()}
-    assert {n: (i.split, i.num_frames) for n, i in infos.items()} == {"scene-0001": ("train", 8), "scene-0002": ("val", 5)}
+    assert {n: (i.split, i.num_frames) for n, i in infos.items()} == {
+        "scene-0001": ("train", 8),
+        "scene-0002": ("val", 5),
+    }
     scene = source.scene(infos["scene-0001"].token)
     assert [f.index for f in scene.frames] == list(range(8)) and scene.split == "train"
     frame = scene.frames[3]

@@ -47,7 +47,7 @@ def test_devkit_loads_all_tables_and_links(nusc, mini_world):
             lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
             assert lidar["timestamp"] == sample["timestamp"]
             ego_tokens = set()
-            for channel, data_token in sample["data"].items():
+            for _channel, data_token in sample["data"].items():
                 data = nusc.get("sample_data", data_token)
                 assert abs(data["timestamp"] - lidar["timestamp"]) <= 40_000
                 ego = nusc.get("ego_pose", data["ego_pose_token"])
@@ -68,7 +68,9 @@ def test_sensor_calibration_is_nuscenes_like(nusc):
         data = nusc.get("sample_data", data_token)
         calib = nusc.get("calibrated_sensor", data["calibrated_sensor_token"])
         if channel == "LIDAR_TOP":
-            assert calib["camera_intrinsic"] == [] and calib["translation"] == pytest.approx([0.9437, 0, 1.8402], abs=1e-3)
+            assert calib["camera_intrinsic"] == [] and calib["translation"] == pytest.approx(
+                [0.9437, 0, 1.8402], abs=1e-3
+            )
             points = LidarPointCloud.from_file(str(Path(nusc.dataroot) / data["filename"]))
             raw = np.fromfile(Path(nusc.dataroot) / data["filename"], dtype=np.float32).reshape(-1, 5)
             assert points.points.shape[0] == 4 and points.nbr_points() == len(raw) > 1000

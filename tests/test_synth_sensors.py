@@ -66,7 +66,9 @@ def test_projected_boxes_land_on_their_object_colour(nusc):
                 patch = image[v - 1:v + 2, u - 1:u + 2].reshape(-1, 3).mean(0)
                 nearest = palette[int(np.argmin(np.linalg.norm(chroma - _chromaticity(patch), axis=1)))][0]
                 tested += 1
-                passed += cat.KINDS.get(nearest) is not None and cat.KINDS[nearest].colour == GMO_CATEGORIES[box.name].colour
+                passed += (
+                    cat.KINDS.get(nearest) is not None and cat.KINDS[nearest].colour == GMO_CATEGORIES[box.name].colour
+                )
     assert tested >= 5
     assert passed >= 0.9 * tested, f"{passed} of {tested} projected box centres show their object's colour"
 
@@ -138,9 +140,13 @@ def test_an_object_behind_a_building_gets_a_lower_visibility(tmp_path):
     options = WorldOptions(frames_per_scene=1, image_size=(90, 160), lidar_azimuth_steps=128)
     car = ("car", (20.0, 0.0), 0.0, (1.95, 4.6, 1.7), 0.0)
     building = ("building", (10.0, 0.0), (8.0, 3.0, 5.0), 0.0)
-    worlds = [custom_world("scene-open", 0, options, agents=[car]),
-              custom_world("scene-hidden", 1, options, agents=[car], statics=[building]),
-              custom_world("scene-half", 2, options, agents=[car], statics=[("building", (10.0, -1.75), (3.0, 3.0, 5.0), 0.0)])]
+    worlds = [
+        custom_world("scene-open", 0, options, agents=[car]),
+        custom_world("scene-hidden", 1, options, agents=[car], statics=[building]),
+        custom_world(
+            "scene-half", 2, options, agents=[car], statics=[("building", (10.0, -1.75), (3.0, 3.0, 5.0), 0.0)]
+        ),
+    ]
     write_worlds(tmp_path, worlds)
     nusc = NuScenes(version="v1.0-mini", dataroot=str(tmp_path), verbose=False)
     tokens = {}

@@ -51,8 +51,14 @@ def test_agents_move_realistically_and_never_overlap(world):
         boxes = world.boxes_at(t)
         footprint = (boxes.centres[:, :2], boxes.sizes[:, :2], boxes.yaws)
         agents = slice(world.num_static, None)
-        overlap = geo.boxes_overlap_bev(footprint[0][agents, None], footprint[1][agents, None], footprint[2][agents, None],
-                                        footprint[0][None], footprint[1][None], footprint[2][None])
+        overlap = geo.boxes_overlap_bev(
+            footprint[0][agents, None],
+            footprint[1][agents, None],
+            footprint[2][agents, None],
+            footprint[0][None],
+            footprint[1][None],
+            footprint[2][None],
+        )
         own = np.arange(len(world.agents))
         overlap[own, world.num_static + own] = False
         towed = [i for i, a in enumerate(world.agents) if a.motion == "towed"]  # a trailer may touch its truck

@@ -38,8 +38,12 @@ def write_root(root, with_cameras=True, empty=False, dataroot="data"):
                                          dataroot=dataroot, has_fine=True, frame_interval=0.5))
     centres = np.full((NP + NF + 1, 3, 3), np.nan, np.float32)
     gmo_frames, fine_frames = [], []
-    ground = GRID.flatten(np.stack(np.meshgrid(np.arange(10, 120), np.arange(10, 40), [2], indexing="ij"), -1).reshape(-1, 3))
-    wall = GRID.flatten(np.stack(np.meshgrid(np.arange(20, 100), [110, 111], np.arange(0, 18), indexing="ij"), -1).reshape(-1, 3))
+    ground = GRID.flatten(
+        np.stack(np.meshgrid(np.arange(10, 120), np.arange(10, 40), [2], indexing="ij"), -1).reshape(-1, 3)
+    )
+    wall = GRID.flatten(
+        np.stack(np.meshgrid(np.arange(20, 100), [110, 111], np.arange(0, 18), indexing="ij"), -1).reshape(-1, 3)
+    )
     static = np.unique(np.concatenate([ground, wall]))
     for t in range(-NP, NF + 1):
         moving, parked = np.array([-6.0 + t, 4.0, 0.0]), np.array([5.0, -3.0, 0.0])
@@ -48,7 +52,9 @@ def write_root(root, with_cameras=True, empty=False, dataroot="data"):
             continue
         if empty:
             gmo_frames.append((np.zeros(0, np.int64), {"instance": np.zeros(0, np.uint16)}))
-            fine_frames.append((np.zeros(0, np.int64), {"cls": np.zeros(0, np.uint8), "instance": np.zeros(0, np.uint16)}))
+            fine_frames.append(
+                (np.zeros(0, np.int64), {"cls": np.zeros(0, np.uint8), "instance": np.zeros(0, np.uint16)})
+            )
             continue
         a, b = _box(moving), _box(parked)
         index = np.concatenate([a, b])
@@ -57,7 +63,9 @@ def write_root(root, with_cameras=True, empty=False, dataroot="data"):
         fine_static = np.setdiff1d(static, index)
         fine_index = np.concatenate([index, fine_static])
         cls = np.concatenate([np.full(len(index), 4), np.where(np.isin(fine_static, ground), 11, 15)]).astype(np.uint8)
-        fine_frames.append((fine_index, {"cls": cls, "instance": np.concatenate([instance, np.zeros(len(fine_static), np.uint16)])}))
+        fine_frames.append(
+            (fine_index, {"cls": cls, "instance": np.concatenate([instance, np.zeros(len(fine_static), np.uint16)])})
+        )
     if empty:
         centres[:] = np.nan
     frames = []
@@ -134,7 +142,7 @@ def test_bev_raster_colours_gmo_voxels_by_time_and_gso_grey(tmp_path):
     assert image.shape == (128, 128, 3) and image.dtype == np.uint8
     luminance = colours @ [0.299, 0.587, 0.114]
     assert np.all(np.diff(luminance) > 0)  # dark to light
-    for i, t in enumerate(frames):
+    for _i, t in enumerate(frames):
         x, y, _ = GRID.unflatten(gt.gmo[t][:1])[0]
         earliest = min(j for j, s in enumerate(frames) if footprint(gt.gmo[s], GRID)[x, y])
         np.testing.assert_array_equal(image[voxel_pixel(GRID, x, y)], np.round(colours[earliest] * 255))
@@ -198,7 +206,10 @@ def test_cli_writes_config_and_json_and_reports_bad_input(tmp_path, capsys):
     assert main(["viz", "--data", str(root), "--sequence", SEQ, "--task", "4", "--out", str(out), "--dpi", "40",
                  "viz.max_points_3d=100"]) == 0
     result = json.loads((out / "viz.json").read_text())
-    assert "max_points_3d: 100" in (out / "viz_config.yaml").read_text() and set(result["files"][SEQ]) == {"figure", "bev_gt"}
+    assert "max_points_3d: 100" in (out / "viz_config.yaml").read_text() and set(result["files"][SEQ]) == {
+        "figure",
+        "bev_gt",
+    }
     assert main(["viz", "--data", str(root), "--sequence", SEQ, "--out", str(out), "viz.colour=red"]) == 2
     assert "viz.colour" in capsys.readouterr().err
     assert main(["viz", "--data", str(root), "--sequence", "nope", "--out", str(out)]) == 2

@@ -3,7 +3,8 @@ from cam4docc.viz.tables import UNDEFINED, all_tables, horizon_table, task_table
 
 def _result(task, gmo, gso=None, vpq=None):
     classes = {"GMO": gmo} if gso is None else {"GMO": gmo, "GSO": gso, "mean": (gmo + gso) / 2}
-    shift = lambda v, d: None if v is None else v - d  # None = undefined, as evaluate() reports it
+    def shift(v, d):
+        return None if v is None else v - d  # None = undefined, as evaluate() reports it
     r = {"task": task, "IoU_c": classes, "IoU_f": {k: shift(v, 1) for k, v in classes.items()},
          "wIoU_f": {k: shift(v, 0.5) for k, v in classes.items()}, "horizons_s": [0.5, 1.0, 1.5, 2.0],
          "IoU_per_step": {k: [shift(v, 0.25 * s) for s in range(1, 5)] for k, v in classes.items()}}

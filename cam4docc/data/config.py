@@ -6,7 +6,6 @@ import dataclasses
 from typing import Literal
 
 
-
 class DataError(ValueError):
     """Input data (a camera image, a point cloud, a built sequence) is missing or malformed;
     the message names the file or sequence."""

@@ -120,9 +120,13 @@ class OccupancyDataset(torch.utils.data.Dataset):
                         (camera.height, camera.width), self.spec.image_size, rng, self.config.resize_jitter
                     )
                 transform = transforms[camera.channel]
-                image = self._cached(("image", camera.path),
-                                     lambda: load_image(safe_child(self.dataroot, camera.path, f"{sequence_id}: camera file"),
-                                                        (camera.height, camera.width)))
+                image = self._cached(
+                    ("image", camera.path),
+                    lambda: load_image(
+                        safe_child(self.dataroot, camera.path, f"{sequence_id}: camera file"),
+                        (camera.height, camera.width),
+                    ),
+                )
                 frame_images.append(apply_transform(image, transform, self.config.mean, self.config.std))
                 frame_k.append(transform.intrinsic_matrix() @ np.asarray(camera.intrinsic, np.float64))
                 frame_e.append(np.asarray(camera.lidar_from_camera, np.float64))

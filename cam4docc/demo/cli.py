@@ -27,7 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", action="append", default=[], metavar="NAME=PRESET",
                         help="train this preset instead of the built-in methods (repeatable)")
     parser.add_argument("--no-reference", action="store_true", help="skip the static-oracle / constant-velocity rows")
-    parser.add_argument("--train-per-task", action="store_true", help="one model per task (default: per GMO label kind)")
+    parser.add_argument(
+        "--train-per-task", action="store_true", help="one model per task (default: per GMO label kind)"
+    )
     parser.add_argument("--max-steps", type=int, default=None, help="cap optimiser steps per training")
     parser.add_argument("--figures", type=int, default=d.figures, help=f"sequences to draw (default {d.figures})")
     parser.add_argument("--workers", type=int, default=d.workers, help=f"processes (default {d.workers})")

@@ -102,7 +102,9 @@ def train_and_predict(config: DemoConfig, built: Path, out: Path, method: Method
     try:
         checkpoint, done, train_s = None, [], 0.0
         for number, stage in enumerate(stages):
-            folder = out / "runs" / (f"{slug(method.name)}_task{task}" + (f"_stage{number + 1}" if method.stages else ""))
+            folder = (
+                out / "runs" / (f"{slug(method.name)}_task{task}" + (f"_stage{number + 1}" if method.stages else ""))
+            )
             previous = [f"model.spc.init_from={checkpoint}"] if checkpoint else []
             trained = train(load_experiment(method.preset, base + list(stage) + previous), built, folder)
             checkpoint = trained["checkpoint"]

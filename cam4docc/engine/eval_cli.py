@@ -6,12 +6,11 @@ import argparse
 import os
 
 from cam4docc.arguments import add_data
-from cam4docc.errors import UserError
 from cam4docc.engine.evaluate import EvalConfig, EvaluationError, evaluate, evaluate_methods
+from cam4docc.errors import UserError
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.metrics import NORMALISATIONS
 from cam4docc.metrics.counts import IOU_F_MODES
-
 
 EXAMPLE = "cam4docc eval --data built --pred pred --task 1 --split val --vpq --json result.json"
 

@@ -265,7 +265,9 @@ class OccupancyDataModule(L.LightningDataModule):
         self.config, self.root = config, Path(root)
 
     def dataset(self, split: str, train: bool) -> OccupancyDataset:
-        return OccupancyDataset(self.root, split, self.config.task, self.config.input_spec(), self.config.data, train=train)
+        return OccupancyDataset(
+            self.root, split, self.config.task, self.config.input_spec(), self.config.data, train=train
+        )
 
     def has_split(self, split: str) -> bool:
         return bool(io.list_sequences(self.root, split)) if (self.root / split).is_dir() else False
@@ -288,7 +290,6 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[ExperimentConfig, dict[str
     checkpoint). Loaded with ``weights_only=True``: nothing in it can run code."""
     from cam4docc.config import ConfigError
     from cam4docc.engine.config import from_mapping
-
     from cam4docc.models.weights_file import load_weights_file
 
     checkpoint = load_weights_file(path, "checkpoint")

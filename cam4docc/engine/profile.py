@@ -57,8 +57,11 @@ def synthetic_batch(cfg, batch_size: int, device: Any = "cpu", seed: int = 0) ->
     height, width = cfg.image_size
     n = len(cfg.cameras)
     intrinsic = torch.tensor([[width / 2, 0.0, width / 2], [0.0, width / 2, height / 2], [0.0, 0.0, 1.0]])
-    camera_axes = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # x fwd <- z, y left <- -x, z up <- -y
-    cameras = [geo.make_transform(geo.yaw_to_matrix(2 * np.pi * i / n) @ camera_axes, [0.0, 0.0, 1.5]) for i in range(n)]
+    # x forward <- z, y left <- -x, z up <- -y
+    camera_axes = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    cameras = [
+        geo.make_transform(geo.yaw_to_matrix(2 * np.pi * i / n) @ camera_axes, [0.0, 0.0, 1.5]) for i in range(n)
+    ]
     ego = [geo.make_transform(geo.yaw_to_matrix(0.02 * t), [2.0 * t, 0.0, 0.0]) for t in range(-cfg.num_past, 1)]
     relative = [np.zeros(6)] + [geo.transform_to_pose_vector(geo.invert_transform(a) @ b) for a, b in zip(ego, ego[1:])]
     grid = cfg.voxel_grid().shape
@@ -67,8 +70,12 @@ def synthetic_batch(cfg, batch_size: int, device: Any = "cpu", seed: int = 0) ->
     batch = {
         "images": torch.randn(shapes["images"], generator=generator),
         "intrinsics": intrinsic.expand(shapes["intrinsics"]).clone(),
-        "lidar_from_camera": torch.tensor(np.stack(cameras), dtype=torch.float32).expand(shapes["lidar_from_camera"]).clone(),
-        "present_from_lidar": torch.tensor(np.stack(ego), dtype=torch.float32).expand(shapes["present_from_lidar"]).clone(),
+        "lidar_from_camera": torch.tensor(np.stack(cameras), dtype=torch.float32)
+        .expand(shapes["lidar_from_camera"])
+        .clone(),
+        "present_from_lidar": torch.tensor(np.stack(ego), dtype=torch.float32)
+        .expand(shapes["present_from_lidar"])
+        .clone(),
         "relative_pose": torch.tensor(np.stack(relative), dtype=torch.float32).expand(shapes["relative_pose"]).clone(),
         "depth": torch.rand(batch_size, n, height, width, generator=generator) * 60,  # metres
         "labels": labels,
@@ -118,7 +125,9 @@ def _rss_mib() -> float:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def measure_train_step(cfg, batch_size: int = 1, device: str = "cpu", threads: int | None = None, steps: int = 1) -> dict[str, Any]:
+def measure_train_step(
+    cfg, batch_size: int = 1, device: str = "cpu", threads: int | None = None, steps: int = 1
+) -> dict[str, Any]:
     """Wall and CPU time and peak memory of real training steps (forward, Eq. 4 loss, backward,
     AdamW) on random inputs, after one warm-up step. CPU memory is the process's peak resident
     set (``ru_maxrss``); on CUDA it is ``torch.cuda.max_memory_allocated``."""
@@ -179,7 +188,11 @@ def profile(cfg, batch_size: int = 1, train_step: bool | None = None, **step_opt
     if train_step:  # measured before anything else grows the process's peak memory
         report["train_step"] = measure_train_step(cfg, batch_size, **step_options)
     report.update(counts)
-    report["paper"] = {"parameters": PAPER_PARAMETERS, "gflops": PAPER_GFLOPS, "gflops_unit": "most likely multiply-accumulates (mmcv)"}
+    report["paper"] = {
+        "parameters": PAPER_PARAMETERS,
+        "gflops": PAPER_GFLOPS,
+        "gflops_unit": "most likely multiply-accumulates (mmcv)",
+    }
     report["parameters_vs_paper"] = counts["parameters"] / PAPER_PARAMETERS
     report["gmacs_vs_paper_gflops"] = counts["gmacs"] / (PAPER_GFLOPS * batch_size)
     paper_cfg = load_model_config("paper")
@@ -214,10 +227,9 @@ def format_report(name: str, report: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cam4docc.config import load_section, resolve_config_path, to_dict
     from cam4docc.errors import UserError
-    from cam4docc.config import to_dict
     from cam4docc.io.atomic import atomic_write_json
-    from cam4docc.config import load_section, resolve_config_path
     from cam4docc.models import ModelConfig
 
     if args.batch_size < 1 or args.steps < 1:

@@ -14,10 +14,9 @@ ones without validation).
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Callable, Iterator
-
-import warnings
 
 import lightning as L
 import torch

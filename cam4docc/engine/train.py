@@ -26,7 +26,7 @@ from cam4docc import io
 from cam4docc.arguments import add_data, add_overrides
 from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
-from cam4docc.engine.module import NonFiniteLossError, OCFNetModule, OccupancyDataModule, PreciseBatchNorm
+from cam4docc.engine.module import NonFiniteLossError, OccupancyDataModule, OCFNetModule, PreciseBatchNorm
 from cam4docc.engine.resume import check_resume_checkpoint, checkpoint_callbacks
 from cam4docc.io.atomic import atomic_write_json
 
@@ -56,12 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from cam4docc.errors import UserError
-
     from cam4docc.io.build_check import check_complete_build
 
     config = load_experiment(args.config, args.overrides)
     check_complete_build(args.data, allow_partial=args.allow_partial)
-    out = Path(args.out) if args.out else Path("runs") / f"{Path(str(args.config)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"{Path(str(args.config)).stem}-{stamp}"
     try:
         result = train(config, args.data, out, resume=args.resume)
     except NonFiniteLossError as error:

@@ -7,7 +7,8 @@ the usual pipeline (``cam4docc.instances``: centres at t = 0, association by the
 
 ``combine_ocfnet_star(ocfnet_pred_dir, powerbev_pred_dir, out_dir, grid=... or data_root=...)``
 reads two prediction folders (``cam4docc predict`` output, with flow) and writes one with
-instance ids in the same format (``io.write_sparse_prediction``: no dense full-grid flow), plus ``OUT/result.json`` (counts and options).
+instance ids in the same format (``io.write_sparse_prediction``: no dense full-grid flow), plus
+``OUT/result.json`` (counts and options).
 ``cam4docc ocfnet-star --ocfnet DIR --powerbev DIR --out DIR --data BUILT`` does the same.
 """
 

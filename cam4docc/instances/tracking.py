@@ -113,7 +113,9 @@ def predict_instances(
             f"{tuple(gmo_probability.shape)} and {tuple(flow.shape)}"
         )
     if flow.shape[:2] + flow.shape[3:] != gmo_probability.shape:
-        raise ValueError(f"instances: flow {tuple(flow.shape)} does not match probability {tuple(gmo_probability.shape)}")
+        raise ValueError(
+            f"instances: flow {tuple(flow.shape)} does not match probability {tuple(gmo_probability.shape)}"
+        )
     batch, frames = gmo_probability.shape[:2]
     nx, ny, nz = gmo_probability.shape[2:]
     voxels = nx * ny * nz
@@ -158,7 +160,9 @@ def track_flat(
     else:
         probs = [torch.as_tensor(np.asarray(p, np.float32), device=device) for p in probability]
     ids = track_instances(coords, probs, flows, config)
-    frames = [(np.asarray(f, np.int64), {"instance": i.cpu().numpy().astype(np.int32)}) for f, i in zip(flat_indices, ids)]
+    frames = [
+        (np.asarray(f, np.int64), {"instance": i.cpu().numpy().astype(np.int32)}) for f, i in zip(flat_indices, ids)
+    ]
     return SparseFrames.from_frames(grid.shape, frames)
 
 

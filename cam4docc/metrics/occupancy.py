@@ -17,20 +17,20 @@ import numpy as np
 import torch
 from torchmetrics import Metric
 
-from cam4docc.tasks import CLASS_NAMES, get_task
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.metrics.counts import (
+    IOU_F_MODES,
     MetricInputError,
     check_pair,
     dense_batch_to_sparse,
     future_mean,
-    IOU_F_MODES,
     iou_from_counts,
     occupancy_counts,
     pooled_future_iou,
     to_percent,
     weighted_future_mean,
 )
+from cam4docc.tasks import CLASS_NAMES, get_task
 
 MEAN = "mean"
 

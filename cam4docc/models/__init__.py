@@ -47,11 +47,11 @@ Prediction: ``upsample_to_grid(logits, full_shape, chunk_size, flow=None)`` -> u
 full grid (and the flow), memory bounded by the chunk size.
 """
 
+from cam4docc.models import baselines  # noqa: E402,F401  (registers the baseline models and their losses)
 from cam4docc.models.config import LossConfig, ModelConfig, load_model_config, model_preset_path
 from cam4docc.models.losses import OCFNetLoss, build_loss
 from cam4docc.models.ocfnet import OCFNet, build_model, expected_input_shapes
 from cam4docc.models.upsample import occupied_classes_sparse, sample_upsampled, upsample_to_grid
-from cam4docc.models import baselines  # noqa: E402,F401  (registers the baseline models and their losses)
 
 __all__ = [
     "LossConfig",

@@ -82,7 +82,9 @@ class OCFNetLoss(nn.Module):
         if bool((mask & ~torch.isfinite(target)).any()):
             raise LossInputError("loss: batch['flow'] is not finite on flow_mask voxels")
         difference = torch.where(mask, flow.float() - target.float(), torch.zeros((), device=flow.device))
-        per_value = F.smooth_l1_loss(difference, torch.zeros_like(difference), reduction="none", beta=self.cfg.flow_beta)
+        per_value = F.smooth_l1_loss(
+            difference, torch.zeros_like(difference), reduction="none", beta=self.cfg.flow_beta
+        )
         return _per_frame_mean(per_value, mask.float())
 
     def depth_loss(self, depth_logits: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -97,7 +99,9 @@ class OCFNetLoss(nn.Module):
         height, width = depth.shape[-2:]
         h, w = depth_logits.shape[-2:]
         if depth.shape[:2] != depth_logits.shape[:2] or height % h or width % w or height // h != width // w:
-            raise LossInputError(f"loss: depth {tuple(depth.shape)} does not fit depth_logits {tuple(depth_logits.shape)}")
+            raise LossInputError(
+                f"loss: depth {tuple(depth.shape)} does not fit depth_logits {tuple(depth_logits.shape)}"
+            )
         nearest = downsample_depth(depth.float(), height // h)
         index = torch.floor((nearest - low) / step)
         valid = torch.isfinite(index) & (index >= 0) & (index < bins)
@@ -121,7 +125,9 @@ class OCFNetLoss(nn.Module):
         zero = logits.new_zeros(t, dtype=torch.float32)
         if cfg.flow_weight > 0 or "flow" in batch:
             flow = self.flow_loss(
-                outputs["flow"], _require(batch, "flow", outputs["flow"].shape), _require(batch, "flow_mask", (b, t, nx, ny, nz))
+                outputs["flow"],
+                _require(batch, "flow", outputs["flow"].shape),
+                _require(batch, "flow_mask", (b, t, nx, ny, nz)),
             )
         else:
             flow = zero

@@ -40,7 +40,9 @@ def check_batch(cfg: ModelConfig, batch: dict) -> int:
         if key not in batch:
             raise ValueError(f"model input: batch has no {key!r} (expected {shape})")
         if tuple(batch[key].shape) != shape:
-            raise ValueError(f"model input {key!r}: shape {tuple(batch[key].shape)}, expected {shape} from the model config")
+            raise ValueError(
+                f"model input {key!r}: shape {tuple(batch[key].shape)}, expected {shape} from the model config"
+            )
     return batch_size
 
 

@@ -78,7 +78,9 @@ def upsample_to_grid(
         raise ValueError(f"upsample_to_grid: logits must be ... x C x X x Y x Z, got {tuple(logits.shape)}")
     if logits.shape[-4] > 256:
         raise ValueError(f"upsample_to_grid: {logits.shape[-4]} classes do not fit uint8")
-    if flow is not None and (flow.shape[-4] != 3 or flow.shape[:-4] != logits.shape[:-4] or flow.shape[-3:] != logits.shape[-3:]):
+    if flow is not None and (
+        flow.shape[-4] != 3 or flow.shape[:-4] != logits.shape[:-4] or flow.shape[-3:] != logits.shape[-3:]
+    ):
         raise ValueError(f"upsample_to_grid: flow {tuple(flow.shape)} does not match logits {tuple(logits.shape)}")
     lead = logits.shape[:-4]
     classes = torch.empty(*lead, *full_shape, dtype=torch.uint8, device=logits.device)
@@ -105,7 +107,9 @@ def sample_upsampled(volume: torch.Tensor, coords: torch.Tensor, full_shape: tup
     align_corners=False)``) at those voxels, at a cost of N instead of X * Y * Z: the sparse
     path of prediction, where only the predicted GMO voxels need a flow vector."""
     if volume.dim() != 4 or coords.dim() != 2 or coords.shape[1] != 3:
-        raise ValueError(f"sample_upsampled: need C x X x Y x Z and N x 3, got {tuple(volume.shape)}, {tuple(coords.shape)}")
+        raise ValueError(
+            f"sample_upsampled: need C x X x Y x Z and N x 3, got {tuple(volume.shape)}, {tuple(coords.shape)}"
+        )
     volume = volume.float()
     coords = coords.to(volume.device).long()
     axes = []
@@ -125,7 +129,9 @@ def sample_upsampled(volume: torch.Tensor, coords: torch.Tensor, full_shape: tup
 DENSE_FRACTION = 0.02
 
 
-def occupied_classes_sparse(logits: torch.Tensor, full_shape: tuple[int, int, int]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def occupied_classes_sparse(
+    logits: torch.Tensor, full_shape: tuple[int, int, int]
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """The non-zero classes of ``upsample_to_grid(logits, full_shape).classes``, computed only
     where they can occur. logits ``T x C x X' x Y' x Z'`` -> per t, (flat full-grid indices ``M``
     int64, ascending; classes ``M`` uint8 in 1..C-1).

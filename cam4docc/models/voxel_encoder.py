@@ -9,7 +9,6 @@ from torch import nn
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.registry import VOXEL_ENCODERS
 
-
 #: Normalisation layers of the 3D parts (``model.norm_3d``). ``batch``: BatchNorm3d, the paper's
 #: (statistics over the batch while training, running averages at test). ``instance``:
 #: InstanceNorm3d with affine weights: each volume's own statistics, at train and test alike. At

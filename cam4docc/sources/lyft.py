@@ -204,7 +204,9 @@ class LyftSource:
     has_occupancy = False  # boxes only: task 1
     frame_interval = FRAME_INTERVAL
 
-    def __init__(self, data_path: str | os.PathLike, version: str = DEFAULT_VERSION, options: LyftOptions | None = None):
+    def __init__(
+        self, data_path: str | os.PathLike, version: str = DEFAULT_VERSION, options: LyftOptions | None = None
+    ):
         self.options = options or LyftOptions()
         self.frame_interval = self.options.frame_interval
         self.data_path = Path(data_path)
@@ -219,7 +221,11 @@ class LyftSource:
 
     def resolved_options(self) -> dict:
         """The options in effect (JSON-able), with the table folder actually used."""
-        return {**dataclasses.asdict(self.options), "cameras": list(self.options.cameras), "json_dir": str(self.json_path)}
+        return {
+            **dataclasses.asdict(self.options),
+            "cameras": list(self.options.cameras),
+            "json_dir": str(self.json_path),
+        }
 
     @property
     def dataroot(self) -> Path:
@@ -296,7 +302,9 @@ class LyftSource:
             global_from_ego=self._pose("ego_pose", record["ego_pose_token"], what),
         )
 
-    def read_boxes(self, annotations: list[Mapping], cameras: Sequence[CameraRecord], what: str) -> tuple[BoxRecord, ...]:
+    def read_boxes(
+        self, annotations: list[Mapping], cameras: Sequence[CameraRecord], what: str
+    ) -> tuple[BoxRecord, ...]:
         rule = self.options.visibility
         if rule == "image_fraction":
             levels = fraction_to_visibility_level(

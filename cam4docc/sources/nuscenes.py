@@ -89,7 +89,9 @@ class NuScenesSource:
         if not self.dataroot.is_dir():
             raise SourceError(f"dataroot {self.dataroot}: no such folder")
         if not (self.dataroot / version).is_dir():
-            raise SourceError(f"dataroot {self.dataroot}: no version folder {version!r} (expected {self.dataroot / version})")
+            raise SourceError(
+                f"dataroot {self.dataroot}: no version folder {version!r} (expected {self.dataroot / version})"
+            )
         if self.occ_root is not None and not self.occ_root.is_dir():
             raise SourceError(f"occupancy root {self.occ_root}: no such folder")
         self.devkit = self._open_devkit()
@@ -116,7 +118,9 @@ class NuScenesSource:
         except (json.JSONDecodeError, UnicodeDecodeError):  # random bytes: not even text
             raise SourceError(self._broken_table(table_root)) from None
         except (KeyError, AssertionError, IndexError, TypeError, ValueError, OSError) as error:
-            raise SourceError(f"{table_root}: cannot load the nuScenes tables: {type(error).__name__}: {error}") from error
+            raise SourceError(
+                f"{table_root}: cannot load the nuScenes tables: {type(error).__name__}: {error}"
+            ) from error
 
     @staticmethod
     def _broken_table(table_root: Path) -> str:
@@ -132,7 +136,8 @@ class NuScenesSource:
     def scenes(self) -> list[SceneInfo]:
         """Every scene of the version, in table order."""
         return [
-            SceneInfo(s["token"], s["name"], self._split_of.get(s["name"]), int(s["nbr_samples"])) for s in self.devkit.scene
+            SceneInfo(s["token"], s["name"], self._split_of.get(s["name"]), int(s["nbr_samples"]))
+            for s in self.devkit.scene
         ]
 
     # ----------------------------------------------------------------------- one scene
@@ -154,7 +159,9 @@ class NuScenesSource:
             except geometry.GeometryError as error:
                 raise SourceError(f"scene {scene['name']}, sample {sample_token}: {error}") from error
             sample_token = sample["next"]
-        return SceneRecord(token=token, name=scene["name"], split=self._split_of.get(scene["name"]), frames=tuple(frames))
+        return SceneRecord(
+            token=token, name=scene["name"], split=self._split_of.get(scene["name"]), frames=tuple(frames)
+        )
 
     def _key_frame(self, sample: dict, index: int, scene: dict) -> KeyFrameRecord:
         nusc = self.devkit
@@ -174,7 +181,9 @@ class NuScenesSource:
             timestamp=int(sample["timestamp"]),
             lidar_token=lidar["token"],
             lidar_path=lidar["filename"],
-            global_from_ego=geometry.pose_record_to_transform(nusc.get("ego_pose", lidar["ego_pose_token"]), "ego_pose"),
+            global_from_ego=geometry.pose_record_to_transform(
+                nusc.get("ego_pose", lidar["ego_pose_token"]), "ego_pose"
+            ),
             ego_from_lidar=geometry.pose_record_to_transform(
                 nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"]), "calibrated_sensor"
             ),
@@ -188,7 +197,9 @@ class NuScenesSource:
         calibration = nusc.get("calibrated_sensor", record["calibrated_sensor_token"])
         intrinsic = np.asarray(calibration["camera_intrinsic"], dtype=np.float64)
         if intrinsic.shape != (3, 3) or not np.all(np.isfinite(intrinsic)):
-            raise SourceError(f"calibrated_sensor {calibration['token']} ({channel}): camera_intrinsic is not a finite 3 x 3")
+            raise SourceError(
+                f"calibrated_sensor {calibration['token']} ({channel}): camera_intrinsic is not a finite 3 x 3"
+            )
         return CameraRecord(
             token=record["token"],
             channel=channel,
@@ -198,7 +209,9 @@ class NuScenesSource:
             timestamp=int(record["timestamp"]),
             intrinsic=intrinsic,
             ego_from_camera=geometry.pose_record_to_transform(calibration, "calibrated_sensor"),
-            global_from_ego=geometry.pose_record_to_transform(nusc.get("ego_pose", record["ego_pose_token"]), "ego_pose"),
+            global_from_ego=geometry.pose_record_to_transform(
+                nusc.get("ego_pose", record["ego_pose_token"]), "ego_pose"
+            ),
         )
 
     def _box(self, record: dict) -> BoxRecord:

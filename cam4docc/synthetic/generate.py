@@ -122,7 +122,9 @@ def generate(out_dir, preset: str = "mini", seed: int = 0, num_scenes: int | Non
         raise FileExistsError(f"{out}: exists and is not a directory")
     if out.exists() and any(out.iterdir()):
         if not overwrite:
-            raise FileExistsError(f"{out}: directory is not empty (pass --overwrite to replace a synthetic world there)")
+            raise FileExistsError(
+                f"{out}: directory is not empty (pass --overwrite to replace a synthetic world there)"
+            )
         for name in OUTPUTS + (version,):
             path = out / name
             if path.is_dir():
@@ -135,7 +137,9 @@ def generate(out_dir, preset: str = "mini", seed: int = 0, num_scenes: int | Non
     jobs = [(seed, i, opts, name, str(out)) for i, name in enumerate(names)]
     if workers > 1 and num_scenes > 1:
         with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, num_scenes)) as pool:
-            results = list(tqdm(pool.map(_render_one, jobs), total=len(jobs), desc="synth scenes", disable=not progress))
+            results = list(
+                tqdm(pool.map(_render_one, jobs), total=len(jobs), desc="synth scenes", disable=not progress)
+            )
     else:
         results = [_render_one(job) for job in tqdm(jobs, desc="synth scenes", disable=not progress)]
     splits = split_scenes(names)

@@ -129,7 +129,9 @@ class _Placer:
         return True
 
 
-def _statics(rng, road: RoadLayout, opts: WorldOptions, zone: list) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+def _statics(
+    rng, road: RoadLayout, opts: WorldOptions, zone: list
+) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
     """Buildings, trees, hedges and poles along both sides, plus the construction ``zone`` items."""
     kinds, centres, sizes, yaws = [], [], [], []
 

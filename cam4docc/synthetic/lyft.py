@@ -48,7 +48,12 @@ def nuscenes_to_lyft_category(name: str) -> str | None:
         return "pedestrian"
     if name.startswith("animal"):
         return "animal"
-    simple = {"vehicle.car": "car", "vehicle.truck": "truck", "vehicle.motorcycle": "motorcycle", "vehicle.bicycle": "bicycle"}
+    simple = {
+        "vehicle.car": "car",
+        "vehicle.truck": "truck",
+        "vehicle.motorcycle": "motorcycle",
+        "vehicle.bicycle": "bicycle",
+    }
     return simple.get(name)
 
 
@@ -207,7 +212,9 @@ def generate_lyft(
         raise FileExistsError(f"{out_dir}: exists and is not a directory")
     if out_dir.exists() and any(out_dir.iterdir()):
         if not overwrite:
-            raise FileExistsError(f"{out_dir}: directory is not empty (pass --overwrite to replace a synthetic world there)")
+            raise FileExistsError(
+                f"{out_dir}: directory is not empty (pass --overwrite to replace a synthetic world there)"
+            )
         if not _is_lyft_world(out_dir):  # never delete a folder we did not write
             raise FileExistsError(f"{out_dir}: not empty and not a Lyft-format synthetic world; will not overwrite it")
     out_dir.parent.mkdir(parents=True, exist_ok=True)

@@ -54,8 +54,12 @@ def occupancy_path(scene_token: str, lidar_token: str) -> str:
 
 
 def _pose_record(record_token: str, transform: np.ndarray, timestamp: int) -> dict:
-    return {"token": record_token, "timestamp": timestamp, "rotation": geo.matrix_to_quaternion(transform[:3, :3]).tolist(),
-            "translation": transform[:3, 3].tolist()}
+    return {
+        "token": record_token,
+        "timestamp": timestamp,
+        "rotation": geo.matrix_to_quaternion(transform[:3, :3]).tolist(),
+        "translation": transform[:3, 3].tolist(),
+    }
 
 
 def _write_jpeg(path, image: np.ndarray, quality: int) -> None:
@@ -135,10 +139,15 @@ class _SceneWriter:
                     for camera in sensors.CAMERAS] + [(sensors.LIDAR_CHANNEL, self.ego_from_lidar, [])]
         for channel, transform, intrinsic in sensors_:
             calib[channel] = token(self.seed, "calibrated_sensor", self.world.name, channel)
-            self.tables["calibrated_sensor"].append({
-                "token": calib[channel], "sensor_token": token("sensor", channel),
-                "translation": transform[:3, 3].tolist(), "rotation": geo.matrix_to_quaternion(transform[:3, :3]).tolist(),
-                "camera_intrinsic": intrinsic})
+            self.tables["calibrated_sensor"].append(
+                {
+                    "token": calib[channel],
+                    "sensor_token": token("sensor", channel),
+                    "translation": transform[:3, 3].tolist(),
+                    "rotation": geo.matrix_to_quaternion(transform[:3, :3]).tolist(),
+                    "camera_intrinsic": intrinsic,
+                }
+            )
         return calib
 
     def key_frame(self, k: int) -> int:
@@ -182,7 +191,9 @@ class _SceneWriter:
         _tick(self.seconds, "occupancy", clock)
         return (channel, lidar_token, lidar_file, "pcd", 0, 0, timestamp, global_from_ego), lidar_points
 
-    def cameras(self, k: int, t_key: float, timestamp: int, num_boxes: int) -> tuple[list[tuple], np.ndarray, np.ndarray]:
+    def cameras(
+        self, k: int, t_key: float, timestamp: int, num_boxes: int
+    ) -> tuple[list[tuple], np.ndarray, np.ndarray]:
         """The six camera images, each at its own capture time and ego pose: their sample_data
         records, and per box its own pixel area and its visible pixels (summed over cameras)."""
         world, opts, clock = self.world, self.opts, time.perf_counter()
@@ -210,10 +221,20 @@ class _SceneWriter:
             ego_token = token(self.seed, "ego_pose", self.world.name, k, channel)
             self.tables["ego_pose"].append(_pose_record(ego_token, ego, data_timestamp))
             previous = self.previous_data.get(channel)
-            row = {"token": data_token, "sample_token": self.sample_tokens[k], "ego_pose_token": ego_token,
-                   "calibrated_sensor_token": self.calib[channel], "timestamp": data_timestamp, "fileformat": fileformat,
-                   "is_key_frame": True, "height": h, "width": w, "filename": filename,
-                   "prev": previous["token"] if previous else "", "next": ""}
+            row = {
+                "token": data_token,
+                "sample_token": self.sample_tokens[k],
+                "ego_pose_token": ego_token,
+                "calibrated_sensor_token": self.calib[channel],
+                "timestamp": data_timestamp,
+                "fileformat": fileformat,
+                "is_key_frame": True,
+                "height": h,
+                "width": w,
+                "filename": filename,
+                "prev": previous["token"] if previous else "",
+                "next": "",
+            }
             if previous:
                 previous["next"] = data_token
             self.previous_data[channel] = row

@@ -14,7 +14,6 @@ of the sequences (``cam4docc.viz.html``; docs/viz.md); with ``--rerun OUT.rrd`` 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 from tqdm import tqdm

@@ -108,11 +108,18 @@ def render_sequence(
     colours = time_colours(len(frames))
     for kind, layers in (("gt", gt), ("pred", pred)):
         if layers is not None:
-            files[f"bev_{kind}"] = str(write_png(out_dir / f"{stem}_bev_{kind}.png", bev_raster(layers, frames, colours)))
+            files[f"bev_{kind}"] = str(
+                write_png(out_dir / f"{stem}_bev_{kind}.png", bev_raster(layers, frames, colours))
+            )
 
     if config.gif:
-        files["gif"] = str(write_gif(out_dir / f"{stem}.gif", animation_frames(gt_root, index, meta, gt, pred, config, forward, title),
-                                     config.gif_seconds_per_frame))
+        files["gif"] = str(
+            write_gif(
+                out_dir / f"{stem}.gif",
+                animation_frames(gt_root, index, meta, gt, pred, config, forward, title),
+                config.gif_seconds_per_frame,
+            )
+        )
     return files
 
 

@@ -80,7 +80,9 @@ def load_ground_truth(root: str | os.PathLike, sequence_id: str, task: int = 1) 
     return OccupancyLayers(labels.index.grid, "ground truth", gmo, instance, flow, gso, context is not None)
 
 
-def load_prediction(pred_dir: str | os.PathLike, sequence_id: str, grid: VoxelGrid, name: str = "forecast") -> OccupancyLayers:
+def load_prediction(
+    pred_dir: str | os.PathLike, sequence_id: str, grid: VoxelGrid, name: str = "forecast"
+) -> OccupancyLayers:
     """A stored forecast (``cam4docc.io.write_prediction``) as layers; its grid must be ``grid``."""
     sparse = io.read_sparse_prediction(pred_dir, sequence_id)
     if tuple(sparse.shape) != tuple(grid.shape):

@@ -3,8 +3,8 @@
 OCFNet: ``static_world`` (OpenOccupancy-C, present copied to the future) and ``powerbev3d``
 (PowerBEV's BEV forecast lifted along z). Presets: ``cam4docc/configs/baselines/*.yaml``."""
 
-from cam4docc.models.baselines import powerbev, static_world  # noqa: F401  (register the models)
-from cam4docc.models.baselines import spc  # noqa: F401  (SPC: depth -> pseudo points -> forecast -> segment)
+# importing the modules registers their models (SPC: depth -> pseudo points -> forecast -> segment)
+from cam4docc.models.baselines import powerbev, spc, static_world
 from cam4docc.models.baselines.powerbev import PowerBEV3D, PowerBEVLoss, bev_targets, lift_bev
 from cam4docc.models.baselines.static_world import StaticWorldLoss, StaticWorldModel
 

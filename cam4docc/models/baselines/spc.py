@@ -51,8 +51,8 @@ from cam4docc.models.image_encoder import build_image_encoder
 from cam4docc.models.lifting import camera_parameters, frustum_pixels_and_depths, full_precision
 from cam4docc.models.losses import OCFNetLoss
 from cam4docc.models.ocfnet import check_batch
-from cam4docc.models.weights_file import load_weights_file
 from cam4docc.models.registry import DEPTH_NETS, LOSSES, MODELS
+from cam4docc.models.weights_file import load_weights_file
 
 SEGMENT_INPUTS = 5  # range / max_range, validity, x, y, z / max_range
 STAGE_PARTS = {
@@ -110,7 +110,9 @@ class SPC(nn.Module):
         try:
             self.load_state_dict(state)
         except RuntimeError as error:
-            raise ConfigError(f"model.spc.init_from: {path} is not an SPC checkpoint of this configuration: {error}") from error
+            raise ConfigError(
+                f"model.spc.init_from: {path} is not an SPC checkpoint of this configuration: {error}"
+            ) from error
 
     # ------------------------------------------------------------------ stages
     def _grad(self, part: str):
@@ -125,7 +127,9 @@ class SPC(nn.Module):
         lidar_from_camera = batch["lidar_from_camera"].flatten(0, 2).float()
         with self._grad("image_encoder"):
             features = self.image_encoder(images.flatten(0, 2))
-            depth_logits, _ = self.depth_net(features, camera_parameters(intrinsics, lidar_from_camera, self.cfg.image_size))
+            depth_logits, _ = self.depth_net(
+                features, camera_parameters(intrinsics, lidar_from_camera, self.cfg.image_size)
+            )
         with torch.no_grad(), full_precision(images.device):
             s = self.spc.point_stride
             probabilities = depth_logits.detach().float()[:, :, ::s, ::s].softmax(dim=1)
@@ -229,7 +233,11 @@ class SPCLoss(nn.Module):
         centres, occupied = target_points(batch["labels"][:, 1:], self.grid)
         b, nf = occupied.shape[:2]
         return points_to_range_image(
-            centres.expand(b * nf, -1, -1), occupied.flatten(0, 1), tuple(spc.range_image), tuple(spc.fov_degrees), spc.max_range
+            centres.expand(b * nf, -1, -1),
+            occupied.flatten(0, 1),
+            tuple(spc.range_image),
+            tuple(spc.fov_degrees),
+            spc.max_range,
         ).view(b, nf, *spc.range_image)
 
     def mask_and_range(self, outputs: dict, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -278,7 +286,12 @@ class SPCLoss(nn.Module):
         if stage == "forecast_range":
             return {"total": range_l1 + self.spc.mask_weight * mask, "range": range_l1, "mask": mask}
         chamfer = self.chamfer(outputs, target)
-        return {"total": chamfer + self.spc.mask_weight * mask, "chamfer": chamfer, "mask": mask, "range": range_l1.detach()}
+        return {
+            "total": chamfer + self.spc.mask_weight * mask,
+            "chamfer": chamfer,
+            "mask": mask,
+            "range": range_l1.detach(),
+        }
 
 
 @MODELS.register("spc")

@@ -103,7 +103,9 @@ def voxel_flat_index(points: torch.Tensor, grid: geometry.VoxelGrid) -> tuple[to
     return torch.where(inside, flat, torch.zeros_like(flat)), inside
 
 
-def label_points(points: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, grid: geometry.VoxelGrid) -> torch.Tensor:
+def label_points(
+    points: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, grid: geometry.VoxelGrid
+) -> torch.Tensor:
     """The label of each point's voxel: points ``B x T x P x 3`` (metres, present frame), valid
     ``B x T x P`` and labels ``B x T x X x Y x Z`` (the grid's) -> ``B x T x P`` int64, ``IGNORE``
     (255) where the point is not valid or outside the grid."""
@@ -127,6 +129,8 @@ def voxelise(points: torch.Tensor, classes: torch.Tensor, grid: geometry.VoxelGr
     one_hot = F.one_hot(classes.reshape(frames, p).clamp(0, num_classes - 1), num_classes).float()
     votes = votes.index_add(0, cell.reshape(-1), one_hot.reshape(-1, num_classes))[:-1]
     votes[:, 0] = 0.0
-    winner = torch.where(votes.sum(1) > 0, votes.argmax(1), torch.zeros(votes.shape[0], dtype=torch.long, device=votes.device))
+    winner = torch.where(
+        votes.sum(1) > 0, votes.argmax(1), torch.zeros(votes.shape[0], dtype=torch.long, device=votes.device)
+    )
     logits = F.one_hot(winner, num_classes).float().view(b, t, *grid.shape, num_classes)
     return logits.permute(0, 1, 5, 2, 3, 4).contiguous()

@@ -23,6 +23,7 @@ from cam4docc.models.ocfnet import MultiFrameLifting, check_batch
 from cam4docc.models.registry import LOSSES, MODELS
 from cam4docc.models.voxel_encoder import ResNet18Encoder3d
 
+
 class StaticWorldModel(MultiFrameLifting, nn.Module):
     """``forward(batch) -> outputs`` (the ``cam4docc.models`` contract). Only the t = 0 frame
     of ``images`` / ``intrinsics`` / ``lidar_from_camera`` is read; ``occupancy_logits``

@@ -18,8 +18,10 @@ A smoke run: ``--scenes 3 --frames 7 --steps 4 --evals 1 --methods static-world`
 
 The world of the defaults (40 scenes: 128 train / 32 val sequences) takes about 3 min to
 synthesise and build on 2 cores, and is reused by a later run with the same world flags in the
-same ``--out``. A default run takes about 60 min on 2 idle cores (measured figures in
-docs/training.md, "Learning benchmark").
+same ``--out``. A default run takes about 45 min on 2 idle cores, estimated from the measured
+costs of its parts (docs/training.md, "Learning benchmark and model zoo": 1200 steps of each
+method, about 26 min; 12 scored points of 32 val forecasts, about 10 min; the world and the
+ceiling, about 5 min); the JSON records the wall and CPU minutes each run took.
 """
 
 from __future__ import annotations
@@ -269,7 +271,8 @@ def main() -> None:
                         help="training task (PowerBEV-3D trains on the GMO-only task of the same labels)")
     parser.add_argument("--methods", nargs="+", default=[m.key for m in METHODS], choices=[m.key for m in METHODS])
     parser.add_argument("--workers", type=int, default=2, help="processes (synthesis, build, data loading)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (default 0: torch's default)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads (default 0: 1 or one per core, whichever a probe finds faster now)")
     parser.add_argument("--png", default=None, help="learning-curve figure (default OUT/curves.png)")
     parser.add_argument("--save-zoo", action="store_true", help="write the final models into the model zoo")
     parser.add_argument("--zoo-dir", default=None, help="zoo folder for --save-zoo (default: the package's)")
@@ -279,8 +282,12 @@ def main() -> None:
         raise SystemExit("need --scenes >= 2, --frames >= 7, --steps >= 1, --evals >= 1")
     import torch
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    from cam4docc.demo.threads import choose_threads
+
+    # one thread per core only when that is clearly faster under the load present (cam4docc.demo.threads)
+    threads, measured = (args.threads, {}) if args.threads > 0 else choose_threads()
+    torch.set_num_threads(threads)
+    print(f"torch threads: {threads} {measured.get('probe_s', '')}")
     methods = [m for m in METHODS if m.key in args.methods]
     overrides = method_overrides(args.overrides, [m.key for m in methods])
     out = Path(args.out)

@@ -35,6 +35,16 @@ def _write_root(tmp_path, rng):
     return gmo, fine, centres
 
 
+def test_a_root_of_an_older_format_is_refused_with_rebuild(tmp_path):
+    import json
+
+    _write_root(tmp_path, np.random.default_rng(1))
+    index = json.loads((tmp_path / "index.json").read_text())
+    (tmp_path / "index.json").write_text(json.dumps({**index, "format_version": 1}))
+    with pytest.raises(io.LabelFormatError, match="format_version 1.*rebuild"):
+        io.SequenceLabels(tmp_path, "scene-0001_0002")
+
+
 def test_delta_codec_round_trip():
     offsets = np.array([0, 3, 3, 5])
     index = np.array([4, 9, 10, 0, 7])

@@ -292,7 +292,7 @@ class SequenceLabels:
     def fine(self) -> SparseFrames | None:
         """Fine-grained labels in the present frame (payloads ``cls``, ``instance``), or None
         when not built: each linked key frame moved by ``io.fine.resample_to_present``."""
-        arrays = _load_arrays(self.path, ("fine/", "fine_owner/"))
+        arrays = _load_arrays(self.path, ("fine/",))
         if "fine/frames" not in arrays:
             return None
         try:

@@ -47,3 +47,8 @@ def test_debug_shows_the_lower_layer_cause(tmp_path, capsys):
     with pytest.raises(UserError) as error:
         main([*argv, "--debug"])
     assert isinstance(error.value.__cause__, ValueError) and "num_scenes" in str(error.value.__cause__)
+
+
+def test_demo_takes_its_config_fields_as_overrides(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "d"), "demo.no_such_field=1"]) == 2
+    assert "demo.no_such_field" in capsys.readouterr().err and not (tmp_path / "d").exists()

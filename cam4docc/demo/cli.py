@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from cam4docc.arguments import add_overrides
+from cam4docc.config import from_dict, merge_dicts, parse_overrides, to_dict
 from cam4docc.demo.config import DemoConfig
 from cam4docc.demo.methods import BUILTIN_METHODS
 from cam4docc.errors import UserError
@@ -27,9 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", action="append", default=[], metavar="NAME=PRESET",
                         help="train this preset instead of the built-in methods (repeatable)")
     parser.add_argument("--no-reference", action="store_true", help="skip the static-oracle / constant-velocity rows")
-    parser.add_argument(
-        "--train-per-task", action="store_true", help="one model per task (default: per GMO label kind)"
-    )
+    parser.add_argument("--train-per-task", action="store_true", help="one model per task (default: per label kind)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap optimiser steps per training")
     parser.add_argument("--figures", type=int, default=d.figures, help=f"sequences to draw (default {d.figures})")
     parser.add_argument("--workers", type=int, default=d.workers, help=f"processes (default {d.workers})")
@@ -40,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid-half-width", type=float, default=d.grid_half_width, metavar="M",
                         help=f"label grid x, y in [-M, M) metres (default {d.grid_half_width}; smaller is faster)")
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
+    add_overrides(parser, ("demo",), "demo.predict_seconds_per_sequence=2.0")
 
 
 def demo_config(args: argparse.Namespace) -> DemoConfig:
@@ -54,13 +55,18 @@ def demo_config(args: argparse.Namespace) -> DemoConfig:
             or args.threads < 0:
         raise UserError("need --minutes > 0, --scenes >= 2 (train and val), --frames >= 7, --workers >= 1, "
                         "--figures >= 0, --threads >= 0")
-    return DemoConfig(
+    flags = DemoConfig(
         out=args.out, minutes=args.minutes, seed=args.seed, scenes=args.scenes, frames_per_scene=args.frames,
         image_size=tuple(args.image_size), tasks=tuple(sorted(set(args.tasks))), methods=tuple(methods),
         method_keys=tuple(dict.fromkeys(args.methods)),
         references=not args.no_reference, train_per_task=args.train_per_task, max_steps=args.max_steps,
         figures=args.figures, workers=args.workers, grid_half_width=args.grid_half_width, threads=args.threads,
     )
+    try:  # the flags, then any DemoConfig field as demo.KEY=VALUE
+        return from_dict(DemoConfig, merge_dicts(to_dict(flags), parse_overrides(args.overrides).get("demo", {})),
+                         "demo.")
+    except ValueError as error:
+        raise UserError(str(error)) from error
 
 
 def run(args: argparse.Namespace) -> int:

@@ -18,9 +18,9 @@ A smoke run: ``--scenes 3 --frames 7 --steps 4 --evals 1 --methods static-world`
 
 The world of the defaults (40 scenes: 128 train / 32 val sequences) takes about 3 min to
 synthesise and build on 2 cores, and is reused by a later run with the same world flags in the
-same ``--out``. A default run takes about 45 min on 2 idle cores, estimated from the measured
+same ``--out``. A default run takes 35-50 min on 2 idle cores, estimated from the measured
 costs of its parts (docs/training.md, "Learning benchmark and model zoo": 1200 steps of each
-method, about 26 min; 12 scored points of 32 val forecasts, about 10 min; the world and the
+method, about 26 min; 12 scored points of 32 val forecasts, 8-20 min; the world and the
 ceiling, about 5 min); the JSON records the wall and CPU minutes each run took.
 """
 

@@ -52,3 +52,15 @@ def test_debug_shows_the_lower_layer_cause(tmp_path, capsys):
 def test_demo_takes_its_config_fields_as_overrides(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "d"), "demo.no_such_field=1"]) == 2
     assert "demo.no_such_field" in capsys.readouterr().err and not (tmp_path / "d").exists()
+
+
+def test_eval_takes_its_config_fields_as_overrides():
+    from cam4docc.cli import build_parser
+    from cam4docc.engine.eval_cli import eval_config
+
+    argv = ["eval", "--data", "built", "--pred", "p", "--task", "3", "eval.iou_threshold=0.5"]
+    config = eval_config(build_parser(argv).parse_args(argv))
+    assert (config.task, config.iou_threshold, config.split) == (3, 0.5, "val")
+    argv[-1] = "eval.no_such_field=1"
+    with pytest.raises(UserError, match="eval.no_such_field"):
+        eval_config(build_parser(argv).parse_args(argv))

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import os
 
-from cam4docc.arguments import add_data
+from cam4docc.arguments import add_data, add_overrides
+from cam4docc.config import from_dict, merge_dicts, parse_overrides, to_dict
 from cam4docc.engine.evaluate import EvalConfig, EvaluationError, evaluate, evaluate_methods
 from cam4docc.errors import UserError
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.metrics import NORMALISATIONS
 from cam4docc.metrics.counts import IOU_F_MODES
+from cam4docc.tasks import TASK_IDS
 
 EXAMPLE = "cam4docc eval --data built --pred pred --task 1 --split val --vpq --json result.json"
 
@@ -22,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction); repeat as NAME=DIR "
         "to print one row per method (e.g. --pred PowerBEV-3D=p1 --pred OCFNet*=p2 --vpq)",
     )
-    parser.add_argument("--task", type=int, required=True, choices=(1, 2, 3, 4), help="evaluation task (paper: 1-4)")
+    parser.add_argument("--task", type=int, required=True, choices=TASK_IDS, help="evaluation task (paper: 1-4)")
     parser.add_argument("--split", default="val",
                         help="split of the built root to score, or 'all' (default: val, as cam4docc predict)")
     parser.add_argument("--iou-f", default="mean", choices=IOU_F_MODES,
@@ -50,6 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--allow-partial", action="store_true",
                         help="accept a built root whose build did not finish or skipped sequences")
+    add_overrides(parser, ("eval",), "eval.iou_threshold=0.5")
 
 
 def named_predictions(values: list[str]) -> dict[str, str] | None:
@@ -70,15 +73,18 @@ def named_predictions(values: list[str]) -> dict[str, str] | None:
 
 
 def eval_config(args: argparse.Namespace) -> EvalConfig:
-    """The ``EvalConfig`` of the command line (``--split all``: every split)."""
+    """The ``EvalConfig`` of the command line (``--split all``: every split), then any of its
+    fields as ``eval.KEY=VALUE``."""
     try:
-        return EvalConfig(
+        flags = EvalConfig(
             task=args.task, split=None if args.split == "all" else args.split, vpq=args.vpq,
             iou_threshold=args.vpq_threshold, vpq_normalisation=args.vpq_normalisation,
             vpq_consistency=args.vpq_consistency, iou_f=args.iou_f, allow_missing=args.allow_missing,
             workers=args.workers, progress=not args.no_progress,
         )
-    except EvaluationError as error:
+        overrides = parse_overrides(getattr(args, "overrides", [])).get("eval", {})
+        return from_dict(EvalConfig, merge_dicts(to_dict(flags), overrides), "eval.") if overrides else flags
+    except ValueError as error:
         raise UserError(str(error)) from error
 
 

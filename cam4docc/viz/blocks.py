@@ -68,6 +68,14 @@ def surface(ids: np.ndarray, shape: np.ndarray) -> np.ndarray:
     return exposed
 
 
+def surface_cubes(flat: np.ndarray, grid: VoxelGrid, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted flat ids ``K`` of the surface cubes of ``size`` voxels holding the voxels ``flat``,
+    index ``K`` into ``flat`` of each cube's first voxel)."""
+    ids, first = cube_ids(np.asarray(flat, dtype=np.int64), grid, size)
+    keep = surface(ids, -(-np.asarray(grid.shape) // size))
+    return ids[keep], first[keep]
+
+
 def merge_frames(frames: list[np.ndarray], grid: VoxelGrid, budget: int,
                  values: list[np.ndarray] | None = None, seed: int = 0) -> MergedFrames:
     """The surface cubes of each frame, with the smallest cube size at which no frame shows more
@@ -75,16 +83,18 @@ def merge_frames(frames: list[np.ndarray], grid: VoxelGrid, budget: int,
 
     frames: per frame t, int64 (M_t,) flat voxel indices; values: per frame (M_t,) ints or None.
     """
+    fullest = int(np.argmax([len(flat) for flat in frames])) if frames else 0
     for size in CUBE_SIZES:
         shape = -(-np.asarray(grid.shape) // size)
+        if size != CUBE_SIZES[-1] and frames and len(surface_cubes(frames[fullest], grid, size)[0]) > budget:
+            continue  # the fullest frame alone is over the budget: the others need not be looked at
         per_frame = []
         for t, flat in enumerate(frames):
             if t and values is None and np.array_equal(flat, frames[t - 1]):  # static GSO: the same again
                 per_frame.append(per_frame[-1])
                 continue
-            ids, first = cube_ids(np.asarray(flat, dtype=np.int64), grid, size)
-            keep = surface(ids, shape)
-            per_frame.append((ids[keep], None if values is None else np.asarray(values[t])[first[keep]]))
+            ids, first = surface_cubes(flat, grid, size)
+            per_frame.append((ids, None if values is None else np.asarray(values[t])[first]))
         if max((len(ids) for ids, _ in per_frame), default=0) <= budget:
             return _union(per_frame, shape, size, sampled=False)
     rng = np.random.default_rng(seed)

@@ -1,5 +1,6 @@
 """Pictures of labels and forecasts: BEV and 3D views over t = 1..Nf (dark to light), motion
-arrows, the six cameras, and GIF animations. See ``render_sequence``."""
+arrows, the six cameras, and GIF animations (``render_sequence``); the interactive 4D viewer, one
+offline HTML page (``html.write_html``); Rerun recordings (``rrd.write_rrd``). docs/viz.md."""
 
 from cam4docc.viz.figure import VizConfig
 from cam4docc.viz.render import render_sequence

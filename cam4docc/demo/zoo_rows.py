@@ -15,6 +15,7 @@ from typing import Any
 from cam4docc.demo.budget import Clock
 from cam4docc.demo.config import DemoConfig
 from cam4docc.demo.record import DemoRecord
+from cam4docc.errors import UserError
 
 #: Marks a table row as the zoo's (the rows without it were trained in this run).
 ZOO_SUFFIX = " (zoo)"
@@ -60,7 +61,7 @@ def zoo_forecasts(config: DemoConfig, built: Path, out: Path, has_fine: bool, cl
             checkpoint = zoo.as_checkpoint(entry, out / "runs" / "zoo" / f"{entry.name}.ckpt")
             predicted = predict(str(checkpoint), str(built), str(folder), split="val", workers=0, with_flow=flow,
                                 device="cuda" if torch.cuda.is_available() else "cpu")
-        except ValueError as error:  # a zoo grid other than the demo's (--grid-half-width), a stale entry
+        except (ValueError, UserError) as error:  # a zoo grid other than the demo's (--grid-half-width), a stale entry
             record.zoo[row]["error"] = f"{type(error).__name__}: {error}"
             record.not_run[row] = record.zoo[row]["error"]
             clock.say(f"  {row}: not run: {error}")

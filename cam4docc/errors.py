@@ -18,3 +18,7 @@ def damaged_file_errors() -> tuple[type[BaseException], ...]:
     import zlib
 
     return (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error, SyntaxError, tokenize.TokenError)
+
+
+class GeometryError(ValueError):
+    """A pose, rotation or box is not valid (not a rotation, non-finite, ...)."""

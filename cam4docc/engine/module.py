@@ -263,6 +263,13 @@ class OccupancyDataModule(L.LightningDataModule):
     def __init__(self, config: ExperimentConfig, root: str | os.PathLike):
         super().__init__()
         self.config, self.root = config, Path(root)
+        self._resumed = False
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"epoch_shuffle_seed": self.config.trainer.seed}  # not empty: Lightning hands it back on resume
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._resumed = True  # the first training epoch may start mid-way
 
     def dataset(self, split: str, train: bool) -> OccupancyDataset:
         return OccupancyDataset(
@@ -278,7 +285,7 @@ class OccupancyDataModule(L.LightningDataModule):
         dataset = self.dataset(self.config.data.train_split, train=True)
         # the order of each epoch follows (seed, epoch); an epoch resumed mid-way skips its trained batches
         order = EpochShuffle(len(dataset), self.config.data.batch_size, self.config.trainer.seed,
-                             lambda: batches_done(self.trainer))
+                             (lambda: batches_done(self.trainer)) if self._resumed else None)
         return make_loader(dataset, self.config.data, shuffle=True, sampler=order)
 
     def val_dataloader(self):

@@ -27,11 +27,11 @@ warnings.filterwarnings("ignore", message="You're resuming from a checkpoint tha
 
 class EpochShuffle(torch.utils.data.Sampler[int]):
     """A random permutation of ``range(size)`` seeded by ``seed + epoch`` (Lightning calls
-    ``set_epoch`` before every epoch, also on resume). ``batches_done()``: how many batches of
-    the current epoch were already trained (its first ``batches_done() x batch_size`` indices
-    are skipped); read when the epoch's iteration starts."""
+    ``set_epoch`` before every epoch, also on resume). ``batches_done``: in a resumed run, how
+    many batches of the current epoch the checkpoint had trained (read by the first iteration
+    only, which skips their ``batches_done() x batch_size`` indices); None: a fresh run."""
 
-    def __init__(self, size: int, batch_size: int, seed: int, batches_done: Callable[[], int] = lambda: 0):
+    def __init__(self, size: int, batch_size: int, seed: int, batches_done: Callable[[], int] | None = None):
         self.size, self.batch_size, self.seed = size, batch_size, seed
         self.batches_done = batches_done
         self.epoch = 0
@@ -44,7 +44,9 @@ class EpochShuffle(torch.utils.data.Sampler[int]):
 
     def __iter__(self) -> Iterator[int]:
         order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch))
-        yield from order[self.batches_done() * self.batch_size:].tolist()
+        skip = self.batches_done() * self.batch_size if self.batches_done else 0
+        self.batches_done = None  # later iterations (the next epochs, precise BN's) start at the beginning
+        yield from order[skip:].tolist()
 
 
 def batches_done(trainer: L.Trainer | None) -> int:

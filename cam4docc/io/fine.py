@@ -13,6 +13,7 @@ re-binning them leaves empty cells between them).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import zipfile
 from pathlib import Path
@@ -113,18 +114,29 @@ def write_frame(path: str | os.PathLike, frame: FineFrame) -> int:
 
 
 def read_frame(path: str | os.PathLike) -> FineFrame:
-    """A key frame written by ``write_frame``; FineFormatError naming the file otherwise."""
+    """A key frame written by ``write_frame`` (its arrays read-only); FineFormatError naming the
+    file otherwise. The last few frames read are kept: consecutive sequences share Nf of their
+    Nf + 1 key frames."""
+    try:
+        status = os.stat(path)
+    except FileNotFoundError as error:
+        raise FineFormatError(f"{path}: key-frame file not found (was the build interrupted? run it again)") from error
+    return _read_frame(str(path), status.st_mtime_ns, status.st_size)
+
+
+@functools.lru_cache(maxsize=12)
+def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
+    """``read_frame`` of one version of a file (its modification time and size)."""
     try:
         with np.load(path) as npz:
             grid, first, delta, cls = npz["grid"], npz["first"], npz["delta"], npz["cls"]
         flat = np.cumsum(delta, dtype=np.int64) + (int(first[0]) if len(first) else 0)
         frame = FineFrame(VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6])), flat, cls)
-    except FileNotFoundError as error:
-        raise FineFormatError(f"{path}: key-frame file not found (was the build interrupted? run it again)") from error
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:
         raise FineFormatError(f"{path}: cannot read key-frame labels: {type(error).__name__}: {error}") from error
     if len(frame.cls) != len(frame.flat) or (len(frame.flat) and frame.flat[-1] >= frame.grid.num_voxels):
         raise FineFormatError(f"{path}: {len(frame.cls)} classes for {len(frame.flat)} voxels of {frame.grid.shape}")
+    frame.flat.flags.writeable = frame.cls.flags.writeable = False
     return frame
 
 

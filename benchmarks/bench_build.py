@@ -157,6 +157,7 @@ def main() -> None:
             # CPU time (this process + its finished workers): on a shared machine, wall time
             # understates the speed; workers / cpu_per_sequence is the rate on idle cores.
             "cpu_ms_per_sequence": round(1000 * cpu / max(written, 1), 1),
+            "sequences_per_second_on_idle_cores": round(args.workers * written / cpu, 1) if cpu > 0 else None,
             "bytes_per_sequence": round(summary["bytes_written"] / max(written, 1)),
             "instances_per_sequence": round(summary["instances"] / max(written, 1), 1),
             "gmo_voxels_per_sequence": round(summary["voxels"].get("gmo_inflated", 0) / max(written, 1)),

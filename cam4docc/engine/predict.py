@@ -192,7 +192,8 @@ def predict(
     if dataroot is not None:
         config.data.dataroot = dataroot
     config.data.full_resolution_labels = False
-    model = build_model(config.model)
+    # the checkpoint holds every weight: no ImageNet start to fetch (model.pretrained)
+    model = build_model(dataclasses.replace(config.model, pretrained=None, pretrained_path=None))
     model.load_state_dict(state)
     model.to(device).eval()
     index = io.read_index(data_root)

@@ -153,7 +153,8 @@ def load(entry: ZooEntry | str, zoo_dir: str | os.PathLike | None = None):
     entry = find(entry, zoo_dir) if isinstance(entry, str) else entry
     try:
         config = from_mapping(entry.provenance["config"])
-        model = build_model(config.model)
+        # the entry holds every weight: no ImageNet start to fetch (model.pretrained)
+        model = build_model(dataclasses.replace(config.model, pretrained=None, pretrained_path=None))
     except (ConfigError, TypeError, KeyError) as error:
         raise ZooError(f"zoo entry {entry.name}: its config no longer builds a model: {error}") from error
     state = load_weights_file(entry.weights, f"zoo entry {entry.name}", ZooError)

@@ -46,7 +46,8 @@ def root(tmp_path_factory):
 
 def _config(every: int = 1, *overrides):
     return engine_config(f"trainer.max_steps={STEPS}", "trainer.max_epochs=-1", "optim.warmup_steps=3",
-                         f"trainer.checkpoint_every_n_steps={every}", "trainer.deterministic=true", *overrides)
+                         f"trainer.checkpoint_every_n_steps={every}", "trainer.deterministic=true",
+                         "trainer.precise_bn_batches=1", *overrides)  # precise BN reads the loader at epoch ends
 
 
 @pytest.fixture(scope="module")

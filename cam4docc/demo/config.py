@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from cam4docc.demo.methods import DEFAULT_METHOD_KEYS
+from cam4docc.geometry import VoxelGrid
 from cam4docc.tasks import TASK_IDS
 
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
@@ -37,7 +38,7 @@ class DemoConfig:
     max_steps: int | None = None  # cap optimiser steps per training (smoke tests)
     figures: int = 3
     workers: int = 2
-    grid_half_width: float = 51.2  # metres: the label grid is x, y in [-w, w), z in [-5, 3) at 0.2 m
+    grid_half_width: float = VoxelGrid.upper[0]  # metres: the label grid is the Cam4DOcc grid cut to |x|, |y| < w
     # torch intra-op threads of this process; 0: measured at the start (demo.threads: 1 or one per core)
     threads: int = 0
     predict_seconds_per_sequence: float = 3.0  # reserved per forecast val sequence

@@ -9,8 +9,16 @@ from pathlib import Path
 
 from cam4docc.demo.budget import Clock
 from cam4docc.demo.config import EVAL_SECONDS_PER_SEQUENCE, FIGURE_SECONDS, OUTPUT_DIRS, OUTPUT_FILES, DemoConfig
-from cam4docc.demo.methods import (BUILTIN_METHODS, NOT_DEFAULT, OCFNET_STAR, TABLE_ORDER, Method, learned_methods,
-                                   planned_runs, training_tasks)
+from cam4docc.demo.methods import (
+    BUILTIN_METHODS,
+    NOT_DEFAULT,
+    OCFNET_STAR,
+    TABLE_ORDER,
+    Method,
+    learned_methods,
+    planned_runs,
+    training_tasks,
+)
 from cam4docc.demo.record import DemoRecord
 from cam4docc.demo.report import demo_tables, report_markdown
 from cam4docc.demo.threads import choose_threads
@@ -60,16 +68,16 @@ def build_labels(config: DemoConfig, info, out: Path, clock: Clock, record: Demo
     from cam4docc import io
     from cam4docc.builder.config import BuildConfig
     from cam4docc.builder.runner import run_build
-    from cam4docc.sources import open_source
     from cam4docc.config import GridConfig
+    from cam4docc.sources import open_source
 
     clock.say("2/6 building the labels of all four tasks (GMO, fine GMO/GSO, instances, flow)")
     started = time.monotonic()
     built = out / "built"
     source = open_source("nuscenes", str(info.dataroot), info.version, str(info.occupancy_root), None)
-    w = config.grid_half_width
-    summary = run_build(source, built, BuildConfig(grid=GridConfig((-w, -w, -5.0), (w, w, 3.0), 0.2)),
-                        workers=config.workers)
+    w, full = config.grid_half_width, GridConfig()  # the Cam4DOcc grid, cut to |x|, |y| < w
+    grid = dataclasses.replace(full, lower=(-w, -w, full.lower[2]), upper=(w, w, full.upper[2]))
+    summary = run_build(source, built, BuildConfig(grid=grid), workers=config.workers)
     record.seconds["build_s"] = round(time.monotonic() - started, 2)
     record.build = {k: summary[k] for k in ("sequences", "sequences_written", "instances", "seconds")}
     record.sequences = {split: len(io.list_sequences(built, split)) for split in ("train", "val")}
@@ -165,11 +173,11 @@ def table_rows(record: DemoRecord, star: Forecasts, references: Forecasts, zoo: 
 
 def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
     """Run every step; returns (and writes to ``OUT/demo.json``) what was run and measured."""
+    import torch
+
     from cam4docc import io
     from cam4docc.config import save_config, to_dict
     from cam4docc.io.atomic import atomic_write_json, atomic_write_text
-
-    import torch
 
     clock = Clock(config.minutes)
     out = Path(config.out)

@@ -1,4 +1,4 @@
-from cam4docc.viz.tables import UNDEFINED, all_tables, horizon_table, task_table, vpq_table
+from cam4docc.viz.tables import UNDEFINED, all_tables, evaluation_report, horizon_table, task_table, vpq_table
 
 
 def _result(task, gmo, gso=None, vpq=None):
@@ -26,8 +26,9 @@ def test_task_tables_have_one_row_per_method_and_the_paper_columns():
     assert "IoU_f (2.0 s)" in lines[2] and "IoU~_f" in lines[2]
     assert "| OCFNet (tiny)" in text and "20.00" in text and "19.00" in text and "19.50" in text
     assert lines[2].rstrip(" |").endswith("motion gain GMO")
-    gain = task_table({"m": {1: {**_result(1, 20.0), "motion_gain": {"GMO": 1.25}}}}, 1).splitlines()[-1]
-    assert gain.rstrip(" |").endswith("1.25")
+    moving = {**_result(1, 20.0), "motion_gain": {"GMO": 1.25}, "held_IoU_f": {"GMO": 15.2}, "sequences": 3}
+    assert task_table({"m": {1: moving}}, 1).splitlines()[-1].rstrip(" |").endswith("1.25")
+    assert "held still (motion gain = IoU_f / this): GMO 15.20" in evaluation_report({"m": moving})
     text3 = task_table(RESULTS, 3)
     row = next(line for line in text3.splitlines() if line.startswith("| static-oracle"))
     cells = [c.strip() for c in row.strip("|").split("|")][1:]

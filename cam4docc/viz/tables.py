@@ -115,6 +115,9 @@ def evaluation_report(results: Mapping[str, Mapping[str, Any]]) -> str:
         line = (f"{method}: {result['sequences']} sequences, {result.get('missing', 0)} missing (counted as empty); "
                 f"undefined per-class step IoUs (class absent in ground truth and forecast): "
                 f"{result.get('undefined', 0)}")
+        if result.get("held_IoU_f"):
+            held = ", ".join(f"{name} {cell(value)}" for name, value in result["held_IoU_f"].items())
+            line += f"; IoU_f of its t = 0 forecast held still (motion gain = IoU_f / this): {held}"
         if "VPQ" in result:
             options = result.get("VPQ_options", {})
             line += (f"; VPQ: IoU > {options.get('iou_threshold', 0.2):g}, "

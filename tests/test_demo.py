@@ -1,4 +1,5 @@
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -94,7 +95,9 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     assert oracle["IoU_c"]["GMO"] == pytest.approx(100.0)  # the oracle copies the present: exact at t = 0
     assert oracle["sequences"] == record["sequences"]["val"] == 1
     report = (out / "report.md").read_text()
-    assert "| OCFNet-dagger | 1 |" in report and "| PowerBEV-3D | 1 |" in report and "figures/" in report
+    for method in ("OCFNet-dagger", "PowerBEV-3D"):  # a training-runs row: method, task 1
+        assert re.search(rf"\| {method} +\| +1 \|", report), method
+    assert "figures/" in report
     assert "Not run: SPC" in report and "Not run: OpenOccupancy-C" not in report  # chosen out by --methods
     figure = next(iter(record["figures"].values()))
     assert figure["forecaster"] == "OCFNet-dagger" and len(list((out / "figures").glob("*.gif"))) == 1

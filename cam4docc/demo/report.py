@@ -12,6 +12,7 @@ from typing import Any, Callable
 from cam4docc.demo.config import DemoConfig
 from cam4docc.demo.record import DemoRecord
 from cam4docc.demo.zoo_rows import zoo_section
+from cam4docc.viz.tables import UNDEFINED, markdown
 
 
 def demo_tables(results: dict[str, dict[int, Any]], instance_only: set[str]) -> str:
@@ -45,10 +46,6 @@ def _summary(config: DemoConfig, record: DemoRecord, tables: str) -> list[str]:
     ]
 
 
-def _cell(value: Any) -> str:
-    return "--" if value is None else str(value)
-
-
 def _training_runs(config: DemoConfig, record: DemoRecord, tables: str) -> list[str]:
     lines = [
         "## Training runs",
@@ -57,16 +54,15 @@ def _training_runs(config: DemoConfig, record: DemoRecord, tables: str) -> list[
         "the paper trains every method on one schedule: as many as the budget allows, from training steps timed "
         "per method before training (estimated s per step, data loading included: "
         + ", ".join(f"{name} {seconds:.2f}" for name, seconds in record.step_seconds.items())
-        + "). A run that reaches its time cap first stops early (status time_limit).",
+        + "). A run that reaches its time cap first stops early (status time_limit); a failed or skipped "
+        "run's reason is in the notes.",
         "",
-        "| method | trained on task | status | steps | train s | predict s / seq |",
-        "|---|--:|---|--:|--:|--:|",
     ]
-    for run in record.runs:
-        lines.append(f"| {run.method} | {run.task} | {run.status} | {_cell(run.steps)} | {_cell(run.train_s)} | "
-                     f"{_cell(run.predict_s_per_sequence)} |")
-        if run.status == "failed":  # a skipped run's reason is in the notes
-            lines.append(f"|  | | {run.error[:200]} | | | |")
+    header = ["method", "trained on task", "status", "steps", "train s", "predict s / seq"]
+    rows = [[run.method, str(run.task), run.status] + [UNDEFINED if v is None else str(v) for v in
+                                                       (run.steps, run.train_s, run.predict_s_per_sequence)]
+            for run in record.runs]
+    lines.append(markdown(header, rows))
     shared = sorted({(run.task, scored) for run in record.runs if run.scored
                      for scored in run.scored_tasks if scored != run.task})
     if shared:

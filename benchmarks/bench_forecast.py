@@ -96,10 +96,11 @@ def curve_steps(total_steps: int, evals: int) -> list[int]:
 
 class StepCheckpoints(L.Callback):
     """Saves the weights at the given optimiser steps (``FOLDER/stepNNNNNN.ckpt``) and records
-    the training seconds it took to reach each (``seconds``: {step: s})."""
+    the training seconds it took to reach each (``seconds``: {step: s}) and the end (``last``)."""
 
     def __init__(self, folder: Path, steps: list[int]):
         self.folder, self.steps, self.seconds, self.started = folder, set(steps), {}, time.monotonic()
+        self.last = (0, 0.0)  # (global step, seconds) when training ended
 
     def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         self.started = time.monotonic()
@@ -109,6 +110,9 @@ class StepCheckpoints(L.Callback):
         if step in self.steps and step not in self.seconds:
             self.seconds[step] = round(time.monotonic() - self.started, 1)
             trainer.save_checkpoint(self.folder / f"step{step:06d}.ckpt", weights_only=True)
+
+    def on_train_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        self.last = (int(trainer.global_step), round(time.monotonic() - self.started, 1))
 
 
 def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int) -> tuple[Path, dict[str, Any]]:
@@ -172,7 +176,8 @@ def train_method(method: Method, task: int, steps: int, built: Path, out: Path, 
     checkpoints = StepCheckpoints(out / "curve", curve[:-1])  # the last point is the run's last checkpoint
     cpu_started = cpu_seconds()
     result = train(config, built, out, callbacks=[checkpoints])
-    result.update(settings=settings, curve_seconds=checkpoints.seconds, cpu_s=round(cpu_seconds() - cpu_started, 1))
+    result.update(settings=settings, curve_seconds=checkpoints.seconds, last_seconds=checkpoints.last[1],
+                  cpu_s=round(cpu_seconds() - cpu_started, 1))
     return result
 
 
@@ -185,7 +190,7 @@ def learning_curve(method: Method, run: dict[str, Any], run_dir: Path, built: Pa
 
     checkpoints = [(step, run_dir / "curve" / f"step{step:06d}.ckpt", seconds)
                    for step, seconds in sorted(run["curve_seconds"].items())]
-    checkpoints.append((run["global_step"], Path(run["checkpoint"]), run["elapsed_s"]))
+    checkpoints.append((run["global_step"], Path(run["checkpoint"]), run["last_seconds"]))
     points = []
     for step, path, seconds in checkpoints:
         pred_dir = pred_root / f"step{step:06d}"

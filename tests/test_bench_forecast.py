@@ -46,3 +46,21 @@ def test_table_and_png_of_the_curves(bench, tmp_path):
     assert lines[-1].startswith("coarse-oracle (ceiling)") and lines[-1].endswith("2.10")
     bench.plot_curves({"static world": points}, ceiling, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_step_checkpoints_save_at_the_curve_steps_and_time_the_end(bench, tmp_path):
+    class Trainer:
+        global_step = 0
+        saved: list = []
+
+        def save_checkpoint(self, path, weights_only=False):
+            self.saved.append(path.name)
+
+    trainer, callback = Trainer(), bench.StepCheckpoints(tmp_path, [2, 4])
+    callback.on_train_start(trainer, None)
+    for step in range(1, 6):
+        trainer.global_step = step
+        callback.on_train_batch_end(trainer, None, None, None, 0)
+    callback.on_train_end(trainer, None)
+    assert trainer.saved == ["step000002.ckpt", "step000004.ckpt"] and set(callback.seconds) == {2, 4}
+    assert callback.last[0] == 5 and callback.last[1] >= callback.seconds[4]

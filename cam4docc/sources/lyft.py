@@ -16,9 +16,7 @@ What differs from nuScenes, and what this adapter does about it (``docs/lyft.md`
   front of a camera, into one of the six surround images (no occlusion: with 360 degree camera
   coverage nearly every annotated box counts as visible);
   ``none``: unknown (None), every box counts as visible.
-  On the synthetic world, whose nuScenes-format twin has rendered (occlusion-aware) visibility,
-  ``lidar_points`` agrees with "visibility >= 40 %" on 88 % of GMO boxes, ``image_fraction``
-  less often (docs/lyft.md measures both).
+  docs/lyft.md measures how well each rule agrees with rendered visibility on the synthetic world.
 - There is no official train/val split. ``split_scenes`` gives the paper's 130 / 50 scenes by a
   seeded permutation of the sorted scene names (or any list of names from a file).
 """

@@ -111,6 +111,12 @@ def test_shards_built_apart_are_one_build_byte_for_byte(tiny, tmp_path):
         for name, data in _files(tmp_path / f"shard{i}").items():
             assert union.setdefault(name, data) == data  # shared files (index.json, config) agree
     assert union == reference
+    # files lost: a sequence, and (apart) a key frame that only finished sequences link to; a rerun restores them
+    for lost in (next(name for name in reference if name.endswith(".json") and name.count("/") == 1),
+                 next(name for name in reference if "/frames/" in name)):
+        (tmp_path / "one" / lost).unlink()
+        run_build(source, tmp_path / "one", BuildConfig(), progress=False)
+        assert _files(tmp_path / "one") == reference
 
 
 def test_missing_camera_and_occupancy_files(tiny, tmp_path):

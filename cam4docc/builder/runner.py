@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from cam4docc.builder.assemble import InputError, SceneContext, build_sequence
 from cam4docc.builder.config import BuildConfig
-from cam4docc.builder.sequences import scene_windows, shard_of
+from cam4docc.builder.sequences import scene_windows, sequence_id, shard_of
 from cam4docc.config import save_config, to_dict
 from cam4docc.geometry import GeometryError, VoxelGrid
 from cam4docc.io.atomic import atomic_write_json
@@ -200,7 +200,7 @@ def _build_scene(info) -> dict[str, Any]:
     state = _STATE
     config = state.config
     windows = scene_windows(info.name, info.num_frames, config.sequence.num_past, config.sequence.num_future)
-    todo = [w for w in windows if not sequence_exists(state.out, info.split, w.sequence_id)]
+    todo = [w for w in windows if not _finished(state, info.split, w)]
     result = {"windows": len(windows), "existing": len(windows) - len(todo), "stats": Counter(), "skipped": []}
     if not todo:
         return result
@@ -226,6 +226,14 @@ def _build_scene(info) -> dict[str, Any]:
         built.stats["bytes"] += base.with_suffix(".npz").stat().st_size + base.with_suffix(".json").stat().st_size
         result["stats"].update(built.stats)
     return result
+
+
+def _finished(state: _State, split: str, window) -> bool:
+    """Both files of the sequence exist, and (with fine labels) the key frames it links to."""
+    if not sequence_exists(state.out, split, window.sequence_id):
+        return False
+    frames = [sequence_id(window.scene_name, k) for k in range(window.present, window.stop)]
+    return not state.source.has_occupancy or all(frame_path(state.out, split, name).is_file() for name in frames)
 
 
 def _write_frames(out: Path, split: str, frames: dict, written: set[str]) -> int:

@@ -5,7 +5,7 @@ with its lagged forecast beside it. Prints the seconds to write the page, its si
 3D view shows, and, in headless Chromium (software WebGL), the time from navigation start to the
 first drawn picture and the mean time to draw a slider step.
 
-    python benchmarks/bench_viewer.py [--task 3] [--json FILE] [--keep DIR]
+    python benchmarks/bench_viewer.py [--task 3] [--gmo-budget N] [--gso-budget N] [--json FILE] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -47,15 +47,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = make_parser(__doc__)
     parser.add_argument("--keep", help="write the scene and the page here instead of a temporary folder")
     parser.add_argument("--task", type=int, default=3)
+    defaults = ViewerConfig()
+    parser.add_argument("--gmo-budget", type=int, default=defaults.gmo_budget, help="GMO cubes per frame and layer")
+    parser.add_argument("--gso-budget", type=int, default=defaults.gso_budget, help="GSO cubes per frame and layer")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep or tmp)
         root, pred, page = base / "built", base / "pred", base / "viewer.html"
         make_street(root)
         make_forecast(root, pred, args.task)
+        config = ViewerConfig(task=args.task, gmo_budget=args.gmo_budget, gso_budget=args.gso_budget)
         start, cpu = time.perf_counter(), time.process_time()
-        write_html(root, [SEQUENCE], page, forecasts={"lagged": pred}, config=ViewerConfig(task=args.task))
-        figures = {"grid": "512 x 512 x 40", "task": args.task,
+        write_html(root, [SEQUENCE], page, forecasts={"lagged": pred}, config=config)
+        figures = {"grid": "512 x 512 x 40", "task": args.task, "budgets": f"{args.gmo_budget} / {args.gso_budget}",
                    "write_seconds": round(time.perf_counter() - start, 2),
                    "write_cpu_seconds": round(time.process_time() - cpu, 2),
                    "file_mb": round(page.stat().st_size / 2**20, 2)}

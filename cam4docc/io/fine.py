@@ -22,6 +22,7 @@ import numpy as np
 
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, write_npz_deterministic
+from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import as_smallest_unsigned
 
 #: Folder of the shared key-frame files inside a split.
@@ -95,7 +96,7 @@ class FineLinks:
 
 
 def frame_path(root: str | os.PathLike, split: str, name: str) -> Path:
-    return Path(root) / split / FRAMES_DIR / f"{name}.npz"
+    return Path(root) / safe_name(split, "split") / FRAMES_DIR / f"{safe_name(name, 'key frame name')}.npz"
 
 
 def write_frame(path: str | os.PathLike, frame: FineFrame) -> int:

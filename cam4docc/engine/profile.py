@@ -234,6 +234,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1 or args.steps < 1:
         raise UserError("--batch-size and --steps must be >= 1")
+    if args.json:
+        from cam4docc.io.paths import check_writable
+
+        check_writable(args.json, "--json")  # before the (long) counting, not after it
     path = resolve_config_path(args.config)
     cfg = load_section(ModelConfig, path, "model", args.overrides)
     options = {"device": args.device, "threads": args.threads, "steps": args.steps}

@@ -177,7 +177,9 @@
     }).join("") + "</table>";
     if (forecast && forecast.iou) {
       html += "<h3>IoU of this sequence (%)</h3><table class='iou'><tr><th></th>";
-      for (let t = 0; t < seq.num_frames; t++) html += "<th" + (t === state.t ? " class='now'" : "") + ">t=" + t + "</th>";
+      for (let t = 0; t < seq.num_frames; t++) {
+        html += "<th" + (t === state.t ? " class='now'" : "") + ">t=" + t + "</th>";
+      }
       html += "</tr>";
       Object.keys(forecast.iou).forEach(function (name) {
         html += "<tr><th>" + name + "</th>" + forecast.iou[name].map(function (v, t) {
@@ -215,7 +217,8 @@
   function showCameras(seq) {
     const box = document.getElementById("cameras");
     box.innerHTML = seq.cameras.map(function (c) {
-      return "<figure><img alt='" + c[0] + "' src='" + c[1] + "'><figcaption>" + c[0] + " (t = 0)</figcaption></figure>";
+      return "<figure><img alt='" + c[0] + "' src='" + c[1] + "'><figcaption>" + c[0]
+        + " (t = 0)</figcaption></figure>";
     }).join("");
   }
 
@@ -270,7 +273,9 @@
     slider.max = seq.num_frames - 1;
     slider.value = state.t;
     const forecasts = seq.layers.slice(1);
-    document.getElementById("forecast").innerHTML = forecasts.map(function (l, k) { return option(k + 1, l.name); }).join("");
+    document.getElementById("forecast").innerHTML = forecasts.map(function (layer, k) {
+      return option(k + 1, layer.name);
+    }).join("");
     document.getElementById("forecast-box").style.display = forecasts.length > 1 ? "" : "none";
     showCameras(seq);
     render();

@@ -13,6 +13,18 @@ from test_engine import ENGINE_GRID, StepLosses, _train, engine_config
 STEPS = 9  # 3 epochs of 3 batches
 
 
+class StepEpochs(StepLosses):
+    """Also records the epoch each optimizer step was logged under."""
+
+    def __init__(self):
+        super().__init__()
+        self.epochs = {}
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+        super().on_train_batch_end(trainer, module, outputs, batch, batch_idx)
+        self.epochs[trainer.global_step] = trainer.current_epoch
+
+
 class Killed(Exception):
     """Stands for a SIGKILL: nothing after it runs (no final checkpoint)."""
 
@@ -52,10 +64,11 @@ def _config(every: int = 1, *overrides):
 
 @pytest.fixture(scope="module")
 def full_losses(root, tmp_path_factory):
-    losses = StepLosses()
+    losses = StepEpochs()
     result = _train(_config(), root, tmp_path_factory.mktemp("full"), callbacks=[losses])
     assert result["global_step"] == STEPS and sorted(losses.losses) == list(range(1, STEPS + 1))
-    return losses.losses
+    assert [losses.epochs[step] for step in range(1, STEPS + 1)] == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+    return losses
 
 
 @pytest.mark.parametrize("hook, step, every, saved", [
@@ -70,12 +83,13 @@ def test_killed_and_resumed_run_has_the_same_losses(root, full_losses, tmp_path,
         _train(_config(every), root, tmp_path, callbacks=[KillAt(hook, step)])
     last = tmp_path / "checkpoints" / "last.ckpt"
     assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == saved
-    resumed = StepLosses()
+    resumed = StepEpochs()
     result = _train(_config(every), root, tmp_path, resume="last", callbacks=[resumed])
     assert result["global_step"] == STEPS
     assert sorted(resumed.losses) == list(range(saved + 1, STEPS + 1))
-    for later in resumed.losses:
-        assert resumed.losses[later] == pytest.approx(full_losses[later], rel=1e-6, abs=1e-7), later
+    for later in resumed.losses:  # the same loss, logged under the same epoch
+        assert resumed.losses[later] == pytest.approx(full_losses.losses[later], rel=1e-6, abs=1e-7), later
+        assert resumed.epochs[later] == full_losses.epochs[later], later
 
 
 def test_retention_keeps_last_and_best(root, tmp_path):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.colors import to_rgb
 from PIL import Image
 
 from cam4docc import io
@@ -19,6 +20,7 @@ from cam4docc.geometry import VoxelGrid
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.viz.bev import time_colours
 from cam4docc.viz.blocks import merge_frames, surface
+from cam4docc.viz.figure import ARROW_COLOUR
 from cam4docc.viz.html import PRESENT_COLOUR, ViewerConfig, _instance_colours, sequence_payload, write_html
 from cam4docc.viz.scene import CAMERA_LAYOUT
 
@@ -190,6 +192,11 @@ def _colour(rgb) -> np.ndarray:
     return np.round(np.asarray(rgb, float)[:3] * 255)
 
 
+def _pixels_near(pixels: np.ndarray, rgb: np.ndarray, tolerance: int = 40) -> int:
+    """How many pixels of an H x W x 3 image are within ``tolerance`` (sum of |differences|) of ``rgb``."""
+    return int((np.abs(pixels.astype(int) - rgb).sum(axis=2) < tolerance).sum())
+
+
 def test_viewer_in_chromium(built, tmp_path):
     browser = _browser()
     root, pred = built
@@ -208,10 +215,19 @@ def test_viewer_in_chromium(built, tmp_path):
         for scene in (0, 1):
             np.testing.assert_allclose(_scene_centre(pixels, scene, 2), _colour(time_colours(NF)[1]), atol=12,
                                        err_msg=f"t=2, view {scene}: the slab's colour")
+        red = _colour(to_rgb(ARROW_COLOUR))
+        assert _pixels_near(pixels, red) > 20, "no flow arrow drawn"
+        browser.click(page, "#flow")
+        assert _pixels_near(browser.screenshot(page, "#plot"), red) < 5, "the flow toggle left the arrows"
         browser.click(page, "#instances")
         np.testing.assert_allclose(_scene_centre(browser.screenshot(page, "#plot"), 0, 2),
                                    np.array(Image.new("RGB", (1, 1), _instance_colours()[1]).getpixel((0, 0))),
                                    atol=12, err_msg="instance 1's colour")
+        before = browser.renders(page)
+        page.click("#play")
+        browser.wait_drawn(page, before + 1)  # two frames played
+        page.click("#play")
+        assert page.eval_on_selector("#time", "slider => Number(slider.value)") != 2, "play did not move the slider"
         legend = page.inner_text("#legend")
         assert SEQ in legend and "held" in legend and "100.0" in legend
         assert page.locator("#cameras img").count() == 6

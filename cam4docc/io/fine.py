@@ -33,6 +33,7 @@ OCC_NOISE = 0
 OCC_MOVABLE = (2, 3, 4, 5, 6, 7, 9, 10)  # bicycle bus car construction motorcycle pedestrian trailer truck
 OCC_STATIC = (1, 8, 11, 12, 13, 14, 15, 16)  # barrier cone driveable other-flat sidewalk terrain manmade vegetation
 MOVABLE = np.isin(np.arange(256), OCC_MOVABLE)  # class id -> movable?
+STATIC = np.isin(np.arange(256), OCC_STATIC)  # class id -> static?
 IGNORE = 255
 
 

@@ -44,6 +44,7 @@ from cam4docc.io.fine import (  # noqa: F401 (re-exported)
     OCC_MOVABLE,
     OCC_NOISE,
     OCC_STATIC,
+    STATIC,
     FineFormatError,
     FineFrame,
     FineLinks,
@@ -329,7 +330,7 @@ class SequenceLabels:
             fine_index, fine = self._require_fine(task).frame(t)
             cls, instance = fine["cls"], fine["instance"]
             fine_label = np.full(len(fine_index), IGNORE, np.uint8)
-            fine_label[np.isin(cls, OCC_STATIC)] = GSO
+            fine_label[STATIC[cls]] = GSO
             fine_label[instance > 0] = GMO
             if task == 2:
                 keep = fine_label != GSO

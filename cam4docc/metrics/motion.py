@@ -25,7 +25,7 @@ from cam4docc.metrics.occupancy import CLASS_NAMES, MEAN, to_percent
 def held_present(pred: SparseFrames) -> SparseFrames:
     """``pred`` with its t = 0 frame repeated for every frame t = 0..Nf (same grid, same payloads)."""
     present = pred.frame(0)
-    return SparseFrames.from_frames(pred.shape, [present] * pred.num_frames)
+    return SparseFrames.concatenate(pred.shape, [present] * pred.num_frames)  # frame 0 is sorted already
 
 
 def held_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int]) -> np.ndarray:

@@ -136,6 +136,17 @@ def test_payload_holds_layers_iou_colours_and_cameras(built):
     assert len(car_arrows) == 1 and car_arrows[0][4] - car_arrows[0][1] == pytest.approx(2.0, abs=0.3)
 
 
+def test_an_empty_forecast_has_no_cubes_and_zero_iou(built, tmp_path):
+    root, _ = built
+    labels = io.read_labels(root, SEQ, 1)
+    io.write_prediction(tmp_path / "empty", SEQ, np.zeros_like(labels))
+    payload = sequence_payload(root, SEQ, {"empty": tmp_path / "empty"}, ViewerConfig(task=1, cameras=False))
+    empty = payload["layers"][1]
+    assert empty["gmo"]["count"] == 0 and empty["gso"]["count"] == 0 and payload["cameras"] == []
+    assert empty["iou"]["GMO"] == [0.0] * (NF + 1)
+    assert merge_frames([np.zeros(0, np.int64)] * 3, GRID, budget=10).shown.shape == (3, 0)
+
+
 def test_html_is_self_contained(built, tmp_path):
     root, pred = built
     path = write_html(root, [SEQ], tmp_path / "viewer.html", forecasts={"held": pred})

@@ -17,8 +17,8 @@ Overrides go to every method's training (``optim.lr=2e-3``), or to one (``ocfnet
 A smoke run: ``--scenes 3 --frames 7 --steps 4 --evals 1 --methods static-world``.
 
 The world of the defaults (40 scenes: 128 train / 32 val sequences) takes about 3 min to
-synthesise and build on 2 cores, and is reused by a later run with the same world flags in the
-same ``--out``. A default run takes 35-50 min on 2 idle cores, estimated from the measured
+synthesise and build on 2 cores (``--reuse-world`` keeps the one an earlier run with the same
+world flags left in ``--out``). A default run takes 35-50 min on 2 idle cores, estimated from the measured
 costs of its parts (docs/training.md, "Learning benchmark and model zoo": 1200 steps of each
 method, about 26 min; 12 scored points of 32 val forecasts, 8-20 min; the world and the
 ceiling, about 5 min); the JSON records the wall and CPU minutes each run took.
@@ -115,9 +115,10 @@ class StepCheckpoints(L.Callback):
         self.last = (int(trainer.global_step), round(time.monotonic() - self.started, 1))
 
 
-def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int) -> tuple[Path, dict[str, Any]]:
-    """Synthesise and build the world (or reuse OUT's, when made by the same flags); returns
-    the built root and the world's record."""
+def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int,
+               reuse: bool = False) -> tuple[Path, dict[str, Any]]:
+    """Synthesise and build the world (with ``reuse``, keep OUT's when made by the same flags);
+    returns the built root and the world's record."""
     from cam4docc import io
     from cam4docc.builder.config import BuildConfig
     from cam4docc.builder.runner import run_build
@@ -127,7 +128,7 @@ def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int) -> 
 
     world = {"preset": "mini", "seed": seed, "scenes": scenes, "frames_per_scene": frames, "image_size": [90, 160]}
     record_path, built = out / "world.json", out / "built"
-    if record_path.is_file() and (built / "index.json").is_file():
+    if reuse and record_path.is_file() and (built / "index.json").is_file():
         previous = json.loads(record_path.read_text())
         try:
             io.read_index(built)  # built by this version of the label format
@@ -278,6 +279,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes (synthesis, build, data loading)")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch threads (default 0: 1 or one per core, whichever a probe finds faster now)")
+    parser.add_argument("--reuse-world", action="store_true",
+                        help="keep OUT's world when an earlier run made it with the same world flags (and this code)")
     parser.add_argument("--png", default=None, help="learning-curve figure (default OUT/curves.png)")
     parser.add_argument("--save-zoo", action="store_true", help="write the final models into the model zoo")
     parser.add_argument("--zoo-dir", default=None, help="zoo folder for --save-zoo (default: the package's)")
@@ -297,7 +300,7 @@ def main() -> None:
     overrides = method_overrides(args.overrides, [m.key for m in methods])
     out = Path(args.out)
     started = time.monotonic()
-    built, world = make_world(out, args.seed, args.scenes, args.frames, args.workers)
+    built, world = make_world(out, args.seed, args.scenes, args.frames, args.workers, args.reuse_world)
 
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.reference import predict_reference

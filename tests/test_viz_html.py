@@ -21,7 +21,14 @@ from cam4docc.io.sparse import SparseFrames
 from cam4docc.viz.bev import time_colours
 from cam4docc.viz.blocks import merge_frames, surface
 from cam4docc.viz.figure import ARROW_COLOUR
-from cam4docc.viz.html import PRESENT_COLOUR, ViewerConfig, _instance_colours, sequence_payload, write_html
+from cam4docc.viz.html import (
+    PRESENT_COLOUR,
+    ViewerConfig,
+    _instance_colours,
+    sequence_payload,
+    write_html,
+    write_report,
+)
 from cam4docc.viz.scene import CAMERA_LAYOUT
 
 GRID = VoxelGrid((-12.8, -12.8, -2.0), (12.8, 12.8, 2.0), 0.2)  # 128 x 128 x 20
@@ -156,6 +163,14 @@ def test_html_is_self_contained(built, tmp_path):
     data = json.loads(re.search(r'<script type="application/json" id="cam4docc-data">(.*?)</script>', text, re.S)
                       .group(1).replace("<\\/", "</"))
     assert data["sequences"][0]["id"] == SEQ
+
+
+def test_a_report_page_holds_the_tables_then_the_viewer_then_the_figures(built, tmp_path):
+    root, pred = built
+    report = "# Report\n\n| approach | IoU_c |\n|---|--:|\n| held | 100.00 |\n\n## Figures\n\n![f](figures/f.png)\n"
+    text = write_report(tmp_path / "report.html", report, root, [(SEQ, 1, {"held": pred})], "Report").read_text()
+    table, viewer, figures = text.index("<td>held</td>"), text.index('<div id="viewer">'), text.index("<h2>Figures")
+    assert table < viewer < figures and '<img alt="f" src="figures/f.png"' in text
 
 
 def test_cli_writes_the_viewer(built, tmp_path, capsys):

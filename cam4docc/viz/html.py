@@ -181,9 +181,9 @@ def _instance_colours() -> list[str]:
     return [_hex(cmap(i)) for i in range(cmap.N)]
 
 
-def viewer_page(sequences: list[dict[str, Any]], title: str, preamble: str = "") -> str:
-    """The HTML text of the viewer for sequence payloads (``sequence_payload``); ``preamble`` is
-    HTML placed above it (the demo's report)."""
+def viewer_page(sequences: list[dict[str, Any]], title: str, before: str = "", after: str = "") -> str:
+    """The HTML text of the viewer for sequence payloads (``sequence_payload``), with the HTML
+    ``before`` and ``after`` it (the demo's report; without ``before``, a title)."""
     from plotly.offline import get_plotlyjs
 
     assets = resources.files("cam4docc.viz")
@@ -192,7 +192,7 @@ def viewer_page(sequences: list[dict[str, Any]], title: str, preamble: str = "")
         "<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{escape(title)}</title>", f"<style>{assets.joinpath('viewer.css').read_text()}</style>", "</head>",
-        "<body>", preamble, f"<h1>{escape(title)}</h1>" if not preamble else "", '<div id="viewer"></div>',
+        "<body>", before or f"<h1>{escape(title)}</h1>", '<div id="viewer"></div>', after,
         f"<script>{get_plotlyjs()}</script>",
         f'<script type="application/json" id="cam4docc-data">{data}</script>',
         f"<script>{assets.joinpath('viewer.js').read_text()}</script>", "</body>", "</html>", "",
@@ -201,29 +201,32 @@ def viewer_page(sequences: list[dict[str, Any]], title: str, preamble: str = "")
 
 def write_html(root: str | os.PathLike, sequence_ids: list[str], out: str | os.PathLike,
                forecasts: Mapping[str, str | os.PathLike] | None = None, config: ViewerConfig | None = None,
-               title: str | None = None, preamble: str = "") -> Path:
+               title: str | None = None) -> Path:
     """Write the viewer of ``sequence_ids`` of a built root (and each forecast, name -> prediction
     folder) to ``out``, atomically. Returns its path."""
     config = config or ViewerConfig()
     sequences = [sequence_payload(root, sequence_id, forecasts or {}, config) for sequence_id in sequence_ids]
     title = title or f"Cam4DOcc viewer: {', '.join(sequence_ids)} (task {config.task})"
-    atomic_write_text(out, viewer_page(sequences, title, preamble))
+    atomic_write_text(out, viewer_page(sequences, title))
     return Path(out)
 
 
 def write_report(out: str | os.PathLike, report_markdown: str, root: str | os.PathLike,
                  entries: list[tuple[str, int, Mapping[str, str | os.PathLike]]], title: str,
-                 config: ViewerConfig | None = None) -> Path:
-    """A report as one page: ``report_markdown`` (tables, relative image links) as HTML, then the
-    viewer of ``entries``, each (sequence id, task, forecasts: name -> prediction folder)."""
-    import markdown
+                 config: ViewerConfig | None = None, viewer_before: str = "## Figures") -> Path:
+    """A report as one page: ``report_markdown`` (tables, relative image links) as HTML with the
+    viewer of ``entries``, each (sequence id, task, forecasts: name -> prediction folder), placed
+    before the heading line ``viewer_before`` (at the end when there is none)."""
+    from markdown import markdown
 
     config = config or ViewerConfig()
     sequences = [sequence_payload(root, sequence_id, forecasts, dataclasses.replace(config, task=task))
                  for sequence_id, task, forecasts in entries]
-    body = markdown.markdown(report_markdown, extensions=["tables"])
+    head, heading, tail = report_markdown.partition(f"\n{viewer_before}\n")
+    before = markdown(head, extensions=["tables"])
     if sequences:
-        body += "\n<h2>4D viewer</h2>\n<p>Ground truth beside each forecast of the figured sequences: " \
-                "choose the sequence and forecast, step or play through time, turn the views (docs/viz.md).</p>"
-    atomic_write_text(out, viewer_page(sequences, title, preamble=body))
+        before += "\n<h2>4D viewer</h2>\n<p>Ground truth beside each forecast of the figured sequences: choose " \
+                  "the sequence and forecast, step or play through time, turn the views (docs/viz.md).</p>"
+    after = markdown(heading + tail, extensions=["tables"]) if heading else ""
+    atomic_write_text(out, viewer_page(sequences, title, before, after))
     return Path(out)

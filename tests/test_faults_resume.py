@@ -122,3 +122,23 @@ def test_resume_from_a_bad_checkpoint_is_one_clear_error(root, tmp_path):
     with pytest.raises(ConfigError, match=r"last.ckpt: its model.flow has shape \(3, 3, 8, 8, 2\), this run's model "
                                           r"\(3, 3, 4, 4, 1\)"):
         _train(_config(0, "model.voxel_factor=8"), root, tmp_path / "run", resume="last")
+
+
+def test_a_run_killed_while_saving_keeps_its_last_checkpoint(tmp_path, monkeypatch):
+    """T9: Lightning writes a checkpoint in place; a kill half-way through left a truncated last.ckpt."""
+    from lightning.fabric.plugins.io import torch_io
+
+    from cam4docc.engine.resume import AtomicCheckpointIO
+
+    last = tmp_path / "last.ckpt"
+    AtomicCheckpointIO().save_checkpoint({"step": 1}, last)
+
+    def killed_half_way(checkpoint, path):
+        with open(path, "wb") as handle:
+            handle.write(b"PK\x03\x04 half")
+        raise Killed("while saving")
+
+    monkeypatch.setattr(torch_io, "_atomic_save", killed_half_way)  # the in-place write of TorchCheckpointIO
+    with pytest.raises(Killed):
+        AtomicCheckpointIO().save_checkpoint({"step": 2}, last)
+    assert torch.load(last, weights_only=True) == {"step": 1} and [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]

@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import lightning as L
 import torch
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from cam4docc.io.atomic import atomic_path
 
 # Lightning warns on every mid-epoch resume that the order cannot be restored: EpochShuffle restores it
 warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch ended")
@@ -56,6 +59,15 @@ def batches_done(trainer: L.Trainer | None) -> int:
     if trainer is None or trainer.world_size > 1:
         return 0
     return int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Checkpoints written to a temporary name and then renamed: a run killed while it saves keeps
+    its previous ``last.ckpt`` whole (Lightning writes the file in place)."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
+        with atomic_path(path) as tmp:
+            super().save_checkpoint(checkpoint, tmp, storage_options)
 
 
 def checkpoint_callbacks(checkpoint_dir: str | Path, keep: int, every_n_steps: int, monitor: str | None,

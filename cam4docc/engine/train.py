@@ -27,7 +27,7 @@ from cam4docc.arguments import add_data, add_overrides
 from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OccupancyDataModule, OCFNetModule, PreciseBatchNorm
-from cam4docc.engine.resume import check_resume_checkpoint, checkpoint_callbacks
+from cam4docc.engine.resume import AtomicCheckpointIO, check_resume_checkpoint, checkpoint_callbacks
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -188,6 +188,7 @@ def make_trainer(config: ExperimentConfig, out: Path, has_val: bool, callbacks: 
         enable_model_summary=False,
         default_root_dir=out,
         logger=logger,
+        plugins=[AtomicCheckpointIO()],
         callbacks=[
             *checkpoints, L.pytorch.callbacks.LearningRateMonitor("step"),
             *([PreciseBatchNorm(tc.precise_bn_batches)] if tc.precise_bn_batches else []), *callbacks,

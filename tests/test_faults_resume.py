@@ -142,3 +142,35 @@ def test_a_run_killed_while_saving_keeps_its_last_checkpoint(tmp_path, monkeypat
     with pytest.raises(Killed):
         AtomicCheckpointIO().save_checkpoint({"step": 2}, last)
     assert torch.load(last, weights_only=True) == {"step": 1} and [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
+
+
+def test_sigkill_inside_an_epoch_then_resume_is_exact(root, full_losses, tmp_path):
+    """T4 with a real SIGKILL (no handler runs) of a training process after step 5."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        import lightning as L
+        from test_faults_resume import _config
+        from test_engine import _train
+
+        class SigKill(L.Callback):
+            def on_train_batch_start(self, trainer, *args):
+                if trainer.global_step == 5:
+                    os.kill(os.getpid(), signal.SIGKILL)
+
+        _train(_config(1), {str(root)!r}, {str(tmp_path)!r}, callbacks=[SigKill()])
+    """)
+    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=300,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr.decode()[-2000:]
+    resumed = StepEpochs()
+    _train(_config(1), root, tmp_path, resume="last", callbacks=[resumed])
+    assert sorted(resumed.losses) == list(range(6, STEPS + 1))
+    for later in resumed.losses:
+        assert resumed.losses[later] == pytest.approx(full_losses.losses[later], rel=1e-6, abs=1e-7), later

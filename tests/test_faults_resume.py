@@ -174,3 +174,26 @@ def test_sigkill_inside_an_epoch_then_resume_is_exact(root, full_losses, tmp_pat
     assert sorted(resumed.losses) == list(range(6, STEPS + 1))
     for later in resumed.losses:
         assert resumed.losses[later] == pytest.approx(full_losses.losses[later], rel=1e-6, abs=1e-7), later
+
+
+def test_predict_stops_on_non_finite_outputs(root, tmp_path):
+    """R31: a checkpoint whose forecast is NaN (a diverged run) is not written as an argmax of NaN."""
+    from cam4docc.config import to_dict
+    from cam4docc.engine.config import load_experiment
+    from cam4docc.engine.predict import predict
+    from cam4docc.engine.train import adopt_built_grid
+    from cam4docc.models import build_model
+    from test_data import CAMERAS
+
+    config = adopt_built_grid(load_experiment("tiny", [
+        "model.image_size=[16, 32]", f"model.cameras={list(CAMERAS)}", "model.num_past=1", "model.num_future=2",
+        "model.voxel_factor=2", "model.depth_bins=[0.5, 8.5, 1.0]", "model.voxel_encoder_strides=[1, 1, 2, 2]"]), root)
+    state = build_model(config.model).state_dict()
+    name = next(k for k, v in state.items() if v.is_floating_point() and "occupancy" in k)
+    state[name] = torch.full_like(state[name], float("nan"))
+    checkpoint = tmp_path / "diverged.ckpt"
+    torch.save({"state_dict": {f"model.{k}": v for k, v in state.items()}, "cam4docc": {"config": to_dict(config)}},
+               checkpoint)
+    with pytest.raises(ValueError, match="diverged.ckpt: non-finite occupancy logits or flow on sequence 'scene-0000"):
+        predict(str(checkpoint), str(root), str(tmp_path / "pred"), split="train", workers=0)
+    assert not list((tmp_path / "pred").glob("*.npz"))

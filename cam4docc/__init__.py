@@ -2,8 +2,8 @@
 
 Layers (data flows one way, a lower layer never imports a higher one)::
 
-    errors, tasks, versions, geometry, config, io  ->  sources, synthetic  ->  builder  ->  data
-        ->  models  ->  instances  ->  metrics  ->  engine  ->  viz  ->  cli
+    errors, tasks, versions, arguments, geometry, config, io  ->  sources, synthetic  ->  builder
+        ->  data  ->  models  ->  instances  ->  metrics  ->  engine  ->  viz  ->  demo, cli
 
 Importing it checks that the installed torch and torchvision are a pair (``versions``).
 """

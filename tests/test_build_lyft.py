@@ -5,7 +5,7 @@ import pytest
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.runner import run_build
-from cam4docc.sources import SourceError, UnknownSourceError, open_source
+from cam4docc.sources import Source, SourceError, UnknownSourceError, open_source
 
 
 def test_lyft_world_builds_task1(tmp_path):
@@ -15,6 +15,8 @@ def test_lyft_world_builds_task1(tmp_path):
                          progress=False)
     version = next(p.name for p in (tmp_path / "lyft").iterdir() if (p / "scene.json").is_file())
     source = open_source("lyft", info.dataroot, version)
+    assert isinstance(source, Source) and not source.has_occupancy and source.resolved_options()["visibility"]
+    assert {scene.name for scene in source.scenes()} == {name for names in source.splits.values() for name in names}
     summary = run_build(source, tmp_path / "out", BuildConfig(), progress=False)
     index = io.read_index(tmp_path / "out")
     assert (index.source, index.has_fine, index.frame_interval) == ("lyft", False, pytest.approx(0.2))

@@ -181,3 +181,12 @@ def test_official_split_without_splits_file(tmp_path):
     source = NuScenesSource(root, VERSION)
     splits = {info.name: info.split for info in source.scenes()}
     assert splits == {"scene-0001": "train", "scene-0003": "val", "odd-name": None}
+
+
+def test_nuscenes_is_a_source_opened_by_name_and_takes_no_options(tiny):
+    from cam4docc.sources import Source, open_source
+
+    source = open_source("nuscenes", tiny, VERSION, occ_root=tiny / "occ")
+    assert isinstance(source, Source) and source.has_occupancy and source.resolved_options() == {}
+    with pytest.raises(SourceError, match="takes no options"):
+        open_source("nuscenes", tiny, VERSION, options={"visibility": "none"})

@@ -7,7 +7,7 @@ import dataclasses
 import importlib
 import os
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 from cam4docc.sources.records import SceneRecord
 
@@ -30,6 +30,7 @@ class SceneInfo:
     num_frames: int
 
 
+@runtime_checkable
 class Source(Protocol):
     """A dataset read through its own devkit. ``frame_interval``: seconds between key frames;
     ``has_occupancy``: nuScenes-Occupancy files were given; ``splits``: split -> sorted scene names."""

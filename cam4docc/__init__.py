@@ -3,7 +3,7 @@
 Layers (data flows one way, a lower layer never imports a higher one)::
 
     errors, tasks, versions, arguments, geometry, config, io  ->  sources, synthetic  ->  builder
-        ->  data  ->  models  ->  instances  ->  metrics  ->  engine  ->  viz  ->  demo, cli
+        ->  data  ->  models  ->  instances  ->  metrics  ->  engine  ->  viz  ->  zoo, demo, cli
 
 Importing it checks that the installed torch and torchvision are a pair (``versions``).
 """

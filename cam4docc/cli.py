@@ -21,31 +21,13 @@ from cam4docc.errors import UserError
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cam4docc.synthetic.cli", "write a synthetic world in the exact nuScenes (or Lyft) format"),
     "build": ("cam4docc.builder.cli", "build Cam4DOcc labels (GMO/GSO voxels, instances, flow) from a dataset"),
-    "train": (
-        "cam4docc.engine.train",
-        "train OCFNet on a built root (Lightning: DDP, mixed precision, checkpoints, --resume)",
-    ),
-    "predict": (
-        "cam4docc.engine.predict",
-        "forecast occupancy and flow with a trained checkpoint, in the prediction format",
-    ),
-    "eval": (
-        "cam4docc.engine.eval_cli",
-        "score forecasts against built labels: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ",
-    ),
-    "ocfnet-star": (
-        "cam4docc.instances.ocfnet_star",
-        "combine OCFNet occupancy with PowerBEV-3D flow (OCFNet*) and predict instances",
-    ),
+    "train": ("cam4docc.engine.train", "train OCFNet or a baseline (Lightning: DDP, mixed precision, --resume)"),
+    "predict": ("cam4docc.engine.predict", "forecast occupancy, flow and instances with a checkpoint"),
+    "eval": ("cam4docc.engine.eval_cli", "score forecasts: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ"),
+    "ocfnet-star": ("cam4docc.instances.ocfnet_star", "OCFNet occupancy with PowerBEV-3D flow (OCFNet*), instances"),
     "viz": ("cam4docc.viz.cli", "draw BEV / 3D pictures and GIFs of labels and forecasts"),
-    "demo": (
-        "cam4docc.demo.cli",
-        "the whole benchmark end to end on a synthetic world: build, train, predict, eval, tables, figures",
-    ),
-    "profile": (
-        "cam4docc.engine.profile",
-        "count a model preset's parameters and FLOPs (vs the paper); time a training step",
-    ),
+    "demo": ("cam4docc.demo.cli", "the whole benchmark end to end on a synthetic world, with its tables"),
+    "profile": ("cam4docc.engine.profile", "count a preset's parameters and FLOPs (vs the paper); time a step"),
 }
 
 

@@ -178,12 +178,13 @@ def test_sigkill_inside_an_epoch_then_resume_is_exact(root, full_losses, tmp_pat
 
 def test_predict_stops_on_non_finite_outputs(root, tmp_path):
     """R31: a checkpoint whose forecast is NaN (a diverged run) is not written as an argmax of NaN."""
+    from test_data import CAMERAS
+
     from cam4docc.config import to_dict
     from cam4docc.engine.config import load_experiment
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import adopt_built_grid
     from cam4docc.models import build_model
-    from test_data import CAMERAS
 
     config = adopt_built_grid(load_experiment("tiny", [
         "model.image_size=[16, 32]", f"model.cameras={list(CAMERAS)}", "model.num_past=1", "model.num_future=2",

@@ -8,7 +8,8 @@
   const DATA = JSON.parse(document.getElementById("cam4docc-data").textContent);
   const root = document.getElementById("viewer");
   const api = (window.cam4docc = {firstRender: null, renders: 0});
-  const state = {sequence: 0, forecast: 1, t: 0, flow: true, instances: false, gso: true, top: false, view: 0};
+  const state = {sequence: 0, forecast: 1, t: 0, flow: true, instances: false, gso: true, top: false, view: 0,
+                 zoom: 1};
   let playing = null;
 
   const TOP_CAMERA = {eye: {x: 0, y: 0, z: 2.2}, up: {x: 0, y: 1, z: 0}, center: {x: 0, y: 0, z: 0},
@@ -60,7 +61,7 @@
   // A marker size in pixels at which neighbouring cubes about touch in the initial view.
   function markerSize(cubes, grid, sceneWidth) {
     const extent = grid.upper[0] - grid.lower[0];
-    return Math.max(2, Math.min(14, (1.15 * sceneWidth * cubes.size * grid.voxel) / extent));
+    return Math.max(2, Math.min(40, (1.15 * state.zoom * sceneWidth * cubes.size * grid.voxel) / extent));
   }
 
   function discreteScale(colours) {
@@ -102,6 +103,7 @@
 
   function sceneLayout(seq, domain) {
     const g = seq.grid, ex = g.upper[0] - g.lower[0];
+    const zoom = state.top ? state.zoom : 1;  // an orthographic view zooms by its aspect ratio
     const axis = function (k, name) {
       return {range: [g.lower[k], g.upper[k]], title: {text: name + " (m)"}, autorange: false,
               backgroundcolor: "#ffffff", showbackground: true, gridcolor: "#dddddd"};
@@ -109,7 +111,8 @@
     return {domain: {x: domain, y: [0, 1]}, xaxis: axis(0, "x"), yaxis: axis(1, "y"),
             zaxis: Object.assign(axis(2, "z"), {nticks: 3}),
             aspectmode: "manual",
-            aspectratio: {x: 1, y: (g.upper[1] - g.lower[1]) / ex, z: (2 * (g.upper[2] - g.lower[2])) / ex},
+            aspectratio: {x: zoom, y: (zoom * (g.upper[1] - g.lower[1])) / ex,
+                          z: (2 * zoom * (g.upper[2] - g.lower[2])) / ex},
             camera: state.top ? TOP_CAMERA : SIDE_CAMERA};
   }
 
@@ -256,7 +259,7 @@
     on("instances", "change", function (e) { state.instances = e.target.checked; render(); });
     on("gso", "change", function (e) { state.gso = e.target.checked; render(); });
     on("view", "click", function (e) {
-      state.top = !state.top; state.view += 1;
+      state.top = !state.top; state.view += 1; state.zoom = 1;
       e.target.textContent = state.top ? "3D view" : "top view";
       render();
     });
@@ -268,6 +271,7 @@
     const seq = DATA.sequences[i];
     state.sequence = i;
     state.forecast = 1;
+    state.zoom = 1;
     state.t = Math.min(state.t, seq.num_frames - 1);
     const slider = document.getElementById("time");
     slider.max = seq.num_frames - 1;
@@ -294,17 +298,31 @@
     playing = setTimeout(step, 0);
   }
 
-  // Turning one 3D view turns the other the same way.
+  // Turning or zooming one 3D view does the same to the other: a perspective view turns and zooms
+  // by its camera (copied to the other), an orthographic one zooms by its aspect ratio (both views
+  // are drawn again at the new ratio). Markers grow with the zoom to stay about cube-sized.
   function syncCameras(plot) {
     let syncing = false;
     plot.on("plotly_relayout", function (event) {
-      if (syncing) return;
-      const names = Object.keys(event).filter(function (k) { return /^scene\d*\.camera$/.test(k); });
-      if (!names.length || !plot.layout.scene2) return;
-      const target = names[0] === "scene.camera" ? "scene2.camera" : "scene.camera";
+      const key = Object.keys(event).find(function (k) { return /^scene\d*\.(camera|aspectratio)$/.test(k); });
+      if (!key) return;
+      const zoom = zoomOf(event[key], key.endsWith("camera"));
+      if (zoom && Math.abs(zoom / state.zoom - 1) > (state.top ? 0.001 : 0.1)) {
+        state.zoom = zoom;
+        render();
+      }
+      if (syncing || !plot.layout.scene2 || !key.endsWith("camera")) return;
+      const target = key === "scene.camera" ? "scene2.camera" : "scene.camera";
       syncing = true;
-      Plotly.relayout(plot, {[target]: event[names[0]]}).then(function () { syncing = false; });
+      Plotly.relayout(plot, {[target]: event[key]}).then(function () { syncing = false; });
     });
+  }
+
+  function zoomOf(value, isCamera) {
+    const norm = function (v) { return Math.hypot(v.x, v.y, v.z); };
+    if (!isCamera) return value.x;  // the initial aspect ratio's x is 1
+    if (!value.eye || state.top) return null;  // orthographic views zoom by their aspect ratio
+    return norm(SIDE_CAMERA.eye) / norm(value.eye);
   }
 
   build();

@@ -254,6 +254,14 @@ def test_viewer_in_chromium(built, tmp_path):
         browser.wait_drawn(page, before + 1)  # two frames played
         page.click("#play")
         assert page.eval_on_selector("#time", "slider => Number(slider.value)") != 2, "play did not move the slider"
+        box = page.locator("#plot").bounding_box()  # zoom the left view: the right one follows
+        page.mouse.move(box["x"] + box["width"] / 4, box["y"] + box["height"] / 2)
+        before = browser.renders(page)
+        page.mouse.wheel(0, -400)
+        browser.wait_drawn(page, before)
+        ratios = page.evaluate("() => ['scene', 'scene2'].map(s => document.getElementById('plot').layout[s]"
+                               ".aspectratio.x)")
+        assert ratios[0] > 1.01 and ratios[0] == pytest.approx(ratios[1]), f"zoom not shared: {ratios}"
         legend = page.inner_text("#legend")
         assert SEQ in legend and "held" in legend and "100.0" in legend
         assert page.locator("#cameras img").count() == 6

@@ -33,8 +33,13 @@ EXAMPLE = "cam4docc predict --ckpt runs/tiny/checkpoints/last.ckpt --data built 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", help="training checkpoint (.ckpt); not with --reference")
-    parser.add_argument("--reference", choices=("static-oracle", "constant-velocity"),
+    parser.add_argument("--reference", choices=("static-oracle", "constant-velocity", "coarse-oracle"),
                         help="write a no-learning reference forecast of the ground truth instead (engine/reference.py)")
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="experiment preset or YAML whose model grid and data.block_rule --reference coarse-oracle uses",
+    )
     parser.add_argument("--task", type=int, default=1, help="task (1-4) of the --reference forecast")
     parser.add_argument("--data", required=True, help="built root (cam4docc build)")
     parser.add_argument("--out", required=True, help="folder for the prediction files")
@@ -88,14 +93,22 @@ def run(args: argparse.Namespace) -> int:
         from cam4docc.engine.reference import predict_reference
 
         try:
+            config = None
+            if args.config is not None:
+                from cam4docc.engine.config import load_experiment
+
+                overrides = [o for o in args.overrides if not o.startswith("instances.")]
+                config = load_experiment(args.config, overrides + [f"task={args.task}"])
             written = predict_reference(args.data, args.out, args.reference, args.task, split=args.split,
-                                        with_flow=not args.no_flow)
+                                        with_flow=not args.no_flow, config=config)
         except ValueError as error:
             raise UserError(str(error)) from None
         print(f"wrote {len(written)} {args.reference} predictions (task {args.task}) to {args.out}")
         return 0
     if not args.ckpt:
-        raise UserError("give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity")
+        raise UserError(
+            "give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity|coarse-oracle"
+        )
     instance_config = load_section(InstanceConfig, None, "instances", args.overrides)
     check_inputs(args)
     try:

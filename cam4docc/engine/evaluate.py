@@ -78,7 +78,8 @@ def empty_prediction(shape: tuple[int, int, int], num_frames: int, with_instance
 def _select(frames: io.SparseFrames, name: str, keep) -> io.SparseFrames:
     """The voxels of every frame whose payload ``name`` passes ``keep``, with that payload only."""
     mask = keep(frames.values[name])
-    offsets = np.concatenate([[0], np.cumsum(mask, dtype=np.int64)])[frames.offsets]
+    kept = [np.count_nonzero(mask[lo:hi]) for lo, hi in zip(frames.offsets[:-1], frames.offsets[1:])]
+    offsets = np.cumsum([0] + kept, dtype=np.int64)  # (a running sum over every voxel is slower)
     return io.SparseFrames(frames.shape, offsets, frames.index[mask], {name: frames.values[name][mask]})
 
 
@@ -108,7 +109,7 @@ def _read_forecast(pred_dir: str, sequence_id: str, like: io.SparseFrames, confi
     """(forecast SparseFrames, whether it was missing and taken as empty)."""
     path = prediction_path(pred_dir, sequence_id)
     if path.is_file():
-        return io.read_sparse_prediction(pred_dir, sequence_id), False
+        return io.read_sparse_prediction(pred_dir, sequence_id, ("instance",) if config.vpq else ()), False
     if not config.allow_missing:
         raise EvaluationError(
             f"sequence {sequence_id!r}: no prediction {path} "

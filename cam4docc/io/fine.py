@@ -143,7 +143,8 @@ def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
 
 
 # --------------------------------------------------------------------------- inverse mapping
-_OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+#: Slack (voxels) on a moved source cube's extent: the candidates are found in float32.
+_SLACK = 1e-3
 
 
 def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
@@ -156,7 +157,8 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     the position (M, int64) of that source voxel in ``flat``. Each present voxel has one source
     voxel, so no vote is needed (source voxels may be smaller than the grid's, not larger). Only
     the present voxels near a source voxel's image are tested (the 1-2 per axis that the moved
-    cube can cover), so the cost grows with N, not the grid."""
+    cube can cover), so the cost grows with N, not the grid. The arithmetic is float32: a
+    present voxel's source is computed from its own index alone, so it is claimed once."""
     transform = np.asarray(present_from_source, np.float64)
     if source.voxel_size > grid.voxel_size + 1e-9:
         raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "
@@ -172,17 +174,26 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
          - np.asarray(grid.lower)) / grid.voxel_size
     a_inv = np.linalg.inv(a)
     b_inv = a_inv @ (0.5 - b) + 0.5  # source index of present voxel p = floor(a_inv p + b_inv)
-    half = 0.5 * np.abs(a).sum(axis=1) + 1e-6  # half extent of a moved source cube along each axis
+    half = 0.5 * np.abs(a).sum(axis=1) + _SLACK  # half extent of a moved source cube along each axis
     s = _unflatten32(np.asarray(flat), source.shape)
-    lower, count = [], []
+    lower, extra = [], np.zeros(len(flat), np.uint8)  # extra: bit k set = a second candidate on axis k
     for axis in range(3):  # present candidates: centres p + 0.5 within the cube's extent
-        q = a[axis, 0] * s[0] + a[axis, 1] * s[1] + a[axis, 2] * s[2] + (b[axis] - 0.5)
-        first = np.ceil(q - half[axis])
+        low = _affine32(a[axis], b[axis] - 0.5 - half[axis], s)
+        first = np.ceil(low)
+        extra |= (low >= first + np.float32(1 - 2 * half[axis])).view(np.uint8) << axis
         lower.append(first.astype(np.int32))
-        count.append((np.floor(q + half[axis]) - first).astype(np.int8))  # extra candidates: 0 or 1
-    keys = [_accepted(grid, lower, count, offset, s, a_inv, b_inv) for offset in _OFFSETS]
+    keys = [_accepted(grid, lower, extra, offset, s, a_inv, b_inv) for offset in range(8)]
     key = np.sort(np.concatenate(keys))  # (present flat << 32) | source position: unique per present voxel
     return key >> 32, key & 0xFFFFFFFF
+
+
+def _affine32(row: np.ndarray, constant: float, s: list[np.ndarray]) -> np.ndarray:
+    """``row . s + constant`` in float32 for integer arrays ``s`` [x, y, z] (N each)."""
+    out = np.multiply(s[0], np.float32(row[0]), dtype=np.float32)
+    out += np.multiply(s[1], np.float32(row[1]), dtype=np.float32)
+    out += np.multiply(s[2], np.float32(row[2]), dtype=np.float32)
+    out += np.float32(constant)
+    return out
 
 
 def _unflatten32(flat: np.ndarray, shape: tuple[int, int, int]) -> list[np.ndarray]:
@@ -193,22 +204,21 @@ def _unflatten32(flat: np.ndarray, shape: tuple[int, int, int]) -> list[np.ndarr
     return [x, y, z]
 
 
-def _accepted(grid: VoxelGrid, lower, count, offset, s, a_inv, b_inv) -> np.ndarray:
-    """Keys (present flat << 32 | source position) of the candidates ``lower + offset`` whose
-    centre maps back into their own source voxel and that lie inside ``grid``."""
-    if any(offset):
-        which = np.flatnonzero(np.logical_and.reduce([count[axis] >= 1 for axis in range(3) if offset[axis]]))
-    else:
-        which = slice(None)
-    p = [lower[axis][which] + offset[axis] for axis in range(3)]
+def _accepted(grid: VoxelGrid, lower, extra, offset: int, s, a_inv, b_inv) -> np.ndarray:
+    """Keys (present flat << 32 | source position) of the candidates ``lower + offset`` (bit k
+    of ``offset``: one further along axis k) whose centre maps back into their own source voxel
+    and that lie inside ``grid``."""
+    which = np.flatnonzero((extra & offset) == offset) if offset else None
+    p = [lower[axis] if which is None else lower[axis][which] for axis in range(3)]
+    p = [p[axis] + 1 if offset >> axis & 1 else p[axis] for axis in range(3)]
     ok = np.ones(len(p[0]), bool)
     for axis, size in enumerate(grid.shape):
         ok &= p[axis].view(np.uint32) < size  # negative indices wrap to huge unsigned ones
     for axis in range(3):
-        back = np.floor(a_inv[axis, 0] * p[0] + a_inv[axis, 1] * p[1] + a_inv[axis, 2] * p[2] + b_inv[axis])
-        ok &= back == s[axis][which]
+        source_axis = s[axis] if which is None else s[axis][which]
+        ok &= np.floor(_affine32(a_inv[axis], b_inv[axis], p)) == source_axis
     kept = np.flatnonzero(ok)
-    position = kept if isinstance(which, slice) else which[kept]
+    position = kept if which is None else which[kept]
     _, ny, nz = grid.shape
     present = (p[0][kept] * np.int32(ny) + p[1][kept]) * np.int32(nz) + p[2][kept]  # < 2**31 voxels
     return (present.astype(np.int64) << 32) | position

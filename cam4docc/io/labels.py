@@ -60,6 +60,8 @@ FORMAT_NAME = "cam4docc-labels"
 #: 2: fine labels in shared key-frame files, moved into the present frame by inverse mapping.
 FORMAT_VERSION = 2
 
+#: OpenOccupancy class id -> task label of a fine voxel: GSO, GMO (movable), IGNORE (noise).
+_LABEL_OF_CLASS = np.where(STATIC, GSO, np.where(MOVABLE, GMO, IGNORE)).astype(np.uint8)
 
 
 class LabelFormatError(ValueError):
@@ -328,10 +330,7 @@ class SequenceLabels:
         for t in range(self.gmo.num_frames):
             gmo_index, _ = self.gmo.frame(t)
             fine_index, fine = self._require_fine(task).frame(t)
-            cls, instance = fine["cls"], fine["instance"]
-            fine_label = np.full(len(fine_index), IGNORE, np.uint8)
-            fine_label[STATIC[cls]] = GSO
-            fine_label[instance > 0] = GMO
+            fine_label = _LABEL_OF_CLASS[fine["cls"]]  # a movable class without an instance is IGNORE already
             if task == 2:
                 keep = fine_label != GSO
                 frames.append((fine_index[keep], {"label": fine_label[keep]}))

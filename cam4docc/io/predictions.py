@@ -108,21 +108,25 @@ def prediction_path(pred_dir: str | os.PathLike, sequence_id: str) -> Path:
     return Path(pred_dir) / f"{safe_name(sequence_id, 'sequence id')}.npz"
 
 
-def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> SparseFrames:
-    """A stored forecast as SparseFrames (payloads ``label``, maybe ``instance``, ``flow``)."""
+def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
+                           payloads: tuple[str, ...] | None = None) -> SparseFrames:
+    """A stored forecast as SparseFrames (payloads ``label``, maybe ``instance``, ``flow``);
+    ``payloads``: only these are read (``label`` always), None = all."""
     path = prediction_path(pred_dir, sequence_id)
     if not path.is_file():
         raise LabelFormatError(f"sequence {sequence_id!r}: no prediction file {path}")
+    members = None if payloads is None else \
+        {"shape", *(f"pred/{name}" for name in ("offsets", "first", "delta", "label", *payloads))}
     try:
-        with np.load(path) as npz:
-            arrays = {key: npz[key] for key in npz.files}
+        with np.load(path) as npz:  # a member is inflated only when read
+            arrays = {key: npz[key] for key in npz.files if members is None or key in members}
         sparse = SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()))
     except damaged_file_errors() as error:
         what = f"no array {error}" if isinstance(error, KeyError) else f"{type(error).__name__}: {error}"
         raise LabelFormatError(f"{path}: cannot read prediction: {what}") from error
     if "label" not in sparse.values:
         raise LabelFormatError(f"{path}: cannot read prediction: no array 'pred/label'")
-    bad = np.setdiff1d(np.unique(sparse.values["label"]), (GMO, GSO))
+    bad = np.setdiff1d(np.flatnonzero(np.bincount(sparse.values["label"], minlength=1)), (GMO, GSO))
     if len(bad):  # FREE is never listed, IGNORE (255) is the ground truth's alone (docs/format.md)
         raise LabelFormatError(f"{path}: labels {bad.tolist()} are not forecast classes ({GMO} GMO, {GSO} GSO)")
     if "flow" in sparse.values and not np.all(np.isfinite(sparse.values["flow"])):

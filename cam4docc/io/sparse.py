@@ -113,13 +113,17 @@ class SparseFrames:
         if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or np.any(np.diff(offsets) < 0) \
                 or offsets[-1] != len(delta):
             raise ValueError(f"{prefix}: offsets are not 0 .. {len(delta)}, increasing")
-        index = delta_decode(delta, offsets)
+        first = None
         if f"{prefix}/first" in arrays:  # (files before the first index was stored apart have it in delta)
             first = np.asarray(arrays[f"{prefix}/first"], dtype=np.int64)
             if first.shape != (len(offsets) - 1,):
                 raise ValueError(f"{prefix}/first: {first.shape} entries for {len(offsets) - 1} frames")
-            index += np.repeat(first, np.diff(offsets))
-        if len(index) and (index.min() < 0 or index.max() >= int(np.prod(shape))):
+        index = delta_decode(delta, offsets, first)
+        filled = np.diff(offsets) > 0
+        # unsigned deltas: each frame is non-decreasing, so its first and last index bound it
+        ends = np.concatenate([index[offsets[:-1][filled]], index[offsets[1:][filled] - 1]]) \
+            if delta.dtype.kind == "u" else index
+        if len(ends) and (ends.min() < 0 or ends.max() >= int(np.prod(shape))):
             raise ValueError(f"{prefix}: voxel indices outside the {tuple(shape)} grid")
         start = f"{prefix}/"
         values = {
@@ -149,10 +153,12 @@ def delta_encode(index: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return delta.astype(np.uint32)
 
 
-def delta_decode(delta: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Inverse of ``delta_encode``."""
-    delta = np.asarray(delta, dtype=np.int64)
-    index = np.cumsum(delta)
-    counts = np.diff(offsets)
-    frame_start_cumsum = np.repeat(np.concatenate([[0], index])[offsets[:-1]], counts)
-    return index - frame_start_cumsum
+def delta_decode(delta: np.ndarray, offsets: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of ``delta_encode``: int64 flat indices, one running sum per frame (plus the
+    frame's ``first`` index, int64 T, when given)."""
+    index = np.empty(len(delta), np.int64)
+    for t, (lo, hi) in enumerate(zip(offsets[:-1].tolist(), offsets[1:].tolist())):
+        np.cumsum(delta[lo:hi], dtype=np.int64, out=index[lo:hi])
+        if first is not None:
+            index[lo:hi] += first[t]
+    return index

@@ -71,20 +71,22 @@ def full_losses(root, tmp_path_factory):
     return losses
 
 
-@pytest.mark.parametrize("hook, step, every, saved", [
-    pytest.param("on_train_batch_start", 4, 1, 4, id="T4 inside an epoch"),
-    pytest.param("on_train_batch_start", 5, 2, 4, id="T4 inside an epoch, last checkpoint two steps back"),
-    pytest.param("on_validation_start", 3, 1, 3, id="T5 after the last batch, before validation"),
-    pytest.param("on_train_epoch_end", 6, 0, 6, id="T6 after validation, before the epoch ends"),
-    pytest.param("on_train_batch_start", 6, 1, 6, id="T7 after the epoch ended"),
+@pytest.mark.parametrize("hook, step, every, saved, extra", [
+    pytest.param("on_train_batch_start", 4, 1, 4, (), id="T4 inside an epoch"),
+    pytest.param("on_train_batch_start", 5, 2, 4, (), id="T4 inside an epoch, last checkpoint two steps back"),
+    pytest.param("on_validation_start", 3, 1, 3, (), id="T5 after the last batch, before validation"),
+    pytest.param("on_train_epoch_end", 6, 0, 6, (), id="T6 after validation, before the epoch ends"),
+    pytest.param("on_train_batch_start", 6, 1, 6, (), id="T7 after the epoch ended"),
+    pytest.param("on_train_batch_start", 6, 0, 6, ("trainer.limit_val_batches=0",), id="T7 without validation"),
+    pytest.param("on_train_epoch_end", 6, 0, 6, ("trainer.limit_val_batches=0",), id="T6 without validation"),
 ])
-def test_killed_and_resumed_run_has_the_same_losses(root, full_losses, tmp_path, hook, step, every, saved):
+def test_killed_and_resumed_run_has_the_same_losses(root, full_losses, tmp_path, hook, step, every, saved, extra):
     with pytest.raises(Killed):
-        _train(_config(every), root, tmp_path, callbacks=[KillAt(hook, step)])
+        _train(_config(every, *extra), root, tmp_path, callbacks=[KillAt(hook, step)])
     last = tmp_path / "checkpoints" / "last.ckpt"
     assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == saved
     resumed = StepEpochs()
-    result = _train(_config(every), root, tmp_path, resume="last", callbacks=[resumed])
+    result = _train(_config(every, *extra), root, tmp_path, resume="last", callbacks=[resumed])
     assert result["global_step"] == STEPS
     assert sorted(resumed.losses) == list(range(saved + 1, STEPS + 1))
     for later in resumed.losses:  # the same loss, logged under the same epoch

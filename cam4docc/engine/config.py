@@ -66,8 +66,8 @@ class TrainerConfig:
     # BatchNorm statistics over the whole batch of every process (torch's SyncBatchNorm, GPUs
     # only), as the reference trains: with one sample per GPU, plain BatchNorm sees one volume.
     sync_batchnorm: bool = False
-    # Checkpoints: OUT/checkpoints/last.ckpt every this many optimizer steps (0: at epoch ends
-    # only) and at every epoch end, plus the `keep` best epochs by val/total (-1: every epoch).
+    # Checkpoints: OUT/checkpoints/last.ckpt every this many optimizer steps (0: never mid-epoch)
+    # and after every epoch's last batch, plus the `keep` best epochs by val/total (-1: every epoch).
     checkpoint_every_n_steps: int = 100
     keep: int = 1
     seed: int = 0

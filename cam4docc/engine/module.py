@@ -285,6 +285,7 @@ class OccupancyDataModule(L.LightningDataModule):
         dataset = self.dataset(self.config.data.train_split, train=True)
         # the order of each epoch follows (seed, epoch); an epoch resumed mid-way skips its trained batches
         order = EpochShuffle(len(dataset), self.config.data.batch_size, self.config.trainer.seed,
+                             lambda: self.trainer.current_epoch if self.trainer else 0,
                              (lambda: batches_done(self.trainer)) if self._resumed else None)
         return make_loader(dataset, self.config.data, shuffle=True, sampler=order)
 

@@ -7,9 +7,9 @@ them). With the model, optimizer, schedule and loop state in the checkpoint, a r
 any step and resumed from its last checkpoint gives the same losses at every later step as a
 run that went through (CPU, ``trainer.deterministic``, no augmentation; docs/training.md).
 
-Retention (``checkpoint_callbacks``): ``last.ckpt`` (every ``every_n_steps`` optimizer steps
-and at every epoch end) plus the ``keep`` best epoch checkpoints by validation loss (the newest
-ones without validation).
+Retention (``checkpoint_callbacks``): ``last.ckpt`` (every ``every_n_steps`` optimizer steps and
+after every epoch's last batch) plus the ``keep`` best epoch checkpoints by validation loss (the newest ones
+without validation).
 """
 
 from __future__ import annotations
@@ -29,24 +29,22 @@ warnings.filterwarnings("ignore", message="You're resuming from a checkpoint tha
 
 
 class EpochShuffle(torch.utils.data.Sampler[int]):
-    """A random permutation of ``range(size)`` seeded by ``seed + epoch`` (Lightning calls
-    ``set_epoch`` before every epoch, also on resume). ``batches_done``: in a resumed run, how
-    many batches of the current epoch the checkpoint had trained (read by the first iteration
-    only, which skips their ``batches_done() x batch_size`` indices); None: a fresh run."""
+    """A random permutation of ``range(size)`` seeded by ``seed + epoch()``, the trainer's epoch
+    when an iteration starts (not Lightning's ``set_epoch`` count, which runs one ahead when a
+    run resumes from an epoch-end checkpoint). ``batches_done``: in a resumed run, how many
+    batches of the current epoch the checkpoint had trained (read by the first iteration only,
+    which skips their ``batches_done() x batch_size`` indices); None: a fresh run."""
 
-    def __init__(self, size: int, batch_size: int, seed: int, batches_done: Callable[[], int] | None = None):
+    def __init__(self, size: int, batch_size: int, seed: int, epoch: Callable[[], int],
+                 batches_done: Callable[[], int] | None = None):
         self.size, self.batch_size, self.seed = size, batch_size, seed
-        self.batches_done = batches_done
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+        self.epoch, self.batches_done = epoch, batches_done
 
     def __len__(self) -> int:
         return self.size  # the whole epoch: Lightning counts the batches of an epoch from it
 
     def __iter__(self) -> Iterator[int]:
-        order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch))
+        order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch()))
         skip = self.batches_done() * self.batch_size if self.batches_done else 0
         self.batches_done = None  # later iterations (the next epochs, precise BN's) start at the beginning
         yield from order[skip:].tolist()
@@ -54,11 +52,14 @@ class EpochShuffle(torch.utils.data.Sampler[int]):
 
 def batches_done(trainer: L.Trainer | None) -> int:
     """Batches of the current training epoch already trained when its iteration starts: 0 in
-    a fresh epoch, the checkpoint's count in an epoch resumed mid-way (one process only: under
-    DDP Lightning's distributed sampler re-splits the order, and the epoch restarts)."""
+    a fresh epoch, the checkpoint's count in an epoch resumed mid-way; 0 when the epoch is
+    complete (a checkpoint of its end: the next iteration is precise BN's or the next epoch's).
+    One process only: under DDP Lightning's distributed sampler re-splits the order, and the
+    epoch restarts."""
     if trainer is None or trainer.world_size > 1:
         return 0
-    return int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
+    done = int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
+    return done if done < trainer.num_training_batches else 0
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -70,21 +71,31 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             super().save_checkpoint(checkpoint, tmp, storage_options)
 
 
+class LastCheckpoint(L.pytorch.callbacks.Checkpoint):
+    """``last.ckpt``, overwritten every ``every_n_steps`` optimizer steps (0: never mid-epoch) and
+    after the last batch of every epoch. Lightning resumes exactly from a checkpoint written
+    after a batch (it runs the rest: validation, precise BN, the epoch end), but not from one
+    written at an epoch end without validation (it trains one batch too many), so none is
+    written there; and ModelCheckpoint writes its last file only when it also keeps a best one."""
+
+    def __init__(self, path: str | Path, every_n_steps: int):
+        self.path, self.every_n_steps = Path(path), every_n_steps
+
+    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        every = self.every_n_steps and trainer.global_step % self.every_n_steps == 0
+        if every or batch_idx + 1 == trainer.num_training_batches:
+            trainer.save_checkpoint(self.path)
+
+
 def checkpoint_callbacks(checkpoint_dir: str | Path, keep: int, every_n_steps: int, monitor: str | None,
-                         ) -> list[L.pytorch.callbacks.ModelCheckpoint]:
-    """``last.ckpt`` every ``every_n_steps`` steps (0: at epoch ends only) and at epoch ends, and
-    ``epochNNN.ckpt`` for the ``keep`` best epochs by ``monitor`` (lowest; None: the newest
-    epochs; -1 keeps every epoch, 0 none)."""
-    callbacks = [L.pytorch.callbacks.ModelCheckpoint(
-        dirpath=checkpoint_dir, filename="epoch{epoch:03d}", auto_insert_metric_name=False,
-        monitor=monitor, mode="min", save_top_k=keep if monitor or keep <= 0 else 1,
-        every_n_epochs=1, save_last=True, save_on_train_epoch_end=monitor is None,
-    )]
-    if every_n_steps:
-        callbacks.append(L.pytorch.callbacks.ModelCheckpoint(
-            dirpath=checkpoint_dir, save_top_k=0, save_last=True, every_n_train_steps=every_n_steps,
-        ))
-    return callbacks
+                         ) -> list[L.Callback]:
+    """``last.ckpt`` (``LastCheckpoint``) and ``epochNNN.ckpt`` for the ``keep`` best epochs by
+    ``monitor`` (lowest; None: the newest epochs; -1 keeps every epoch, 0 none)."""
+    best = L.pytorch.callbacks.ModelCheckpoint(
+        dirpath=checkpoint_dir, filename="epoch{epoch:03d}", auto_insert_metric_name=False, monitor=monitor,
+        mode="min", save_top_k=keep if monitor or keep <= 0 else 1, save_on_train_epoch_end=monitor is None)
+    return [best, LastCheckpoint(Path(checkpoint_dir) / "last.ckpt", every_n_steps)]
 
 
 def check_resume_checkpoint(path: str | Path, module: L.LightningModule, task: int) -> None:

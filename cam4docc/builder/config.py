@@ -10,12 +10,17 @@ import dataclasses
 from typing import Literal
 
 from cam4docc.config import GridConfig, SequenceConfig
+from cam4docc.geometry import VoxelGrid
 
 
 @dataclasses.dataclass
 class BuildConfig:
     """Options of ``cam4docc build``; saved as ``OUT/build_config.yaml`` beside the labels.
 
+    - ``preset``: ``paper`` (the options below) or ``reference``: task-1 voxels, instance ids
+      and flow centres exactly as the reference implementation makes them
+      (``cam4docc.builder.reference_mode``); the task-1 options below then keep their
+      defaults, and the grid's shape must be a multiple of 4 (its 0.8 m flow blocks).
     - ``grid``: the label grid in the present LIDAR_TOP frame (metres).
     - ``sequence``: Np past and Nf future key frames around the present one.
     - ``box_mode``: inflated GMO voxels are those whose centres lie inside the ``oriented`` box,
@@ -36,6 +41,7 @@ class BuildConfig:
     - ``occupancy_grid``: the grid of the nuScenes-Occupancy files, in each frame's LiDAR frame.
     """
 
+    preset: Literal["paper", "reference"] = "paper"
     grid: GridConfig = dataclasses.field(default_factory=GridConfig)
     sequence: SequenceConfig = dataclasses.field(default_factory=SequenceConfig)
     box_mode: Literal["oriented", "hull"] = "oriented"
@@ -53,10 +59,26 @@ class BuildConfig:
             raise ValueError(f"min_visibility must be a nuScenes visibility level 1..4, got {self.min_visibility}")
         if self.fine_instance_margin < 0:
             raise ValueError(f"fine_instance_margin must be >= 0 metres, got {self.fine_instance_margin}")
+        if self.preset == "reference":
+            self._check_reference_preset()
+
+    def _check_reference_preset(self) -> None:
+        """``preset=reference`` replaces the task-1 rules: an option of them set as well is a mistake."""
+        defaults = BuildConfig()
+        changed = [name for name in ("box_mode", "range_rule", "min_visibility", "flow_centre", "include_emergency")
+                   if getattr(self, name) != getattr(defaults, name)]
+        if changed:
+            raise ValueError(f"build.preset=reference follows the reference's own rules; drop build.{changed[0]} "
+                             f"(it applies to build.preset=paper only)")
+        shape = VoxelGrid.from_config(self.grid).shape
+        if any(n % 4 for n in shape):
+            raise ValueError(f"build.preset=reference: the grid's shape {shape} must be a multiple of 4 "
+                             "(the reference's flow uses 4 x 4 x 4-voxel blocks)")
 
     def label_options(self) -> dict:
         """The options that change label content, for ``index.json``."""
         return {
+            "preset": self.preset,
             "box_mode": self.box_mode,
             "range_rule": self.range_rule,
             "min_visibility": self.min_visibility,

@@ -17,6 +17,7 @@ import numpy as np
 
 from cam4docc import geometry
 from cam4docc.builder.config import BuildConfig
+from cam4docc.builder.reference_mode import reference_labels
 from cam4docc.builder.sequences import Window, sequence_id
 from cam4docc.builder.tracks import scene_tracks, window_instances
 from cam4docc.builder.voxelise import OccupancyError, assign_fine_instances, gmo_labels, load_occupancy
@@ -110,10 +111,14 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
     frames = [scene.frames[k] for k in window.frame_indices]
     present = frames[window.num_past]
     lidar_from_global = geometry.invert_transform(present.global_from_lidar)
-    instances, dropped = window_instances(context.tracks, window, lidar_from_global, config)
-    gmo, centres = gmo_labels(
-        grid, instances, window.num_past, window.num_future, config.box_mode, config.flow_centre
-    )
+    if config.preset == "reference":
+        instances, gmo, centres = reference_labels(scene, context.tracks, window, lidar_from_global, grid)
+        dropped = Counter()
+    else:
+        instances, dropped = window_instances(context.tracks, window, lidar_from_global, config)
+        gmo, centres = gmo_labels(
+            grid, instances, window.num_past, window.num_future, config.box_mode, config.flow_centre
+        )
     stats = Counter({"sequences": 1, "instances": len(instances), "voxels/gmo_inflated": len(gmo.index)})
     stats.update({f"dropped_instances/{reason}": n for reason, n in dropped.items()})
     stats.update(f"instances/{i.track.gmo_class}" for i in instances)

@@ -136,3 +136,24 @@ def test_build_workers_die_with_the_build():
     worker.start()
     worker.join(10)
     assert queue.get(timeout=5) == signal.SIGKILL
+
+
+@pytest.mark.parametrize("name", ["scene-0061", "a..b", ".hidden", "scene 0061"])
+def test_plain_names_pass(name, tmp_path):
+    from cam4docc.io.paths import safe_child, safe_name
+
+    assert safe_name(name, "scene") == name and safe_child(tmp_path, f"samples/{name}", "file") == tmp_path / "samples" / name
+
+
+@pytest.mark.parametrize("name, problem", [
+    ("../x", "'..' component"), ("a/../../x", "'..' component"), ("/etc/x", "absolute path"), ("C:x", "absolute path"),
+    ("a\\..\\x", "backslash"), ("a\0b", "NUL"), ("", "empty"), (None, "not text"),
+])
+def test_hostile_names_are_refused(name, problem, tmp_path):
+    from cam4docc.io.paths import UnsafePathError, safe_child, safe_name
+
+    for check in (lambda: safe_name(name, "scene x"), lambda: safe_child(tmp_path, name, "scene x")):
+        with pytest.raises(UnsafePathError, match=f"scene x: .*{problem}"):
+            check()
+    with pytest.raises(UnsafePathError, match="holds a '/'"):
+        safe_name("a/b", "scene x")

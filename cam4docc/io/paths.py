@@ -36,8 +36,10 @@ def safe_name(name: object, what: str) -> str:
     """``name`` when it is one plain path component (a scene name, split, sequence id); else
     UnsafePathError naming ``what`` (the record it came from)."""
     problem = _problem(name)
-    if problem is None and (name in (".",) or "/" in name):
-        problem = "is not a plain file name (it holds a '/')" if "/" in name else "is '.'"
+    if problem is None and "/" in name:
+        problem = "holds a '/'"
+    elif problem is None and name == ".":
+        problem = "is '.'"
     if problem:
         raise UnsafePathError(f"{what}: {name!r} {problem}; a name from the data must be a plain file name")
     return name

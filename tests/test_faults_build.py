@@ -142,7 +142,8 @@ def test_build_workers_die_with_the_build():
 def test_plain_names_pass(name, tmp_path):
     from cam4docc.io.paths import safe_child, safe_name
 
-    assert safe_name(name, "scene") == name and safe_child(tmp_path, f"samples/{name}", "file") == tmp_path / "samples" / name
+    assert safe_name(name, "scene") == name
+    assert safe_child(tmp_path, f"samples/{name}", "file") == tmp_path / "samples" / name
 
 
 @pytest.mark.parametrize("name, problem", [

@@ -80,7 +80,6 @@ MALFORMED = {  # case -> (which file, edit its arrays, what the error must say)
     "R9 labels shorter than their index": ("gt", lambda a: a.update({"gmo/instance": a["gmo/instance"][:-1]}),
                                            "values for"),
     "R10 255 in a prediction": ("pred", lambda a: a["pred/label"].__setitem__(0, 255), r"labels \[255\]"),
-    "R11 NaN flow in a prediction": ("pred", lambda a: a["pred/flow"].__setitem__(0, np.nan), "non-finite flow"),
 }
 
 
@@ -91,6 +90,14 @@ def test_malformed_arrays_are_one_line_naming_the_file(built, oracle, tmp_path, 
     path = data / "val" / f"{VAL}.npz" if which == "gt" else pred / f"{VAL}.npz"
     _rewrite(path, edit)
     one_line_error(capsys, _eval(data, pred), rf"{path.name}.*{pattern}")
+
+
+def test_nan_flow_in_a_prediction_is_refused_by_its_readers(oracle, tmp_path):
+    """R11: every reader of the flow refuses it (eval, which scores no flow, does not read it)."""
+    pred = copy(oracle, tmp_path / "pred")
+    _rewrite(pred / f"{VAL}.npz", lambda a: a["pred/flow"].__setitem__(0, np.nan))
+    with pytest.raises(io.LabelFormatError, match=rf"{VAL}\.npz: 1 voxels with a non-finite flow"):
+        io.read_sparse_prediction(pred, VAL)
 
 
 @pytest.mark.parametrize("edit, pattern", [

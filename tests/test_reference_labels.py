@@ -22,11 +22,14 @@ from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.reference_mode import (
     block_centres, block_instances, box_index_range, fill_boxes, reference_labels, refine_poses,
 )
+from cam4docc.builder.runner import run_build
 from cam4docc.builder.sequences import Window
 from cam4docc.builder.tracks import scene_tracks
 from cam4docc.config import GridConfig
 from cam4docc.geometry import VoxelGrid, box_corners
+from cam4docc.sources.nuscenes import NuScenesSource
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
+from cam4docc.synthetic import generate
 
 GRID = VoxelGrid((-8.0, -8.0, -2.0), (8.0, 8.0, 2.0), 0.2)  # 80 x 80 x 20
 CAR = (1.8, 4.2, 1.4)
@@ -145,6 +148,20 @@ def test_reference_preset_refuses_the_paper_options_and_grids_off_its_blocks():
         BuildConfig(preset="reference", grid=GridConfig((-8.0, -8.0, -1.0), (8.0, 8.0, 1.0), 0.2))
 
 
+def test_reference_preset_builds_every_task_on_the_synthetic_world(mini_world, tmp_path):
+    source = NuScenesSource(mini_world.dataroot, mini_world.version, mini_world.occupancy_root)
+    summary = run_build(source, tmp_path, BuildConfig(preset="reference"), progress=False)
+    assert summary["sequences_written"] == 4 and summary["instances"] > 0
+    assert io.read_index(tmp_path).options["preset"] == "reference"
+    for sequence_id in io.list_sequences(tmp_path):
+        labels, meta = io.SequenceLabels(tmp_path, sequence_id), io.read_meta(tmp_path, sequence_id)
+        ids = {i.id for i in meta.instances}
+        assert ids == set(range(1, len(ids) + 1)) and all(i.last_t == 4 for i in meta.instances)
+        assert set(labels.gmo.values["instance"].tolist()) <= ids
+        assert set(labels.fine.values["instance"].tolist()) - {0} <= ids
+        assert all(np.isfinite(flow).all() for _, flow in labels.flow(1))
+
+
 # --------------------------------------------------------------------------- against the reference's own code
 SEQUENCES = ["scene-0001_0002", "scene-0002_0004", "scene-0003_0005", "scene-0004_0002", "scene-0004_0003",
              "scene-0004_0005"]
@@ -183,12 +200,9 @@ def test_reference_preset_reproduces_the_reference_on_six_sequences(tmp_path):
     mirror, harness = _harness()
     work = Path(os.environ.get("CAM4DOCC_REF_WORK") or tmp_path)
     world, ref_out, built = work / "world", work / "refout", tmp_path / "built"
-    run = [sys.executable, "-m", "cam4docc"]
     if not (world / "v1.0-mini").is_dir():  # the demo's world: 4 scenes x 10 key frames, seed 0
-        subprocess.run(run + ["synth", "--out", str(world), "--preset", "mini", "--scenes", "4", "--frames", "10",
-                              "--seed", "0", "--image-size", "90", "160"], check=True, capture_output=True)
-    subprocess.run(run + ["build", "--dataroot", str(world), "--version", "v1.0-mini", "--out", str(built),
-                          "--no-progress", "build.preset=reference"], check=True, capture_output=True)
+        generate(world, "mini", seed=0, num_scenes=4, frames_per_scene=10, image_size=(90, 160), progress=False)
+    run_build(NuScenesSource(world, "v1.0-mini"), built, BuildConfig(preset="reference"), progress=False)
     subprocess.run([sys.executable, str(harness / "ref_labels.py"), "--ref-mirror", mirror, "--dataroot", str(world),
                     "--version", "v1.0-mini", "--out", str(ref_out), "--resume", *SEQUENCES], check=True)
     result = subprocess.run([sys.executable, str(harness / "compare.py"), "--ref-out", str(ref_out), "--built",
@@ -198,6 +212,9 @@ def test_reference_preset_reproduces_the_reference_on_six_sequences(tmp_path):
     rows = json.loads((tmp_path / "compare.json").read_text())["rows"]
     assert len(rows) == 6 * 5
     assert min(r["iou"] for r in rows) >= 0.99 and min(r["same_token"] for r in rows) >= 0.99
+    for sequence_id in SEQUENCES:  # the reference's own ids, not only the same grouping
+        reference_ids = json.loads((ref_out / f"{sequence_id}.json").read_text())["instance_map"]
+        assert {i.instance_token: i.id for i in io.read_meta(built, sequence_id).instances} == reference_ids
 
     grid, totals = io.read_index(built).grid, np.zeros(4, np.int64)
     for sequence_id in SEQUENCES:

@@ -8,7 +8,9 @@ voxel or two per step and perturbs a fifth of the fine voxels. Timed:
 - ``metric``: ``OccupancyIoU.update`` per task and ``VPQ.update`` on in-memory SparseFrames;
 - ``end-to-end``: ``cam4docc.engine.evaluate.evaluate`` over a written root (file decoding, the
   fine voxels moved from their key frames into the present frame, task label assembly and
-  metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes).
+  metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes);
+- ``read_task4_labels``: ``SequenceLabels(...).sparse_labels(4)`` from files alone, what a
+  training sample of a fine task reads.
 
 The last line is the headline: the CPU time of the four tasks' IoU + task-1 VPQ for one sequence.
 """
@@ -29,7 +31,7 @@ from common import make_parser, report  # noqa: E402
 from cam4docc import io  # noqa: E402
 from cam4docc.engine.evaluate import EvalConfig, evaluate  # noqa: E402
 from cam4docc.geometry import VoxelGrid, make_transform, yaw_to_matrix  # noqa: E402
-from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks, frame_path, write_frame  # noqa: E402
+from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks, clear_frame_cache, frame_path, write_frame  # noqa: E402
 from cam4docc.io.labels import OCC_STATIC  # noqa: E402
 from cam4docc.io.sparse import SparseFrames  # noqa: E402
 from cam4docc.metrics import VPQ, OccupancyIoU  # noqa: E402
@@ -134,6 +136,12 @@ def write_files(folder: Path, data) -> tuple[Path, dict[int, Path]]:
     return root, pred_dirs
 
 
+def _read_task4_labels(root: Path, sequence_id: str) -> None:
+    """Read one sequence's task-4 labels with no key frame cached (as a training sample does)."""
+    clear_frame_cache()
+    io.SequenceLabels(root, sequence_id).sparse_labels(4)
+
+
 def _cpu_seconds() -> float:
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
@@ -187,6 +195,8 @@ def main() -> None:
             wall, cpu = time_call(lambda: evaluate(root, pred_dirs[task], config), 1)
             name = f"end_to_end_task{task}{'_vpq' if vpq else ''}{f'_workers{workers}' if workers > 1 else ''}"
             figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(data), cpu / len(data)
+        reads = [time_call(lambda: _read_task4_labels(root, f"seq{k}"), 1) for k in range(len(data))]
+        figures["read_task4_labels_wall_ms"], figures["read_task4_labels_cpu_ms"] = np.mean(reads, axis=0).tolist()
     figures["workers2_speed_up_wall"] = (
         figures["end_to_end_task4_wall_ms"] / figures["end_to_end_task4_workers2_wall_ms"]
     )

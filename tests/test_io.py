@@ -49,6 +49,12 @@ def test_delta_codec_round_trip():
     offsets = np.array([0, 3, 3, 5])
     index = np.array([4, 9, 10, 0, 7])
     np.testing.assert_array_equal(delta_decode(delta_encode(index, offsets), offsets), index)
+    frames = SparseFrames((2, 2, 3), offsets, index, {"label": np.ones(5, np.uint8)})
+    arrays = frames.encode("x")
+    np.testing.assert_array_equal(SparseFrames.decode(arrays, "x", (2, 2, 3)).index, index)
+    arrays["x/first"] = arrays["x/first"] + np.array([0, 0, 5])  # the last frame ends at 12 of 12 voxels
+    with pytest.raises(ValueError, match="outside the"):
+        SparseFrames.decode(arrays, "x", (2, 2, 3))
 
 
 def test_labels_round_trip_bit_exact_and_task_merge(tmp_path):
@@ -112,6 +118,10 @@ def test_prediction_round_trip(tmp_path):
     np.testing.assert_array_equal(back["instances"], instances)
     for t, (flat, vectors) in enumerate(back["flow"]):
         np.testing.assert_array_equal(vectors, flow[t].reshape(3, -1)[:, flat].T)
+    labels_only = io.read_sparse_prediction(tmp_path, "seq", payloads=())  # what eval without VPQ reads
+    assert sorted(labels_only.values) == ["label"]
+    np.testing.assert_array_equal(labels_only.to_dense("label"), occupancy)
+    assert sorted(io.read_sparse_prediction(tmp_path, "seq", ("instance",)).values) == ["instance", "label"]
     with pytest.raises(ValueError, match="ignore"):
         io.write_prediction(tmp_path, "bad", np.full((3, 20, 20, 10), 255, np.uint8))
     with pytest.raises(ValueError, match="shape"):

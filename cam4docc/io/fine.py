@@ -126,6 +126,11 @@ def read_frame(path: str | os.PathLike) -> FineFrame:
     return _read_frame(str(path), status.st_mtime_ns, status.st_size)
 
 
+def clear_frame_cache() -> None:
+    """Forget the key frames ``read_frame`` keeps (to time or test a read from the files)."""
+    _read_frame.cache_clear()
+
+
 @functools.lru_cache(maxsize=12)
 def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
     """``read_frame`` of one version of a file (its modification time and size)."""

@@ -123,8 +123,9 @@ def block_instances(grid: geometry.VoxelGrid, flat: np.ndarray, ids: np.ndarray)
     them a distinct value of the same count, and smaller than any id)."""
     coarse = grid.coarsen(FLOW_BLOCK)
     block = coarse.flatten(grid.unflatten(flat) // FLOW_BLOCK)
-    key, counts = np.unique(block * (int(ids.max(initial=0)) + 1) + ids, return_counts=True)
-    pair_block, pair_id = np.divmod(key, int(ids.max(initial=0)) + 1)
+    stride = int(ids.max(initial=0)) + 1
+    key, counts = np.unique(block * stride + ids, return_counts=True)
+    pair_block, pair_id = np.divmod(key, stride)
     # per block: the largest count first, then the smaller id
     order = np.lexsort((pair_id, -counts, pair_block))
     pair_block, pair_id, counts = pair_block[order], pair_id[order], counts[order]
@@ -165,20 +166,23 @@ def reference_labels(
     frames that draw them), ``SparseFrames`` of t = 0..Nf (payload ``instance`` uint16) and
     ``centres`` float32 (Np + Nf + 1) x (K + 1) x 3 metres (``block_centres``; row 0 unused)."""
     instances = reference_tracks(scene, tracks, window)
-    rotation = present_from_global[:3, :3]
+    present_rotation = present_from_global[:3, :3]
     boxes = {}
     for instance in instances:
         for t, (centre, box_rotation) in refine_poses(instance.poses, window.num_future).items():
             boxes.setdefault(instance.id, {})[t] = PresentBox(
-                geometry.transform_points(present_from_global, centre[None])[0], rotation @ box_rotation, instance.size)
+                geometry.transform_points(present_from_global, centre[None])[0], present_rotation @ box_rotation,
+                instance.size)
     centres = np.full((window.num_past + window.num_future + 1, len(instances) + 1, 3), np.nan, np.float32)
     drawn_at_past, frames, labelled = set(), [], {}
     for t in range(-window.num_past, window.num_future + 1):
         ranges = []
         for instance in instances:
             box = boxes[instance.id].get(t)
-            span = box and box_index_range(grid, geometry.box_corners(box.centre, box.size, box.rotation))
-            if span is None or (t > 0 and instance.id not in drawn_at_past):
+            if box is None or (t > 0 and instance.id not in drawn_at_past):
+                continue
+            span = box_index_range(grid, geometry.box_corners(box.centre, box.size, box.rotation))
+            if span is None:
                 continue
             if t <= 0:
                 drawn_at_past.add(instance.id)

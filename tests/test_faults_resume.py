@@ -200,3 +200,19 @@ def test_predict_stops_on_non_finite_outputs(root, tmp_path):
     with pytest.raises(ValueError, match="diverged.ckpt: non-finite occupancy logits or flow on sequence 'scene-0000"):
         predict(str(checkpoint), str(root), str(tmp_path / "pred"), split="train", workers=0)
     assert not list((tmp_path / "pred").glob("*.npz"))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_with_augmentation_is_exact(root, full_losses, tmp_path, workers):
+    """T10: random crops and scales (data.augment), in the main process or in loader workers."""
+    augmented = (f"data.workers={workers}", "data.augment=true")
+    full = StepEpochs()
+    _train(_config(1, *augmented), root, tmp_path / "full", callbacks=[full])
+    assert full.losses[STEPS] != pytest.approx(full_losses.losses[STEPS], rel=1e-4)  # the crops change the losses
+    with pytest.raises(Killed):
+        _train(_config(1, *augmented), root, tmp_path / "run", callbacks=[KillAt("on_train_batch_start", 4)])
+    resumed = StepEpochs()
+    _train(_config(1, *augmented), root, tmp_path / "run", resume="last", callbacks=[resumed])
+    assert sorted(resumed.losses) == list(range(5, STEPS + 1))
+    for later in resumed.losses:
+        assert resumed.losses[later] == pytest.approx(full.losses[later], rel=1e-6, abs=1e-7), later

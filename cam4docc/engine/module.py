@@ -280,9 +280,9 @@ class OccupancyDataModule(L.LightningDataModule):
         return bool(io.list_sequences(self.root, split)) if (self.root / split).is_dir() else False
 
     def train_dataloader(self):
-        from cam4docc.engine.resume import EpochShuffle, batches_done
+        from cam4docc.engine.resume import EpochShuffle, SeededItems, batches_done
 
-        dataset = self.dataset(self.config.data.train_split, train=True)
+        dataset = SeededItems(self.dataset(self.config.data.train_split, train=True), self.config.trainer.seed)
         # the order of each epoch follows (seed, epoch); an epoch resumed mid-way skips its trained batches
         order = EpochShuffle(len(dataset), self.config.data.batch_size, self.config.trainer.seed,
                              lambda: self.trainer.current_epoch if self.trainer else 0,

@@ -5,7 +5,8 @@ Exact resume: every epoch's training order is a function of (seed, epoch) alone
 that checkpoint had already trained on (Lightning restores its loop counters; the sampler reads
 them). With the model, optimizer, schedule and loop state in the checkpoint, a run killed at
 any step and resumed from its last checkpoint gives the same losses at every later step as a
-run that went through (CPU, ``trainer.deterministic``, no augmentation; docs/training.md).
+run that went through (CPU, ``trainer.deterministic``; docs/training.md): each item's augmentation
+is drawn from a generator seeded by (seed, epoch, item) (``SeededItems``).
 
 Retention (``checkpoint_callbacks``): ``last.ckpt`` (every ``every_n_steps`` optimizer steps and
 after every epoch's last batch) plus the ``keep`` best epoch checkpoints by validation loss (the newest ones
@@ -19,6 +20,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
@@ -44,10 +46,29 @@ class EpochShuffle(torch.utils.data.Sampler[int]):
         return self.size  # the whole epoch: Lightning counts the batches of an epoch from it
 
     def __iter__(self) -> Iterator[int]:
-        order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch()))
+        epoch = self.epoch()
+        order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + epoch))
         skip = self.batches_done() * self.batch_size if self.batches_done else 0
         self.batches_done = None  # later iterations (the next epochs, precise BN's) start at the beginning
-        yield from order[skip:].tolist()
+        yield from (epoch * self.size + order[skip:]).tolist()  # the epoch travels with the index: SeededItems
+
+
+class SeededItems(torch.utils.data.Dataset):
+    """``dataset`` read through ``EpochShuffle``'s indices ``epoch x size + i``: item i, drawn with
+    torch's generator seeded by (seed, epoch, i), so that its augmentation is a function of those
+    alone, in any worker process and after any resume (the caller's generator is left as it was)."""
+
+    def __init__(self, dataset: torch.utils.data.Dataset, seed: int):
+        self.dataset, self.seed = dataset, seed
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, item: int) -> Any:
+        epoch, index = divmod(int(item), len(self.dataset))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(np.random.SeedSequence([self.seed, epoch, index]).generate_state(1)[0]))
+            return self.dataset[index]
 
 
 def batches_done(trainer: L.Trainer | None) -> int:

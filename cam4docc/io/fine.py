@@ -177,7 +177,7 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     a = transform[:3, :3] * scale
     b = (transform[:3, :3] @ (np.asarray(source.lower) + 0.5 * source.voxel_size) + transform[:3, 3]
          - np.asarray(grid.lower)) / grid.voxel_size
-    a_inv = np.linalg.inv(a)
+    a_inv = _inverse3(a)
     b_inv = a_inv @ (0.5 - b) + 0.5  # source index of present voxel p = floor(a_inv p + b_inv)
     half = 0.5 * np.abs(a).sum(axis=1) + _SLACK  # half extent of a moved source cube along each axis
     s = _unflatten32(np.asarray(flat), source.shape)
@@ -190,6 +190,17 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     keys = [_accepted(grid, lower, extra, offset, s, a_inv, b_inv) for offset in range(8)]
     key = np.sort(np.concatenate(keys))  # (present flat << 32) | source position: unique per present voxel
     return key >> 32, key & 0xFFFFFFFF
+
+
+def _inverse3(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of a 3 x 3 matrix by its cofactors (``np.linalg.inv`` wakes LAPACK's threads:
+    milliseconds of CPU on a busy machine); ValueError when it is singular."""
+    r0, r1, r2 = matrix
+    cofactors = np.stack([np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)], axis=1)
+    determinant = float(r0 @ cofactors[:, 0])
+    if abs(determinant) < 1e-12:
+        raise ValueError("resample_to_present: the transform's rotation is singular")
+    return cofactors / determinant
 
 
 def _affine32(row: np.ndarray, constant: float, s: list[np.ndarray]) -> np.ndarray:

@@ -20,7 +20,12 @@ import torch
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.reference_mode import (
-    block_centres, block_instances, box_index_range, fill_boxes, reference_labels, refine_poses,
+    block_centres,
+    block_instances,
+    box_index_range,
+    fill_boxes,
+    reference_labels,
+    refine_poses,
 )
 from cam4docc.builder.runner import run_build
 from cam4docc.builder.sequences import Window

@@ -1,4 +1,4 @@
-"""House style the code is held to: no package function is over 80 lines."""
+"""House style the code is held to: no package function over 80 lines, and ruff finds nothing."""
 
 import ast
 from pathlib import Path
@@ -21,3 +21,13 @@ def long_functions(max_lines: int = MAX_LINES) -> list[str]:
 
 def test_no_function_is_over_80_lines():
     assert long_functions() == []
+
+
+def test_ruff_finds_nothing():
+    """The linter of .ci/run (pyproject's [tool.ruff]: line length 120, E F W I B)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "ruff", "check", "--output-format", "concise", "."],
+                          cwd=PACKAGE.parent, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-1000:]

@@ -78,6 +78,8 @@ def empty_prediction(shape: tuple[int, int, int], num_frames: int, with_instance
 def _select(frames: io.SparseFrames, name: str, keep) -> io.SparseFrames:
     """The voxels of every frame whose payload ``name`` passes ``keep``, with that payload only."""
     mask = keep(frames.values[name])
+    if mask.all():  # (every predicted voxel of task 1 has an instance: no copy)
+        return io.SparseFrames(frames.shape, frames.offsets, frames.index, {name: frames.values[name]})
     kept = [np.count_nonzero(mask[lo:hi]) for lo, hi in zip(frames.offsets[:-1], frames.offsets[1:])]
     offsets = np.cumsum([0] + kept, dtype=np.int64)  # (a running sum over every voxel is slower)
     return io.SparseFrames(frames.shape, offsets, frames.index[mask], {name: frames.values[name][mask]})

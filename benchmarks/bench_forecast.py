@@ -18,10 +18,9 @@ A smoke run: ``--scenes 3 --frames 7 --steps 4 --evals 1 --methods static-world`
 
 The world of the defaults (40 scenes: 128 train / 32 val sequences) takes about 3 min to
 synthesise and build on 2 cores (``--reuse-world`` keeps the one an earlier run with the same
-world flags left in ``--out``). A default run takes 35-50 min on 2 idle cores, estimated from the measured
-costs of its parts (docs/training.md, "Learning benchmark and model zoo": 1200 steps of each
-method, about 26 min; 12 scored points of 32 val forecasts, 8-20 min; the world and the
-ceiling, about 5 min); the JSON records the wall and CPU minutes each run took.
+world flags left in ``--out``). A default run takes about 40 min on 2 cores, from the measured
+parts of the zoo's run (500 steps, 2 points: 18.1 min; docs/training.md, "Learning benchmark and
+model zoo"); the JSON records the wall and CPU minutes each run took.
 """
 
 from __future__ import annotations
@@ -204,6 +203,16 @@ def learning_curve(method: Method, run: dict[str, Any], run_dir: Path, built: Pa
     return points
 
 
+def portable_command(argv: list[str]) -> str:
+    """The command line as the provenance records it: absolute paths of this machine reduced to
+    their last part (``--out /tmp/x/bf`` -> ``--out bf``), so no machine's folders are shipped."""
+    def portable(token: str) -> str:
+        key, sep, value = token.partition("=") if "=" in token and not token.startswith("-") else ("", "", token)
+        return f"{key}{sep}{Path(value).name}" if Path(value).is_absolute() else token
+
+    return " ".join(["python", "benchmarks/bench_forecast.py", *(portable(t) for t in argv)])
+
+
 def save_to_zoo(method: Method, run: dict[str, Any], world: dict[str, Any], zoo_dir: str | None) -> str:
     """The run's last checkpoint -> a zoo entry with its provenance; returns the weights path."""
     from cam4docc import zoo
@@ -213,7 +222,7 @@ def save_to_zoo(method: Method, run: dict[str, Any], world: dict[str, Any], zoo_
     config, state, _ = load_checkpoint(run["checkpoint"])
     model = build_model(config.model)
     model.load_state_dict(state)
-    provenance = {"command": " ".join(["python", "benchmarks/bench_forecast.py", *sys.argv[1:]]),
+    provenance = {"command": portable_command(sys.argv[1:]),
                   "world": {k: world[k] for k in ("preset", "seed", "scenes", "frames_per_scene", "image_size",
                                                    "train", "val")},
                   "steps": run["global_step"], "minutes": round(run["elapsed_s"] / 60, 2), "flow": method.flow,

@@ -64,3 +64,10 @@ def test_step_checkpoints_save_at_the_curve_steps_and_time_the_end(bench, tmp_pa
     callback.on_train_end(trainer, None)
     assert trainer.saved == ["step000002.ckpt", "step000004.ckpt"] and set(callback.seconds) == {2, 4}
     assert callback.last[0] == 5 and callback.last[1] >= callback.seconds[4]
+
+
+def test_the_provenance_command_ships_no_folder_of_this_machine(bench):
+    command = bench.portable_command(["--save-zoo", "--out", "/tmp/x/bf", "--json", "/tmp/x/z.json", "--steps", "5",
+                                      "data.dataroot=/data/sets/world", "ocfnet-dagger:optim.lr=2e-3"])
+    assert command == ("python benchmarks/bench_forecast.py --save-zoo --out bf --json z.json --steps 5 "
+                       "data.dataroot=world ocfnet-dagger:optim.lr=2e-3")

@@ -52,9 +52,10 @@ def test_zoo_rows_are_scored_beside_and_a_run_that_trains_nothing_says_so(tiny_z
     result = record["results"]["OpenOccupancy-C (static world) (zoo)"]["1"]
     assert result["motion_gain"]["GMO"] in (1.0, None)  # its future is its present
     assert record["threads"]["threads"] in (1, record["threads"]["cores"])
-    assert "grid" in record["not_run"]["static world, full grid (zoo)"]  # named, not a crash
+    assert "grid" in record["zoo"]["static world, full grid (zoo)"]["error"]  # named, not a crash
     report = (out / "report.md").read_text()
     assert "## Model zoo rows" in report and "| static-world_task1 |" in report and "--seed 7" in report
+    assert "- static world, full grid (zoo): not forecast here: ValueError" in report
     assert next(iter(record["figures"].values()))["forecaster"] == "OpenOccupancy-C (static world) (zoo)"
 
 

@@ -62,8 +62,7 @@ def zoo_forecasts(config: DemoConfig, built: Path, out: Path, has_fine: bool, cl
             predicted = predict(str(checkpoint), str(built), str(folder), split="val", workers=0, with_flow=flow,
                                 device="cuda" if torch.cuda.is_available() else "cpu")
         except (ValueError, UserError) as error:  # a zoo grid other than the demo's (--grid-half-width), a stale entry
-            record.zoo[row]["error"] = f"{type(error).__name__}: {error}"
-            record.not_run[row] = record.zoo[row]["error"]
+            record.zoo[row]["error"] = f"{type(error).__name__}: {error}"  # the report's zoo section says it
             clock.say(f"  {row}: not run: {error}")
             continue
         record.zoo[row]["predict_s_per_sequence"] = round(predicted["seconds_per_sequence"], 3)
@@ -89,6 +88,7 @@ def zoo_section(config: DemoConfig, record: DemoRecord, tables: str) -> list[str
     for row, info in record.zoo.items():
         lines.append(f"| {row} | {info['entry']} | {info['task']} | {info['steps']} | {info['minutes']} | "
                      f"{info['world_seed']} ({info['world_scenes']}) | {str(info['commit'])[:12]} |")
+    lines += [f"- {row}: not forecast here: {info['error']}" for row, info in record.zoo.items() if "error" in info]
     commands = sorted({str(info["command"]) for info in record.zoo.values()})
     lines += ["", "Trained by: " + "; ".join(f"`{command}`" for command in commands) + "."]
     seen = [row for row, info in record.zoo.items() if info["world_seed"] == config.seed]

@@ -1,20 +1,18 @@
 """Label logic of the builder on hand-made records: boxes, gaps, validity, ids, flow, fine labels."""
 
-import dataclasses
 
 import numpy as np
-import pytest
 
-from cam4docc.tasks import TASKS
 from cam4docc import geometry, io
 from cam4docc.builder.assemble import SceneContext, build_sequence
 from cam4docc.builder.config import BuildConfig
-from cam4docc.builder.tracks import DROP_FUTURE, DROP_RANGE, DROP_VISIBILITY, scene_tracks, window_instances
 from cam4docc.builder.sequences import Window, scene_windows
+from cam4docc.builder.tracks import DROP_FUTURE, DROP_RANGE, DROP_VISIBILITY, scene_tracks, window_instances
 from cam4docc.builder.voxelise import assign_fine_instances, pool_voxels, voxelise_boxes
 from cam4docc.config import GridConfig, SequenceConfig
 from cam4docc.io.fine import frame_path, write_frame
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
+from cam4docc.tasks import TASKS
 
 SMALL = GridConfig(lower=(-4.0, -4.0, -1.0), upper=(4.0, 4.0, 1.0), voxel_size=0.2)  # 40 x 40 x 10
 GRID = geometry.VoxelGrid.from_config(SMALL)
@@ -29,11 +27,20 @@ def scene(boxes_per_frame, ego=None, timestamps=None, occupancy=None):
     """A scene whose frame k has boxes ``boxes_per_frame[k]``, ego pose ``ego[k]`` (4 x 4)."""
     frames = []
     for k, boxes in enumerate(boxes_per_frame):
-        frames.append(KeyFrameRecord(
-            sample_token=f"s{k}", index=k, timestamp=(timestamps or [500_000 * i for i in range(len(boxes_per_frame))])[k],
-            lidar_token=f"l{k}", lidar_path=f"samples/LIDAR_TOP/{k}.bin",
-            global_from_ego=np.eye(4) if ego is None else ego[k], ego_from_lidar=np.eye(4), cameras=(),
-            boxes=tuple(boxes), occupancy_path=None if occupancy is None else occupancy[k]))
+        frames.append(
+            KeyFrameRecord(
+                sample_token=f"s{k}",
+                index=k,
+                timestamp=(timestamps or [500_000 * i for i in range(len(boxes_per_frame))])[k],
+                lidar_token=f"l{k}",
+                lidar_path=f"samples/LIDAR_TOP/{k}.bin",
+                global_from_ego=np.eye(4) if ego is None else ego[k],
+                ego_from_lidar=np.eye(4),
+                cameras=(),
+                boxes=tuple(boxes),
+                occupancy_path=None if occupancy is None else occupancy[k],
+            )
+        )
     return SceneRecord("scene-token", "scene-0001", "train", tuple(frames))
 
 
@@ -108,7 +115,9 @@ def test_annotation_gap_filled_at_constant_velocity_and_shorter_arc():
     gap = track.boxes[3]
     fraction = (1_400_000 - 500_000) / (2_000_000 - 500_000)
     np.testing.assert_allclose(gap.centre, [2.0 * fraction, 1.0 * fraction, 0.0])
-    np.testing.assert_allclose(geometry.matrix_to_yaw(gap.rotation), geometry.wrap_angle(yaw0 + fraction * np.deg2rad(20)))
+    np.testing.assert_allclose(
+        geometry.matrix_to_yaw(gap.rotation), geometry.wrap_angle(yaw0 + fraction * np.deg2rad(20))
+    )
     assert gap.interpolated and gap.visibility is None and not track.boxes[4].interpolated
 
 
@@ -177,8 +186,15 @@ def test_empty_scene_gives_empty_labels(tmp_path):
 
 def test_voxelise_boxes_matches_dense_reference():
     rng = np.random.default_rng(0)
-    boxes = [(i + 1, rng.uniform(-3, 3, 3) * [1, 1, 0.2], rng.uniform(0.3, 2.5, 3), geometry.yaw_to_matrix(rng.uniform(-3, 3)))
-             for i in range(6)]
+    boxes = [
+        (
+            i + 1,
+            rng.uniform(-3, 3, 3) * [1, 1, 0.2],
+            rng.uniform(0.3, 2.5, 3),
+            geometry.yaw_to_matrix(rng.uniform(-3, 3)),
+        )
+        for i in range(6)
+    ]
     flat, ids = voxelise_boxes(GRID, boxes)
     centres = GRID.flat_to_centre(np.arange(GRID.num_voxels))
     expected = np.zeros(GRID.num_voxels, np.int64)
@@ -227,7 +243,8 @@ def test_four_task_merges_on_built_fine_labels(tmp_path):
     for t in range(5):
         # the present frame at key frame 2 is at x = 0.4; the global box centre sits at -0.4 in it
         car = GRID.point_to_index(np.array([[-0.4, 0.0, 0.0]]))[0]
-        at = lambda task, ijk: labels[task][t][tuple(ijk)]
+        def at(task, ijk):
+            return labels[task][t][tuple(ijk)]
         for task in (2, 4):
             assert at(task, [19, 19, 4]) == io.GMO and at(task, [20, 20, 5]) == io.GMO
             assert at(task, [35, 35, 4]) == io.IGNORE  # car voxel of no valid instance

@@ -77,7 +77,12 @@ def test_voxel_encoder_predictor_decoder_head_shapes():
     assert [tuple(s.shape) for s in scales] == [(2, 6, 16, 12, 5), (2, 12, 8, 6, 3), (2, 12, 4, 3, 2), (2, 24, 2, 2, 1)]
     predictor = ResidualPredictor((6, 12, 12, 24), (10, 20, 20, 40), (2, 1, 2), (3, 3, 1))
     future = predictor(scales)
-    assert [tuple(f.shape) for f in future] == [(2, 10, 16, 12, 5), (2, 20, 8, 6, 3), (2, 20, 4, 3, 2), (2, 40, 2, 2, 1)]
+    assert [tuple(f.shape) for f in future] == [
+        (2, 10, 16, 12, 5),
+        (2, 20, 8, 6, 3),
+        (2, 20, 4, 3, 2),
+        (2, 40, 2, 2, 1),
+    ]
     decoded = FPNDecoder3d((10, 20, 20, 40), 15)(future)
     assert decoded.shape == (2, 15, 16, 12, 5)
     head = FrameHead(5, 3, 4)
@@ -177,7 +182,7 @@ def test_voxel_pool_with_no_point_in_range_is_zero():
 
 def test_lifting_puts_depth_mass_where_numpy_geometry_says():
     """A depth net that is certain of bin k and outputs context 1: each frustum point of that bin
-    adds 1 to the voxel that geometry.py's numpy transforms put it in."""
+    adds 1 to the voxel that cam4docc.geometry's numpy transforms put it in."""
     cfg = small_config()
     lifting = LiftSplat(cfg, in_channels=4)
     bins, (h, w), k = cfg.num_depth_bins, cfg.feature_size, 2
@@ -251,7 +256,10 @@ def test_warp_of_a_linear_field_matches_the_closed_form_transform():
     inside = np.all((coords > 1.0) & (coords < np.asarray(grid.shape) - 1.0), axis=-1)
     assert inside.sum() > 1000
     torch.testing.assert_close(warped[torch.from_numpy(inside)], expected[torch.from_numpy(inside)], atol=1e-4, rtol=0)
-    assert warped[torch.from_numpy(~np.all((coords > -1) & (coords < np.asarray(grid.shape) + 1), axis=-1))].abs().max() == 0
+    assert (
+        warped[torch.from_numpy(~np.all((coords > -1) & (coords < np.asarray(grid.shape) + 1), axis=-1))].abs().max()
+        == 0
+    )
 
 
 def test_warp_identity_is_exact_and_differentiable():

@@ -28,7 +28,9 @@ from cam4docc.engine.module import load_checkpoint
 from cam4docc.instances import InstanceConfig, track_flat
 from cam4docc.io.atomic import atomic_write_json
 
-EXAMPLE = "cam4docc predict --ckpt runs/tiny/checkpoints/last.ckpt --data built --out pred --split val instances.min_mass=5"
+EXAMPLE = (
+    "cam4docc predict --ckpt runs/tiny/checkpoints/last.ckpt --data built --out pred --split val instances.min_mass=5"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="experiment preset or YAML whose model grid and data.block_rule --reference coarse-oracle uses",
     )
     parser.add_argument("--task", type=int, default=1, help="task (1-4) of the --reference forecast")
-    parser.add_argument("--data", required=True, help="built root (cam4docc build)")
+    add_data(parser)
     parser.add_argument("--out", required=True, help="folder for the prediction files")
     parser.add_argument("--split", default="val", help="split to forecast (default: val)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -102,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
             written = predict_reference(args.data, args.out, args.reference, args.task, split=args.split,
                                         with_flow=not args.no_flow, config=config)
         except ValueError as error:
-            raise UserError(str(error)) from None
+            raise UserError(str(error)) from error
         print(f"wrote {len(written)} {args.reference} predictions (task {args.task}) to {args.out}")
         return 0
     if not args.ckpt:

@@ -171,7 +171,10 @@ class ModelConfig:
         if self.feature_stride not in (4, 8, 16, 32):
             fail("feature_stride", f"must be 4, 8, 16 or 32, got {self.feature_stride}")
         if height <= 0 or width <= 0 or height % self.feature_stride or width % self.feature_stride:
-            fail("image_size", f"{list(self.image_size)} must be positive multiples of feature_stride {self.feature_stride}")
+            fail(
+                "image_size",
+                f"{list(self.image_size)} must be positive multiples of feature_stride {self.feature_stride}",
+            )
         if not self.cameras:
             fail("cameras", "at least one camera is needed")
         if self.pretrained not in (None, "imagenet"):

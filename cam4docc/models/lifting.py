@@ -26,7 +26,9 @@ def full_precision(device: torch.device):
     return contextlib.nullcontext()
 
 
-def camera_parameters(intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+def camera_parameters(
+    intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor, image_size: tuple[int, int]
+) -> torch.Tensor:
     """Intrinsics ``B x 3 x 3`` (pixels) and ``lidar_from_camera`` ``B x 4 x 4`` (metres) ->
     ``B x 16`` roughly unit-scale numbers for the camera-aware depth net."""
     height, width = image_size
@@ -87,7 +89,9 @@ class LSSDepthNet(nn.Module):
 
 @DEPTH_NETS.register("bevdepth")
 def _bevdepth(cfg: ModelConfig, in_channels: int) -> nn.Module:
-    return BEVDepthNet(in_channels, cfg.depth_net_channels, cfg.context_channels, cfg.num_depth_bins, cfg.depth_net_blocks)
+    return BEVDepthNet(
+        in_channels, cfg.depth_net_channels, cfg.context_channels, cfg.num_depth_bins, cfg.depth_net_blocks
+    )
 
 
 @DEPTH_NETS.register("lss")
@@ -110,7 +114,11 @@ def frustum_pixels_and_depths(cfg: ModelConfig, device=None) -> tuple[torch.Tens
 
 
 def voxel_pool(
-    features: torch.Tensor, points: torch.Tensor, grid: geometry.VoxelGrid, num_volumes: int, volume_of_image: torch.Tensor
+    features: torch.Tensor,
+    points: torch.Tensor,
+    grid: geometry.VoxelGrid,
+    num_volumes: int,
+    volume_of_image: torch.Tensor,
 ) -> torch.Tensor:
     """Sum point features into voxels by scatter-add.
 
@@ -152,7 +160,9 @@ class LiftSplat(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         images = features.shape[0]
         intrinsics, lidar_from_camera = intrinsics.float(), lidar_from_camera.float()
-        depth_logits, context = self.depth_net(features, camera_parameters(intrinsics, lidar_from_camera, self.image_size))
+        depth_logits, context = self.depth_net(
+            features, camera_parameters(intrinsics, lidar_from_camera, self.image_size)
+        )
         with full_precision(features.device):
             probabilities = depth_logits.float().softmax(dim=1)
             # Outer product depth x context at every frustum point, (D, h, w) order: I x P x C.

@@ -23,7 +23,7 @@ import numpy as np
 from cam4docc.viz.html import ViewerConfig, write_html
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_viz import NF, SEQUENCE, make_forecast, make_street  # noqa: E402
+from bench_viz import NF, SEQUENCE, street_and_forecast  # noqa: E402
 from common import make_parser, report  # noqa: E402
 
 
@@ -53,9 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep or tmp)
-        root, pred, page = base / "built", base / "pred", base / "viewer.html"
-        make_street(root)
-        make_forecast(root, pred, args.task)
+        root, pred = street_and_forecast(base, args.task)
+        page = base / "viewer.html"
         config = ViewerConfig(task=args.task, gmo_budget=args.gmo_budget, gso_budget=args.gso_budget)
         start, cpu = time.perf_counter(), time.process_time()
         write_html(root, [SEQUENCE], page, forecasts={"lagged": pred}, config=config)

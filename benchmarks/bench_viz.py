@@ -123,6 +123,14 @@ def make_forecast(root: Path, pred_dir: Path, task: int) -> None:
     io.write_prediction(pred_dir, SEQUENCE, lagged)
 
 
+def street_and_forecast(base: Path, task: int) -> tuple[Path, Path]:
+    """The street under ``base/built`` and its lagged task-``task`` forecast under ``base/pred``."""
+    root, pred = base / "built", base / "pred"
+    make_street(root)
+    make_forecast(root, pred, task)
+    return root, pred
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser(__doc__)
     parser.add_argument("--keep", help="write the scene and pictures here instead of a temporary folder")
@@ -130,9 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep or tmp)
-        root, pred, out = base / "built", base / "pred", base / "viz"
-        make_street(root)
-        make_forecast(root, pred, args.task)
+        root, pred = street_and_forecast(base, args.task)
+        out = base / "viz"
         start = time.perf_counter()
         render_sequence(root, SEQUENCE, out, pred_dir=pred, config=VizConfig(task=args.task, gif=True))
         seconds = time.perf_counter() - start

@@ -25,7 +25,6 @@ model zoo"); the JSON records the wall and CPU minutes each run took.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import resource
 import shutil
@@ -36,6 +35,8 @@ from typing import Any
 
 import lightning as L
 
+from cam4docc.demo.methods import BUILTIN_METHODS, Method
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import make_parser, report  # noqa: E402
 
@@ -45,23 +46,8 @@ SCORED_TASK = 1
 GRID_PRESET = "tiny"
 
 
-@dataclasses.dataclass(frozen=True)
-class Method:
-    """A benchmarked method: ``key`` (its zoo and demo key), table row, preset; ``gmo_only``:
-    trains on the GMO-only task of its labels (PowerBEV-3D); ``flow``: forecasts flow."""
-
-    key: str
-    name: str
-    preset: str
-    gmo_only: bool = False
-    flow: bool = True
-
-
-METHODS = (
-    Method("ocfnet-dagger", "OCFNet-dagger", "tiny"),
-    Method("static-world", "OpenOccupancy-C (static world)", "baselines/static_world", flow=False),
-    Method("powerbev3d", "PowerBEV-3D", "baselines/powerbev3d", gmo_only=True),
-)
+#: The benchmarked methods: the demo's rows of the same keys (zoo and demo share them).
+METHODS = tuple(m for key in ("ocfnet-dagger", "static-world", "powerbev3d") for m in BUILTIN_METHODS if m.key == key)
 
 
 def cpu_seconds() -> float:

@@ -206,7 +206,8 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
 
     clock.say("5/6 evaluating every forecast (IoU_c, IoU_f, IoU~_f, per-horizon IoU; VPQ on task 1)")
     with_vpq = {m.name for m in methods if m.vpq} | set(star) | set(references) | instance_rows(record)
-    evaluate_all(built, out, table_rows(record, star, references, zoo), with_vpq, record)
+    rows = table_rows(record, star, references, zoo)
+    evaluate_all(built, out, rows, with_vpq, record)
     clock.say(f"6/6 figures of {min(config.figures, len(val))} val sequence(s)")
     # the zoo's forecasts first: trained longest, they are the figures' learned forecasts when there
     record.figures = draw_figures(config, built, out, val, {**zoo, **record.forecasts(), **references}, has_fine)
@@ -216,7 +217,7 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
     print("\n" + tables + "\n", flush=True)
     report = report_markdown(config, record, tables)
     atomic_write_text(out / "report.md", report)
-    write_report_html(built, out, report, record.figures, table_rows(record, star, references, zoo))
+    write_report_html(built, out, report, record.figures, rows)
     atomic_write_json(out / "demo.json", record.to_json())
     clock.say(summary_line(record, out / "report.md"))
     return record

@@ -86,14 +86,15 @@ def merge_frames(frames: list[np.ndarray], grid: VoxelGrid, budget: int,
     fullest = int(np.argmax([len(flat) for flat in frames])) if frames else 0
     for size in CUBE_SIZES:
         shape = -(-np.asarray(grid.shape) // size)
-        if size != CUBE_SIZES[-1] and frames and len(surface_cubes(frames[fullest], grid, size)[0]) > budget:
+        fullest_surface = surface_cubes(frames[fullest], grid, size) if frames else None
+        if size != CUBE_SIZES[-1] and fullest_surface is not None and len(fullest_surface[0]) > budget:
             continue  # the fullest frame alone is over the budget: the others need not be looked at
         per_frame = []
         for t, flat in enumerate(frames):
             if t and values is None and np.array_equal(flat, frames[t - 1]):  # static GSO: the same again
                 per_frame.append(per_frame[-1])
                 continue
-            ids, first = surface_cubes(flat, grid, size)
+            ids, first = fullest_surface if t == fullest else surface_cubes(flat, grid, size)
             per_frame.append((ids, None if values is None else np.asarray(values[t])[first]))
         if max((len(ids) for ids, _ in per_frame), default=0) <= budget:
             return _union(per_frame, shape, size, sampled=False)

@@ -39,10 +39,10 @@ from cam4docc.viz.figure import ARROW_COLOUR
 from cam4docc.viz.scene import (
     CAMERA_LAYOUT,
     OccupancyLayers,
+    camera_paths,
     load_camera_images,
     load_ground_truth,
     load_prediction,
-    resolve_dataroot,
 )
 
 #: The colour of GMO at the present frame t = 0 (as in the GIF frames).
@@ -133,10 +133,7 @@ def camera_payload(root: str | os.PathLike, index: io.DatasetIndex, meta: io.Seq
     """[channel, JPEG data URI] of the present frame's cameras, in the figures' layout order."""
     from PIL import Image
 
-    base = resolve_dataroot(root, index.dataroot)
-    present = next((frame for frame in meta.frames if frame.t == 0), None)
-    paths = {camera.channel: base / camera.path for camera in present.cameras} if present else {}
-    images = load_camera_images(paths, max_width=width)
+    images = load_camera_images(camera_paths(root, index, meta, 0), max_width=width)
     shown = []
     for channel in [c for row in CAMERA_LAYOUT for c in row] + sorted(set(images) - set(sum(CAMERA_LAYOUT, ()))):
         if channel in images:

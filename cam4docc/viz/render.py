@@ -19,10 +19,10 @@ from cam4docc.viz.bev import bev_raster, time_colours
 from cam4docc.viz.figure import VizConfig, figure_to_array, figure_to_png, frame_figure, sequence_figure
 from cam4docc.viz.scene import (
     OccupancyLayers,
+    camera_paths,
     load_camera_images,
     load_ground_truth,
     load_prediction,
-    resolve_dataroot,
 )
 
 #: Default forward direction in the LIDAR_TOP frame when no CAM_FRONT calibration is known
@@ -42,12 +42,6 @@ def forward_direction(meta: io.SequenceMeta, t: int = 0) -> np.ndarray:
                 if np.linalg.norm(axis) > 1e-6 and np.all(np.isfinite(axis)):
                     return axis / np.linalg.norm(axis)
     return DEFAULT_FORWARD
-
-
-def _camera_paths(root: str | os.PathLike, index: io.DatasetIndex, meta: io.SequenceMeta, t: int) -> dict[str, Path]:
-    base = resolve_dataroot(root, index.dataroot)
-    frame = next((f for f in meta.frames if f.t == t), None)
-    return {} if frame is None else {camera.channel: base / camera.path for camera in frame.cameras}
 
 
 def write_png(path: Path, image: np.ndarray) -> Path:
@@ -93,7 +87,7 @@ def render_sequence(
             f"{io.predictions.prediction_path(pred_dir, sequence_id)}: {pred.num_frames} frames, "
             f"the labels have {gt.num_frames} (t = 0..Nf)"
         )
-    images = load_camera_images(_camera_paths(gt_root, index, meta, 0)) if config.cameras else {}
+    images = load_camera_images(camera_paths(gt_root, index, meta, 0)) if config.cameras else {}
     forward = forward_direction(meta)
     stem = f"{sequence_id}_task{config.task}"
     title = f"{meta.scene_name}  {sequence_id}  task {config.task}  ({index.source} {index.version})"
@@ -138,7 +132,7 @@ def animation_frames(
     fronts: list[np.ndarray | None] = [None] * gt.num_frames
     if config.cameras:
         for t in range(gt.num_frames):
-            paths = _camera_paths(gt_root, index, meta, t)
+            paths = camera_paths(gt_root, index, meta, t)
             if "CAM_FRONT" in paths:
                 fronts[t] = load_camera_images({"CAM_FRONT": paths["CAM_FRONT"]}, max_width=520)["CAM_FRONT"]
         shown = next((image for image in fronts if image is not None), None)

@@ -147,3 +147,10 @@ def load_camera_images(paths: dict[str, Path], max_width: int = 480) -> dict[str
         except OSError as error:
             raise io.LabelFormatError(f"camera image {path} ({channel}): cannot read: {error}") from error
     return images
+
+
+def camera_paths(root: str | os.PathLike, index: io.DatasetIndex, meta: io.SequenceMeta, t: int) -> dict[str, Path]:
+    """Camera channel -> image file of frame ``t`` of a sequence ({} when it has no frame t)."""
+    base = resolve_dataroot(root, index.dataroot)
+    frame = next((f for f in meta.frames if f.t == t), None)
+    return {} if frame is None else {camera.channel: base / camera.path for camera in frame.cameras}

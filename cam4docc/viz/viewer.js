@@ -168,7 +168,7 @@
     return t === 0 ? "t = 0 (present)" : "t = " + t + " (+" + (t * seq.frame_interval).toFixed(1) + " s)";
   }
 
-  function cell(value) { return value === null || value === undefined ? "--" : value.toFixed(1); }
+  function cell(value) { return value === null || value === undefined ? "n/a" : value.toFixed(1); }  // tables.UNDEFINED
 
   function updateLegend(seq) {
     const layers = shownLayers(seq);

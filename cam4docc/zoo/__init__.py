@@ -158,9 +158,7 @@ def load(entry: ZooEntry | str, zoo_dir: str | os.PathLike | None = None):
     except (ConfigError, TypeError, KeyError) as error:
         raise ZooError(f"zoo entry {entry.name}: its config no longer builds a model: {error}") from error
     state = load_weights_file(entry.weights, f"zoo entry {entry.name}", ZooError)
-    reference = model.state_dict()
-    state = {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}
-    try:
+    try:  # load_state_dict casts the half-precision weights to the model's dtype
         model.load_state_dict(state, strict=True)
     except RuntimeError as error:
         raise ZooError(f"zoo entry {entry.weights}: does not fit the current model: {error}") from error

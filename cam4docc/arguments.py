@@ -33,9 +33,9 @@ def check_overrides(overrides: Sequence[str], sections: Sequence[str]) -> None:
                             f"{', '.join(sections)}")
 
 
-def add_data(parser: argparse.ArgumentParser, required: bool = True, help: str = "built root (cam4docc build)") -> None:
-    """``--data``: the built label root; the old ``--gt`` stops with a hint."""
-    parser.add_argument("--data", required=required, help=help)
+def add_data(parser: argparse.ArgumentParser, help: str = "built root (cam4docc build)") -> None:
+    """``--data`` (required): the built label root; the old ``--gt`` stops with a hint."""
+    parser.add_argument("--data", required=True, help=help)
     add_renamed(parser, "--gt", "the built root is --data BUILT in every command")
 
 

@@ -120,9 +120,11 @@ def _read_forecast(pred_dir: str, sequence_id: str, like: io.SparseFrames, confi
     return empty_prediction(like.shape, like.num_frames, with_instances=config.vpq), True
 
 
-def score_sequence(data_root: str, pred_dir: str, sequence_id: str, config: EvalConfig) -> SequenceCounts:
-    """The counts of one sequence; errors name the sequence (and its prediction file)."""
-    labels = io.SequenceLabels(data_root, sequence_id)
+def score_sequence(data_root: str, pred_dir: str, sequence_id: str, config: EvalConfig,
+                   index: io.DatasetIndex | None = None) -> SequenceCounts:
+    """The counts of one sequence; errors name the sequence (and its prediction file). ``index``:
+    the root's, when the caller has read it already."""
+    labels = io.SequenceLabels(data_root, sequence_id, index)
     gt = labels.sparse_labels(config.task)
     pred, missing = _read_forecast(pred_dir, sequence_id, gt, config)
     classes = TASKS[config.task].classes
@@ -144,7 +146,7 @@ def score_sequence(data_root: str, pred_dir: str, sequence_id: str, config: Eval
     return counts
 
 
-def _score_job(job: tuple[str, str, str, EvalConfig]) -> SequenceCounts:
+def _score_job(job: tuple[str, str, str, EvalConfig, io.DatasetIndex]) -> SequenceCounts:
     return score_sequence(*job)
 
 
@@ -164,9 +166,10 @@ def _check_inputs(data_root, pred_dir, config: EvalConfig) -> tuple[io.DatasetIn
 
 
 @contextlib.contextmanager
-def _scored(data_root, pred_dir, sequences: list[str], config: EvalConfig) -> Iterator[Iterator[SequenceCounts]]:
+def _scored(data_root, pred_dir, sequences: list[str], config: EvalConfig,
+            index: io.DatasetIndex) -> Iterator[Iterator[SequenceCounts]]:
     """Each sequence's counts, in order: in this process or in ``config.workers`` processes."""
-    jobs = [(str(data_root), str(pred_dir), sequence_id, config) for sequence_id in sequences]
+    jobs = [(str(data_root), str(pred_dir), sequence_id, config, index) for sequence_id in sequences]
     if config.workers == 1:
         yield map(_score_job, jobs)
         return
@@ -217,7 +220,7 @@ def evaluate(data_root: str | os.PathLike, pred_dir: str | os.PathLike, config: 
               "vpq": np.zeros((4, steps)), "sequences": 0}
     missing: list[str] = []
     with tqdm(total=len(sequences), desc=f"eval task {config.task}", unit="seq", disable=not config.progress) as bar, \
-            _scored(data_root, pred_dir, sequences, config) as scored:
+            _scored(data_root, pred_dir, sequences, config, index) as scored:
         for counts in scored:
             totals["iou"] += counts.iou
             totals["held"] += counts.held

@@ -28,6 +28,7 @@ from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OccupancyDataModule, OCFNetModule, PreciseBatchNorm
 from cam4docc.engine.resume import AtomicCheckpointIO, check_resume_checkpoint, checkpoint_callbacks
+from cam4docc.errors import UserError
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -55,7 +56,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.errors import UserError
     from cam4docc.io.build_check import check_complete_build
 
     config = load_experiment(args.config, args.overrides)
@@ -64,9 +64,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"{Path(str(args.config)).stem}-{stamp}"
     try:
         result = train(config, args.data, out, resume=args.resume)
-    except NonFiniteLossError as error:
-        raise UserError(str(error)) from error
-    except ValueError as error:  # DataError, LabelFormatError, ... from the data layer
+    except (NonFiniteLossError, ValueError) as error:  # ValueError: DataError, LabelFormatError, ... of the data layer
         raise UserError(str(error)) from error
     print(f"{result['status']}: {result['global_step']} steps, {result['epochs']} epochs; "
           f"checkpoint {result['checkpoint']}; result {out / 'result.json'}")
@@ -111,7 +109,6 @@ def train(
 ) -> dict[str, Any]:
     """Train; returns (and writes to ``OUT/result.json``) status, steps, epochs, last losses
     and validation IoU. ``resume``: a checkpoint path or ``"last"`` (OUT/checkpoints/last.ckpt)."""
-    from cam4docc.errors import UserError
 
     out = Path(out)
     config = adopt_built_grid(config, data_root)
@@ -144,7 +141,6 @@ def train(
 
 def resume_path(resume: str | None, checkpoint_dir: Path) -> Path | None:
     """The checkpoint to resume from (``"last"``: ``checkpoint_dir/last.ckpt``), None for a new run."""
-    from cam4docc.errors import UserError
 
     if resume is None:
         return None
@@ -157,7 +153,6 @@ def resume_path(resume: str | None, checkpoint_dir: Path) -> Path | None:
 def make_trainer(config: ExperimentConfig, out: Path, has_val: bool, callbacks: Sequence[L.Callback] = ()) -> L.Trainer:
     """The Lightning Trainer of ``config.trainer``: checkpoints in ``out/checkpoints``, logs in
     ``out/logs``, precise BN when asked, and ``callbacks``."""
-    from cam4docc.errors import UserError
 
     tc = config.trainer
     checkpoints = checkpoint_callbacks(out / "checkpoints", tc.keep, tc.checkpoint_every_n_steps,

@@ -24,6 +24,7 @@ from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, write_npz_deterministic
 from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import as_smallest_unsigned
+from cam4docc.tasks import IGNORE
 
 #: Folder of the shared key-frame files inside a split.
 FRAMES_DIR = "frames"
@@ -34,7 +35,6 @@ OCC_MOVABLE = (2, 3, 4, 5, 6, 7, 9, 10)  # bicycle bus car construction motorcyc
 OCC_STATIC = (1, 8, 11, 12, 13, 14, 15, 16)  # barrier cone driveable other-flat sidewalk terrain manmade vegetation
 MOVABLE = np.isin(np.arange(256), OCC_MOVABLE)  # class id -> movable?
 STATIC = np.isin(np.arange(256), OCC_STATIC)  # class id -> static?
-IGNORE = 255
 
 
 class FineFormatError(ValueError):

@@ -305,7 +305,7 @@ class SequenceLabels:
         frames = []
         for t, name in enumerate(links.frames):
             try:
-                source = read_frame(self.path.parent / FRAMES_DIR / f"{safe_name(name, 'key frame')}.npz")
+                source = read_frame(frame_path(self.path.parent.parent, self.path.parent.name, name))
                 frames.append(links.present_frame(t, self.index.grid, source))
             except (FineFormatError, ValueError) as error:
                 raise LabelFormatError(f"sequence {self.sequence_id!r}: {error}") from error

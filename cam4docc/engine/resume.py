@@ -104,7 +104,9 @@ class LastCheckpoint(L.pytorch.callbacks.Checkpoint):
 
     def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        every = self.every_n_steps and trainer.global_step % self.every_n_steps == 0
+        # global_step moves once per optimizer step: with gradient accumulation, only its last micro-batch
+        stepped = (batch_idx + 1) % trainer.accumulate_grad_batches == 0
+        every = self.every_n_steps and stepped and trainer.global_step % self.every_n_steps == 0
         if every or batch_idx + 1 == trainer.num_training_batches:
             trainer.save_checkpoint(self.path)
 

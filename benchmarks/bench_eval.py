@@ -10,7 +10,10 @@ voxel or two per step and perturbs a fifth of the fine voxels. Timed:
   fine voxels moved from their key frames into the present frame, task label assembly and
   metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes);
 - ``read_task4_labels``: ``SequenceLabels(...).sparse_labels(4)`` from files alone, what a
-  training sample of a fine task reads.
+  training sample of a fine task reads;
+- ``kernel_load_once``: what a process pays once before its first sequence (importing numba and
+  loading the compiled kernels from its cache, ``cam4docc.engine.evaluate.warm_up_kernels``),
+  timed apart and before the end-to-end runs: a real eval spreads it over thousands of sequences.
 
 The last line is the headline: the CPU time of the four tasks' IoU + task-1 VPQ for one sequence.
 """
@@ -29,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import make_parser, report  # noqa: E402
 
 from cam4docc import io  # noqa: E402
-from cam4docc.engine.evaluate import EvalConfig, evaluate  # noqa: E402
+from cam4docc.engine.evaluate import EvalConfig, evaluate, warm_up_kernels  # noqa: E402
 from cam4docc.geometry import VoxelGrid, make_transform, yaw_to_matrix  # noqa: E402
 from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks, clear_frame_cache, frame_path, write_frame  # noqa: E402
 from cam4docc.io.labels import OCC_STATIC  # noqa: E402
@@ -187,6 +190,8 @@ def main() -> None:
         for name, measured in ((f"task{task}_iou", times), (f"task{task}_vpq", vpq_times)):
             if measured:
                 figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = np.mean(measured, axis=0).tolist()
+    # the compiled kernels' one load per process (numba's import, the cached machine code), apart
+    figures["kernel_load_once_wall_ms"], figures["kernel_load_once_cpu_ms"] = time_call(warm_up_kernels, 1)
     # end-to-end over files, task 1 + VPQ and task 4, in one process and in two
     with tempfile.TemporaryDirectory() as tmp:
         root, pred_dirs = write_files(Path(tmp), data)

@@ -20,9 +20,9 @@ from tqdm import tqdm
 
 from cam4docc import io
 from cam4docc.io.predictions import prediction_path
-from cam4docc.metrics import NORMALISATIONS, MetricInputError, occupancy_counts, sequence_panoptic_counts, summarise
-from cam4docc.metrics.counts import IOU_F_MODES, check_pair
-from cam4docc.metrics.motion import held_counts, summarise_motion
+from cam4docc.metrics import NORMALISATIONS, MetricInputError, sequence_panoptic_counts, summarise
+from cam4docc.metrics.counts import IOU_F_MODES, check_pair, occupancy_and_held_counts
+from cam4docc.metrics.motion import summarise_motion
 from cam4docc.metrics.vpq import CONSISTENCY, summarise_vpq
 from cam4docc.tasks import IGNORE, TASKS
 
@@ -138,12 +138,22 @@ def score_sequence(data_root: str, pred_dir: str, sequence_id: str, config: Eval
                 labels.sparse_instances(config.task), instances_of(pred), ignored_voxels(gt),
                 config.iou_threshold, config.vpq_consistency,
             )  # fmt: skip
-        counts = SequenceCounts(sequence_id, occupancy_counts(gt, pred, classes), held_counts(gt, pred, classes),
-                                vpq_counts, missing)
+        iou, held = occupancy_and_held_counts(gt, pred, classes)  # (the held present: metrics.motion)
+        counts = SequenceCounts(sequence_id, iou, held, vpq_counts, missing)
     except MetricInputError as error:
         path = prediction_path(pred_dir, sequence_id)
         raise EvaluationError(f"sequence {sequence_id!r} ({path}): {error}") from error
     return counts
+
+
+def warm_up_kernels() -> None:
+    """Load the compiled kernels the scoring uses (decoding, fine labels, counting) once, before
+    the first sequence and before any worker is forked (``cam4docc.io.kernels``)."""
+    from cam4docc.io import kernels as io_kernels
+    from cam4docc.metrics import kernels as metric_kernels
+
+    io_kernels.warm_up()
+    metric_kernels.warm_up()
 
 
 def _score_job(job: tuple[str, str, str, EvalConfig, io.DatasetIndex]) -> SequenceCounts:
@@ -215,6 +225,7 @@ def evaluate(data_root: str | os.PathLike, pred_dir: str | os.PathLike, config: 
     elif options:
         config = dataclasses.replace(config, **options)
     index, sequences = _check_inputs(data_root, pred_dir, config)
+    warm_up_kernels()
     steps, num_classes = index.num_future + 1, len(TASKS[config.task].classes)
     totals = {"iou": np.zeros((3, num_classes, steps), np.int64), "held": np.zeros((3, num_classes, steps), np.int64),
               "vpq": np.zeros((4, steps)), "sequences": 0}

@@ -15,15 +15,16 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from cam4docc.errors import damaged_file_errors
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, write_npz_deterministic
+from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
-from cam4docc.io.sparse import as_smallest_unsigned
+from cam4docc.io.sparse import as_smallest_unsigned, delta_decode
 from cam4docc.tasks import IGNORE
 
 #: Folder of the shared key-frame files inside a split.
@@ -84,15 +85,15 @@ class FineLinks:
     def present_frame(self, t: int, grid: VoxelGrid, source: FineFrame) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Frame t in the present ``grid``: sorted flat indices M and payloads ``cls`` (uint8; a
         movable-class voxel of no instance becomes 255) and ``instance`` (uint16, 0 = none)."""
-        movable = MOVABLE[source.cls]
-        if np.count_nonzero(movable) != len(self.instances[t]):
-            raise ValueError(f"frame {self.frames[t]}: {np.count_nonzero(movable)} movable-class voxels, "
-                             f"{len(self.instances[t])} instance ids")
-        instance = np.zeros(len(source.flat), np.uint16)
-        instance[movable] = self.instances[t]
         flat, position = resample_to_present(grid, source.grid, source.flat, self.present_from_frame[t])
-        cls, instance = source.cls[position], instance[position]
-        cls[(instance == 0) & MOVABLE[cls]] = IGNORE
+        from cam4docc.io import kernels  # (numba, imported when first needed)
+
+        cls, instance = np.empty(len(flat), np.uint8), np.empty(len(flat), np.uint16)
+        movable = kernels.fine_payloads(source.cls, MOVABLE, np.asarray(self.instances[t], np.uint16), position,
+                                        IGNORE, cls, instance)
+        if movable != len(self.instances[t]):
+            raise ValueError(f"frame {self.frames[t]}: {movable} movable-class voxels, "
+                             f"{len(self.instances[t])} instance ids")
         return flat, {"cls": cls, "instance": instance}
 
 
@@ -135,11 +136,11 @@ def clear_frame_cache() -> None:
 def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
     """``read_frame`` of one version of a file (its modification time and size)."""
     try:
-        with np.load(path) as npz:
-            grid, first, delta, cls = npz["grid"], npz["first"], npz["delta"], npz["cls"]
-        flat = np.cumsum(delta, dtype=np.int64) + (int(first[0]) if len(first) else 0)
+        arrays = read_npz(path)
+        grid, first, delta, cls = arrays["grid"], arrays["first"], arrays["delta"], arrays["cls"]
+        flat = delta_decode(delta, np.asarray([0, len(delta)], np.int64), first[:1] if len(first) else None)
         frame = FineFrame(VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6])), flat, cls)
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:
+    except damaged_file_errors() as error:
         raise FineFormatError(f"{path}: cannot read key-frame labels: {type(error).__name__}: {error}") from error
     if len(frame.cls) != len(frame.flat) or (len(frame.flat) and frame.flat[-1] >= frame.grid.num_voxels):
         raise FineFormatError(f"{path}: {len(frame.cls)} classes for {len(frame.flat)} voxels of {frame.grid.shape}")
@@ -180,16 +181,15 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     a_inv = _inverse3(a)
     b_inv = a_inv @ (0.5 - b) + 0.5  # source index of present voxel p = floor(a_inv p + b_inv)
     half = 0.5 * np.abs(a).sum(axis=1) + _SLACK  # half extent of a moved source cube along each axis
-    s = _unflatten32(np.asarray(flat), source.shape)
-    lower, extra = [], np.zeros(len(flat), np.uint8)  # extra: bit k set = a second candidate on axis k
-    for axis in range(3):  # present candidates: centres p + 0.5 within the cube's extent
-        low = _affine32(a[axis], b[axis] - 0.5 - half[axis], s)
-        first = np.ceil(low)
-        extra |= (low >= first + np.float32(1 - 2 * half[axis])).view(np.uint8) << axis
-        lower.append(first.astype(np.int32))
-    keys = [_accepted(grid, lower, extra, offset, s, a_inv, b_inv) for offset in range(8)]
-    key = np.sort(np.concatenate(keys))  # (present flat << 32) | source position: unique per present voxel
-    return key >> 32, key & 0xFFFFFFFF
+    # present candidates: centres p + 0.5 within the cube's extent, from ceil(a s + b - 0.5 - half)
+    forward = np.column_stack([a, b - 0.5 - half]).astype(np.float32)
+    threshold = (1 - 2 * half).astype(np.float32)  # a second candidate when a s + b - 0.5 - half >= first + this
+    inverse = np.column_stack([a_inv, b_inv]).astype(np.float32)
+    from cam4docc.io import kernels  # (numba, imported when first needed)
+
+    keys = kernels.resample_keys(np.asarray(flat, np.int64), np.asarray(source.shape, np.int64),
+                                 np.asarray(grid.shape, np.int64), forward, threshold, inverse)
+    return kernels.sort_keys(keys, int(grid.num_voxels - 1).bit_length())
 
 
 def _inverse3(matrix: np.ndarray) -> np.ndarray:
@@ -201,40 +201,3 @@ def _inverse3(matrix: np.ndarray) -> np.ndarray:
     if abs(determinant) < 1e-12:
         raise ValueError("resample_to_present: the transform's rotation is singular")
     return cofactors / determinant
-
-
-def _affine32(row: np.ndarray, constant: float, s: list[np.ndarray]) -> np.ndarray:
-    """``row . s + constant`` in float32 for integer arrays ``s`` [x, y, z] (N each)."""
-    out = np.multiply(s[0], np.float32(row[0]), dtype=np.float32)
-    out += np.multiply(s[1], np.float32(row[1]), dtype=np.float32)
-    out += np.multiply(s[2], np.float32(row[2]), dtype=np.float32)
-    out += np.float32(constant)
-    return out
-
-
-def _unflatten32(flat: np.ndarray, shape: tuple[int, int, int]) -> list[np.ndarray]:
-    """Flat indices (of a grid under 2**31 voxels) -> [x, y, z] int32 arrays."""
-    _, ny, nz = shape
-    x, rest = np.divmod(flat.astype(np.int32), np.int32(ny * nz))
-    y, z = np.divmod(rest, np.int32(nz))
-    return [x, y, z]
-
-
-def _accepted(grid: VoxelGrid, lower, extra, offset: int, s, a_inv, b_inv) -> np.ndarray:
-    """Keys (present flat << 32 | source position) of the candidates ``lower + offset`` (bit k
-    of ``offset``: one further along axis k) whose centre maps back into their own source voxel
-    and that lie inside ``grid``."""
-    which = np.flatnonzero((extra & offset) == offset) if offset else None
-    p = [lower[axis] if which is None else lower[axis][which] for axis in range(3)]
-    p = [p[axis] + 1 if offset >> axis & 1 else p[axis] for axis in range(3)]
-    ok = np.ones(len(p[0]), bool)
-    for axis, size in enumerate(grid.shape):
-        ok &= p[axis].view(np.uint32) < size  # negative indices wrap to huge unsigned ones
-    for axis in range(3):
-        source_axis = s[axis] if which is None else s[axis][which]
-        ok &= np.floor(_affine32(a_inv[axis], b_inv[axis], p)) == source_axis
-    kept = np.flatnonzero(ok)
-    position = kept if which is None else which[kept]
-    _, ny, nz = grid.shape
-    present = (p[0][kept] * np.int32(ny) + p[1][kept]) * np.int32(nz) + p[2][kept]  # < 2**31 voxels
-    return (present.astype(np.int64) << 32) | position

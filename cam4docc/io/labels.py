@@ -52,6 +52,7 @@ from cam4docc.io.fine import (  # noqa: F401 (re-exported)
     read_frame,
     write_frame,
 )
+from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
@@ -264,8 +265,7 @@ def read_meta(root: str | os.PathLike, sequence_id: str) -> SequenceMeta:
 def _load_arrays(path: Path, prefixes: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The npz members of ``path`` whose names start with one of ``prefixes``."""
     try:
-        with np.load(path) as npz:
-            return {key: npz[key] for key in npz.files if key.startswith(prefixes)}
+        return read_npz(path, lambda name: name.startswith(prefixes))
     except damaged_file_errors() as error:
         raise LabelFormatError(f"{path}: cannot read labels: {type(error).__name__}: {error}") from error
 
@@ -275,6 +275,12 @@ def _decode(path: Path, arrays: dict[str, np.ndarray], prefix: str, shape: tuple
         return SparseFrames.decode(arrays, prefix, shape)
     except (KeyError, ValueError) as error:
         raise LabelFormatError(f"{path}: malformed labels: {error}") from error
+
+
+def _select_voxels(frames: SparseFrames, keep: np.ndarray, values: dict[str, np.ndarray]) -> SparseFrames:
+    """The voxels of ``frames`` where ``keep`` (bool M), with ``values`` (name -> M) kept there."""
+    kept = np.cumsum(np.concatenate([[0], keep]), dtype=np.int64)[frames.offsets]  # kept voxels before each offset
+    return SparseFrames(frames.shape, kept, frames.index[keep], {name: value[keep] for name, value in values.items()})
 
 
 class SequenceLabels:
@@ -326,22 +332,22 @@ class SequenceLabels:
         if task == 1:
             return SparseFrames(self.gmo.shape, self.gmo.offsets, self.gmo.index,
                                 {"label": np.full(len(self.gmo.index), GMO, np.uint8)})
-        frames = []
+        fine = self._require_fine(task)
+        fine_label = _LABEL_OF_CLASS[fine.values["cls"]]  # a movable class without an instance is IGNORE already
+        if task == 4:
+            return SparseFrames(fine.shape, fine.offsets, fine.index, {"label": fine_label})
+        if task == 2:
+            return _select_voxels(fine, fine_label != GSO, {"label": fine_label})
+        frames = []  # task 3: inflated GMO over fine GSO; fine GMO outside the boxes is ambiguous
         for t in range(self.gmo.num_frames):
             gmo_index, _ = self.gmo.frame(t)
-            fine_index, fine = self._require_fine(task).frame(t)
-            fine_label = _LABEL_OF_CLASS[fine["cls"]]  # a movable class without an instance is IGNORE already
-            if task == 2:
-                keep = fine_label != GSO
-                frames.append((fine_index[keep], {"label": fine_label[keep]}))
-            elif task == 4:
-                frames.append((fine_index, {"label": fine_label}))
-            else:  # task 3: inflated GMO over fine GSO; fine GMO outside the boxes is ambiguous
-                fine_label[fine_label == GMO] = IGNORE
-                outside = ~np.isin(fine_index, gmo_index, assume_unique=True)
-                # both sorted and disjoint: one sort of (index, label) keys merges them
-                key = np.sort(np.concatenate([gmo_index << 8 | GMO, fine_index[outside] << 8 | fine_label[outside]]))
-                frames.append((key >> 8, {"label": (key & 255).astype(np.uint8)}))
+            lo, hi = fine.offsets[t], fine.offsets[t + 1]
+            fine_index, label = fine.index[lo:hi], fine_label[lo:hi]  # (fine_label is this call's own)
+            label[label == GMO] = IGNORE
+            outside = ~np.isin(fine_index, gmo_index, assume_unique=True)
+            # both sorted and disjoint: one sort of (index, label) keys merges them
+            key = np.sort(np.concatenate([gmo_index << 8 | GMO, fine_index[outside] << 8 | label[outside]]))
+            frames.append((key >> 8, {"label": (key & 255).astype(np.uint8)}))
         return SparseFrames.concatenate(self.gmo.shape, frames)
 
     def sparse_instances(self, task: int) -> SparseFrames:
@@ -349,12 +355,7 @@ class SequenceLabels:
         if task in (1, 3):
             return self.gmo
         fine = self._require_fine(task)
-        frames = []
-        for t in range(fine.num_frames):
-            index, values = fine.frame(t)
-            keep = values["instance"] > 0
-            frames.append((index[keep], {"instance": values["instance"][keep]}))
-        return SparseFrames.concatenate(fine.shape, frames)
+        return _select_voxels(fine, fine.values["instance"] > 0, {"instance": fine.values["instance"]})
 
     def flow(self, task: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per output frame t = 0..Nf: (flat indices M of GMO voxels, flow M x 3 in metres),

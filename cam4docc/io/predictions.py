@@ -26,10 +26,12 @@ import numpy as np
 from cam4docc.errors import UserError, damaged_file_errors
 from cam4docc.io.atomic import atomic_path, atomic_write_json
 from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
+from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import SparseFrames
 
 WRITER_FILE = "writer.json"
+_FORECAST_CLASS = np.isin(np.arange(256), (GMO, GSO))  # uint8 label -> a class a forecast may list?
 
 
 def write_prediction(
@@ -118,15 +120,16 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
     members = None if payloads is None else \
         {"shape", *(f"pred/{name}" for name in ("offsets", "first", "delta", "label", *payloads))}
     try:
-        with np.load(path) as npz:  # a member is inflated only when read
-            arrays = {key: npz[key] for key in npz.files if members is None or key in members}
+        arrays = read_npz(path, None if members is None else members.__contains__)  # only these are inflated
         sparse = SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()))
     except damaged_file_errors() as error:
         what = f"no array {error}" if isinstance(error, KeyError) else f"{type(error).__name__}: {error}"
         raise LabelFormatError(f"{path}: cannot read prediction: {what}") from error
     if "label" not in sparse.values:
         raise LabelFormatError(f"{path}: cannot read prediction: no array 'pred/label'")
-    bad = np.setdiff1d(np.flatnonzero(np.bincount(sparse.values["label"], minlength=1)), (GMO, GSO))
+    label = sparse.values["label"]
+    bad = [] if label.dtype == np.uint8 and _FORECAST_CLASS[label].all() else \
+        np.setdiff1d(np.flatnonzero(np.bincount(label, minlength=1)), (GMO, GSO))
     if len(bad):  # FREE is never listed, IGNORE (255) is the ground truth's alone (docs/format.md)
         raise LabelFormatError(f"{path}: labels {bad.tolist()} are not forecast classes ({GMO} GMO, {GSO} GSO)")
     if "flow" in sparse.values and not np.all(np.isfinite(sparse.values["flow"])):
@@ -206,8 +209,8 @@ def check_one_writer(pred_dir: str | os.PathLike, sequence_ids: list[str] | None
     example = {}
     for path in paths:
         try:
-            with np.load(path) as npz:
-                stamp = str(npz["writer"]) if "writer" in npz.files else "none"
+            arrays = read_npz(path, lambda name: name == "writer")
+            stamp = str(arrays["writer"]) if "writer" in arrays else "none"
         except damaged_file_errors() as error:
             raise LabelFormatError(f"{path}: cannot read prediction: {type(error).__name__}: {error}") from error
         writers[stamp] += 1

@@ -75,7 +75,7 @@ class SparseFrames:
         sorting them again."""
         names = sorted(frames[0][1]) if frames else []
         offsets = np.cumsum([0] + [len(index) for index, _ in frames]).astype(np.int64)
-        index = np.concatenate([f[0] for f in frames]).astype(np.int64) if frames else np.zeros(0, np.int64)
+        index = np.concatenate([f[0] for f in frames], dtype=np.int64) if frames else np.zeros(0, np.int64)
         values = {name: np.concatenate([f[1][name] for f in frames]) for name in names}
         return cls(tuple(int(v) for v in shape), offsets, index, values)
 
@@ -156,9 +156,11 @@ def delta_encode(index: np.ndarray, offsets: np.ndarray) -> np.ndarray:
 def delta_decode(delta: np.ndarray, offsets: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
     """Inverse of ``delta_encode``: int64 flat indices, one running sum per frame (plus the
     frame's ``first`` index, int64 T, when given)."""
+    from cam4docc.io import kernels  # (numba, imported when first needed; numpy's cumsum is ~3x slower)
+
+    offsets = np.asarray(offsets, np.int64)
     index = np.empty(len(delta), np.int64)
-    for t, (lo, hi) in enumerate(zip(offsets[:-1].tolist(), offsets[1:].tolist())):
-        np.cumsum(delta[lo:hi], dtype=np.int64, out=index[lo:hi])
-        if first is not None:
-            index[lo:hi] += first[t]
+    first = np.zeros(len(offsets) - 1, np.int64) if first is None else np.asarray(first, np.int64)
+    delta = np.asarray(delta)
+    kernels.delta_decode(delta.astype(np.int64) if delta.dtype == np.uint64 else delta, offsets, first, index)
     return index

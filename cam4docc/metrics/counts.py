@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from cam4docc.io.labels import FREE, IGNORE
+from cam4docc.io.labels import IGNORE
 from cam4docc.io.sparse import SparseFrames
 
 
@@ -140,24 +140,51 @@ def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int
     Returns int64 ``3 x C x T``: [intersection, predicted, ground truth] voxel counts per class
     and frame, with the ground truth's IGNORE voxels removed from the prediction as well.
     """
+    return _counts(gt, pred, classes, None)[0]
+
+
+def occupancy_and_held_counts(gt: SparseFrames, pred: SparseFrames,
+                              classes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """``occupancy_counts(gt, pred, classes)`` and, in the same pass, those of ``pred``'s t = 0
+    frame held still for every frame (``metrics.motion.held_counts``): two int64 ``3 x C x T``."""
+    return _counts(gt, pred, classes, 0)
+
+
+def _counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int],
+            held_frame: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled count of every frame (``metrics.kernels.count_frames``): the counts, and
+    those of the prediction's frame ``held_frame`` against every frame (zeros when None)."""
+    from cam4docc.metrics import kernels  # (numba, imported when first needed)
+
     check_pair(gt, pred)
-    classes = [int(c) for c in classes]
-    num_voxels = int(np.prod(gt.shape))
-    counts = np.zeros((3, len(classes), gt.num_frames), dtype=np.int64)
-    for t in range(gt.num_frames):
-        gt_index, gt_values = gt.frame(t)
-        pred_index, pred_values = pred.frame(t)
-        check_frame_index(pred_index, num_voxels, "prediction", t)
-        gt_label = _as_labels(gt_values["label"], "ground truth", t)
-        pred_label = _as_labels(pred_values["label"], "prediction", t)
-        gt_at_pred = values_at(gt_index, gt_label, pred_index, FREE)
-        ignored = gt_at_pred == IGNORE
-        for c, cls in enumerate(classes):  # byte masks + count_nonzero: faster than histograms
-            predicted = pred_label == cls
-            counts[0, c, t] = np.count_nonzero(predicted & (gt_at_pred == cls))
-            counts[1, c, t] = np.count_nonzero(predicted) - np.count_nonzero(predicted & ignored)
-            counts[2, c, t] = np.count_nonzero(gt_label == cls)
-    return counts
+    classes = np.asarray([int(c) for c in classes], np.int64)
+    shape = (3, len(classes), gt.num_frames)
+    counts, held = np.zeros(shape, np.int64), np.zeros(shape, np.int64)
+    if len(classes) and (classes.min() < 0 or classes.max() > 255):
+        raise MetricInputError(f"class ids must be in 0..255, got {classes.tolist()}")
+    gt_label = _labels_of(gt, "ground truth")
+    pred_label = _labels_of(pred, "prediction")
+    status = kernels.count_frames(
+        np.asarray(gt.offsets, np.int64), np.asarray(gt.index, np.int64), gt_label,
+        np.asarray(pred.offsets, np.int64), np.asarray(pred.index, np.int64), pred_label,
+        -1 if held_frame is None or pred.num_frames == 0 else held_frame, classes, IGNORE,
+        int(np.prod(gt.shape)), counts, held,
+    )  # fmt: skip
+    if status:
+        t, kind = divmod(status, 4)
+        if kind == kernels.OUTSIDE:
+            raise MetricInputError(f"prediction frame {t}: voxel index outside the grid of {np.prod(gt.shape)} voxels")
+        raise MetricInputError(f"prediction frame {t}: voxel indices must be strictly increasing (duplicate voxels?)")
+    return counts, held
+
+
+def _labels_of(frames: SparseFrames, what: str) -> np.ndarray:
+    """Payload ``label`` as uint8 (``_as_labels`` of each frame when it is not uint8 already)."""
+    labels = np.asarray(frames.values["label"])
+    if labels.dtype == np.uint8:
+        return labels
+    return np.concatenate([_as_labels(labels[lo:hi], what, t) for t, (lo, hi) in
+                           enumerate(zip(frames.offsets[:-1], frames.offsets[1:]))] or [np.zeros(0, np.uint8)])
 
 
 def occupancy_counts_dense(gt: np.ndarray, pred: np.ndarray, classes: Sequence[int]) -> np.ndarray:

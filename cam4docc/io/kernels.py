@@ -1,0 +1,215 @@
+"""Compiled (numba) loops behind reading fine labels: ``cam4docc eval`` of a fine task spends
+its time here, a few passes over each frame's voxels instead of numpy's dozens.
+
+Why numba (a dependency): moving the Nf future key frames of ~300k voxels each into the
+present frame costs ~80 ms of CPU per sequence as numpy passes over arrays (candidates, float32
+tests, a sort of the keys) and a fraction of it compiled (``benchmarks/bench_eval.py``,
+docs/protocol.md). The kernels are compiled once per machine (``cache=True``: later processes
+load them from ``__pycache__``) and this module is imported only when a kernel is first needed
+(importing numba costs ~0.3 s).
+
+The float32 arithmetic of ``resample_keys`` is, operation by operation, that of the numpy
+formulation it replaced: products and sums rounded to float32 in the same order, so the
+resampled voxels are identical. No kernel reassigns an array variable inside a loop (numba then
+reference-counts it at every step: several times slower).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Bits of the present flat index sorted per radix pass (4096 counters: they stay in cache).
+_DIGIT = 12
+
+
+@njit(cache=True, nogil=True)
+def _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, key, flags):
+    """Per source voxel i (branch-free, so vectorised): ``key[i]`` = its first present candidate
+    (the lowest index along each axis) << 32 | i; ``flags[i]`` bits 0-2: a second candidate along
+    axis k, bit 3: the first candidate lies in the grid and maps back into voxel i."""
+    source_y, source_z = source_shape[1], source_shape[2]
+    grid_x, grid_y, grid_z = grid_shape[0], grid_shape[1], grid_shape[2]
+    plane = source_y * source_z
+    inverse_plane, inverse_z = 1.0 / plane, 1.0 / source_z
+    f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
+    f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
+    f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
+    i00, i01, i02, i03 = inverse[0, 0], inverse[0, 1], inverse[0, 2], inverse[0, 3]
+    i10, i11, i12, i13 = inverse[1, 0], inverse[1, 1], inverse[1, 2], inverse[1, 3]
+    i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
+    threshold_x, threshold_y, threshold_z = threshold[0], threshold[1], threshold[2]
+    for i in range(len(flat)):
+        value = flat[i]
+        sx = np.int64(value * inverse_plane)  # division by multiplication, corrected by one either way
+        rest = value - sx * plane
+        sx = sx - 1 if rest < 0 else (sx + 1 if rest >= plane else sx)
+        rest = value - sx * plane
+        sy = np.int64(rest * inverse_z)
+        sz = rest - sy * source_z
+        sy = sy - 1 if sz < 0 else (sy + 1 if sz >= source_z else sy)
+        sz = rest - sy * source_z
+        fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
+        low_x = fx * f00 + fy * f01 + fz * f02 + f03  # float32, left to right: as the numpy passes did
+        low_y = fx * f10 + fy * f11 + fz * f12 + f13
+        low_z = fx * f20 + fy * f21 + fz * f22 + f23
+        cx, cy, cz = np.float32(np.ceil(low_x)), np.float32(np.ceil(low_y)), np.float32(np.ceil(low_z))
+        extra = (low_x >= cx + threshold_x) * 1 + (low_y >= cy + threshold_y) * 2 + (low_z >= cz + threshold_z) * 4
+        px, py, pz = np.int64(cx), np.int64(cy), np.int64(cz)
+        inside = (px >= 0) & (px < grid_x) & (py >= 0) & (py < grid_y) & (pz >= 0) & (pz < grid_z)
+        back = (np.floor(cx * i00 + cy * i01 + cz * i02 + i03) == fx) \
+            & (np.floor(cx * i10 + cy * i11 + cz * i12 + i13) == fy) \
+            & (np.floor(cx * i20 + cy * i21 + cz * i22 + i23) == fz)
+        key[i] = ((px * grid_y + py) * grid_z + pz) << 32 | i
+        flags[i] = extra + 8 * (inside & back)
+
+
+@njit(cache=True, nogil=True)
+def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out):
+    """The accepted candidates' keys (present flat << 32 | source position) into ``out`` (room
+    for 8 per source voxel), the first candidates from ``_first_candidates``, the others tested
+    here; returns how many."""
+    source_y, source_z = source_shape[1], source_shape[2]
+    grid_x, grid_y, grid_z = grid_shape[0], grid_shape[1], grid_shape[2]
+    f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
+    f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
+    f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
+    i00, i01, i02, i03 = inverse[0, 0], inverse[0, 1], inverse[0, 2], inverse[0, 3]
+    i10, i11, i12, i13 = inverse[1, 0], inverse[1, 1], inverse[1, 2], inverse[1, 3]
+    i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
+    count = 0
+    for i in range(len(flat)):
+        out[count] = key[i]
+        count += flags[i] >> 3
+        extra = flags[i] & 7
+        if extra == 0:
+            continue
+        sx, rest = divmod(flat[i], source_y * source_z)
+        sy, sz = divmod(rest, source_z)
+        fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
+        base_x = np.int64(np.float32(np.ceil(fx * f00 + fy * f01 + fz * f02 + f03)))
+        base_y = np.int64(np.float32(np.ceil(fx * f10 + fy * f11 + fz * f12 + f13)))
+        base_z = np.int64(np.float32(np.ceil(fx * f20 + fy * f21 + fz * f22 + f23)))
+        for offset in range(1, 8):
+            if (extra & offset) != offset:
+                continue
+            px, py, pz = base_x + (offset & 1), base_y + (offset >> 1 & 1), base_z + (offset >> 2 & 1)
+            if px < 0 or px >= grid_x or py < 0 or py >= grid_y or pz < 0 or pz >= grid_z:
+                continue
+            gx, gy, gz = np.float32(px), np.float32(py), np.float32(pz)
+            if (np.floor(gx * i00 + gy * i01 + gz * i02 + i03) == fx) \
+                    & (np.floor(gx * i10 + gy * i11 + gz * i12 + i13) == fy) \
+                    & (np.floor(gx * i20 + gy * i21 + gz * i22 + i23) == fz):
+                out[count] = ((px * grid_y + py) * grid_z + pz) << 32 | i
+                count += 1
+    return count
+
+
+def resample_keys(flat, source_shape, grid_shape, forward, threshold, inverse) -> np.ndarray:
+    """The present voxels that take a source voxel, as int64 keys (present flat << 32 | source
+    position), in no particular order.
+
+    ``flat`` N int64 sorted source flat indices; ``source_shape`` / ``grid_shape`` int64 3;
+    ``forward`` float32 3 x 4: row k gives the lowest candidate along axis k (the ceiling of
+    ``forward[k] . (s, 1)``), ``threshold`` float32 3: a second candidate along k when that
+    continuous index is >= its ceiling + threshold[k]; ``inverse`` float32 3 x 4: a present
+    voxel's continuous source index (its floor must be the source voxel's)."""
+    key, flags = np.empty(len(flat), np.int64), np.empty(len(flat), np.uint8)
+    _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, key, flags)
+    out = np.empty(8 * len(flat), np.int64)  # (only the pages written are ever mapped)
+    count = _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out)
+    return out[:count]
+
+
+@njit(cache=True, nogil=True)
+def _sort_two_digits(keys, scratch, present, position) -> None:
+    """``keys`` (present << 32 | position, presents below 2**24) sorted by present into
+    (``present``, ``position``): two stable counting passes of 12 bits, both counted in one read."""
+    low, high = np.zeros(1 << _DIGIT, np.int64), np.zeros(1 << _DIGIT, np.int64)
+    mask = (1 << _DIGIT) - 1
+    for k in range(len(keys)):
+        low[(keys[k] >> 32) & mask] += 1
+        high[(keys[k] >> (32 + _DIGIT)) & mask] += 1
+    low_total, high_total = 0, 0
+    for bucket in range(1 << _DIGIT):
+        size = low[bucket]
+        low[bucket] = low_total
+        low_total += size
+        size = high[bucket]
+        high[bucket] = high_total
+        high_total += size
+    for k in range(len(keys)):
+        bucket = (keys[k] >> 32) & mask
+        scratch[low[bucket]] = keys[k]
+        low[bucket] += 1
+    for k in range(len(keys)):
+        key = scratch[k]
+        bucket = (key >> (32 + _DIGIT)) & mask
+        present[high[bucket]] = key >> 32
+        position[high[bucket]] = key & 0xFFFFFFFF
+        high[bucket] += 1
+
+
+def sort_keys(keys: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """(present flat int64, source position int64) of ``keys`` (int64 present << 32 | position,
+    unique presents below 2**bits), by increasing present: a least-significant-digit radix sort
+    (grids of 2**24 voxels or fewer, as Cam4DOcc's 10.5 M; ``np.sort`` beyond)."""
+    present, position = np.empty(len(keys), np.int64), np.empty(len(keys), np.int64)
+    if bits > 2 * _DIGIT:
+        ordered = np.sort(keys)
+        np.right_shift(ordered, 32, out=present)
+        np.bitwise_and(ordered, 0xFFFFFFFF, out=position)
+    else:
+        _sort_two_digits(keys, np.empty_like(keys), present, position)
+    return present, position
+
+
+@njit(cache=True, nogil=True)
+def fine_payloads(cls, movable, instance_ids, position, ignore, out_cls, out_instance) -> int:
+    """Payloads of resampled fine voxels into ``out_cls`` (uint8 M) and ``out_instance`` (uint16
+    M): ``cls`` N uint8 source classes, ``movable`` bool 256 (class -> movable?),
+    ``instance_ids`` uint16 (one per movable-class source voxel, in order), ``position`` M int64
+    source positions; a movable class of no instance becomes ``ignore``. Returns the number of
+    movable-class source voxels (the payloads are written only when it is len(instance_ids))."""
+    instance_of = np.empty(len(cls), np.uint16)
+    taken, last = 0, len(instance_ids) - 1
+    for i in range(len(cls)):  # branch-free
+        is_movable = movable[cls[i]]
+        instance_of[i] = instance_ids[min(taken, last)] if is_movable and last >= 0 else 0
+        taken += is_movable
+    if taken != len(instance_ids):
+        return taken
+    for k in range(len(position)):
+        source = position[k]
+        value, instance = cls[source], instance_of[source]
+        out_cls[k] = ignore if instance == 0 and movable[value] else value
+        out_instance[k] = instance
+    return taken
+
+
+@njit(cache=True, nogil=True)
+def delta_decode(delta, offsets, first, index) -> None:
+    """``index`` (int64 M) = the running sum of ``delta`` (unsigned M) restarted at each frame's
+    offset (int64 T + 1), plus the frame's ``first`` index (int64 T; all zeros when there is none)."""
+    for t in range(len(offsets) - 1):
+        total = first[t]
+        for k in range(offsets[t], offsets[t + 1]):
+            total += delta[k]
+            index[k] = total
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the types the readers pass, on tiny
+    inputs: a process that reads fine labels pays this once (~0.5 s with numba's import), not in
+    its first sequence; call it before forking workers so that they inherit the compiled code."""
+    flat = np.asarray([0, 1], np.int64)
+    shape = np.asarray([2, 2, 2], np.int64)
+    forward = np.asarray([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], np.float32)
+    keys = resample_keys(flat, shape, shape, forward, np.full(3, -1, np.float32), forward)
+    _, position = sort_keys(keys, 3)
+    cls = np.zeros(2, np.uint8)
+    cls.flags.writeable = False  # (as io.fine.read_frame's)
+    fine_payloads(cls, np.zeros(256, np.bool_), np.zeros(0, np.uint16), position, 255,
+                  np.empty(len(position), np.uint8), np.empty(len(position), np.uint16))
+    for dtype in (np.uint8, np.uint16, np.uint32, np.int64):
+        delta_decode(np.zeros(2, dtype), np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, np.int64))

@@ -1,0 +1,127 @@
+"""Compiled (numba) confusion counts of sparse frames: one pass over each frame's voxels.
+
+``count_frames`` gives exactly what ``counts.occupancy_counts`` computed with numpy passes
+(the blocked lookup of ``values_at`` and one mask per class), and in the same pass the counts of
+the forecast's own t = 0 frame held still (``metrics.motion``), which share each ground-truth
+frame's scatter: ~25 ms of CPU per task-4 sequence in numpy, a few compiled
+(``benchmarks/bench_eval.py``). Why numba: see ``cam4docc.io.kernels``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Voxels per block of the scatter/gather: its 256 KiB scratch array stays in the L2 cache.
+BLOCK = 1 << 18
+#: ``count_frames``' status codes (plus 4 t for the frame t): a prediction frame whose voxel
+#: indices leave the grid, or are not strictly increasing.
+OUTSIDE, UNSORTED = 1, 2
+
+
+@njit(cache=True, nogil=True)
+def _gather(index, label, code, lo, hi, block_start, block_end, scratch, confusion, last, num_voxels):
+    """Count (predicted code, ground-truth code in ``scratch``) of ``index[lo:]`` below
+    ``block_end`` into ``confusion`` (4 x codes x codes); returns (the next position, status)."""
+    k = lo
+    while k < hi and index[k] < block_end:
+        flat = index[k]
+        if flat <= last:
+            return k, UNSORTED
+        if flat >= num_voxels:
+            return k, OUTSIDE
+        confusion[k & 3, code[label[k]], scratch[flat - block_start]] += 1  # 4 copies: no store-to-load stall
+        last = flat
+        k += 1
+    return k, 0
+
+
+@njit(cache=True, nogil=True)
+def _count_frame(gt_index, gt_label, pred_index, pred_label, held_index, held_label, code, num_voxels, scratch,
+                 gt_histogram, confusion, held_confusion) -> int:
+    """One frame: ``gt_histogram`` (codes) of the ground-truth labels' codes (``code``: uint8 256,
+    label -> code), ``confusion`` (4 x codes x codes, predicted x ground truth, summed over the first
+    axis; unlisted ground truth is code 0) of the prediction and ``held_confusion`` of the held
+    frame. Returns 0 or a status code."""
+    g, p, h = 0, 0, 0
+    pred_last, held_last = np.int64(-1), np.int64(-1)
+    if len(pred_index) and (pred_index[0] < 0 or pred_index[-1] >= num_voxels):
+        return OUTSIDE  # (checked first, as check_frame_index does)
+    while g < len(gt_index) or p < len(pred_index) or h < len(held_index):
+        nearest = num_voxels + BLOCK
+        if g < len(gt_index):
+            nearest = min(nearest, gt_index[g])
+        if p < len(pred_index):
+            nearest = min(nearest, max(pred_index[p], pred_last + 1))
+        if h < len(held_index):
+            nearest = min(nearest, max(held_index[h], held_last + 1))
+        block_start = nearest - nearest % BLOCK
+        block_end = block_start + BLOCK
+        first = g
+        while g < len(gt_index) and gt_index[g] < block_end:
+            value = code[gt_label[g]]
+            scratch[gt_index[g] - block_start] = value
+            gt_histogram[g & 3, value] += 1
+            g += 1
+        p, status = _gather(pred_index, pred_label, code, p, len(pred_index), block_start, block_end, scratch,
+                            confusion, pred_last, num_voxels)
+        if p > 0:
+            pred_last = pred_index[p - 1]
+        if status == 0:
+            h, status = _gather(held_index, held_label, code, h, len(held_index), block_start, block_end, scratch,
+                                held_confusion, held_last, num_voxels)
+            if h > 0:
+                held_last = held_index[h - 1]
+        for k in range(first, g):
+            scratch[gt_index[k] - block_start] = code[0]
+        if status != 0:
+            return status
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def count_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_label, held_frame, classes,
+                 ignore, num_voxels, counts, held_counts) -> int:
+    """Confusion counts of every frame t into ``counts`` (int64 3 x C x T: intersection, predicted
+    less the ground truth's IGNORE voxels, ground truth; as ``occupancy_counts``) and, when
+    ``held_frame`` >= 0, those of the prediction's frame ``held_frame`` against every frame into
+    ``held_counts``. Labels uint8 (``ignore``: the ground truth's IGNORE); indices int64 sorted per
+    frame; ``classes`` int64 C. Returns 0, or 4 t + status for the first bad prediction frame t
+    (``OUTSIDE``, ``UNSORTED``)."""
+    code = np.zeros(256, np.uint8)  # label -> 0 (not scored), 1 + its first place in classes, or the last: ignore
+    num_codes = len(classes) + 2
+    for c in range(len(classes) - 1, -1, -1):
+        code[classes[c]] = 1 + c
+    code[ignore] = num_codes - 1
+    scratch = np.full(BLOCK, code[0], np.uint8)  # an unlisted ground-truth voxel is FREE (0)
+    empty_index, empty_label = pred_index[:0], pred_label[:0]
+    for t in range(len(gt_offsets) - 1):
+        gt_lo, gt_hi = gt_offsets[t], gt_offsets[t + 1]
+        lo, hi = pred_offsets[t], pred_offsets[t + 1]
+        held_index, held_label = empty_index, empty_label
+        if held_frame >= 0:
+            held_index = pred_index[pred_offsets[held_frame]:pred_offsets[held_frame + 1]]
+            held_label = pred_label[pred_offsets[held_frame]:pred_offsets[held_frame + 1]]
+        gt_histogram = np.zeros((4, num_codes), np.int64)
+        confusion = np.zeros((4, num_codes, num_codes), np.int64)
+        held_confusion = np.zeros((4, num_codes, num_codes), np.int64)
+        status = _count_frame(gt_index[gt_lo:gt_hi], gt_label[gt_lo:gt_hi], pred_index[lo:hi], pred_label[lo:hi],
+                              held_index, held_label, code, num_voxels, scratch, gt_histogram, confusion,
+                              held_confusion)
+        if status != 0:
+            return 4 * t + status
+        gt_total, matrix, held_matrix = gt_histogram.sum(axis=0), confusion.sum(axis=0), held_confusion.sum(axis=0)
+        for c in range(len(classes)):
+            k = code[classes[c]]
+            counts[0, c, t], held_counts[0, c, t] = matrix[k, k], held_matrix[k, k]
+            counts[1, c, t] = matrix[k].sum() - matrix[k, num_codes - 1]
+            held_counts[1, c, t] = held_matrix[k].sum() - held_matrix[k, num_codes - 1]
+            counts[2, c, t] = held_counts[2, c, t] = gt_total[k]
+    return 0
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) ``count_frames`` on tiny inputs (``io.kernels.warm_up``)."""
+    offsets, index, label = np.asarray([0, 1], np.int64), np.zeros(1, np.int64), np.ones(1, np.uint8)
+    counts = np.zeros((3, 1, 1), np.int64)
+    count_frames(offsets, index, label, offsets, index, label, 0, np.ones(1, np.int64), 255, 1, counts, counts.copy())

@@ -167,9 +167,11 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=3, help="synthetic sequences (each ~2 s to make)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sequence (median)")
     args = parser.parse_args()
+    figures: dict[str, float] = {}
+    # the compiled kernels' one load per process (numba's import, their cached machine code), first and apart
+    figures["kernel_load_once_wall_ms"], figures["kernel_load_once_cpu_ms"] = time_call(warm_up_kernels, 1)
     rng = np.random.default_rng(0)
     data = [make_sequence(rng) for _ in range(args.sequences)]
-    figures: dict[str, float] = {}
     voxels = {
         "gmo_voxels_per_frame": float(np.mean([len(g.index) / g.num_frames for g, *_ in data])),
         "fine_voxels_per_frame": float(np.mean([len(f.index) / f.num_frames for _, f, *_ in data])),
@@ -190,8 +192,6 @@ def main() -> None:
         for name, measured in ((f"task{task}_iou", times), (f"task{task}_vpq", vpq_times)):
             if measured:
                 figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = np.mean(measured, axis=0).tolist()
-    # the compiled kernels' one load per process (numba's import, the cached machine code), apart
-    figures["kernel_load_once_wall_ms"], figures["kernel_load_once_cpu_ms"] = time_call(warm_up_kernels, 1)
     # end-to-end over files, task 1 + VPQ and task 4, in one process and in two
     with tempfile.TemporaryDirectory() as tmp:
         root, pred_dirs = write_files(Path(tmp), data)

@@ -90,7 +90,8 @@ class FineLinks:
 
         cls, instance = np.empty(len(flat), np.uint8), np.empty(len(flat), np.uint16)
         movable = kernels.fine_payloads(source.cls, MOVABLE, np.asarray(self.instances[t], np.uint16), position,
-                                        IGNORE, cls, instance)
+                                        IGNORE, cls, instance, kernels.workspace("instance_of", len(source.cls),
+                                                                                 np.uint16))
         if movable != len(self.instances[t]):
             raise ValueError(f"frame {self.frames[t]}: {movable} movable-class voxels, "
                              f"{len(self.instances[t])} instance ids")

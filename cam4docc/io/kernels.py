@@ -16,8 +16,23 @@ reference-counts it at every step: several times slower).
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from numba import njit
+
+_WORKSPACE = threading.local()
+
+
+def workspace(name: str, size: int, dtype) -> np.ndarray:
+    """This thread's scratch array ``name`` of at least ``size`` elements (its first ``size``
+    returned), kept between calls: fresh arrays of megabytes cost a page fault per 4 KiB at first
+    touch, as much CPU as a kernel's pass over them."""
+    arrays = _WORKSPACE.__dict__
+    array = arrays.get(name)
+    if array is None or len(array) < size or array.dtype != dtype:
+        array = arrays[name] = np.empty(max(size, 1024), dtype)
+    return array[:size]
 
 #: Bits of the present flat index sorted per radix pass (4096 counters: they stay in cache).
 _DIGIT = 12
@@ -107,16 +122,16 @@ def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags,
 
 def resample_keys(flat, source_shape, grid_shape, forward, threshold, inverse) -> np.ndarray:
     """The present voxels that take a source voxel, as int64 keys (present flat << 32 | source
-    position), in no particular order.
+    position), in no particular order (a view of this thread's workspace, valid until the next call).
 
     ``flat`` N int64 sorted source flat indices; ``source_shape`` / ``grid_shape`` int64 3;
     ``forward`` float32 3 x 4: row k gives the lowest candidate along axis k (the ceiling of
     ``forward[k] . (s, 1)``), ``threshold`` float32 3: a second candidate along k when that
     continuous index is >= its ceiling + threshold[k]; ``inverse`` float32 3 x 4: a present
     voxel's continuous source index (its floor must be the source voxel's)."""
-    key, flags = np.empty(len(flat), np.int64), np.empty(len(flat), np.uint8)
+    key, flags = workspace("key", len(flat), np.int64), workspace("flags", len(flat), np.uint8)
     _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, key, flags)
-    out = np.empty(8 * len(flat), np.int64)  # (only the pages written are ever mapped)
+    out = workspace("keys", 8 * len(flat), np.int64)  # (only the pages written are ever mapped)
     count = _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out)
     return out[:count]
 
@@ -153,25 +168,26 @@ def _sort_two_digits(keys, scratch, present, position) -> None:
 def sort_keys(keys: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
     """(present flat int64, source position int64) of ``keys`` (int64 present << 32 | position,
     unique presents below 2**bits), by increasing present: a least-significant-digit radix sort
-    (grids of 2**24 voxels or fewer, as Cam4DOcc's 10.5 M; ``np.sort`` beyond)."""
-    present, position = np.empty(len(keys), np.int64), np.empty(len(keys), np.int64)
+    (grids of 2**24 voxels or fewer, as Cam4DOcc's 10.5 M; ``np.sort`` beyond). The positions are
+    a view of this thread's workspace, valid until the next call."""
+    present, position = np.empty(len(keys), np.int64), workspace("position", len(keys), np.int64)
     if bits > 2 * _DIGIT:
         ordered = np.sort(keys)
         np.right_shift(ordered, 32, out=present)
         np.bitwise_and(ordered, 0xFFFFFFFF, out=position)
     else:
-        _sort_two_digits(keys, np.empty_like(keys), present, position)
+        _sort_two_digits(keys, workspace("sorting", len(keys), np.int64), present, position)
     return present, position
 
 
 @njit(cache=True, nogil=True)
-def fine_payloads(cls, movable, instance_ids, position, ignore, out_cls, out_instance) -> int:
+def fine_payloads(cls, movable, instance_ids, position, ignore, out_cls, out_instance, instance_of) -> int:
     """Payloads of resampled fine voxels into ``out_cls`` (uint8 M) and ``out_instance`` (uint16
     M): ``cls`` N uint8 source classes, ``movable`` bool 256 (class -> movable?),
     ``instance_ids`` uint16 (one per movable-class source voxel, in order), ``position`` M int64
-    source positions; a movable class of no instance becomes ``ignore``. Returns the number of
+    source positions; a movable class of no instance becomes ``ignore``; ``instance_of``: uint16 N
+    scratch (each source voxel's instance). Returns the number of
     movable-class source voxels (the payloads are written only when it is len(instance_ids))."""
-    instance_of = np.empty(len(cls), np.uint16)
     taken, last = 0, len(instance_ids) - 1
     for i in range(len(cls)):  # branch-free
         is_movable = movable[cls[i]]
@@ -210,6 +226,6 @@ def warm_up() -> None:
     cls = np.zeros(2, np.uint8)
     cls.flags.writeable = False  # (as io.fine.read_frame's)
     fine_payloads(cls, np.zeros(256, np.bool_), np.zeros(0, np.uint16), position, 255,
-                  np.empty(len(position), np.uint8), np.empty(len(position), np.uint16))
+                  np.empty(len(position), np.uint8), np.empty(len(position), np.uint16), np.empty(2, np.uint16))
     for dtype in (np.uint8, np.uint16, np.uint32, np.int64):
         delta_decode(np.zeros(2, dtype), np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, np.int64))

@@ -1,0 +1,86 @@
+"""The compiled kernels behind eval give what the numpy formulations gave, and the fast .npz
+reader what ``np.load`` reads (cam4docc/io/kernels.py, cam4docc/metrics/kernels.py, cam4docc/io/npz.py)."""
+
+import zipfile
+
+import numpy as np
+import pytest
+
+from cam4docc.errors import damaged_file_errors
+from cam4docc.io.atomic import write_npz_deterministic
+from cam4docc.io.npz import read_npz
+from cam4docc.io.sparse import SparseFrames, delta_decode
+from cam4docc.metrics.counts import MetricInputError, occupancy_and_held_counts, occupancy_counts_dense
+from cam4docc.metrics.motion import held_present
+
+SHAPE = (80, 70, 9)  # 50 400 voxels: one block of the count's scratch (metrics.kernels.BLOCK)
+
+
+def _frames(rng, labels, num_frames=4, most=20_000, shape=SHAPE):
+    frames = []
+    for _ in range(num_frames):
+        index = np.sort(rng.choice(int(np.prod(shape)), int(rng.integers(0, most)), replace=False))
+        frames.append((index, {"label": rng.choice(np.asarray(labels, np.uint8), len(index))}))
+    return SparseFrames.from_frames(shape, frames)
+
+
+@pytest.mark.parametrize("shape", [SHAPE, (64, 64, 160)])  # the second spans 3 blocks of the count's scratch
+def test_counts_and_held_counts_equal_the_dense_reference(shape):
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        gt, pred = _frames(rng, [1, 2, 255, 3], shape=shape), _frames(rng, [1, 2, 0, 255], shape=shape)
+        gt_dense, pred_dense = gt.to_dense("label", np.uint8, 0), pred.to_dense("label", np.uint8, 0)
+        held_dense = held_present(pred).to_dense("label", np.uint8, 0)
+        for classes in ([1], [1, 2], [2, 1, 3], [1, 255, 1]):  # (FREE, 0, is never a scored class)
+            counts, held = occupancy_and_held_counts(gt, pred, classes)
+            np.testing.assert_array_equal(counts, occupancy_counts_dense(gt_dense, pred_dense, classes))
+            np.testing.assert_array_equal(held, occupancy_counts_dense(gt_dense, held_dense, classes))
+
+
+def test_counts_refuse_unsorted_or_outside_predictions():
+    gt = SparseFrames.from_frames(SHAPE, [(np.asarray([3, 9]), {"label": np.asarray([1, 2], np.uint8)})] * 2)
+    for bad, message in (([5, 5], "strictly increasing"), ([7, 4], "strictly increasing"),
+                         ([-1, 4], "outside"), ([4, int(np.prod(SHAPE))], "outside")):
+        frames = [(np.asarray([1, 2]), {"label": np.ones(2, np.uint8)}),
+                  (np.asarray(bad), {"label": np.ones(2, np.uint8)})]
+        pred = SparseFrames(SHAPE, np.asarray([0, 2, 4]), np.concatenate([f[0] for f in frames]),
+                            {"label": np.ones(4, np.uint8)})
+        with pytest.raises(MetricInputError, match=f"prediction frame 1: .*{message}"):
+            occupancy_and_held_counts(gt, pred, [1])
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.uint32])
+def test_delta_decode_restarts_at_each_frame(dtype):
+    delta = np.asarray([0, 1, 2, 0, 3, 0], dtype)
+    offsets, first = np.asarray([0, 3, 3, 5, 6]), np.asarray([10, 0, 20, 7])
+    np.testing.assert_array_equal(delta_decode(delta, offsets, first), [10, 11, 13, 20, 23, 7])
+    np.testing.assert_array_equal(delta_decode(delta, offsets), [0, 1, 3, 0, 3, 0])
+
+
+def test_read_npz_equals_np_load_and_names_damage(tmp_path):
+    arrays = {"a/delta": np.arange(1000, dtype=np.uint16) % 7, "names": np.asarray(["x", "yz"]),
+              "empty": np.zeros((0, 3), np.float32), "fortran": np.asfortranarray(np.arange(12.0).reshape(3, 4)),
+              "scalar": np.asarray(3.5)}
+    path = tmp_path / "f.npz"
+    write_npz_deterministic(path, arrays)
+    np.savez(tmp_path / "stored.npz", **arrays)  # (members stored, not deflated)
+    for source in (path, tmp_path / "stored.npz"):
+        read = read_npz(source)
+        with np.load(source) as npz:
+            assert sorted(read) == sorted(npz.files)
+            for name in npz.files:
+                np.testing.assert_array_equal(read[name], npz[name])
+                assert read[name].dtype == npz[name].dtype and read[name].shape == npz[name].shape
+                assert read[name].flags.writeable
+    assert list(read_npz(path, lambda name: name.startswith("a/"))) == ["a/delta"]
+    data = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as archive:
+        member = archive.getinfo("a/delta.npy")
+    data[member.header_offset + 30 + len(member.filename) + 20 + member.compress_size // 2] ^= 0xFF  # its deflate data
+    damaged = tmp_path / "damaged.npz"
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(damaged_file_errors()):
+        read_npz(damaged)
+    damaged.write_bytes(bytes(data[:100]))
+    with pytest.raises(zipfile.BadZipFile):
+        read_npz(damaged)

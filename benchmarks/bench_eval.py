@@ -8,7 +8,8 @@ voxel or two per step and perturbs a fifth of the fine voxels. Timed:
 - ``metric``: ``OccupancyIoU.update`` per task and ``VPQ.update`` on in-memory SparseFrames;
 - ``end-to-end``: ``cam4docc.engine.evaluate.evaluate`` over a written root (file decoding, the
   fine voxels moved from their key frames into the present frame, task label assembly and
-  metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes);
+  metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes), and
+  ``evaluate_methods`` of two task-4 folders in one pass (``two_methods``: both methods' time);
 - ``read_task4_labels``: ``SequenceLabels(...).sparse_labels(4)`` from files alone, what a
   training sample of a fine task reads;
 - ``kernel_load_once``: what a process pays once before its first sequence (importing numba and
@@ -32,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import make_parser, report  # noqa: E402
 
 from cam4docc import io  # noqa: E402
-from cam4docc.engine.evaluate import EvalConfig, evaluate, warm_up_kernels  # noqa: E402
+from cam4docc.engine.evaluate import EvalConfig, evaluate, evaluate_methods, warm_up_kernels  # noqa: E402
 from cam4docc.geometry import VoxelGrid, make_transform, yaw_to_matrix  # noqa: E402
 from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks, clear_frame_cache, frame_path, write_frame  # noqa: E402
 from cam4docc.io.labels import OCC_STATIC  # noqa: E402
@@ -200,6 +201,11 @@ def main() -> None:
             wall, cpu = time_call(lambda: evaluate(root, pred_dirs[task], config), 1)
             name = f"end_to_end_task{task}{'_vpq' if vpq else ''}{f'_workers{workers}' if workers > 1 else ''}"
             figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(data), cpu / len(data)
+        # two methods' forecasts in one pass (the same folder twice): the ground truth is read once
+        config = EvalConfig(task=4, progress=False)
+        wall, cpu = time_call(lambda: evaluate_methods(root, {"a": pred_dirs[4], "b": pred_dirs[4]}, config), 1)
+        figures["end_to_end_task4_two_methods_wall_ms"] = wall / len(data)
+        figures["end_to_end_task4_two_methods_cpu_ms"] = cpu / len(data)
         reads = [time_call(lambda: _read_task4_labels(root, f"seq{k}"), 1) for k in range(len(data))]
         figures["read_task4_labels_wall_ms"], figures["read_task4_labels_cpu_ms"] = np.mean(reads, axis=0).tolist()
     figures["workers2_speed_up_wall"] = (

@@ -5,7 +5,7 @@ import pytest
 
 from cam4docc import io
 from cam4docc.cli import main
-from cam4docc.engine.evaluate import EvaluationError, evaluate
+from cam4docc.engine.evaluate import EvaluationError, evaluate, evaluate_methods
 from cam4docc.geometry import VoxelGrid
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.metrics import VPQ, OccupancyIoU
@@ -260,3 +260,26 @@ def test_workers_and_metric_objects_give_the_same_numbers(tmp_path):
         assert one[key] == expected[key]
     assert one["VPQ"] == pytest.approx(vpq.compute()["VPQ"]) and one["VPQ"] < 100
     assert 0 < one["IoU_f"]["mean"] < 100
+
+
+def test_several_methods_in_one_pass_score_as_each_alone(tmp_path):
+    """``evaluate_methods`` reads each sequence's ground truth once for all the folders: the
+    results are those of ``evaluate`` per folder, with or without workers."""
+    write_root(tmp_path / "gt")
+    rng = np.random.default_rng(7)
+    for name in ("noisy", "perfect"):
+        for sequence_id in ("seq_a", "seq_b", "seq_c"):
+            labels = np.where(io.read_labels(tmp_path / "gt", sequence_id, 4) == 255, 0,
+                              io.read_labels(tmp_path / "gt", sequence_id, 4))
+            if name == "noisy":
+                labels = np.where(rng.random(labels.shape) < 0.9, labels, rng.integers(0, 3, labels.shape))
+            instances = io.read_instances(tmp_path / "gt", sequence_id, 4) * (labels == 1)
+            io.write_prediction(tmp_path / name, sequence_id, labels.astype(np.uint8), instances=instances)
+    folders = {"noisy": tmp_path / "noisy", "perfect": tmp_path / "perfect"}
+    for workers in (1, 2):
+        together = evaluate_methods(tmp_path / "gt", folders, 4, vpq=True, progress=False, workers=workers)
+        assert list(together) == ["noisy", "perfect"]
+        for name, folder in folders.items():
+            assert together[name] == evaluate(tmp_path / "gt", folder, 4, vpq=True, progress=False, workers=workers)
+    assert together["perfect"]["IoU_f"]["mean"] == pytest.approx(100.0)
+    assert together["noisy"]["IoU_f"]["mean"] < 100

@@ -124,19 +124,35 @@ def score_sequence(data_root: str, pred_dir: str, sequence_id: str, config: Eval
                    index: io.DatasetIndex | None = None) -> SequenceCounts:
     """The counts of one sequence; errors name the sequence (and its prediction file). ``index``:
     the root's, when the caller has read it already."""
+    return score_sequence_methods(data_root, [pred_dir], sequence_id, config, index)[0]
+
+
+def score_sequence_methods(data_root: str, pred_dirs: list[str], sequence_id: str, config: EvalConfig,
+                           index: io.DatasetIndex | None = None) -> list[SequenceCounts]:
+    """``score_sequence`` of the forecasts in each of ``pred_dirs``, the ground truth read and
+    decoded once for all of them (for a fine task, most of a sequence's cost)."""
     labels = io.SequenceLabels(data_root, sequence_id, index)
     gt = labels.sparse_labels(config.task)
+    shared = {"labels": labels, "gt": gt}
+    if config.vpq:
+        shared["instances"], shared["ignored"] = labels.sparse_instances(config.task), ignored_voxels(gt)
+    return [_score_forecast(shared, str(pred_dir), sequence_id, config) for pred_dir in pred_dirs]
+
+
+def _score_forecast(shared: dict[str, Any], pred_dir: str, sequence_id: str, config: EvalConfig) -> SequenceCounts:
+    """The counts of one forecast against ``shared`` ground truth (``score_sequence_methods``)."""
+    gt = shared["gt"]
     pred, missing = _read_forecast(pred_dir, sequence_id, gt, config)
     classes = TASKS[config.task].classes
     try:
-        check_pair(gt, pred, labels.index.num_future + 1)
+        check_pair(gt, pred, shared["labels"].index.num_future + 1)
         vpq_counts = None
         if config.vpq:
             if "instance" not in pred.values:
                 raise MetricInputError("the prediction has no instance ids (write_prediction(instances=...))")
             vpq_counts = sequence_panoptic_counts(
-                labels.sparse_instances(config.task), instances_of(pred), ignored_voxels(gt),
-                config.iou_threshold, config.vpq_consistency,
+                shared["instances"], instances_of(pred), shared["ignored"], config.iou_threshold,
+                config.vpq_consistency,
             )  # fmt: skip
         iou, held = occupancy_and_held_counts(gt, pred, classes)  # (the held present: metrics.motion)
         counts = SequenceCounts(sequence_id, iou, held, vpq_counts, missing)
@@ -156,8 +172,8 @@ def warm_up_kernels() -> None:
     metric_kernels.warm_up()
 
 
-def _score_job(job: tuple[str, str, str, EvalConfig, io.DatasetIndex]) -> SequenceCounts:
-    return score_sequence(*job)
+def _score_job(job: tuple[str, list[str], str, EvalConfig, io.DatasetIndex]) -> list[SequenceCounts]:
+    return score_sequence_methods(*job)
 
 
 def _check_inputs(data_root, pred_dir, config: EvalConfig) -> tuple[io.DatasetIndex, list[str]]:
@@ -176,10 +192,11 @@ def _check_inputs(data_root, pred_dir, config: EvalConfig) -> tuple[io.DatasetIn
 
 
 @contextlib.contextmanager
-def _scored(data_root, pred_dir, sequences: list[str], config: EvalConfig,
-            index: io.DatasetIndex) -> Iterator[Iterator[SequenceCounts]]:
-    """Each sequence's counts, in order: in this process or in ``config.workers`` processes."""
-    jobs = [(str(data_root), str(pred_dir), sequence_id, config, index) for sequence_id in sequences]
+def _scored(data_root, pred_dirs: list[str], sequences: list[str], config: EvalConfig,
+            index: io.DatasetIndex) -> Iterator[Iterator[list[SequenceCounts]]]:
+    """Each sequence's counts (one per folder of ``pred_dirs``), in order: in this process or in
+    ``config.workers`` processes."""
+    jobs = [(str(data_root), [str(d) for d in pred_dirs], sequence_id, config, index) for sequence_id in sequences]
     if config.workers == 1:
         yield map(_score_job, jobs)
         return
@@ -206,6 +223,12 @@ def _result(index: io.DatasetIndex, totals: dict[str, np.ndarray], missing: list
     return result
 
 
+def _as_config(config: EvalConfig | int, options: dict[str, Any]) -> EvalConfig:
+    if not isinstance(config, EvalConfig):
+        return EvalConfig(task=config, **options)
+    return dataclasses.replace(config, **options) if options else config
+
+
 def evaluate(data_root: str | os.PathLike, pred_dir: str | os.PathLike, config: EvalConfig | int,
              **options: Any) -> dict[str, Any]:
     """Score the forecasts in ``pred_dir`` against the built root ``data_root``.
@@ -220,35 +243,40 @@ def evaluate(data_root: str | os.PathLike, pred_dir: str | os.PathLike, config: 
     ``dataset``, ``config``; and ``VPQ``, ``VPQ_per_step``, ``VPQ_counts``, ``VPQ_options`` when
     ``config.vpq``.
     """
-    if not isinstance(config, EvalConfig):
-        config = EvalConfig(task=config, **options)
-    elif options:
-        config = dataclasses.replace(config, **options)
-    index, sequences = _check_inputs(data_root, pred_dir, config)
+    return _evaluate_folders(data_root, [pred_dir], _as_config(config, options))[0]
+
+
+def _evaluate_folders(data_root: str | os.PathLike, pred_dirs: list, config: EvalConfig) -> list[dict[str, Any]]:
+    """``evaluate`` of each folder of ``pred_dirs``, in one pass over the sequences."""
+    for pred_dir in pred_dirs:
+        index, sequences = _check_inputs(data_root, pred_dir, config)
     warm_up_kernels()
     steps, num_classes = index.num_future + 1, len(TASKS[config.task].classes)
-    totals = {"iou": np.zeros((3, num_classes, steps), np.int64), "held": np.zeros((3, num_classes, steps), np.int64),
-              "vpq": np.zeros((4, steps)), "sequences": 0}
-    missing: list[str] = []
+    totals = [{"iou": np.zeros((3, num_classes, steps), np.int64), "held": np.zeros((3, num_classes, steps), np.int64),
+               "vpq": np.zeros((4, steps)), "sequences": 0, "missing": []} for _ in pred_dirs]
     with tqdm(total=len(sequences), desc=f"eval task {config.task}", unit="seq", disable=not config.progress) as bar, \
-            _scored(data_root, pred_dir, sequences, config, index) as scored:
-        for counts in scored:
-            totals["iou"] += counts.iou
-            totals["held"] += counts.held
-            if counts.vpq is not None:
-                totals["vpq"] += counts.vpq
-            if counts.missing:
-                missing.append(counts.sequence_id)
-            totals["sequences"] += 1
+            _scored(data_root, pred_dirs, sequences, config, index) as scored:
+        for per_folder in scored:
+            for total, counts in zip(totals, per_folder):
+                total["iou"] += counts.iou
+                total["held"] += counts.held
+                if counts.vpq is not None:
+                    total["vpq"] += counts.vpq
+                if counts.missing:
+                    total["missing"].append(counts.sequence_id)
+                total["sequences"] += 1
             bar.update()
-    return _result(index, totals, missing, config, {"data": str(data_root), "pred": str(pred_dir)})
+    return [_result(index, total, total.pop("missing"), config, {"data": str(data_root), "pred": str(pred_dir)})
+            for total, pred_dir in zip(totals, pred_dirs)]
 
 
 def evaluate_methods(data_root: str | os.PathLike, predictions: dict[str, str | os.PathLike],
                      config: EvalConfig | int, **options: Any) -> dict[str, dict[str, Any]]:
     """``evaluate`` of several methods' forecasts over the same built root: ``predictions``
     maps a method name (a table row, e.g. "PowerBEV-3D", "OCFNet*") to its prediction folder.
-    Returns {name: result}, in the given order."""
+    Returns {name: result}, in the given order. Each sequence's ground truth is read and decoded
+    once for all the methods."""
     if not predictions:
         raise EvaluationError("no prediction folders to evaluate")
-    return {name: evaluate(data_root, folder, config, **options) for name, folder in predictions.items()}
+    results = _evaluate_folders(data_root, list(predictions.values()), _as_config(config, options))
+    return dict(zip(predictions, results))

@@ -80,10 +80,10 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
 
 
 @njit(cache=True, nogil=True)
-def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out):
+def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out, extra_voxels):
     """The accepted candidates' keys (present flat << 32 | source position) into ``out`` (room
     for 8 per source voxel), the first candidates from ``_first_candidates``, the others tested
-    here; returns how many."""
+    here (``extra_voxels``: int64 N scratch, the voxels that have some); returns how many."""
     source_y, source_z = source_shape[1], source_shape[2]
     grid_x, grid_y, grid_z = grid_shape[0], grid_shape[1], grid_shape[2]
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
@@ -92,13 +92,15 @@ def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags,
     i00, i01, i02, i03 = inverse[0, 0], inverse[0, 1], inverse[0, 2], inverse[0, 3]
     i10, i11, i12, i13 = inverse[1, 0], inverse[1, 1], inverse[1, 2], inverse[1, 3]
     i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
-    count = 0
-    for i in range(len(flat)):
+    count, num_extra = 0, 0
+    for i in range(len(flat)):  # branch-free: the first candidates, and which voxels have more
         out[count] = key[i]
         count += flags[i] >> 3
+        extra_voxels[num_extra] = i
+        num_extra += (flags[i] & 7) != 0
+    for j in range(num_extra):
+        i = extra_voxels[j]
         extra = flags[i] & 7
-        if extra == 0:
-            continue
         sx, rest = divmod(flat[i], source_y * source_z)
         sy, sz = divmod(rest, source_z)
         fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
@@ -132,7 +134,8 @@ def resample_keys(flat, source_shape, grid_shape, forward, threshold, inverse) -
     key, flags = workspace("key", len(flat), np.int64), workspace("flags", len(flat), np.uint8)
     _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, key, flags)
     out = workspace("keys", 8 * len(flat), np.int64)  # (only the pages written are ever mapped)
-    count = _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out)
+    count = _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out,
+                           workspace("extra_voxels", len(flat), np.int64))
     return out[:count]
 
 
@@ -188,17 +191,20 @@ def fine_payloads(cls, movable, instance_ids, position, ignore, out_cls, out_ins
     source positions; a movable class of no instance becomes ``ignore``; ``instance_of``: uint16 N
     scratch (each source voxel's instance). Returns the number of
     movable-class source voxels (the payloads are written only when it is len(instance_ids))."""
-    taken, last = 0, len(instance_ids) - 1
-    for i in range(len(cls)):  # branch-free
-        is_movable = movable[cls[i]]
-        instance_of[i] = instance_ids[min(taken, last)] if is_movable and last >= 0 else 0
+    padded = np.zeros(len(instance_ids) + 1, np.uint16)  # 0, then the ids: the i-th movable voxel takes padded[i]
+    padded[1:] = instance_ids
+    taken = 0
+    for i in range(len(cls)):  # branch-free (an unpredictable branch per voxel costs more than the rest)
+        is_movable = np.int64(movable[cls[i]])
         taken += is_movable
+        instance_of[i] = padded[min(taken, len(instance_ids)) * is_movable]
     if taken != len(instance_ids):
         return taken
     for k in range(len(position)):
         source = position[k]
-        value, instance = cls[source], instance_of[source]
-        out_cls[k] = ignore if instance == 0 and movable[value] else value
+        value, instance = np.int64(cls[source]), instance_of[source]
+        dropped = np.int64((instance == 0) & movable[value])  # a movable class of no instance
+        out_cls[k] = value + (ignore - value) * dropped
         out_instance[k] = instance
     return taken
 

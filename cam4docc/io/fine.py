@@ -137,7 +137,7 @@ def clear_frame_cache() -> None:
 def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
     """``read_frame`` of one version of a file (its modification time and size)."""
     try:
-        arrays = read_npz(path)
+        arrays = read_npz(path, writable=False)  # (a frame's arrays are read-only: it is cached)
         grid, first, delta, cls = arrays["grid"], arrays["first"], arrays["delta"], arrays["cls"]
         flat = delta_decode(delta, np.asarray([0, len(delta)], np.int64), first[:1] if len(first) else None)
         frame = FineFrame(VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6])), flat, cls)

@@ -234,4 +234,7 @@ def warm_up() -> None:
     fine_payloads(cls, np.zeros(256, np.bool_), np.zeros(0, np.uint16), position, 255,
                   np.empty(len(position), np.uint8), np.empty(len(position), np.uint16), np.empty(2, np.uint16))
     for dtype in (np.uint8, np.uint16, np.uint32, np.int64):
-        delta_decode(np.zeros(2, dtype), np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, np.int64))
+        for writable in (True, False):  # (key frames' arrays are read-only, the others' writable)
+            delta = np.zeros(2, dtype)
+            delta.flags.writeable = writable
+            delta_decode(delta, np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, np.int64))

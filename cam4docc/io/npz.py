@@ -23,9 +23,11 @@ from isal import isal_zlib
 _LOCAL_HEADER = struct.Struct("<4s22xHH")  # signature, ..., file name length, extra field length
 
 
-def read_npz(path: str | os.PathLike, keep: Callable[[str], bool] | None = None) -> dict[str, np.ndarray]:
+def read_npz(path: str | os.PathLike, keep: Callable[[str], bool] | None = None,
+             writable: bool = True) -> dict[str, np.ndarray]:
     """The arrays of ``path`` (name without ``.npy`` -> array) whose names ``keep`` accepts
-    (all when None), writable. Raises what ``cam4docc.errors.damaged_file_errors`` lists on a
+    (all when None), writable unless ``writable`` is False (then read-only views of the inflated
+    bytes, one copy less). Raises what ``cam4docc.errors.damaged_file_errors`` lists on a
     damaged file (zipfile.BadZipFile for a bad CRC, zlib.error for bad deflate data)."""
     arrays = {}
     with open(path, "rb") as handle, zipfile.ZipFile(handle) as archive:
@@ -49,11 +51,11 @@ def read_npz(path: str | os.PathLike, keep: Callable[[str], bool] | None = None)
                     data = member.read()
             if len(data) != info.file_size or isal_zlib.crc32(data) != info.CRC:
                 raise zipfile.BadZipFile(f"{info.filename}: bad CRC-32 or size")
-            arrays[name] = _npy_array(bytearray(data))
+            arrays[name] = _npy_array(bytearray(data) if writable else data)
     return arrays
 
 
-def _npy_array(data: bytearray) -> np.ndarray:
+def _npy_array(data: bytes | bytearray) -> np.ndarray:
     """The array of one ``.npy`` file's bytes (no pickled objects), a view of them."""
     buffer = memoryview(data)
     version = tuple(buffer[6:8])

@@ -158,9 +158,9 @@ def delta_decode(delta: np.ndarray, offsets: np.ndarray, first: np.ndarray | Non
     frame's ``first`` index, int64 T, when given)."""
     from cam4docc.io import kernels  # (numba, imported when first needed; numpy's cumsum is ~3x slower)
 
-    offsets = np.asarray(offsets, np.int64)
+    offsets = np.array(offsets, np.int64)  # (copies of the small arrays: writable, one compiled variant)
     index = np.empty(len(delta), np.int64)
-    first = np.zeros(len(offsets) - 1, np.int64) if first is None else np.asarray(first, np.int64)
+    first = np.zeros(len(offsets) - 1, np.int64) if first is None else np.array(first, np.int64)
     delta = np.asarray(delta)
     kernels.delta_decode(delta.astype(np.int64) if delta.dtype == np.uint64 else delta, offsets, first, index)
     return index

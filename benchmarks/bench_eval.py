@@ -10,6 +10,8 @@ voxel or two per step and perturbs a fifth of the fine voxels. Timed:
   fine voxels moved from their key frames into the present frame, task label assembly and
   metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes), and
   ``evaluate_methods`` of two task-4 folders in one pass (``two_methods``: both methods' time);
+  and task 4 over a root whose consecutive sequences share their key frames as a built root's
+  do (``shared_key_frames``: each key frame read once for up to Nf + 1 sequences);
 - ``read_task4_labels``: ``SequenceLabels(...).sparse_labels(4)`` from files alone, what a
   training sample of a fine task reads;
 - ``kernel_load_once``: what a process pays once before its first sequence (importing numba and
@@ -117,19 +119,24 @@ class _Labels(io.SequenceLabels):
         self.gmo, self.fine, self.sequence_id = gmo, fine, "bench"
 
 
-def write_files(folder: Path, data) -> tuple[Path, dict[int, Path]]:
+def write_files(folder: Path, data, shared: bool = False) -> tuple[Path, dict[int, Path]]:
     """A built root and a prediction folder per task of the sequences: the fine voxels as key
     frames in their own LiDAR frames (the ego turns 2 degrees and drives 4 m per step), moved into
     the present frame when read, as in a built nuScenes root; the forecasts (task 1: inflated GMO
-    with instance ids, task 4: fine GMO and GSO) through the package's writer."""
+    with instance ids, task 4: fine GMO and GSO) through the package's writer. Each sequence has
+    key frames of its own, or with ``shared`` one scene's: sequence k uses key frames k..k+Nf, as
+    consecutive sequences of a built root do (a key frame is then read once for Nf + 1 of them)."""
     root, pred_dirs = folder / "gt", {task: folder / f"pred{task}" for task in (1, 4)}
     io.write_index(root, io.DatasetIndex(GRID, 2, NUM_FUTURE, "bench", "v", ".", True, 0.5))
     for k, (gmo, fine, pred_gmo, pred_fine) in enumerate(data):
         names, transforms, instances = [], [], []
         for t in range(fine.num_frames):
-            index, values = fine.frame(t)
-            names.append(f"scene{k}_{t:04d}")
-            write_frame(frame_path(root, "val", names[-1]), FineFrame(GRID, index, values["cls"]))
+            key = k + t if shared else t  # shared: key frame j is the first frame of sequence j (the last's after)
+            owner = min(key, len(data) - 1) if shared else k
+            index, values = data[owner][1].frame(key - owner if shared else t)
+            names.append(f"scene_{key:04d}" if shared else f"scene{k}_{t:04d}")
+            if not frame_path(root, "val", names[-1]).is_file():
+                write_frame(frame_path(root, "val", names[-1]), FineFrame(GRID, index, values["cls"]))
             transforms.append(make_transform(yaw_to_matrix(np.radians(2.0 * t)), [4.0 * t, 0.3 * t, 0.0]))
             instances.append(values["instance"][MOVABLE[values["cls"]]])
         links = FineLinks(names, np.stack(transforms), instances)
@@ -138,6 +145,12 @@ def write_files(folder: Path, data) -> tuple[Path, dict[int, Path]]:
         for task, pred_dir in pred_dirs.items():
             io.write_sparse_prediction(pred_dir, f"seq{k}", prediction_for(task, pred_gmo, pred_fine))
     return root, pred_dirs
+
+
+def _cold(function, *args):
+    """``function(*args)`` with no key frame cached (each timed run reads the files as the first does)."""
+    clear_frame_cache()
+    return function(*args)
 
 
 def _read_task4_labels(root: Path, sequence_id: str) -> None:
@@ -166,7 +179,7 @@ def time_call(function, repeats):
 def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--sequences", type=int, default=3, help="synthetic sequences (each ~2 s to make)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sequence (median)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sequence or run (median)")
     args = parser.parse_args()
     figures: dict[str, float] = {}
     # the compiled kernels' one load per process (numba's import, their cached machine code), first and apart
@@ -198,16 +211,23 @@ def main() -> None:
         root, pred_dirs = write_files(Path(tmp), data)
         for task, vpq, workers in ((1, True, 1), (4, False, 1), (4, False, 2)):
             config = EvalConfig(task=task, vpq=vpq, workers=workers, progress=False)
-            wall, cpu = time_call(lambda: evaluate(root, pred_dirs[task], config), 1)
+            wall, cpu = time_call(lambda: _cold(evaluate, root, pred_dirs[task], config), args.repeats)
             name = f"end_to_end_task{task}{'_vpq' if vpq else ''}{f'_workers{workers}' if workers > 1 else ''}"
             figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(data), cpu / len(data)
         # two methods' forecasts in one pass (the same folder twice): the ground truth is read once
         config = EvalConfig(task=4, progress=False)
-        wall, cpu = time_call(lambda: evaluate_methods(root, {"a": pred_dirs[4], "b": pred_dirs[4]}, config), 1)
+        wall, cpu = time_call(lambda: _cold(evaluate_methods, root, {"a": pred_dirs[4], "b": pred_dirs[4]}, config),
+                              args.repeats)
         figures["end_to_end_task4_two_methods_wall_ms"] = wall / len(data)
         figures["end_to_end_task4_two_methods_cpu_ms"] = cpu / len(data)
         reads = [time_call(lambda: _read_task4_labels(root, f"seq{k}"), 1) for k in range(len(data))]
         figures["read_task4_labels_wall_ms"], figures["read_task4_labels_cpu_ms"] = np.mean(reads, axis=0).tolist()
+    with tempfile.TemporaryDirectory() as tmp:  # one scene's key frames, shared as in a built root
+        root, pred_dirs = write_files(Path(tmp), data, shared=True)
+        wall, cpu = time_call(lambda: _cold(evaluate, root, pred_dirs[4], EvalConfig(task=4, progress=False)),
+                              args.repeats)
+        figures["end_to_end_task4_shared_key_frames_wall_ms"] = wall / len(data)
+        figures["end_to_end_task4_shared_key_frames_cpu_ms"] = cpu / len(data)
     figures["workers2_speed_up_wall"] = (
         figures["end_to_end_task4_wall_ms"] / figures["end_to_end_task4_workers2_wall_ms"]
     )

@@ -180,10 +180,12 @@ def test_voxel_pool_with_no_point_in_range_is_zero():
     assert pooled.shape == (1, 2, 4, 4, 4) and pooled.abs().sum() == 0
 
 
-def test_lifting_puts_depth_mass_where_numpy_geometry_says():
+@pytest.mark.parametrize("lift_stride", [None, 4, 2])
+def test_lifting_puts_depth_mass_where_numpy_geometry_says(lift_stride):
     """A depth net that is certain of bin k and outputs context 1: each frustum point of that bin
-    adds 1 to the voxel that cam4docc.geometry's numpy transforms put it in."""
-    cfg = small_config()
+    adds 1 to the voxel that cam4docc.geometry's numpy transforms put it in, at the feature cells
+    or, with ``lift_stride``, at every finer pixel cell (the upsampled maps are constant too)."""
+    cfg = small_config(lift_stride=lift_stride)
     lifting = LiftSplat(cfg, in_channels=4)
     bins, (h, w), k = cfg.num_depth_bins, cfg.feature_size, 2
 
@@ -199,7 +201,8 @@ def test_lifting_puts_depth_mass_where_numpy_geometry_says():
     volumes, _ = lifting(torch.zeros(2, 4, h, w), intrinsics, lidar_from_camera, num_volumes=1)
     grid = cfg.voxel_grid()
     expected = np.zeros(grid.shape)
-    pixels, depths = frustum_pixels_and_depths(cfg)
+    pixels, depths = frustum_pixels_and_depths(cfg, cfg.frustum_stride)
+    assert len(pixels) == bins * (32 // cfg.frustum_stride) * (48 // cfg.frustum_stride)
     chosen = np.isclose(depths.numpy(), cfg.depth_bins[0] + (k + 0.5) * cfg.depth_bins[2])
     for camera in range(2):
         rays = np.linalg.inv(intrinsics[camera].numpy()) @ np.c_[pixels.numpy(), np.ones(len(pixels))].T
@@ -297,6 +300,8 @@ def test_bad_config_values_name_the_key():
         small_config(voxel_factor=3)
     with pytest.raises(ConfigError, match="model.depth_bins"):
         small_config(depth_bins=(5.0, 1.0, 1.0))
+    with pytest.raises(ConfigError, match="model.lift_stride"):
+        small_config(lift_stride=3)
     with pytest.raises(ConfigError, match="unknown config key"):
         load_model_config("tiny", ["model.no_such_key=1"])
 

@@ -118,7 +118,8 @@ def test_total_is_equation_4():
     depth = loss.depth_loss(outputs["depth_logits"], batch["depth"])
     torch.testing.assert_close(result["total"], (0.5 * occupancy + 0.05 * flow).mean() + 0.5 * depth)
     torch.testing.assert_close(result["occupancy"], occupancy.mean())
-    assert set(result) == {"total", "occupancy", "flow", "depth"} and all(v.dim() == 0 for v in result.values())
+    assert set(result) == {"total", "occupancy", "flow", "depth", "semantic"}
+    assert result["semantic"] == 0 and all(v.dim() == 0 for v in result.values())  # no semantic head: 0
 
 
 def test_non_finite_predictions_give_a_non_finite_total():

@@ -37,12 +37,13 @@ unless noted, T_in = num_past + 1 frames ordered t = -Np..0, N cameras:
     occupancy_logits   B x (Nf+1) x C x X' x Y' x Z'
     flow               B x (Nf+1) x 3 x X' x Y' x Z'  model-voxel units
     depth_logits       B x N x D x h x w          t = 0, h x w = image / feature_stride
+    semantic_logits    B x N x C x h x w          t = 0 image-space classes (``semantic`` on only)
 
 Grid X' x Y' x Z' = ``cfg.voxel_grid()`` = ``VoxelGrid.from_config(cfg.grid).coarsen(voxel_factor)``,
 in the present LIDAR_TOP frame.
 
-Loss: ``OCFNetLoss(cfg.loss, depth_bins=cfg.depth_bins)`` (or ``build_loss(cfg)``);
-``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth"}`` scalar tensors (Eq. 4).
+Loss: ``OCFNetLoss(cfg.loss, cfg.depth_bins, cfg.voxel_grid())`` (or ``build_loss(cfg)``);
+``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` scalar tensors (Eq. 4).
 Prediction: ``upsample_to_grid(logits, full_shape, chunk_size, flow=None)`` -> uint8 classes on the
 full grid (and the flow), memory bounded by the chunk size.
 """

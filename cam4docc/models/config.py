@@ -25,6 +25,10 @@ NUSCENES_CAMERAS: tuple[str, ...] = (
 )
 
 
+#: ``ModelConfig.semantic`` choices.
+SEMANTIC_MODES = ("none", "aux", "lift")
+
+
 @dataclasses.dataclass
 class LossConfig:
     """Eq. 4 of the paper: mean over t of (occupancy_weight CE + flow_weight smooth-L1) plus
@@ -33,6 +37,8 @@ class LossConfig:
     occupancy_weight: float = 0.5
     flow_weight: float = 0.05
     depth_weight: float = 0.5
+    #: Weight of the image-space class cross-entropy (``model.semantic`` "aux" / "lift" only).
+    semantic_weight: float = 1.0
     #: Cross-entropy weight of class id k (0 free/other, 1 GMO, 2 GSO); the first num_classes are
     #: used. GSO stays at 1, not the reference's 5: at 5 it starves GMO (docs/training.md, "Class weights").
     class_weights: tuple[float, ...] = (1.0, 5.0, 1.0)
@@ -44,7 +50,7 @@ class LossConfig:
     depth_loss: str = "bce"
 
     def __post_init__(self) -> None:
-        for name in ("occupancy_weight", "flow_weight", "depth_weight"):
+        for name in ("occupancy_weight", "flow_weight", "depth_weight", "semantic_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
         if any(w < 0 for w in self.class_weights):
@@ -136,6 +142,18 @@ class ModelConfig:
     # ---- lifting (LSS)
     depth_net: str = "bevdepth"
     depth_net_channels: int = 512
+    #: Pixel step of the frustum points (input-image pixels; None: feature_stride, one point per
+    #: feature cell and depth bin). A smaller step bilinearly upsamples the depth distribution and
+    #: the context to it before the outer product: on coarse feature maps one point per cell leaves
+    #: most far voxels without any feature (tiny preset, 8 x 14 cells: half the GMO voxels of the
+    #: model grid received no frustum point; docs/training.md, "What keeps ... localising").
+    lift_stride: int | None = None
+    #: Image-space class supervision (ours, not the paper's): "none"; "aux": a 1 x 1 conv on the
+    #: image features predicts each t = 0 feature cell's class (free/other, GMO[, GSO]), trained
+    #: with ``loss.semantic_weight`` on the model-grid label under the cell's nearest LiDAR point;
+    #: "lift": its class probabilities are also lifted beside the context (num_classes more voxel
+    #: channels per frame). See docs/training.md, "What keeps the tiny OCFNet from localising".
+    semantic: str = "none"
     depth_net_blocks: int = 3
     context_channels: int = 64  # c: voxel feature channels per frame
     # ---- multi-frame aggregation
@@ -175,6 +193,12 @@ class ModelConfig:
                 "image_size",
                 f"{list(self.image_size)} must be positive multiples of feature_stride {self.feature_stride}",
             )
+        if self.lift_stride is not None and (
+            self.lift_stride < 1 or self.feature_stride % self.lift_stride
+        ):
+            fail("lift_stride", f"must divide feature_stride {self.feature_stride}, got {self.lift_stride}")
+        if self.semantic not in SEMANTIC_MODES:
+            fail("semantic", f"unknown {self.semantic!r}; choose one of {list(SEMANTIC_MODES)}")
         if not self.cameras:
             fail("cameras", "at least one camera is needed")
         if self.pretrained not in (None, "imagenet"):
@@ -228,6 +252,17 @@ class ModelConfig:
     def feature_size(self) -> tuple[int, int]:
         """h, w of the image features (pixels / feature_stride)."""
         return self.image_size[0] // self.feature_stride, self.image_size[1] // self.feature_stride
+
+    @property
+    def lifted_channels(self) -> int:
+        """Voxel feature channels per frame: the context, plus the class probabilities when
+        ``semantic`` is "lift"."""
+        return self.context_channels + (self.num_classes if self.semantic == "lift" else 0)
+
+    @property
+    def frustum_stride(self) -> int:
+        """Pixel step of the frustum points (``lift_stride``, by default ``feature_stride``)."""
+        return self.feature_stride if self.lift_stride is None else self.lift_stride
 
     def voxel_grid(self) -> VoxelGrid:
         """The model's voxel grid X' x Y' x Z' (present LIDAR_TOP frame)."""

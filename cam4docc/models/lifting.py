@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torchvision.models.resnet import BasicBlock
 
@@ -99,13 +100,15 @@ def _lss(cfg: ModelConfig, in_channels: int) -> nn.Module:
     return LSSDepthNet(in_channels, cfg.context_channels, cfg.num_depth_bins)
 
 
-def frustum_pixels_and_depths(cfg: ModelConfig, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+def frustum_pixels_and_depths(cfg: ModelConfig, stride: int | None = None,
+                               device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """The frustum points of one camera, flattened in (D, h, w) order: pixel coordinates ``P x 2``
-    (u, v of each feature cell's centre, input-image pixels) and depths ``P`` (bin centres,
-    metres), ``P = D * h * w``. Depth bin k covers [min + k step, min + (k + 1) step)."""
+    (u, v of the centre of each ``stride`` x ``stride`` pixel cell, input-image pixels; by default
+    the feature cells) and depths ``P`` (bin centres, metres), ``P = D * h * w`` with
+    h, w = image size / stride. Depth bin k covers [min + k step, min + (k + 1) step)."""
     low, _, step = cfg.depth_bins
-    h, w = cfg.feature_size
-    s = cfg.feature_stride
+    s = cfg.feature_stride if stride is None else stride
+    h, w = cfg.image_size[0] // s, cfg.image_size[1] // s
     depths = low + (torch.arange(cfg.num_depth_bins, device=device, dtype=torch.float32) + 0.5) * step
     v = torch.arange(h, device=device, dtype=torch.float32) * s + (s - 1) / 2
     u = torch.arange(w, device=device, dtype=torch.float32) * s + (s - 1) / 2
@@ -143,42 +146,57 @@ class LiftSplat(nn.Module):
 
     ``forward(features, intrinsics, lidar_from_camera, num_volumes)``: features ``I x Cin x h x w``
     of I = num_volumes x N images (ordered volume-major), intrinsics ``I x 3 x 3`` (pixels),
-    lidar_from_camera ``I x 4 x 4`` (metres) -> volumes ``num_volumes x C x X' x Y' x Z'`` and
-    depth logits ``I x D x h x w``."""
+    lidar_from_camera ``I x 4 x 4`` (metres) -> volumes ``num_volumes x C x X' x Y' x Z'``
+    (C = ``cfg.lifted_channels``) and the per-image outputs at the feature stride: depth logits
+    ``depth_logits`` ``I x D x h x w`` and, with ``cfg.semantic`` on, class logits
+    ``semantic_logits`` ``I x num_classes x h x w`` (their softmax lifted beside the context when
+    it is "lift"). With ``cfg.lift_stride`` below the feature stride, the depth distribution and
+    the context are bilinearly upsampled to the frustum's pixel cells before the outer product."""
 
     def __init__(self, cfg: ModelConfig, in_channels: int):
         super().__init__()
         self.depth_net = DEPTH_NETS.get(cfg.depth_net)(cfg, in_channels)
+        self.semantic = cfg.semantic
+        self.semantic_head = nn.Conv2d(in_channels, cfg.num_classes, 1) if cfg.semantic != "none" else None
+        self.channels = cfg.lifted_channels
         self.grid = cfg.voxel_grid()
         self.image_size = tuple(cfg.image_size)
-        pixels, depths = frustum_pixels_and_depths(cfg)
+        self.upsample = cfg.feature_stride // cfg.frustum_stride
+        pixels, depths = frustum_pixels_and_depths(cfg, cfg.frustum_stride)
         self.register_buffer("frustum_pixels", pixels, persistent=False)
         self.register_buffer("frustum_depths", depths, persistent=False)
 
     def forward(
         self, features: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor, num_volumes: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         images = features.shape[0]
         intrinsics, lidar_from_camera = intrinsics.float(), lidar_from_camera.float()
         depth_logits, context = self.depth_net(
             features, camera_parameters(intrinsics, lidar_from_camera, self.image_size)
         )
+        outputs = {"depth_logits": depth_logits}
+        if self.semantic_head is not None:
+            outputs["semantic_logits"] = self.semantic_head(features)
         with full_precision(features.device):
-            probabilities = depth_logits.float().softmax(dim=1)
+            probabilities, context = depth_logits.float().softmax(dim=1), context.float()
+            if self.semantic == "lift":
+                context = torch.cat([context, outputs["semantic_logits"].float().softmax(dim=1)], dim=1)
+            if self.upsample > 1:  # a convex combination of distributions is one: no renormalising
+                probabilities, context = (
+                    F.interpolate(x, scale_factor=self.upsample, mode="bilinear", align_corners=False)
+                    for x in (probabilities, context)
+                )
             # Outer product depth x context at every frustum point, (D, h, w) order: I x P x C.
-            lifted = probabilities.unsqueeze(-1) * context.float().permute(0, 2, 3, 1).unsqueeze(1)
+            lifted = probabilities.unsqueeze(-1) * context.permute(0, 2, 3, 1).unsqueeze(1)
             camera_points = geometry.torch_unproject(self.frustum_pixels, self.frustum_depths, intrinsics)
             points = geometry.torch_transform_points(lidar_from_camera, camera_points)
             volume_of_image = torch.arange(images, device=features.device) // (images // num_volumes)
             volumes = voxel_pool(lifted.flatten(1, 3), points, self.grid, num_volumes, volume_of_image)
-        return volumes, depth_logits
+        return volumes, outputs
 
     def analytic_flops(self, num_images: int) -> dict[str, int]:
         """FLOPs of the element-wise work torch's FLOP counter skips, per forward of
         ``num_images`` images: the depth x context outer product (1 multiply per point and
         channel) and the scatter-add (1 add per point and channel)."""
-        points = num_images * self.frustum_depths.numel()
-        channels = self.depth_net.context.out_channels if hasattr(self.depth_net, "context") else None
-        if channels is None:
-            channels = self.depth_net.head.out_channels - self.depth_net.depth_bins
+        points, channels = num_images * self.frustum_depths.numel(), self.channels
         return {"lift_outer_product": points * channels, "voxel_pool_scatter_add": points * channels}

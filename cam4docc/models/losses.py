@@ -4,8 +4,9 @@
 
 CE_t: class-weighted cross-entropy over the voxels of frame t (label 255 ignored); SmoothL1_t: over
 the GMO voxels of frame t that have flow (``flow_mask``); L_depth: BEVDepth's depth loss on the
-t = 0 LiDAR depth, taken to the feature stride by the nearest point per patch. A frame with no
-valid voxel contributes 0 (never NaN)."""
+t = 0 LiDAR depth, taken to the feature stride by the nearest point per patch. With
+``model.semantic`` on, ``semantic_weight`` x an image-space class cross-entropy is added (ours, not
+the paper's: ``semantic_targets``). A frame with no valid voxel contributes 0 (never NaN)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cam4docc import geometry
 from cam4docc.models.config import LossConfig, ModelConfig
+
+#: Metres a LiDAR point is moved further along its camera's z axis before its voxel is looked up
+#: (``semantic_targets``): a point lies on an object's surface, so about half of such points fall
+#: just outside the object's voxels.
+SEMANTIC_PUSH = 0.4
 
 
 class LossInputError(ValueError):
@@ -46,14 +53,45 @@ def downsample_depth(depth: torch.Tensor, stride: int) -> torch.Tensor:
     return patches.amin(dim=(3, 5))
 
 
-class OCFNetLoss(nn.Module):
-    """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth"}`` (scalar tensors;
-    occupancy / flow / depth unweighted, total as Eq. 4). ``depth_bins`` (min, max, step metres)
-    must be the model's (``build_loss(model_cfg)`` passes them)."""
+def semantic_targets(depth: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor,
+                     labels: torch.Tensor, grid: geometry.VoxelGrid, stride: int, ignore_index: int) -> torch.Tensor:
+    """The class of each feature cell's nearest LiDAR point: ``B x N x h x w`` int64.
 
-    def __init__(self, cfg: LossConfig, depth_bins: tuple[float, float, float] = (2.0, 58.0, 0.5)):
+    LiDAR depth ``B x N x H x W`` (metres, 0 = no point), intrinsics ``B x N x 3 x 3`` (pixels),
+    ``lidar_from_camera`` ``B x N x 4 x 4`` (metres), model-grid labels ``B x X' x Y' x Z'`` of the
+    same frame on ``grid``. Each ``stride`` x ``stride`` patch's nearest point is placed on the
+    patch's centre ray at its depth + ``SEMANTIC_PUSH``; its voxel's label is the target;
+    ``ignore_index`` where the patch has no point or the point leaves the grid."""
+    nearest = downsample_depth(depth.float(), stride)  # B x N x h x w, inf = no point
+    batch, cameras, h, w = nearest.shape
+    v = torch.arange(h, device=depth.device, dtype=torch.float32) * stride + (stride - 1) / 2
+    u = torch.arange(w, device=depth.device, dtype=torch.float32) * stride + (stride - 1) / 2
+    pixels = torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1).reshape(-1, 2)  # h w x 2, row-major
+    distance = nearest.flatten(2)  # B x N x P
+    has_point = torch.isfinite(distance)
+    camera_points = geometry.torch_unproject(
+        pixels, torch.where(has_point, distance + SEMANTIC_PUSH, torch.zeros_like(distance)), intrinsics.float())
+    index = torch.floor(geometry.torch_voxel_coordinates(
+        grid, geometry.torch_transform_points(lidar_from_camera.float(), camera_points))).long()
+    nx, ny, nz = grid.shape
+    inside = has_point & (index >= 0).all(-1) & (index < index.new_tensor([nx, ny, nz])).all(-1)
+    flat = (index[..., 0] * ny + index[..., 1]) * nz + index[..., 2]
+    flat = torch.where(inside, flat, torch.zeros_like(flat))
+    target = labels.flatten(1).long().gather(1, flat.flatten(1)).view_as(flat)
+    return torch.where(inside, target, torch.full_like(target, ignore_index)).view(batch, cameras, h, w)
+
+
+class OCFNetLoss(nn.Module):
+    """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` (scalar
+    tensors; the terms unweighted, total as Eq. 4 plus the semantic term). ``depth_bins`` (min,
+    max, step metres) must be the model's, and ``grid`` its voxel grid when it outputs
+    ``semantic_logits`` (``build_loss(model_cfg)`` passes both)."""
+
+    def __init__(self, cfg: LossConfig, depth_bins: tuple[float, float, float] = (2.0, 58.0, 0.5),
+                 grid: geometry.VoxelGrid | None = None):
         super().__init__()
         self.cfg = cfg
+        self.grid = grid
         self.depth_bins = tuple(float(v) for v in depth_bins)
         self.register_buffer("class_weights", torch.tensor(cfg.class_weights, dtype=torch.float32), persistent=False)
 
@@ -116,6 +154,38 @@ class OCFNetLoss(nn.Module):
         per_pixel = torch.where(valid, per_pixel, torch.zeros_like(per_pixel))
         return per_pixel.sum() / valid.sum().clamp_min(1)  # 0 when no pixel has a point in range
 
+    def semantic_loss(self, semantic_logits: torch.Tensor, batch: dict) -> torch.Tensor:
+        """Class logits ``B x N x C x h x w`` of the t = 0 feature cells vs ``semantic_targets``
+        (the t = 0 labels under each cell's nearest LiDAR point) -> scalar class-weighted mean
+        cross-entropy (0 when no cell has a target)."""
+        if self.grid is None:
+            raise LossInputError("loss: semantic_logits need the model grid (build the loss with build_loss(cfg))")
+        depth = _require(batch, "depth")
+        stride = depth.shape[-1] // semantic_logits.shape[-1]
+        target = semantic_targets(depth, _require(batch, "intrinsics")[:, -1], batch["lidar_from_camera"][:, -1],
+                                  _require(batch, "labels")[:, 0], self.grid, stride, self.cfg.ignore_index)
+        classes = semantic_logits.shape[2]
+        weights = self.class_weights[:classes].to(semantic_logits.device)
+        per_cell = F.cross_entropy(semantic_logits.flatten(0, 1).float(), target.flatten(0, 1), weight=weights,
+                                   ignore_index=self.cfg.ignore_index, reduction="none")
+        valid = target != self.cfg.ignore_index
+        cell_weight = torch.where(valid, weights[target.clamp(0, classes - 1)], torch.zeros((), device=target.device))
+        return per_cell.sum() / cell_weight.sum().clamp_min(1e-12)
+
+    def image_loss(self, outputs: dict, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The t = 0 image terms every model shares: (depth_weight x depth + semantic_weight x
+        semantic, {"depth", "semantic"} unweighted); a term of weight 0, or that the model does
+        not output, is 0 (and not computed)."""
+        cfg = self.cfg
+        zero = outputs["occupancy_logits"].new_zeros((), dtype=torch.float32)
+        depth = zero
+        if cfg.depth_weight > 0:
+            depth = self.depth_loss(outputs["depth_logits"], _require(batch, "depth"))
+        semantic = zero
+        if "semantic_logits" in outputs and cfg.semantic_weight > 0:
+            semantic = self.semantic_loss(outputs["semantic_logits"], batch)
+        return cfg.depth_weight * depth + cfg.semantic_weight * semantic, {"depth": depth, "semantic": semantic}
+
     # ------------------------------------------------------------------ total
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         cfg = self.cfg
@@ -131,19 +201,16 @@ class OCFNetLoss(nn.Module):
             )
         else:
             flow = zero
-        if cfg.depth_weight > 0 or "depth" in batch:
-            depth = self.depth_loss(outputs["depth_logits"], _require(batch, "depth"))
-        else:
-            depth = zero.sum()
-        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow).mean() + cfg.depth_weight * depth
-        return {"total": total, "occupancy": occupancy.mean(), "flow": flow.mean(), "depth": depth}
+        image, terms = self.image_loss(outputs, batch)
+        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow).mean() + image
+        return {"total": total, "occupancy": occupancy.mean(), "flow": flow.mean(), **terms}
 
 
 def build_loss(cfg: ModelConfig) -> nn.Module:
     """The loss of a model config: the one registered for ``cfg.name`` in ``LOSSES`` (the
-    baselines), else ``OCFNetLoss(cfg.loss, depth_bins=cfg.depth_bins)``."""
+    baselines), else ``OCFNetLoss(cfg.loss, cfg.depth_bins, cfg.voxel_grid())``."""
     from cam4docc.models.registry import LOSSES
 
     if cfg.name in LOSSES.names():
         return LOSSES.get(cfg.name)(cfg)
-    return OCFNetLoss(cfg.loss, cfg.depth_bins)
+    return OCFNetLoss(cfg.loss, cfg.depth_bins, cfg.voxel_grid())

@@ -71,16 +71,17 @@ class MultiFrameLifting:
         self.image_encoder = build_image_encoder(cfg)
         self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
 
-    def lift_frames(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    def lift_frames(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Per-frame voxel features in the present frame ``B x T_in x c x X' x Y' x Z'`` (image
-        encoder -> LSS lifting -> past volumes warped by the ego poses) and the t = 0 depth logits
-        ``B x N x D x h x w``."""
+        encoder -> LSS lifting -> past volumes warped by the ego poses) and the t = 0 image
+        outputs: ``depth_logits`` ``B x N x D x h x w`` (and ``semantic_logits``
+        ``B x N x C x h x w`` with ``cfg.semantic`` on)."""
         cfg = self.cfg
         batch_size = check_batch(cfg, batch)
         images = batch["images"]
         t_in, n = images.shape[1], images.shape[2]
         features = self.image_encoder(images.flatten(0, 2))
-        volumes, depth_logits = self.lifting(
+        volumes, image_outputs = self.lifting(
             features, batch["intrinsics"].flatten(0, 2), batch["lidar_from_camera"].flatten(0, 2), batch_size * t_in
         )
         volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
@@ -90,7 +91,9 @@ class MultiFrameLifting:
                     volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid
                 )
                 volumes = torch.cat([past.view(batch_size, t_in - 1, *past.shape[1:]), volumes[:, -1:]], dim=1)
-        return volumes, depth_logits.view(batch_size, t_in, n, *depth_logits.shape[1:])[:, -1]
+        present = {key: value.view(batch_size, t_in, n, *value.shape[1:])[:, -1]
+                   for key, value in image_outputs.items()}
+        return volumes, present
 
     def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
         """Analytic FLOPs of the work torch's FLOP counter does not see (element-wise lifting,
@@ -99,7 +102,7 @@ class MultiFrameLifting:
         images = batch_size * cfg.num_input_frames * len(cfg.cameras)
         flops = self.lifting.analytic_flops(images)
         if cfg.warp_past and cfg.num_past > 0:
-            shape = (batch_size * cfg.num_past, cfg.context_channels, *self.grid.shape)
+            shape = (batch_size * cfg.num_past, cfg.lifted_channels, *self.grid.shape)
             flops["warp_grid_sample"] = grid_sample_flops(shape)
         return flops
 
@@ -110,7 +113,7 @@ class OCFNet(MultiFrameLifting, nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.init_lifting(cfg)
-        per_frame = cfg.context_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
+        per_frame = cfg.lifted_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
         in_channels = cfg.num_input_frames * per_frame
         self.occupancy_stream = PredictionStream(cfg, in_channels)
         self.flow_stream = PredictionStream(cfg, in_channels) if cfg.separate_flow_stream else None
@@ -123,7 +126,7 @@ class OCFNet(MultiFrameLifting, nn.Module):
                 self.occupancy_head.out.bias.copy_((prior / prior.sum()).log())
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        volumes, depth_logits = self.lift_frames(batch)
+        volumes, image_outputs = self.lift_frames(batch)
         if self.cfg.pose_channels:
             pose = batch["relative_pose"].to(volumes.dtype)[..., None, None, None]
             volumes = torch.cat([volumes, pose.expand(-1, -1, -1, *volumes.shape[3:])], dim=2)
@@ -133,7 +136,7 @@ class OCFNet(MultiFrameLifting, nn.Module):
         return {
             "occupancy_logits": self.occupancy_head(occupancy),
             "flow": self.flow_head(flow),
-            "depth_logits": depth_logits,
+            **image_outputs,
         }
 
 

@@ -123,7 +123,7 @@ class PowerBEV3D(MultiFrameLifting, nn.Module):
         centres = np.arange(self.grid.shape[2], dtype=np.float32)  # model-voxel index = position
         self.register_buffer("band", torch.as_tensor(band), persistent=False)
         self.register_buffer("band_centre_offset", torch.as_tensor(centres[band].mean() - centres), persistent=False)
-        per_frame = cfg.context_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
+        per_frame = cfg.lifted_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
         in_channels = cfg.num_input_frames * per_frame
         self.segmentation_stream = BEVStream(cfg, in_channels)
         self.flow_stream = BEVStream(cfg, in_channels) if cfg.separate_flow_stream else None
@@ -135,26 +135,26 @@ class PowerBEV3D(MultiFrameLifting, nn.Module):
             with torch.no_grad():
                 self.segmentation_head.out.bias.copy_((prior / prior.sum()).log())
 
-    def bev_features(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """Motion-aware BEV features ``B x T_in (c + 6) x X' x Y' x 1`` and t = 0 depth logits
-        ``B x N x D x h x w``."""
-        volumes, depth_logits = self.lift_frames(batch)
+    def bev_features(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Motion-aware BEV features ``B x T_in (c + 6) x X' x Y' x 1`` and the t = 0 image
+        outputs (``depth_logits`` ``B x N x D x h x w``; ``OCFNet.lift_frames``)."""
+        volumes, image_outputs = self.lift_frames(batch)
         with full_precision(volumes.device):
             bev = volumes.sum(dim=-1)  # B x T_in x c x X' x Y': LSS's BEV pooling over the column
         if self.cfg.pose_channels:
             pose = batch["relative_pose"].to(bev.dtype)[..., None, None]
             bev = torch.cat([bev, pose.expand(-1, -1, -1, *bev.shape[3:])], dim=2)
-        return bev.flatten(1, 2)[..., None], depth_logits
+        return bev.flatten(1, 2)[..., None], image_outputs
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        x, depth_logits = self.bev_features(batch)
+        x, image_outputs = self.bev_features(batch)
         segmentation = self.segmentation_stream(x)
         flow = self.flow_stream(x) if self.flow_stream is not None else segmentation
         bev_logits = self.segmentation_head(segmentation)[..., 0]  # B x T x 2 x X' x Y'
         bev_flow = self.flow_head(flow)[..., 0]
         occupancy, flow_3d = lift_bev(bev_logits, bev_flow, self.band, self.cfg.num_classes, self.band_centre_offset)
-        return {"occupancy_logits": occupancy, "flow": flow_3d, "depth_logits": depth_logits,
-                "bev_logits": bev_logits, "bev_flow": bev_flow}
+        return {"occupancy_logits": occupancy, "flow": flow_3d, "bev_logits": bev_logits, "bev_flow": bev_flow,
+                **image_outputs}
 
 def bev_targets(labels: torch.Tensor, flow: torch.Tensor, flow_mask: torch.Tensor,
                 ignore_index: int = io.IGNORE) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -178,12 +178,12 @@ def bev_targets(labels: torch.Tensor, flow: torch.Tensor, flow_mask: torch.Tenso
 
 
 class PowerBEVLoss(nn.Module):
-    """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth"}`` on BEV-projected
+    """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` on BEV-projected
     targets (see the module docstring); occupancy is the BEV segmentation CE."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.terms = OCFNetLoss(cfg.loss, cfg.depth_bins)
+        self.terms = OCFNetLoss(cfg.loss, cfg.depth_bins, cfg.voxel_grid())
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         cfg = self.terms.cfg
@@ -193,12 +193,9 @@ class PowerBEVLoss(nn.Module):
         labels, flow, mask = bev_targets(batch["labels"], batch["flow"], batch["flow_mask"], cfg.ignore_index)
         occupancy = self.terms.occupancy_loss(outputs["bev_logits"][..., None], labels[..., None])
         flow_term = self.terms.flow_loss(outputs["bev_flow"][..., None], flow[..., None], mask[..., None])
-        if cfg.depth_weight > 0:
-            depth = self.terms.depth_loss(outputs["depth_logits"], batch["depth"])
-        else:
-            depth = occupancy.new_zeros(())
-        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow_term).mean() + cfg.depth_weight * depth
-        return {"total": total, "occupancy": occupancy.mean(), "flow": flow_term.mean(), "depth": depth}
+        image, terms = self.terms.image_loss(outputs, batch)
+        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow_term).mean() + image
+        return {"total": total, "occupancy": occupancy.mean(), "flow": flow_term.mean(), **terms}
 
 
 @MODELS.register("powerbev3d")

@@ -35,7 +35,7 @@ class StaticWorldModel(MultiFrameLifting, nn.Module):
         self.init_lifting(cfg)
         channels = tuple(cfg.num_input_frames * c for c in cfg.voxel_channels_per_frame)
         self.voxel_encoder = ResNet18Encoder3d(
-            cfg.context_channels, channels, tuple(cfg.voxel_encoder_strides), norm=cfg.norm_3d
+            cfg.lifted_channels, channels, tuple(cfg.voxel_encoder_strides), norm=cfg.norm_3d
         )
         decoded = cfg.num_output_frames * cfg.decoder_channels_per_frame
         self.decoder = FPNDecoder3d(channels, decoded, norm=cfg.norm_3d)
@@ -45,25 +45,26 @@ class StaticWorldModel(MultiFrameLifting, nn.Module):
             with torch.no_grad():
                 self.occupancy_head.out.bias.copy_((prior / prior.sum()).log())
 
-    def present_logits(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """t = 0 logits ``B x C x X' x Y' x Z'`` and depth logits ``B x N x D x h x w``."""
+    def present_logits(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """t = 0 logits ``B x C x X' x Y' x Z'`` and the image outputs (``depth_logits``
+        ``B x N x D x h x w``, ``semantic_logits`` with ``cfg.semantic`` on)."""
         images = batch["images"][:, -1]  # t = 0: B x N x 3 x H x W
         batch_size, cameras = images.shape[:2]
         features = self.image_encoder(images.flatten(0, 1))
-        volumes, depth_logits = self.lifting(
+        volumes, image_outputs = self.lifting(
             features, batch["intrinsics"][:, -1].flatten(0, 1), batch["lidar_from_camera"][:, -1].flatten(0, 1),
             batch_size,
         )
         logits = self.occupancy_head(self.decoder(self.voxel_encoder(volumes)))[:, 0]
-        return logits, depth_logits.view(batch_size, cameras, *depth_logits.shape[1:])
+        return logits, {key: value.view(batch_size, cameras, *value.shape[1:]) for key, value in image_outputs.items()}
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         check_batch(self.cfg, batch)
-        present, depth_logits = self.present_logits(batch)
+        present, image_outputs = self.present_logits(batch)
         frames = self.cfg.num_output_frames
         logits = present[:, None].expand(-1, frames, *present.shape[1:])
         flow = present.new_zeros(present.shape[0], frames, 3, *present.shape[2:])
-        return {"occupancy_logits": logits, "flow": flow, "depth_logits": depth_logits}
+        return {"occupancy_logits": logits, "flow": flow, **image_outputs}
 
     def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
         """Analytic FLOPs torch's counter skips (lifting of the t = 0 images only)."""
@@ -71,23 +72,20 @@ class StaticWorldModel(MultiFrameLifting, nn.Module):
 
 
 class StaticWorldLoss(nn.Module):
-    """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth"}``: OCFNet's loss terms
+    """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}``: OCFNet's loss terms
     on the t = 0 frame only, without flow (``flow`` is reported as 0)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.terms = OCFNetLoss(cfg.loss, cfg.depth_bins)
+        self.terms = OCFNetLoss(cfg.loss, cfg.depth_bins, cfg.voxel_grid())
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         cfg = self.terms.cfg
         labels = batch["labels"][:, :1]
         occupancy = self.terms.occupancy_loss(outputs["occupancy_logits"][:, :1], labels).mean()
-        if cfg.depth_weight > 0:
-            depth = self.terms.depth_loss(outputs["depth_logits"], batch["depth"])
-        else:
-            depth = occupancy.new_zeros(())
-        total = cfg.occupancy_weight * occupancy + cfg.depth_weight * depth
-        return {"total": total, "occupancy": occupancy, "flow": occupancy.new_zeros(()), "depth": depth}
+        image, terms = self.terms.image_loss(outputs, batch)
+        total = cfg.occupancy_weight * occupancy + image
+        return {"total": total, "occupancy": occupancy, "flow": occupancy.new_zeros(()), **terms}
 
 
 @MODELS.register("static_world")

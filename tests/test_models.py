@@ -180,12 +180,13 @@ def test_voxel_pool_with_no_point_in_range_is_zero():
     assert pooled.shape == (1, 2, 4, 4, 4) and pooled.abs().sum() == 0
 
 
-@pytest.mark.parametrize("lift_stride", [None, 4, 2])
-def test_lifting_puts_depth_mass_where_numpy_geometry_says(lift_stride):
+@pytest.mark.parametrize("lift_stride, pooling", [(None, "sum"), (4, "sum"), (2, "sum"), (None, "mean"), (2, "mean")])
+def test_lifting_puts_depth_mass_where_numpy_geometry_says(lift_stride, pooling):
     """A depth net that is certain of bin k and outputs context 1: each frustum point of that bin
     adds 1 to the voxel that cam4docc.geometry's numpy transforms put it in, at the feature cells
-    or, with ``lift_stride``, at every finer pixel cell (the upsampled maps are constant too)."""
-    cfg = small_config(lift_stride=lift_stride)
+    or, with ``lift_stride``, at every finer pixel cell (the upsampled maps are constant too);
+    ``mean`` pooling divides by the voxel's number of frustum points of every bin."""
+    cfg = small_config(lift_stride=lift_stride, voxel_pooling=pooling)
     lifting = LiftSplat(cfg, in_channels=4)
     bins, (h, w), k = cfg.num_depth_bins, cfg.feature_size, 2
 
@@ -200,17 +201,20 @@ def test_lifting_puts_depth_mass_where_numpy_geometry_says(lift_stride):
     intrinsics, lidar_from_camera = batch["intrinsics"][0, 0], batch["lidar_from_camera"][0, 0]
     volumes, _ = lifting(torch.zeros(2, 4, h, w), intrinsics, lidar_from_camera, num_volumes=1)
     grid = cfg.voxel_grid()
-    expected = np.zeros(grid.shape)
+    expected, counts = np.zeros(grid.shape), np.zeros(grid.shape)
     pixels, depths = frustum_pixels_and_depths(cfg, cfg.frustum_stride)
     assert len(pixels) == bins * (32 // cfg.frustum_stride) * (48 // cfg.frustum_stride)
     chosen = np.isclose(depths.numpy(), cfg.depth_bins[0] + (k + 0.5) * cfg.depth_bins[2])
     for camera in range(2):
         rays = np.linalg.inv(intrinsics[camera].numpy()) @ np.c_[pixels.numpy(), np.ones(len(pixels))].T
-        points = geo.transform_points(lidar_from_camera[camera].numpy(), (rays * depths.numpy()).T[chosen])
+        points = geo.transform_points(lidar_from_camera[camera].numpy(), (rays * depths.numpy()).T)
         index = grid.point_to_index(points)
-        for i, j, kk in index[grid.in_range(index)]:
-            expected[i, j, kk] += 1
+        for (i, j, kk), of_bin_k in zip(index[grid.in_range(index)], chosen[grid.in_range(index)]):
+            expected[i, j, kk] += of_bin_k
+            counts[i, j, kk] += 1
     assert expected.sum() > 0
+    if pooling == "mean":
+        expected = expected / np.maximum(counts, 1)
     for channel in range(cfg.context_channels):
         np.testing.assert_allclose(volumes[0, channel].detach().numpy(), expected, atol=1e-3)
 
@@ -302,6 +306,8 @@ def test_bad_config_values_name_the_key():
         small_config(depth_bins=(5.0, 1.0, 1.0))
     with pytest.raises(ConfigError, match="model.lift_stride"):
         small_config(lift_stride=3)
+    with pytest.raises(ConfigError, match="model.voxel_pooling"):
+        small_config(voxel_pooling="max")
     with pytest.raises(ConfigError, match="unknown config key"):
         load_model_config("tiny", ["model.no_such_key=1"])
 

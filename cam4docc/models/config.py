@@ -148,6 +148,10 @@ class ModelConfig:
     #: most far voxels without any feature (tiny preset, 8 x 14 cells: half the GMO voxels of the
     #: model grid received no frustum point; docs/training.md, "What keeps ... localising").
     lift_stride: int | None = None
+    #: How the frustum points' features are pooled into voxels: "sum" (LSS and the paper: a voxel's
+    #: features grow with the number of rays through it, ~1 / distance^2) or "mean" (divided by the
+    #: voxel's number of frustum points: the same object gives the same features near and far).
+    voxel_pooling: str = "sum"
     #: Image-space class supervision (ours, not the paper's): "none"; "aux": a 1 x 1 conv on the
     #: image features predicts each t = 0 feature cell's class (free/other, GMO[, GSO]), trained
     #: with ``loss.semantic_weight`` on the model-grid label under the cell's nearest LiDAR point;
@@ -197,6 +201,8 @@ class ModelConfig:
             self.lift_stride < 1 or self.feature_stride % self.lift_stride
         ):
             fail("lift_stride", f"must divide feature_stride {self.feature_stride}, got {self.lift_stride}")
+        if self.voxel_pooling not in ("sum", "mean"):
+            fail("voxel_pooling", f"must be sum or mean, got {self.voxel_pooling!r}")
         if self.semantic not in SEMANTIC_MODES:
             fail("semantic", f"unknown {self.semantic!r}; choose one of {list(SEMANTIC_MODES)}")
         if not self.cameras:

@@ -159,6 +159,7 @@ class LiftSplat(nn.Module):
         self.semantic = cfg.semantic
         self.semantic_head = nn.Conv2d(in_channels, cfg.num_classes, 1) if cfg.semantic != "none" else None
         self.channels = cfg.lifted_channels
+        self.mean_pooling = cfg.voxel_pooling == "mean"
         self.grid = cfg.voxel_grid()
         self.image_size = tuple(cfg.image_size)
         self.upsample = cfg.feature_stride // cfg.frustum_stride
@@ -192,6 +193,10 @@ class LiftSplat(nn.Module):
             points = geometry.torch_transform_points(lidar_from_camera, camera_points)
             volume_of_image = torch.arange(images, device=features.device) // (images // num_volumes)
             volumes = voxel_pool(lifted.flatten(1, 3), points, self.grid, num_volumes, volume_of_image)
+            if self.mean_pooling:  # each voxel's number of frustum points (geometry only: no gradient)
+                counts = voxel_pool(points.new_ones(*points.shape[:2], 1), points, self.grid, num_volumes,
+                                    volume_of_image)
+                volumes = volumes / counts.clamp_min(1.0)
         return volumes, outputs
 
     def analytic_flops(self, num_images: int) -> dict[str, int]:

@@ -142,6 +142,20 @@ def test_ocfnet_variants_shared_stream_no_warp_no_pose_three_classes():
     assert outputs["flow"].shape == (1, 3, 3, 16, 16, 4)
 
 
+def test_coordinate_channels_are_the_voxel_centres_scaled_to_the_grid():
+    from cam4docc.models.ocfnet import coordinate_volume
+
+    coordinates = coordinate_volume((4, 2, 1))
+    assert coordinates.shape == (3, 4, 2, 1)
+    torch.testing.assert_close(coordinates[0, :, 0, 0], torch.tensor([-0.75, -0.25, 0.25, 0.75]))
+    torch.testing.assert_close(coordinates[1, 0, :, 0], torch.tensor([-0.5, 0.5]))
+    assert (coordinates[2] == 0).all()
+    cfg = small_config(coordinate_channels=True)
+    model = build_model(cfg)
+    assert model.occupancy_stream.encoder.stem[0].in_channels == 3 * (cfg.context_channels + 6) + 3
+    assert model(random_batch(cfg))["occupancy_logits"].shape == (1, 5, 2, 16, 16, 4)
+
+
 def test_bad_batch_and_unknown_names_fail_loudly():
     cfg = small_config()
     model = build_model(cfg)

@@ -163,6 +163,10 @@ class ModelConfig:
     # ---- multi-frame aggregation
     warp_past: bool = True  # resample past volumes into the present frame
     pose_channels: bool = True  # concatenate the 6-DoF relative pose per frame
+    #: Concatenate each voxel's centre (x, y, z scaled to [-1, 1] over the grid, present frame) once
+    #: to F_pm (ours, not the paper's): a convolution does not know where the ego vehicle is, so it
+    #: cannot tell which way "behind a seen surface" (away from the cameras) points.
+    coordinate_channels: bool = False
     # ---- future state prediction (one stream each for occupancy and flow)
     voxel_encoder: str = "resnet18_3d"
     voxel_channels_per_frame: tuple[int, int, int, int] = (32, 64, 128, 256)  # c_i

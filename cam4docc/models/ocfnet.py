@@ -16,6 +16,14 @@ from cam4docc.models.registry import DECODERS, MODELS, PREDICTORS, VOXEL_ENCODER
 from cam4docc.models.warp import grid_sample_flops, warp_to_present
 
 POSE_CHANNELS = 6
+COORDINATE_CHANNELS = 3
+
+
+def coordinate_volume(shape: tuple[int, int, int], device=None) -> torch.Tensor:
+    """``3 x X' x Y' x Z'``: each voxel centre's (x, y, z) index scaled to [-1, 1] over the grid
+    (the grid is centred on the present LIDAR_TOP in x and y)."""
+    axes = [(torch.arange(n, device=device, dtype=torch.float32) + 0.5) / n * 2 - 1 for n in shape]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"))
 
 
 def expected_input_shapes(cfg: ModelConfig, batch_size: int) -> dict[str, tuple[int, ...]]:
@@ -114,7 +122,7 @@ class OCFNet(MultiFrameLifting, nn.Module):
         super().__init__()
         self.init_lifting(cfg)
         per_frame = cfg.lifted_channels + (POSE_CHANNELS if cfg.pose_channels else 0)
-        in_channels = cfg.num_input_frames * per_frame
+        in_channels = cfg.num_input_frames * per_frame + (COORDINATE_CHANNELS if cfg.coordinate_channels else 0)
         self.occupancy_stream = PredictionStream(cfg, in_channels)
         self.flow_stream = PredictionStream(cfg, in_channels) if cfg.separate_flow_stream else None
         frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
@@ -131,6 +139,9 @@ class OCFNet(MultiFrameLifting, nn.Module):
             pose = batch["relative_pose"].to(volumes.dtype)[..., None, None, None]
             volumes = torch.cat([volumes, pose.expand(-1, -1, -1, *volumes.shape[3:])], dim=2)
         motion_aware = volumes.flatten(1, 2)  # F_pm: B x T_in (c + 6) x X' x Y' x Z'
+        if self.cfg.coordinate_channels:  # (+ 3 coordinate channels)
+            coordinates = coordinate_volume(tuple(motion_aware.shape[2:]), motion_aware.device)
+            motion_aware = torch.cat([motion_aware, coordinates.expand(len(motion_aware), -1, -1, -1, -1)], dim=1)
         occupancy = self.occupancy_stream(motion_aware)
         flow = self.flow_stream(motion_aware) if self.flow_stream is not None else occupancy
         return {

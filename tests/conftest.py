@@ -1,8 +1,32 @@
-"""Shared fixtures: small synthetic worlds in the nuScenes format (generated once per session)."""
+"""Shared fixtures: small synthetic worlds in the nuScenes format (generated once per session),
+and the benchmark scripts as modules."""
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+from pathlib import Path
+
 import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def import_benchmark(name: str):
+    """``benchmarks/<name>.py`` as the module ``name``, with its folder on ``sys.path`` as when it
+    runs as a script (it imports its neighbours)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = sys.modules[name] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def load_benchmark():
+    """``import_benchmark``, for the tests of a benchmark script."""
+    return import_benchmark
 
 
 @pytest.fixture(scope="session")

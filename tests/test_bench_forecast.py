@@ -1,22 +1,13 @@
 """The pieces of the learning benchmark (benchmarks/bench_forecast.py): overrides per method, the
 learning-curve steps, the table and the PNG of the curves."""
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_forecast.py"
-
 
 @pytest.fixture(scope="module")
-def bench():
-    sys.path.insert(0, str(BENCH.parent))
-    spec = importlib.util.spec_from_file_location("bench_forecast", BENCH)
-    module = sys.modules["bench_forecast"] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def bench(load_benchmark):
+    return load_benchmark("bench_forecast")
 
 
 def test_overrides_go_to_every_method_or_to_the_named_one(bench):

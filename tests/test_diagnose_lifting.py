@@ -1,9 +1,6 @@
 """The probes of benchmarks/diagnose_lifting.py on a tiny model: what each replaces, and that
 leaving the probe restores OCFNet."""
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,16 +10,10 @@ from cam4docc.models import build_model
 from cam4docc.models import lifting as lifting_module
 from cam4docc.models import ocfnet as ocfnet_module
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "diagnose_lifting.py"
-
 
 @pytest.fixture(scope="module")
-def diagnose():
-    sys.path.insert(0, str(SCRIPT.parent))
-    spec = importlib.util.spec_from_file_location("diagnose_lifting", SCRIPT)
-    module = sys.modules["diagnose_lifting"] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def diagnose(load_benchmark):
+    return load_benchmark("diagnose_lifting")
 
 
 def batch_with_targets(cfg, seed=0):

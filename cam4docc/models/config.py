@@ -142,11 +142,13 @@ class ModelConfig:
     # ---- lifting (LSS)
     depth_net: str = "bevdepth"
     depth_net_channels: int = 512
+    depth_net_blocks: int = 3
+    context_channels: int = 64  # c: voxel feature channels per frame
     #: Pixel step of the frustum points (input-image pixels; None: feature_stride, one point per
     #: feature cell and depth bin). A smaller step bilinearly upsamples the depth distribution and
     #: the context to it before the outer product: on coarse feature maps one point per cell leaves
     #: most far voxels without any feature (tiny preset, 8 x 14 cells: half the GMO voxels of the
-    #: model grid received no frustum point; docs/training.md, "What keeps ... localising").
+    #: model grid received no frustum point; docs/training.md, "Probing the pipeline").
     lift_stride: int | None = None
     #: How the frustum points' features are pooled into voxels: "sum" (LSS and the paper: a voxel's
     #: features grow with the number of rays through it, ~1 / distance^2) or "mean" (divided by the
@@ -156,10 +158,8 @@ class ModelConfig:
     #: image features predicts each t = 0 feature cell's class (free/other, GMO[, GSO]), trained
     #: with ``loss.semantic_weight`` on the model-grid label under the cell's nearest LiDAR point;
     #: "lift": its class probabilities are also lifted beside the context (num_classes more voxel
-    #: channels per frame). See docs/training.md, "What keeps the tiny OCFNet from localising".
+    #: channels per frame). See docs/training.md, "Probing the pipeline".
     semantic: str = "none"
-    depth_net_blocks: int = 3
-    context_channels: int = 64  # c: voxel feature channels per frame
     # ---- multi-frame aggregation
     warp_past: bool = True  # resample past volumes into the present frame
     pose_channels: bool = True  # concatenate the 6-DoF relative pose per frame

@@ -100,10 +100,11 @@ class StepCheckpoints(L.Callback):
         self.last = (int(trainer.global_step), round(time.monotonic() - self.started, 1))
 
 
-def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int,
-               reuse: bool = False) -> tuple[Path, dict[str, Any]]:
-    """Synthesise and build the world (with ``reuse``, keep OUT's when made by the same flags);
-    returns the built root and the world's record."""
+def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int, reuse: bool = False,
+               image_size: tuple[int, int] = (90, 160)) -> tuple[Path, dict[str, Any]]:
+    """Synthesise and build the world (with ``reuse``, keep OUT's when made by the same flags;
+    ``image_size`` H x W pixels: the labels of a seed do not depend on it); returns the built root
+    and the world's record."""
     from cam4docc import io
     from cam4docc.builder.config import BuildConfig
     from cam4docc.builder.runner import run_build
@@ -111,7 +112,8 @@ def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int,
     from cam4docc.sources import open_source
     from cam4docc.synthetic import generate
 
-    world = {"preset": "mini", "seed": seed, "scenes": scenes, "frames_per_scene": frames, "image_size": [90, 160]}
+    world = {"preset": "mini", "seed": seed, "scenes": scenes, "frames_per_scene": frames,
+             "image_size": list(image_size)}
     record_path, built = out / "world.json", out / "built"
     if reuse and record_path.is_file() and (built / "index.json").is_file():
         previous = json.loads(record_path.read_text())
@@ -125,7 +127,7 @@ def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int,
     shutil.rmtree(built, ignore_errors=True)
     started = time.monotonic()
     info = generate(out / "world", preset="mini", seed=seed, num_scenes=scenes, frames_per_scene=frames,
-                    image_size=(90, 160), workers=workers, overwrite=True, progress=False)
+                    image_size=tuple(image_size), workers=workers, overwrite=True, progress=False)
     synth_s = time.monotonic() - started
     source = open_source("nuscenes", str(info.dataroot), info.version, str(info.occupancy_root), None)
     run_build(source, built, BuildConfig(), workers=workers)

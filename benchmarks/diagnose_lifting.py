@@ -143,6 +143,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--reuse-world", action="store_true")
+    parser.add_argument("--image-size", type=int, nargs=2, default=(90, 160), metavar=("H", "W"),
+                        help="the world's camera images (the labels of a seed do not depend on them)")
     parser.add_argument("--probe", choices=PROBES, default="none")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="training config overrides")
     args = parser.parse_args()
@@ -152,7 +154,8 @@ def main() -> None:
     from cam4docc.engine.train import train
 
     out = Path(args.out)
-    built, world = make_world(out, args.seed, args.scenes, args.frames, args.workers, reuse=args.reuse_world)
+    built, world = make_world(out, args.seed, args.scenes, args.frames, args.workers, reuse=args.reuse_world,
+                              image_size=tuple(args.image_size))
     run_dir = out / "diagnose" / args.probe
     config = load_experiment("tiny", ["task=1", f"trainer.max_steps={args.steps}", "trainer.max_epochs=100000",
                                       "trainer.limit_val_batches=0", "trainer.progress_bar=false",

@@ -44,7 +44,7 @@ PROBES = ("none", "lidar-depth", "labels-input")
 def probe(name: str):
     """Patch OCFNet for the diagnostic ``name`` (a key of ``PROBES``) while the context lasts."""
     from cam4docc.models import lifting, ocfnet
-    from cam4docc.models.losses import downsample_depth
+    from cam4docc.models.losses import depth_bin_index, downsample_depth
 
     saved = ocfnet.OCFNet.forward, ocfnet.OCFNet.lift_frames, lifting.LiftSplat.forward
     forward, lift_frames, lift_forward = saved
@@ -54,14 +54,14 @@ def probe(name: str):
         return forward(self, batch)
 
     def lift_with_lidar_depth(self, features, intrinsics, lidar_from_camera, num_volumes):
-        depth_net, depth, (low, _, step) = self.depth_net, self.probe_batch["depth"].float(), self.probe_bins
+        depth_net, depth = self.depth_net, self.probe_batch["depth"].float()
 
         def certain_where_lidar(features, cameras):  # the t = 0 images are each volume's last N
             logits, context = type(depth_net).forward(depth_net, features, cameras)
             batch_size, cameras_per_frame = depth.shape[:2]
-            index = torch.floor((downsample_depth(depth, depth.shape[-1] // logits.shape[-1]) - low) / step)
-            valid = torch.isfinite(index) & (index >= 0) & (index < logits.shape[1])
-            one_hot = F.one_hot(torch.where(valid, index, torch.zeros_like(index)).long(), logits.shape[1])
+            nearest = downsample_depth(depth, depth.shape[-1] // logits.shape[-1])
+            index, valid = depth_bin_index(nearest, self.probe_bins, logits.shape[1])
+            one_hot = F.one_hot(index, logits.shape[1])
             per_frame = logits.view(batch_size, -1, cameras_per_frame, *logits.shape[1:]).clone()
             per_frame[:, -1] = torch.where(valid[:, :, None], one_hot.movedim(-1, 2) * 40.0 - 20.0, per_frame[:, -1])
             return per_frame.view_as(logits), context

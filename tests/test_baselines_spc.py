@@ -17,11 +17,11 @@ from cam4docc.models import build_loss, build_model, load_model_config
 from cam4docc.models.baselines.spc import STAGE_PARTS
 from cam4docc.models.baselines.spc_parts import (
     chamfer_distance,
-    label_points,
     points_to_range_image,
     range_image_to_points,
     voxelise,
 )
+from cam4docc.models.losses import label_points
 
 CAMERAS = ("CAM_FRONT", "CAM_BACK")
 SMALL = [

@@ -39,6 +39,7 @@ from cam4docc.geometry.rotations import (
     yaw_to_quaternion,
 )
 from cam4docc.geometry.torch_ops import (
+    torch_flat_voxel_index,
     torch_invert_transform,
     torch_range_image_directions,
     torch_range_image_pixels,

@@ -47,6 +47,19 @@ def torch_voxel_coordinates(grid: VoxelGrid, points):
     return (points - points.new_tensor(grid.lower)) / grid.voxel_size
 
 
+def torch_flat_voxel_index(grid: VoxelGrid, points):
+    """Points ``... x 3`` (metres, the grid's frame) -> (flat voxel index ``...`` int64, x-major as
+    ``VoxelGrid``, and inside ``...`` bool: the point is finite and in the grid); the index is 0
+    where the point is outside."""
+    import torch
+
+    nx, ny, nz = grid.shape
+    index = torch.floor(torch_voxel_coordinates(grid, points.float())).long()
+    inside = (index >= 0).all(-1) & (index < index.new_tensor([nx, ny, nz])).all(-1) & torch.isfinite(points).all(-1)
+    flat = (index[..., 0] * ny + index[..., 1]) * nz + index[..., 2]
+    return torch.where(inside, flat, torch.zeros_like(flat)), inside
+
+
 def torch_range_image_pixels(points, shape: tuple[int, int], fov_degrees: tuple[float, float]):
     """Spherical (range-image) projection about the frame's origin. Points ``... x P x 3``
     (metres; x forward, y left, z up) -> (row ``... x P`` int64, column ``... x P`` int64, range

@@ -100,6 +100,15 @@ def _lss(cfg: ModelConfig, in_channels: int) -> nn.Module:
     return LSSDepthNet(in_channels, cfg.context_channels, cfg.num_depth_bins)
 
 
+def cell_centres(height: int, width: int, stride: int, device=None) -> torch.Tensor:
+    """Pixel coordinates (u, v; input-image pixels, pixel centres at integers) of the centres of
+    the ``height`` x ``width`` cells of ``stride`` x ``stride`` pixels: ``height width x 2``,
+    row-major."""
+    v = torch.arange(height, device=device, dtype=torch.float32) * stride + (stride - 1) / 2
+    u = torch.arange(width, device=device, dtype=torch.float32) * stride + (stride - 1) / 2
+    return torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1).reshape(-1, 2)
+
+
 def frustum_pixels_and_depths(cfg: ModelConfig, stride: int | None = None,
                                device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """The frustum points of one camera, flattened in (D, h, w) order: pixel coordinates ``P x 2``
@@ -110,10 +119,7 @@ def frustum_pixels_and_depths(cfg: ModelConfig, stride: int | None = None,
     s = cfg.feature_stride if stride is None else stride
     h, w = cfg.image_size[0] // s, cfg.image_size[1] // s
     depths = low + (torch.arange(cfg.num_depth_bins, device=device, dtype=torch.float32) + 0.5) * step
-    v = torch.arange(h, device=device, dtype=torch.float32) * s + (s - 1) / 2
-    u = torch.arange(w, device=device, dtype=torch.float32) * s + (s - 1) / 2
-    d, vv, uu = torch.meshgrid(depths, v, u, indexing="ij")
-    return torch.stack([uu, vv], dim=-1).reshape(-1, 2), d.reshape(-1)
+    return cell_centres(h, w, s, device).repeat(len(depths), 1), depths.repeat_interleave(h * w)
 
 
 def voxel_pool(
@@ -131,10 +137,9 @@ def voxel_pool(
     static and the meta device works). Returns ``num_volumes x C x X x Y x Z``."""
     nx, ny, nz = grid.shape
     num_voxels = nx * ny * nz
-    index = torch.floor(geometry.torch_voxel_coordinates(grid, points)).long()
-    inside = (index >= 0).all(-1) & (index < index.new_tensor([nx, ny, nz])).all(-1)
-    flat = (index[..., 0] * ny + index[..., 1]) * nz + index[..., 2] + volume_of_image[:, None] * num_voxels
-    flat = torch.where(inside, flat, torch.full_like(flat, num_volumes * num_voxels))
+    flat, inside = geometry.torch_flat_voxel_index(grid, points)
+    discarded = torch.full_like(flat, num_volumes * num_voxels)  # the extra cell
+    flat = torch.where(inside, flat + volume_of_image[:, None] * num_voxels, discarded)
     channels = features.shape[-1]
     pooled = features.new_zeros(num_volumes * num_voxels + 1, channels)
     pooled = pooled.index_add(0, flat.reshape(-1), features.reshape(-1, channels))

@@ -15,7 +15,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from cam4docc import geometry
+from cam4docc.io import IGNORE
 from cam4docc.models.config import LossConfig, ModelConfig
+from cam4docc.models.lifting import cell_centres
 
 #: Metres a LiDAR point is moved further along its camera's z axis before its voxel is looked up
 #: (``semantic_targets``): a point lies on an object's surface, so about half of such points fall
@@ -53,6 +55,26 @@ def downsample_depth(depth: torch.Tensor, stride: int) -> torch.Tensor:
     return patches.amin(dim=(3, 5))
 
 
+def label_points(points: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, grid: geometry.VoxelGrid,
+                 ignore_index: int = IGNORE) -> torch.Tensor:
+    """The label of each point's voxel: points ``B x T x P x 3`` (metres, the grid's frame), valid
+    ``B x T x P`` and labels ``B x T x X x Y x Z`` (the grid's) -> ``B x T x P`` int64,
+    ``ignore_index`` where the point is not valid or outside the grid."""
+    flat, inside = geometry.torch_flat_voxel_index(grid, points)
+    looked_up = labels.flatten(2).long().gather(2, flat)
+    return torch.where(valid & inside, looked_up, torch.full_like(looked_up, ignore_index))
+
+
+def depth_bin_index(depth: torch.Tensor, depth_bins: tuple[float, float, float],
+                    num_bins: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depths (metres; ``inf`` or NaN = none) -> (the depth bin of each, int64, 0 where none, and
+    whether it falls in one of the ``num_bins`` bins of ``depth_bins`` (min, max, step))."""
+    low, _, step = depth_bins
+    index = torch.floor((depth - low) / step)
+    valid = torch.isfinite(index) & (index >= 0) & (index < num_bins)
+    return torch.where(valid, index, torch.zeros_like(index)).long(), valid
+
+
 def semantic_targets(depth: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor,
                      labels: torch.Tensor, grid: geometry.VoxelGrid, stride: int, ignore_index: int) -> torch.Tensor:
     """The class of each feature cell's nearest LiDAR point: ``B x N x h x w`` int64.
@@ -64,21 +86,15 @@ def semantic_targets(depth: torch.Tensor, intrinsics: torch.Tensor, lidar_from_c
     ``ignore_index`` where the patch has no point or the point leaves the grid."""
     nearest = downsample_depth(depth.float(), stride)  # B x N x h x w, inf = no point
     batch, cameras, h, w = nearest.shape
-    v = torch.arange(h, device=depth.device, dtype=torch.float32) * stride + (stride - 1) / 2
-    u = torch.arange(w, device=depth.device, dtype=torch.float32) * stride + (stride - 1) / 2
-    pixels = torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1).reshape(-1, 2)  # h w x 2, row-major
     distance = nearest.flatten(2)  # B x N x P
     has_point = torch.isfinite(distance)
     camera_points = geometry.torch_unproject(
-        pixels, torch.where(has_point, distance + SEMANTIC_PUSH, torch.zeros_like(distance)), intrinsics.float())
-    index = torch.floor(geometry.torch_voxel_coordinates(
-        grid, geometry.torch_transform_points(lidar_from_camera.float(), camera_points))).long()
-    nx, ny, nz = grid.shape
-    inside = has_point & (index >= 0).all(-1) & (index < index.new_tensor([nx, ny, nz])).all(-1)
-    flat = (index[..., 0] * ny + index[..., 1]) * nz + index[..., 2]
-    flat = torch.where(inside, flat, torch.zeros_like(flat))
-    target = labels.flatten(1).long().gather(1, flat.flatten(1)).view_as(flat)
-    return torch.where(inside, target, torch.full_like(target, ignore_index)).view(batch, cameras, h, w)
+        cell_centres(h, w, stride, depth.device),
+        torch.where(has_point, distance + SEMANTIC_PUSH, torch.zeros_like(distance)), intrinsics.float())
+    points = geometry.torch_transform_points(lidar_from_camera.float(), camera_points)  # B x N x P x 3
+    target = label_points(points.flatten(1, 2)[:, None], has_point.flatten(1)[:, None], labels[:, None], grid,
+                          ignore_index)
+    return target.view(batch, cameras, h, w)
 
 
 class OCFNetLoss(nn.Module):
@@ -140,10 +156,7 @@ class OCFNetLoss(nn.Module):
             raise LossInputError(
                 f"loss: depth {tuple(depth.shape)} does not fit depth_logits {tuple(depth_logits.shape)}"
             )
-        nearest = downsample_depth(depth.float(), height // h)
-        index = torch.floor((nearest - low) / step)
-        valid = torch.isfinite(index) & (index >= 0) & (index < bins)
-        index = torch.where(valid, index, torch.zeros_like(index)).long()
+        index, valid = depth_bin_index(downsample_depth(depth.float(), height // h), self.depth_bins, bins)
         log_p = F.log_softmax(depth_logits.float(), dim=2)
         if self.cfg.depth_loss == "ce":
             per_pixel = -log_p.gather(2, index[:, :, None]).squeeze(2)

@@ -41,7 +41,6 @@ from cam4docc.io import IGNORE
 from cam4docc.models.baselines.spc_parts import (
     RangeUNet,
     chamfer_distance,
-    label_points,
     points_to_range_image,
     range_image_to_points,
     voxelise,
@@ -49,7 +48,7 @@ from cam4docc.models.baselines.spc_parts import (
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.image_encoder import build_image_encoder
 from cam4docc.models.lifting import camera_parameters, frustum_pixels_and_depths, full_precision
-from cam4docc.models.losses import OCFNetLoss
+from cam4docc.models.losses import OCFNetLoss, label_points
 from cam4docc.models.ocfnet import check_batch
 from cam4docc.models.registry import DEPTH_NETS, LOSSES, MODELS
 from cam4docc.models.weights_file import load_weights_file

@@ -9,7 +9,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from cam4docc import geometry
-from cam4docc.io import IGNORE
 
 
 def points_to_range_image(
@@ -93,27 +92,6 @@ def chamfer_distance(a: torch.Tensor, a_valid: torch.Tensor, b: torch.Tensor, b_
     return torch.where(both, distance, torch.zeros_like(distance))
 
 
-def voxel_flat_index(points: torch.Tensor, grid: geometry.VoxelGrid) -> tuple[torch.Tensor, torch.Tensor]:
-    """Points ``... x 3`` (metres, the grid's frame) -> (flat voxel index ``...`` int64, inside
-    ``...`` bool); the index is 0 where the point is outside the grid."""
-    nx, ny, nz = grid.shape
-    index = torch.floor(geometry.torch_voxel_coordinates(grid, points.float())).long()
-    inside = (index >= 0).all(-1) & (index < index.new_tensor([nx, ny, nz])).all(-1) & torch.isfinite(points).all(-1)
-    flat = (index[..., 0] * ny + index[..., 1]) * nz + index[..., 2]
-    return torch.where(inside, flat, torch.zeros_like(flat)), inside
-
-
-def label_points(
-    points: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, grid: geometry.VoxelGrid
-) -> torch.Tensor:
-    """The label of each point's voxel: points ``B x T x P x 3`` (metres, present frame), valid
-    ``B x T x P`` and labels ``B x T x X x Y x Z`` (the grid's) -> ``B x T x P`` int64, ``IGNORE``
-    (255) where the point is not valid or outside the grid."""
-    flat, inside = voxel_flat_index(points, grid)
-    looked_up = labels.flatten(2).long().gather(2, flat)
-    return torch.where(valid & inside, looked_up, torch.full_like(looked_up, IGNORE))
-
-
 def voxelise(points: torch.Tensor, classes: torch.Tensor, grid: geometry.VoxelGrid, num_classes: int) -> torch.Tensor:
     """Labelled points -> one-hot occupancy logits. Points ``B x T x P x 3`` (metres, the grid's
     frame) with classes ``B x T x P`` (int64; 0 free or no point, 1..C-1 occupied) -> ``B x T x C
@@ -121,7 +99,7 @@ def voxelise(points: torch.Tensor, classes: torch.Tensor, grid: geometry.VoxelGr
     to the lower id), every other voxel the one-hot of class 0 (free)."""
     b, t, p = classes.shape
     frames, voxels = b * t, grid.num_voxels
-    flat, inside = voxel_flat_index(points.reshape(frames, p, 3), grid)
+    flat, inside = geometry.torch_flat_voxel_index(grid, points.reshape(frames, p, 3))
     occupied = inside & (classes.reshape(frames, p) > 0)
     cell = flat + torch.arange(frames, device=flat.device)[:, None] * voxels
     cell = torch.where(occupied, cell, torch.full_like(cell, frames * voxels))  # the dropped extra cell

@@ -13,7 +13,12 @@ point, and the model-grid GMO IoU at t = 0.
   LiDAR point, by a certain one at that point's bin (training and forecasting): the model with
   perfect depth where the LiDAR sees;
 - ``labels-input``: the present volume replaced by the one-hot t = 0 model-grid labels (GMO x 10,
-  free x 1) and the past volumes by zeros: what the 3D part reaches when the lifting is perfect.
+  free x 1) and the past volumes by zeros: what the 3D part reaches when the lifting is perfect;
+- ``lidar-input``: the present volume replaced by the t = 0 LiDAR points seen by the cameras (every
+  pixel of the depth map, placed ``SEMANTIC_PUSH`` behind the surface), counted per voxel as GMO
+  (x 10) or not by their voxel's label, the past volumes by zeros: what the 3D part makes of
+  perfect depth and semantics of the visible surfaces (the best any lifting of these images can
+  hand it).
 
 The probes patch ``OCFNet`` / ``LiftSplat`` for the run (they read the batch's LiDAR depth and
 labels, which a real forecaster never sees), so this is a diagnostic, never a method. A run of
@@ -37,14 +42,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_forecast import cpu_seconds, make_world, score  # noqa: E402
 from common import make_parser, report  # noqa: E402
 
-PROBES = ("none", "lidar-depth", "labels-input")
+PROBES = ("none", "lidar-depth", "labels-input", "lidar-input")
 
 
 @contextlib.contextmanager
 def probe(name: str):
     """Patch OCFNet for the diagnostic ``name`` (a key of ``PROBES``) while the context lasts."""
+    from cam4docc import geometry
     from cam4docc.models import lifting, ocfnet
-    from cam4docc.models.losses import depth_bin_index, downsample_depth
+    from cam4docc.models.losses import SEMANTIC_PUSH, depth_bin_index, downsample_depth, label_points
 
     saved = ocfnet.OCFNet.forward, ocfnet.OCFNet.lift_frames, lifting.LiftSplat.forward
     forward, lift_frames, lift_forward = saved
@@ -79,12 +85,31 @@ def probe(name: str):
         present[:, 0], present[:, 1] = (labels == 1).float() * 10, (labels == 0).float()
         return torch.cat([torch.zeros_like(volumes[:, :-1]), present[:, None]], dim=1), outputs
 
+    def lidar_input(self, batch):
+        volumes, outputs = lift_frames(self, batch)
+        depth = downsample_depth(batch["depth"].float(), 1).flatten(2)  # B x N x P, inf = no point
+        has_point = torch.isfinite(depth)
+        pixels = lifting.cell_centres(*batch["depth"].shape[-2:], 1, depth.device)
+        camera_points = geometry.torch_unproject(
+            pixels, torch.where(has_point, depth + SEMANTIC_PUSH, torch.zeros_like(depth)),
+            batch["intrinsics"][:, -1].float())
+        points = geometry.torch_transform_points(batch["lidar_from_camera"][:, -1].float(), camera_points)
+        labels = label_points(points.flatten(1, 2)[:, None], has_point.flatten(1)[:, None],
+                              batch["labels"][:, :1], self.grid, 255)[:, 0]  # B x NP
+        seen = torch.stack([(labels == 1).float() * 10, ((labels != 1) & (labels != 255)).float()], dim=-1)
+        present = torch.zeros_like(volumes[:, -1])
+        present[:, :2] = lifting.voxel_pool(seen, points.flatten(1, 2), self.grid, len(seen),
+                                            torch.arange(len(seen), device=seen.device)).clamp_max(10.0)
+        return torch.cat([torch.zeros_like(volumes[:, :-1]), present[:, None]], dim=1), outputs
+
     try:
         if name == "lidar-depth":
             ocfnet.OCFNet.forward = forward_showing_the_lifting_the_batch
             lifting.LiftSplat.forward = lift_with_lidar_depth
         elif name == "labels-input":
             ocfnet.OCFNet.lift_frames = labels_input
+        elif name == "lidar-input":
+            ocfnet.OCFNet.lift_frames = lidar_input
         yield
     finally:
         ocfnet.OCFNet.forward, ocfnet.OCFNet.lift_frames, lifting.LiftSplat.forward = saved
@@ -146,6 +171,7 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, nargs=2, default=(90, 160), metavar=("H", "W"),
                         help="the world's camera images (the labels of a seed do not depend on them)")
     parser.add_argument("--probe", choices=PROBES, default="none")
+    parser.add_argument("--name", help="the run's folder under OUT/diagnose (default: the probe's name)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="training config overrides")
     args = parser.parse_args()
 
@@ -156,7 +182,7 @@ def main() -> None:
     out = Path(args.out)
     built, world = make_world(out, args.seed, args.scenes, args.frames, args.workers, reuse=args.reuse_world,
                               image_size=tuple(args.image_size))
-    run_dir = out / "diagnose" / args.probe
+    run_dir = out / "diagnose" / (args.name or args.probe)
     config = load_experiment("tiny", ["task=1", f"trainer.max_steps={args.steps}", "trainer.max_epochs=100000",
                                       "trainer.limit_val_batches=0", "trainer.progress_bar=false",
                                       f"data.workers={args.workers}", "data.cache=true", *args.overrides])

@@ -37,6 +37,27 @@ def test_labels_input_replaces_the_present_volume_and_zeroes_the_past(diagnose):
     assert torch.equal(volumes[0, -1, 1], (labels == 0).float())
 
 
+@pytest.mark.parametrize("label, channel, value", [(1, 0, 10.0), (0, 1, 1.0)])
+def test_lidar_input_marks_the_voxel_behind_each_seen_point_by_its_label(diagnose, label, channel, value):
+    from cam4docc.models.losses import SEMANTIC_PUSH
+
+    cfg = small_config()
+    model, batch = build_model(cfg), batch_with_targets(cfg)
+    batch["labels"].fill_(label)
+    batch["depth"].zero_()
+    depth = 3.0
+    batch["depth"][0, 0, 16, 24] = depth  # the front camera's principal point: lidar (d + push, 0, 0.5)
+    with diagnose.probe("lidar-input"):
+        volumes, _ = model.lift_frames(batch)
+    grid = cfg.voxel_grid()
+    point = torch.tensor([depth + SEMANTIC_PUSH, 0.0, 0.5])
+    index = tuple(((point - torch.tensor(grid.lower)) / grid.voxel_size).floor().long().tolist())
+    present = volumes[0, -1]
+    assert (volumes[0, :-1] == 0).all()
+    assert present[channel][index] == value
+    assert torch.count_nonzero(present) == 1
+
+
 def test_lidar_depth_makes_the_t0_depth_certain_where_a_cell_has_a_point_and_keeps_it_elsewhere(diagnose):
     from cam4docc.models.losses import downsample_depth
 

@@ -140,6 +140,10 @@ class ModelConfig:
     # weights API: downloaded into the torch cache on first use); pretrained_path, if set, wins
     pretrained: str | None = None
     # ---- lifting (LSS)
+    #: How image features reach the voxels: "splat" (LSS and the paper: each frustum point's depth
+    #: x context scattered into its voxel) or "sample" (ours: each voxel reads the depth x context
+    #: at its own pixel and depth, ``cam4docc.models.voxel_sampling``).
+    lifting: str = "splat"
     depth_net: str = "bevdepth"
     depth_net_channels: int = 512
     depth_net_blocks: int = 3
@@ -160,6 +164,10 @@ class ModelConfig:
     #: "lift": its class probabilities are also lifted beside the context (num_classes more voxel
     #: channels per frame). See docs/training.md, "Probing the pipeline".
     semantic: str = "none"
+    #: With ``lifting=sample`` and ``semantic=lift``: also lift the class probabilities seen along
+    #: each voxel's rays, without the depth weight, at this many heights through the voxel
+    #: (num_classes x ray_heights more voxel channels per frame; 0: none).
+    ray_heights: int = 0
     # ---- multi-frame aggregation
     warp_past: bool = True  # resample past volumes into the present frame
     pose_channels: bool = True  # concatenate the 6-DoF relative pose per frame
@@ -207,6 +215,9 @@ class ModelConfig:
             fail("lift_stride", f"must divide feature_stride {self.feature_stride}, got {self.lift_stride}")
         if self.voxel_pooling not in ("sum", "mean"):
             fail("voxel_pooling", f"must be sum or mean, got {self.voxel_pooling!r}")
+        if self.ray_heights < 0 or (self.ray_heights > 0 and (self.lifting, self.semantic) != ("sample", "lift")):
+            fail("ray_heights", f"needs lifting=sample and semantic=lift and must be >= 0, got {self.ray_heights} "
+                                f"(lifting={self.lifting}, semantic={self.semantic})")
         if self.semantic not in SEMANTIC_MODES:
             fail("semantic", f"unknown {self.semantic!r}; choose one of {list(SEMANTIC_MODES)}")
         if not self.cameras:
@@ -266,8 +277,10 @@ class ModelConfig:
     @property
     def lifted_channels(self) -> int:
         """Voxel feature channels per frame: the context, plus the class probabilities when
-        ``semantic`` is "lift"."""
-        return self.context_channels + (self.num_classes if self.semantic == "lift" else 0)
+        ``semantic`` is "lift" (and their ``ray_heights`` ray samples)."""
+        if self.semantic != "lift":
+            return self.context_channels
+        return self.context_channels + self.num_classes * (1 + self.ray_heights)
 
     @property
     def frustum_stride(self) -> int:

@@ -13,7 +13,7 @@ from torchvision.models.resnet import BasicBlock
 
 from cam4docc import geometry
 from cam4docc.models.config import ModelConfig
-from cam4docc.models.registry import DEPTH_NETS
+from cam4docc.models.registry import DEPTH_NETS, LIFTINGS
 
 #: fx/W, fy/H, cx/W, cy/H, the 3 x 3 rotation and the translation / 10 m of lidar_from_camera.
 CAMERA_PARAMETERS = 16
@@ -146,8 +146,35 @@ def voxel_pool(
     return pooled[:-1].view(num_volumes, nx, ny, nz, channels).permute(0, 4, 1, 2, 3)
 
 
-class LiftSplat(nn.Module):
-    """Image features -> voxel features in each image's own LIDAR_TOP frame.
+class ImageOutputs(nn.Module):
+    """What every lifting computes per image first: the depth net's depth logits ``I x D x h x w``
+    and context ``I x C x h x w`` and, with ``cfg.semantic`` on, the class logits of the
+    image-space class head, from features ``I x Cin x h x w``."""
+
+    def __init__(self, cfg: ModelConfig, in_channels: int):
+        super().__init__()
+        self.depth_net = DEPTH_NETS.get(cfg.depth_net)(cfg, in_channels)
+        self.semantic = cfg.semantic
+        self.num_classes = cfg.num_classes
+        self.semantic_head = nn.Conv2d(in_channels, cfg.num_classes, 1) if cfg.semantic != "none" else None
+        self.channels = cfg.lifted_channels
+        self.grid = cfg.voxel_grid()
+        self.image_size = tuple(cfg.image_size)
+
+    def image_outputs(self, features: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """(depth logits, context, {"depth_logits"[, "semantic_logits"]})."""
+        depth_logits, context = self.depth_net(
+            features, camera_parameters(intrinsics.float(), lidar_from_camera.float(), self.image_size)
+        )
+        outputs = {"depth_logits": depth_logits}
+        if self.semantic_head is not None:
+            outputs["semantic_logits"] = self.semantic_head(features)
+        return depth_logits, context, outputs
+
+
+class LiftSplat(ImageOutputs):
+    """Image features -> voxel features in each image's own LIDAR_TOP frame (``model.lifting=splat``).
 
     ``forward(features, intrinsics, lidar_from_camera, num_volumes)``: features ``I x Cin x h x w``
     of I = num_volumes x N images (ordered volume-major), intrinsics ``I x 3 x 3`` (pixels),
@@ -159,14 +186,8 @@ class LiftSplat(nn.Module):
     the context are bilinearly upsampled to the frustum's pixel cells before the outer product."""
 
     def __init__(self, cfg: ModelConfig, in_channels: int):
-        super().__init__()
-        self.depth_net = DEPTH_NETS.get(cfg.depth_net)(cfg, in_channels)
-        self.semantic = cfg.semantic
-        self.semantic_head = nn.Conv2d(in_channels, cfg.num_classes, 1) if cfg.semantic != "none" else None
-        self.channels = cfg.lifted_channels
+        super().__init__(cfg, in_channels)
         self.mean_pooling = cfg.voxel_pooling == "mean"
-        self.grid = cfg.voxel_grid()
-        self.image_size = tuple(cfg.image_size)
         self.upsample = cfg.feature_stride // cfg.frustum_stride
         pixels, depths = frustum_pixels_and_depths(cfg, cfg.frustum_stride)
         self.register_buffer("frustum_pixels", pixels, persistent=False)
@@ -176,13 +197,8 @@ class LiftSplat(nn.Module):
         self, features: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor, num_volumes: int
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         images = features.shape[0]
+        depth_logits, context, outputs = self.image_outputs(features, intrinsics, lidar_from_camera)
         intrinsics, lidar_from_camera = intrinsics.float(), lidar_from_camera.float()
-        depth_logits, context = self.depth_net(
-            features, camera_parameters(intrinsics, lidar_from_camera, self.image_size)
-        )
-        outputs = {"depth_logits": depth_logits}
-        if self.semantic_head is not None:
-            outputs["semantic_logits"] = self.semantic_head(features)
         with full_precision(features.device):
             probabilities, context = depth_logits.float().softmax(dim=1), context.float()
             if self.semantic == "lift":
@@ -210,3 +226,8 @@ class LiftSplat(nn.Module):
         channel) and the scatter-add (1 add per point and channel)."""
         points, channels = num_images * self.frustum_depths.numel(), self.channels
         return {"lift_outer_product": points * channels, "voxel_pool_scatter_add": points * channels}
+
+
+@LIFTINGS.register("splat")
+def _splat(cfg: ModelConfig, in_channels: int) -> LiftSplat:
+    return LiftSplat(cfg, in_channels)

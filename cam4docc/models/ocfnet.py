@@ -7,12 +7,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cam4docc.models import prediction, voxel_encoder  # noqa: F401  (register their parts)
+from cam4docc.models import prediction, voxel_encoder, voxel_sampling  # noqa: F401  (register their parts)
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.decoder import FrameHead
 from cam4docc.models.image_encoder import build_image_encoder
-from cam4docc.models.lifting import LiftSplat, full_precision
-from cam4docc.models.registry import DECODERS, MODELS, PREDICTORS, VOXEL_ENCODERS
+from cam4docc.models.lifting import full_precision
+from cam4docc.models.registry import DECODERS, LIFTINGS, MODELS, PREDICTORS, VOXEL_ENCODERS
 from cam4docc.models.warp import grid_sample_flops, warp_to_present
 
 POSE_CHANNELS = 6
@@ -73,11 +73,11 @@ class MultiFrameLifting:
     ``init_lifting(cfg)`` in ``__init__`` (after ``nn.Module.__init__``)."""
 
     def init_lifting(self, cfg: ModelConfig) -> None:
-        """The config, the model's voxel grid, the image encoder and the LSS lifting."""
+        """The config, the model's voxel grid, the image encoder and the lifting (``cfg.lifting``)."""
         self.cfg = cfg
         self.grid = cfg.voxel_grid()
         self.image_encoder = build_image_encoder(cfg)
-        self.lifting = LiftSplat(cfg, self.image_encoder.out_channels)
+        self.lifting = LIFTINGS.get(cfg.lifting)(cfg, self.image_encoder.out_channels)
 
     def lift_frames(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Per-frame voxel features in the present frame ``B x T_in x c x X' x Y' x Z'`` (image

@@ -38,6 +38,7 @@ class Registry(Generic[T]):
 
 IMAGE_ENCODERS: Registry = Registry("image encoder")
 DEPTH_NETS: Registry = Registry("depth net")
+LIFTINGS: Registry = Registry("lifting")
 VOXEL_ENCODERS: Registry = Registry("voxel encoder")
 PREDICTORS: Registry = Registry("predictor")
 DECODERS: Registry = Registry("decoder")

@@ -107,7 +107,7 @@ class SequenceCounts:
     missing: bool
 
 
-def _read_forecast(pred_dir: str, sequence_id: str, like: io.SparseFrames, config: EvalConfig):
+def _read_forecast(pred_dir: str, sequence_id: str, like, config: EvalConfig):
     """(forecast SparseFrames, whether it was missing and taken as empty)."""
     path = prediction_path(pred_dir, sequence_id)
     if path.is_file():
@@ -130,12 +130,18 @@ def score_sequence(data_root: str, pred_dir: str, sequence_id: str, config: Eval
 def score_sequence_methods(data_root: str, pred_dirs: list[str], sequence_id: str, config: EvalConfig,
                            index: io.DatasetIndex | None = None) -> list[SequenceCounts]:
     """``score_sequence`` of the forecasts in each of ``pred_dirs``, the ground truth read and
-    decoded once for all of them (for a fine task, most of a sequence's cost)."""
-    labels = io.SequenceLabels(data_root, sequence_id, index)
-    gt = labels.sparse_labels(config.task)
-    shared = {"labels": labels, "gt": gt}
-    if config.vpq:
-        shared["instances"], shared["ignored"] = labels.sparse_instances(config.task), ignored_voxels(gt)
+    decoded once for all of them (for a fine task, most of a sequence's cost). Tasks 2 and 4
+    without VPQ read only the fine labels, in no voxel order (``io.labels.read_fine_task_labels``:
+    no GMO boxes, instance ids or sort), and count them as they come; the counts are the same."""
+    index = index or io.read_index(data_root)
+    if config.task in io.labels.UNORDERED_TASKS and not config.vpq:
+        shared = {"gt": io.labels.read_fine_task_labels(data_root, sequence_id, config.task, index)}
+    else:
+        labels = io.SequenceLabels(data_root, sequence_id, index)
+        shared = {"gt": labels.sparse_labels(config.task)}
+        if config.vpq:
+            shared["instances"], shared["ignored"] = labels.sparse_instances(config.task), ignored_voxels(shared["gt"])
+    shared["num_frames"] = index.num_future + 1
     return [_score_forecast(shared, str(pred_dir), sequence_id, config) for pred_dir in pred_dirs]
 
 
@@ -145,7 +151,7 @@ def _score_forecast(shared: dict[str, Any], pred_dir: str, sequence_id: str, con
     pred, missing = _read_forecast(pred_dir, sequence_id, gt, config)
     classes = TASKS[config.task].classes
     try:
-        check_pair(gt, pred, shared["labels"].index.num_future + 1)
+        check_pair(gt, pred, shared["num_frames"])
         vpq_counts = None
         if config.vpq:
             if "instance" not in pred.values:

@@ -25,7 +25,7 @@ from cam4docc.io.atomic import atomic_path, write_npz_deterministic
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import as_smallest_unsigned, delta_decode
-from cam4docc.tasks import IGNORE
+from cam4docc.tasks import FREE, IGNORE
 
 #: Folder of the shared key-frame files inside a split.
 FRAMES_DIR = "frames"
@@ -81,6 +81,30 @@ class FineLinks:
         if transforms.shape != (len(frames), 4, 4) or offsets.shape != (len(frames) + 1,) or offsets[-1] != len(ids):
             raise ValueError(f"{len(frames)} frames, transforms {transforms.shape}, instance offsets {offsets.shape}")
         return cls(frames, transforms, [ids[lo:hi] for lo, hi in zip(offsets[:-1], offsets[1:])])
+
+    def present_labels(self, t: int, grid: VoxelGrid, source: FineFrame,
+                       label_of_class: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Frame t's task labels in the present ``grid``, for scoring: flat indices M (int32, or
+        the frame's own int64 ones when it is the present frame) in no particular order and
+        payload ``label`` (uint8 M): ``label_of_class`` (uint8 256: OpenOccupancy class -> task label) of
+        each voxel's class, IGNORE for a movable class of no instance; voxels labelled FREE are
+        left out. The same voxels and labels as ``present_frame`` (and the sort, instance ids
+        and payload copies it makes are skipped)."""
+        from cam4docc.io import kernels  # (numba, imported when first needed)
+
+        label = np.empty(len(source.cls), np.uint8)
+        movable = kernels.task_labels(source.cls, label_of_class, MOVABLE, np.asarray(self.instances[t], np.uint16),
+                                      IGNORE, label)
+        if movable != len(self.instances[t]):
+            raise ValueError(f"frame {self.frames[t]}: {movable} movable-class voxels, "
+                             f"{len(self.instances[t])} instance ids")
+        keys = _moved_keys(grid, source.grid, source.flat, self.present_from_frame[t])
+        if keys is None:  # the present frame itself
+            keep = label != FREE
+            return (source.flat, {"label": label}) if keep.all() else (source.flat[keep], {"label": label[keep]})
+        present, present_label = np.empty(len(keys), np.int32), np.empty(len(keys), np.uint8)
+        count = kernels.moved_labels(keys, label, FREE, present, present_label)
+        return present[:count], {"label": present_label[:count]}
 
     def present_frame(self, t: int, grid: VoxelGrid, source: FineFrame) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Frame t in the present ``grid``: sorted flat indices M and payloads ``cls`` (uint8; a
@@ -166,6 +190,19 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     the present voxels near a source voxel's image are tested (the 1-2 per axis that the moved
     cube can cover), so the cost grows with N, not the grid. The arithmetic is float32: a
     present voxel's source is computed from its own index alone, so it is claimed once."""
+    keys = _moved_keys(grid, source, flat, present_from_source)
+    if keys is None:
+        return np.asarray(flat, np.int64), np.arange(len(flat), dtype=np.int64)
+    from cam4docc.io import kernels  # (numba, imported when first needed)
+
+    return kernels.sort_keys(keys, int(grid.num_voxels - 1).bit_length())
+
+
+def _moved_keys(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
+                present_from_source: np.ndarray) -> np.ndarray | None:
+    """``resample_to_present``'s pairs in no order, as int64 keys present flat << 32 | source
+    position (a view of this thread's workspace, valid until the next call), or None when
+    ``source`` is ``grid`` and the transform the identity (every voxel stays)."""
     transform = np.asarray(present_from_source, np.float64)
     if source.voxel_size > grid.voxel_size + 1e-9:
         raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "
@@ -173,7 +210,7 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     if max(grid.num_voxels, source.num_voxels) >= 1 << 31:
         raise ValueError("resample_to_present: grids of 2**31 voxels or more are not supported")
     if source == grid and np.array_equal(transform, np.eye(4)):
-        return np.asarray(flat, np.int64), np.arange(len(flat), dtype=np.int64)
+        return None
     scale = source.voxel_size / grid.voxel_size
     # present continuous index u (voxel p spans [p, p + 1)) = A s + b for source integer index s
     a = transform[:3, :3] * scale
@@ -188,9 +225,8 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     inverse = np.column_stack([a_inv, b_inv]).astype(np.float32)
     from cam4docc.io import kernels  # (numba, imported when first needed)
 
-    keys = kernels.resample_keys(np.asarray(flat, np.int64), np.asarray(source.shape, np.int64),
+    return kernels.resample_keys(np.asarray(flat, np.int64), np.asarray(source.shape, np.int64),
                                  np.asarray(grid.shape, np.int64), forward, threshold, inverse)
-    return kernels.sort_keys(keys, int(grid.num_voxels - 1).bit_length())
 
 
 def _inverse3(matrix: np.ndarray) -> np.ndarray:

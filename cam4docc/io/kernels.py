@@ -210,6 +210,40 @@ def fine_payloads(cls, movable, instance_ids, position, ignore, out_cls, out_ins
 
 
 @njit(cache=True, nogil=True)
+def task_labels(cls, label_of_class, movable, instance_ids, ignore, out) -> int:
+    """Each source voxel's task label into ``out`` (uint8 N): ``label_of_class[cls[i]]``, or
+    ``ignore`` for a movable class (``movable``: bool 256) of no instance. ``cls`` N uint8,
+    ``instance_ids`` uint16, one per movable-class voxel in order (as ``fine_payloads``).
+    Returns the number of movable-class voxels (``out`` is right only when it is len(instance_ids))."""
+    padded = np.zeros(len(instance_ids) + 1, np.uint16)  # 0, then the ids: the i-th movable voxel takes padded[i]
+    padded[1:] = instance_ids
+    taken = 0
+    for i in range(len(cls)):  # branch-free
+        value = cls[i]
+        is_movable = np.int64(movable[value])
+        taken += is_movable
+        dropped = np.int64(padded[min(taken, len(instance_ids)) * is_movable] == 0) * is_movable
+        label = np.int64(label_of_class[value])
+        out[i] = label + (ignore - label) * dropped
+    return taken
+
+
+@njit(cache=True, nogil=True)
+def moved_labels(keys, source_label, drop, out_present, out_label) -> int:
+    """The present voxels of ``keys`` (int64 present << 32 | source position, ``resample_keys``)
+    with their source voxel's label (``source_label`` uint8 N) into ``out_present`` (int32) and
+    ``out_label`` (uint8), in the keys' order, leaving out those labelled ``drop``; returns how many."""
+    count = 0
+    for k in range(len(keys)):  # branch-free compaction
+        key = keys[k]
+        label = source_label[key & 0xFFFFFFFF]
+        out_present[count] = key >> 32
+        out_label[count] = label
+        count += label != drop
+    return count
+
+
+@njit(cache=True, nogil=True)
 def delta_decode(delta, offsets, first, index) -> None:
     """``index`` (int64 M) = the running sum of ``delta`` (unsigned M) restarted at each frame's
     offset (int64 T + 1), plus the frame's ``first`` index (int64 T; all zeros when there is none)."""
@@ -233,6 +267,9 @@ def warm_up() -> None:
     cls.flags.writeable = False  # (as io.fine.read_frame's)
     fine_payloads(cls, np.zeros(256, np.bool_), np.zeros(0, np.uint16), position, 255,
                   np.empty(len(position), np.uint8), np.empty(len(position), np.uint16), np.empty(2, np.uint16))
+    label = np.empty(2, np.uint8)
+    task_labels(cls, np.zeros(256, np.uint8), np.zeros(256, np.bool_), np.zeros(0, np.uint16), 255, label)
+    moved_labels(keys, label, 0, np.empty(len(keys), np.int32), np.empty(len(keys), np.uint8))
     for dtype in (np.uint8, np.uint16, np.uint32, np.int64):
         for writable in (True, False):  # (key frames' arrays are read-only, the others' writable)
             delta = np.zeros(2, dtype)

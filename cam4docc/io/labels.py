@@ -54,7 +54,7 @@ from cam4docc.io.fine import (  # noqa: F401 (re-exported)
 )
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
-from cam4docc.io.sparse import SparseFrames
+from cam4docc.io.sparse import SparseFrames, UnorderedFrames
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
 FORMAT_NAME = "cam4docc-labels"
@@ -63,6 +63,10 @@ FORMAT_VERSION = 2
 
 #: OpenOccupancy class id -> task label of a fine voxel: GSO, GMO (movable), IGNORE (noise).
 _LABEL_OF_CLASS = np.where(STATIC, GSO, np.where(MOVABLE, GMO, IGNORE)).astype(np.uint8)
+#: The same for each fine task that lists only fine voxels (task 2: GSO is "other", FREE).
+_TASK_LABEL_OF_CLASS = {2: np.where(STATIC, FREE, _LABEL_OF_CLASS).astype(np.uint8), 4: _LABEL_OF_CLASS}
+#: The tasks ``read_fine_task_labels`` reads (task 3 lays the inflated GMO boxes over them).
+UNORDERED_TASKS = tuple(_TASK_LABEL_OF_CLASS)
 
 
 class LabelFormatError(ValueError):
@@ -301,21 +305,9 @@ class SequenceLabels:
     def fine(self) -> SparseFrames | None:
         """Fine-grained labels in the present frame (payloads ``cls``, ``instance``), or None
         when not built: each linked key frame moved by ``io.fine.resample_to_present``."""
-        arrays = _load_arrays(self.path, ("fine/",))
-        if "fine/frames" not in arrays:
-            return None
-        try:
-            links = FineLinks.decode(arrays)
-        except (KeyError, ValueError) as error:
-            raise LabelFormatError(f"{self.path}: malformed fine-label links: {error}") from error
-        frames = []
-        for t, name in enumerate(links.frames):
-            try:
-                source = read_frame(frame_path(self.path.parent.parent, self.path.parent.name, name))
-                frames.append(links.present_frame(t, self.index.grid, source))
-            except (FineFormatError, ValueError) as error:
-                raise LabelFormatError(f"sequence {self.sequence_id!r}: {error}") from error
-        return SparseFrames.concatenate(self.index.grid.shape, frames)
+        frames = _fine_frames(self.path, self.sequence_id, lambda links, t, source: links.present_frame(
+            t, self.index.grid, source))
+        return None if frames is None else SparseFrames.concatenate(self.index.grid.shape, frames)
 
     def _require_fine(self, task: int) -> SparseFrames:
         if self.fine is None:
@@ -374,6 +366,44 @@ class SequenceLabels:
             flow = target - self.index.grid.flat_to_centre(index)
             result.append((index, flow.astype(np.float32)))
         return result
+
+
+def _fine_frames(path: Path, sequence_id: str, present) -> list | None:
+    """``present(links, t, key frame)`` of each frame t of the sequence file ``path``'s fine
+    labels, None when it has none; LabelFormatError naming the file or the sequence."""
+    arrays = _load_arrays(path, ("fine/",))
+    if "fine/frames" not in arrays:
+        return None
+    try:
+        links = FineLinks.decode(arrays)
+    except (KeyError, ValueError) as error:
+        raise LabelFormatError(f"{path}: malformed fine-label links: {error}") from error
+    frames = []
+    for t, name in enumerate(links.frames):
+        try:
+            frames.append(present(links, t, read_frame(frame_path(path.parent.parent, path.parent.name, name))))
+        except (FineFormatError, ValueError) as error:
+            raise LabelFormatError(f"sequence {sequence_id!r}: {error}") from error
+    return frames
+
+
+def read_fine_task_labels(root: str | os.PathLike, sequence_id: str, task: int,
+                          index: DatasetIndex | None = None) -> UnorderedFrames:
+    """What scoring needs of a fine task's labels (task 2 or 4, ``UNORDERED_TASKS``): the
+    voxels and payload ``label`` of ``SequenceLabels(...).sparse_labels(task)``, each frame's
+    voxels in no particular order (int32 flat indices), read without the GMO boxes, instance
+    ids or sort (``io.fine.FineLinks.present_labels``). ``index``: the root's, when read already."""
+    if task not in _TASK_LABEL_OF_CLASS:
+        raise ValueError(f"read_fine_task_labels: task {task} is not one of {UNORDERED_TASKS}")
+    grid = (index or read_index(root)).grid
+    path = sequence_path(root, sequence_id)
+    label_of_class = _TASK_LABEL_OF_CLASS[task]
+    frames = _fine_frames(path, sequence_id,
+                          lambda links, t, source: links.present_labels(t, grid, source, label_of_class))
+    if frames is None:
+        raise LabelFormatError(f"sequence {sequence_id!r}: task {task} needs fine-grained labels, but this root was "
+                               "built without nuScenes-Occupancy (--occ-root)")
+    return UnorderedFrames.concatenate(grid.shape, frames)
 
 
 def read_labels(root: str | os.PathLike, sequence_id: str, task: int) -> np.ndarray:

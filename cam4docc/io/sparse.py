@@ -136,6 +136,41 @@ class SparseFrames:
         return cls(tuple(int(s) for s in shape), offsets, index, values)
 
 
+@dataclasses.dataclass
+class UnorderedFrames:
+    """T frames of a grid of ``shape`` whose voxels are listed in no particular order: frame t's
+    are ``index[offsets[t]:offsets[t+1]]`` (flat indices, int32 or int64, each listed once),
+    with payloads in ``values``. What scoring needs of a fine task's labels
+    (``io.labels.read_fine_task_labels``), the sort of ``SparseFrames`` skipped."""
+
+    shape: tuple[int, int, int]
+    offsets: np.ndarray
+    index: np.ndarray
+    values: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.offsets) - 1
+
+    @classmethod
+    def concatenate(cls, shape: tuple[int, int, int],
+                    frames: list[tuple[np.ndarray, dict[str, np.ndarray]]]) -> "UnorderedFrames":
+        """From per-frame (flat index, payloads) (int32 indices when every frame's fit)."""
+        names = sorted(frames[0][1]) if frames else []
+        offsets = np.cumsum([0] + [len(index) for index, _ in frames]).astype(np.int64)
+        dtype = np.int32 if np.prod(shape) < 1 << 31 else np.int64
+        index = np.concatenate([f[0] for f in frames], dtype=dtype) if frames else np.zeros(0, dtype)
+        values = {name: np.concatenate([f[1][name] for f in frames]) for name in names}
+        return cls(tuple(int(v) for v in shape), offsets, index, values)
+
+    def sorted(self) -> SparseFrames:
+        """The same voxels as ``SparseFrames`` (each frame sorted by flat index, int64)."""
+        frames = []
+        for lo, hi in zip(self.offsets[:-1], self.offsets[1:]):
+            frames.append((self.index[lo:hi], {name: value[lo:hi] for name, value in self.values.items()}))
+        return SparseFrames.from_frames(self.shape, frames)
+
+
 def as_smallest_unsigned(values: np.ndarray) -> np.ndarray:
     """Non-negative integers in the smallest of uint8, uint16, uint32, uint64 that holds them all."""
     top = int(values.max()) if len(values) else 0

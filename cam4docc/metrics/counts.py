@@ -1,9 +1,11 @@
 """Pure functions behind the metrics: sparse confusion counts and the paper's formulas.
 
 Everything here works on ``SparseFrames`` (flat voxel indices sorted inside each frame),
-never on dense 10 M-voxel grids: a label lookup is one ``np.searchsorted`` of the
-prediction's indices into the ground truth's. The formulas are written out in
-``docs/protocol.md``.
+never on dense 10 M-voxel label arrays: the counts merge the sorted frames block by block
+(``metrics.kernels.count_frames``). A ground truth whose voxels come in no order
+(``UnorderedFrames``, a fine task's labels as eval reads them) is counted through one
+zeroed byte per voxel kept per thread (``count_unordered_frames``), so it needs no sort. The
+formulas are written out in ``docs/protocol.md``.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from cam4docc.io.labels import IGNORE
-from cam4docc.io.sparse import SparseFrames
+from cam4docc.io.sparse import SparseFrames, UnorderedFrames
 
 
 class MetricInputError(ValueError):
@@ -131,10 +133,11 @@ def _as_labels(labels: np.ndarray, what: str, t: int) -> np.ndarray:
     return labels.astype(np.uint8)
 
 
-def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int]) -> np.ndarray:
+def occupancy_counts(gt: SparseFrames | UnorderedFrames, pred: SparseFrames, classes: Sequence[int]) -> np.ndarray:
     """Confusion counts of one sequence.
 
-    gt: SparseFrames, payload ``label`` (uint8 class ids; IGNORE = 255; unlisted voxels FREE).
+    gt: SparseFrames, payload ``label`` (uint8 class ids; IGNORE = 255; unlisted voxels FREE),
+    or UnorderedFrames of the same (``io.labels.read_fine_task_labels``: no sort needed).
     pred: SparseFrames, payload ``label`` (unlisted voxels FREE).
     classes: the C class ids to score.
     Returns int64 ``3 x C x T``: [intersection, predicted, ground truth] voxel counts per class
@@ -143,17 +146,18 @@ def occupancy_counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int
     return _counts(gt, pred, classes, None)[0]
 
 
-def occupancy_and_held_counts(gt: SparseFrames, pred: SparseFrames,
+def occupancy_and_held_counts(gt: SparseFrames | UnorderedFrames, pred: SparseFrames,
                               classes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
     """``occupancy_counts(gt, pred, classes)`` and, in the same pass, those of ``pred``'s t = 0
     frame held still for every frame (``metrics.motion.held_counts``): two int64 ``3 x C x T``."""
     return _counts(gt, pred, classes, 0)
 
 
-def _counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int],
+def _counts(gt: SparseFrames | UnorderedFrames, pred: SparseFrames, classes: Sequence[int],
             held_frame: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """The compiled count of every frame (``metrics.kernels.count_frames``): the counts, and
-    those of the prediction's frame ``held_frame`` against every frame (zeros when None)."""
+    """The compiled count of every frame (``metrics.kernels.count_frames``, or
+    ``count_unordered_frames`` for UnorderedFrames): the counts, and those of the prediction's
+    frame ``held_frame`` against every frame (zeros when None)."""
     from cam4docc.metrics import kernels  # (numba, imported when first needed)
 
     check_pair(gt, pred)
@@ -162,14 +166,26 @@ def _counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int],
     counts, held = np.zeros(shape, np.int64), np.zeros(shape, np.int64)
     if len(classes) and (classes.min() < 0 or classes.max() > 255):
         raise MetricInputError(f"class ids must be in 0..255, got {classes.tolist()}")
+    if isinstance(gt, UnorderedFrames) and (len(classes) > kernels.MAX_PACKED_CODES - 2 or held_frame not in (0, None)):
+        gt = gt.sorted()
     gt_label = _labels_of(gt, "ground truth")
     pred_label = _labels_of(pred, "prediction")
-    status = kernels.count_frames(
-        np.asarray(gt.offsets, np.int64), np.asarray(gt.index, np.int64), gt_label,
-        np.asarray(pred.offsets, np.int64), np.asarray(pred.index, np.int64), pred_label,
-        -1 if held_frame is None or pred.num_frames == 0 else held_frame, classes, IGNORE,
-        int(np.prod(gt.shape)), counts, held,
-    )  # fmt: skip
+    num_voxels = int(np.prod(gt.shape))
+    if isinstance(gt, UnorderedFrames):
+        status = kernels.count_unordered_frames(
+            np.asarray(gt.offsets, np.int64), gt.index, gt_label, np.asarray(pred.offsets, np.int64),
+            np.asarray(pred.index, np.int64), pred_label, held_frame == 0, classes, IGNORE, num_voxels,
+            _dense_scratch(num_voxels), counts, held,
+        )  # fmt: skip
+    else:
+        status = kernels.count_frames(
+            np.asarray(gt.offsets, np.int64), np.asarray(gt.index, np.int64), gt_label,
+            np.asarray(pred.offsets, np.int64), np.asarray(pred.index, np.int64), pred_label,
+            -1 if held_frame is None or pred.num_frames == 0 else held_frame, classes, IGNORE,
+            num_voxels, counts, held,
+        )  # fmt: skip
+    if status == kernels.GT_OUTSIDE:
+        raise MetricInputError(f"ground truth: voxel index outside the grid of {num_voxels} voxels")
     if status:
         t, kind = divmod(status, 4)
         if kind == kernels.OUTSIDE:
@@ -178,7 +194,16 @@ def _counts(gt: SparseFrames, pred: SparseFrames, classes: Sequence[int],
     return counts, held
 
 
-def _labels_of(frames: SparseFrames, what: str) -> np.ndarray:
+def _dense_scratch(num_voxels: int) -> np.ndarray:
+    """This thread's zeroed uint8 array of one byte per voxel (10.5 MB on Cam4DOcc's grid), kept
+    between calls; ``count_unordered_frames`` leaves it zeroed."""
+    scratch = getattr(_SCRATCH, "dense", None)
+    if scratch is None or len(scratch) != num_voxels:
+        scratch = _SCRATCH.dense = np.zeros(num_voxels, np.uint8)
+    return scratch
+
+
+def _labels_of(frames: SparseFrames | UnorderedFrames, what: str) -> np.ndarray:
     """Payload ``label`` as uint8 (``_as_labels`` of each frame when it is not uint8 already)."""
     labels = np.asarray(frames.values["label"])
     if labels.dtype == np.uint8:

@@ -17,6 +17,8 @@ BLOCK = 1 << 18
 #: ``count_frames``' status codes (plus 4 t for the frame t): a prediction frame whose voxel
 #: indices leave the grid, or are not strictly increasing.
 OUTSIDE, UNSORTED = 1, 2
+#: ``count_unordered_frames``' status for a ground-truth voxel outside the grid.
+GT_OUTSIDE = -1
 
 
 @njit(cache=True, nogil=True)
@@ -120,8 +122,107 @@ def count_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_
     return 0
 
 
+#: Codes ``count_unordered_frames`` packs two to a byte (a prediction's and the held frame's).
+MAX_PACKED_CODES = 16
+
+
+@njit(cache=True, nogil=True)
+def _scatter_codes(index, label, code, dense, keep_mask, factor, num_voxels, histogram) -> tuple:
+    """``dense[index[k]] = dense[index[k]] & keep_mask | code[label[k]] * factor`` for a frame
+    whose indices must be strictly increasing and in the grid, its codes counted in
+    ``histogram``; returns (voxels written, 0 or a status code: ``OUTSIDE``, ``UNSORTED``)."""
+    last = np.int64(-1)
+    if len(index) and (index[0] < 0 or index[-1] >= num_voxels):
+        return 0, OUTSIDE  # (checked first, as _count_frame does)
+    for k in range(len(index)):
+        flat = index[k]
+        if flat <= last:
+            return k, UNSORTED
+        if flat >= num_voxels:
+            return k, OUTSIDE
+        value = code[label[k]]
+        dense[flat] = (dense[flat] & keep_mask) | (value * factor)
+        histogram[value] += 1
+        last = flat
+    return len(index), 0
+
+
+@njit(cache=True, nogil=True)
+def _clear_codes(index, dense, keep_mask) -> None:
+    for k in range(len(index)):
+        dense[index[k]] &= keep_mask
+
+
+@njit(cache=True, nogil=True)
+def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_label, held, classes,
+                           ignore, num_voxels, dense, counts, held_counts) -> int:
+    """``count_frames`` of a ground truth whose frames list their voxels in no particular order
+    (each once, inside the grid; ``gt_index`` int32 or int64) and a prediction sorted per frame,
+    its frame 0 held still when ``held``. ``dense`` (uint8 ``num_voxels``, all zeros, and left
+    so): each prediction frame's codes (low 4 bits) and the held frame's (high 4 bits) are
+    written into it, read at the ground truth's voxels and cleared again, so the ground truth
+    needs no order. At most ``MAX_PACKED_CODES - 2`` classes. Returns 0, 4 t + status as
+    ``count_frames``, or ``GT_OUTSIDE`` (-1) when a ground-truth voxel lies outside the grid."""
+    lowest, highest = num_voxels, -1
+    for k in range(len(gt_index)):  # (vectorised)
+        lowest, highest = min(lowest, gt_index[k]), max(highest, gt_index[k])
+    if len(gt_index) and (lowest < 0 or highest >= num_voxels):
+        return GT_OUTSIDE
+    code = np.zeros(256, np.uint8)  # as count_frames: 0 not scored, 1 + place in classes, the last: ignore
+    num_codes = len(classes) + 2
+    for c in range(len(classes) - 1, -1, -1):
+        code[classes[c]] = 1 + c
+    code[ignore] = num_codes - 1
+    free = code[0]  # the code of a ground-truth voxel that is not listed
+    held = held and len(pred_offsets) > 1
+    held_index = pred_index[pred_offsets[0]:pred_offsets[1]] if held else pred_index[:0]
+    held_histogram = np.zeros(MAX_PACKED_CODES, np.int64)
+    keep = 0xF0 if held else 0  # what clearing a prediction frame keeps: the held frame's half
+    for t in range(len(gt_offsets) - 1):
+        lo, hi = pred_offsets[t], pred_offsets[t + 1]
+        pred_histogram = np.zeros(MAX_PACKED_CODES, np.int64)
+        both = held and t == 0  # the held frame is frame 0: both halves written at once
+        written, status = _scatter_codes(pred_index[lo:hi], pred_label[lo:hi], code, dense, 0 if both else keep,
+                                         17 if both else 1, num_voxels, pred_histogram)
+        if status != 0:
+            _clear_codes(pred_index[lo:lo + written], dense, 0 if both else keep)
+            if held and t > 0:
+                _clear_codes(held_index, dense, 0)
+            return 4 * t + status
+        if both:
+            held_histogram[:] = pred_histogram
+        joint = np.zeros((4, 256, num_codes), np.int64)  # (dense byte, ground-truth code), 4 copies: no stalls
+        gt_histogram = np.zeros((4, num_codes), np.int64)
+        for k in range(gt_offsets[t], gt_offsets[t + 1]):
+            value = code[gt_label[k]]
+            joint[k & 3, dense[gt_index[k]], value] += 1
+            gt_histogram[k & 3, value] += 1
+        _clear_codes(pred_index[lo:hi], dense, keep)
+        pairs, gt_total = joint.sum(axis=0), gt_histogram.sum(axis=0)
+        matrix = np.zeros((num_codes, num_codes), np.int64)  # predicted x ground-truth code, as count_frames'
+        held_matrix = np.zeros((num_codes, num_codes), np.int64)
+        for byte in range(256):
+            if (byte & 15) < num_codes and (byte >> 4) < num_codes:
+                for g in range(num_codes):
+                    matrix[byte & 15, g] += pairs[byte, g]
+                    held_matrix[byte >> 4, g] += pairs[byte, g]
+        for p in range(num_codes):  # the predicted voxels where the ground truth lists none
+            matrix[p, free] += pred_histogram[p] - matrix[p].sum()
+            held_matrix[p, free] += held_histogram[p] - held_matrix[p].sum()
+        for c in range(len(classes)):
+            k = code[classes[c]]
+            counts[0, c, t], held_counts[0, c, t] = matrix[k, k], held_matrix[k, k]
+            counts[1, c, t] = matrix[k].sum() - matrix[k, num_codes - 1]
+            held_counts[1, c, t] = held_matrix[k].sum() - held_matrix[k, num_codes - 1]
+            counts[2, c, t] = held_counts[2, c, t] = gt_total[k]
+    _clear_codes(held_index, dense, 0)
+    return 0
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) ``count_frames`` on tiny inputs (``io.kernels.warm_up``)."""
     offsets, index, label = np.asarray([0, 1], np.int64), np.zeros(1, np.int64), np.ones(1, np.uint8)
     counts = np.zeros((3, 1, 1), np.int64)
     count_frames(offsets, index, label, offsets, index, label, 0, np.ones(1, np.int64), 255, 1, counts, counts.copy())
+    count_unordered_frames(offsets, index.astype(np.int32), label, offsets, index, label, True, np.ones(1, np.int64),
+                           255, 1, np.zeros(1, np.uint8), counts, counts.copy())

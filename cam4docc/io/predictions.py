@@ -128,7 +128,7 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
     if "label" not in sparse.values:
         raise LabelFormatError(f"{path}: cannot read prediction: no array 'pred/label'")
     label = sparse.values["label"]
-    bad = [] if label.dtype == np.uint8 and _FORECAST_CLASS[label].all() else \
+    bad = [] if label.dtype == np.uint8 and _all_forecast_classes(label) else \
         np.setdiff1d(np.flatnonzero(np.bincount(label, minlength=1)), (GMO, GSO))
     if len(bad):  # FREE is never listed, IGNORE (255) is the ground truth's alone (docs/format.md)
         raise LabelFormatError(f"{path}: labels {bad.tolist()} are not forecast classes ({GMO} GMO, {GSO} GSO)")
@@ -136,6 +136,13 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
         count = int(np.sum(~np.isfinite(sparse.values["flow"]).all(axis=-1)))
         raise LabelFormatError(f"{path}: {count} voxels with a non-finite flow")
     return sparse
+
+
+def _all_forecast_classes(label: np.ndarray) -> bool:
+    """Whether every uint8 label is a forecast class (GMO, GSO): one compiled pass."""
+    from cam4docc.io import kernels  # (numba, imported when first needed)
+
+    return kernels.count_not_allowed(label, _FORECAST_CLASS) == 0
 
 
 def read_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> dict[str, np.ndarray]:

@@ -130,7 +130,8 @@ MAX_PACKED_CODES = 16
 def _scatter_codes(index, label, code, dense, keep_mask, factor, num_voxels, histogram) -> tuple:
     """``dense[index[k]] = dense[index[k]] & keep_mask | code[label[k]] * factor`` for a frame
     whose indices must be strictly increasing and in the grid, its codes counted in
-    ``histogram``; returns (voxels written, 0 or a status code: ``OUTSIDE``, ``UNSORTED``)."""
+    ``histogram`` (4 x codes, summed over the first axis); returns (voxels written, 0 or a
+    status code: ``OUTSIDE``, ``UNSORTED``)."""
     last = np.int64(-1)
     if len(index) and (index[0] < 0 or index[-1] >= num_voxels):
         return 0, OUTSIDE  # (checked first, as _count_frame does)
@@ -142,7 +143,7 @@ def _scatter_codes(index, label, code, dense, keep_mask, factor, num_voxels, his
             return k, OUTSIDE
         value = code[label[k]]
         dense[flat] = (dense[flat] & keep_mask) | (value * factor)
-        histogram[value] += 1
+        histogram[k & 3, value] += 1  # 4 copies: no store-to-load stall
         last = flat
     return len(index), 0
 
@@ -176,11 +177,11 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
     free = code[0]  # the code of a ground-truth voxel that is not listed
     held = held and len(pred_offsets) > 1
     held_index = pred_index[pred_offsets[0]:pred_offsets[1]] if held else pred_index[:0]
-    held_histogram = np.zeros(MAX_PACKED_CODES, np.int64)
+    held_histogram = np.zeros((4, MAX_PACKED_CODES), np.int64)
     keep = 0xF0 if held else 0  # what clearing a prediction frame keeps: the held frame's half
     for t in range(len(gt_offsets) - 1):
         lo, hi = pred_offsets[t], pred_offsets[t + 1]
-        pred_histogram = np.zeros(MAX_PACKED_CODES, np.int64)
+        pred_histogram = np.zeros((4, MAX_PACKED_CODES), np.int64)
         both = held and t == 0  # the held frame is frame 0: both halves written at once
         written, status = _scatter_codes(pred_index[lo:hi], pred_label[lo:hi], code, dense, 0 if both else keep,
                                          17 if both else 1, num_voxels, pred_histogram)
@@ -199,6 +200,7 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
             gt_histogram[k & 3, value] += 1
         _clear_codes(pred_index[lo:hi], dense, keep)
         pairs, gt_total = joint.sum(axis=0), gt_histogram.sum(axis=0)
+        predicted, held_predicted = pred_histogram.sum(axis=0), held_histogram.sum(axis=0)
         matrix = np.zeros((num_codes, num_codes), np.int64)  # predicted x ground-truth code, as count_frames'
         held_matrix = np.zeros((num_codes, num_codes), np.int64)
         for byte in range(256):
@@ -207,8 +209,8 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
                     matrix[byte & 15, g] += pairs[byte, g]
                     held_matrix[byte >> 4, g] += pairs[byte, g]
         for p in range(num_codes):  # the predicted voxels where the ground truth lists none
-            matrix[p, free] += pred_histogram[p] - matrix[p].sum()
-            held_matrix[p, free] += held_histogram[p] - held_matrix[p].sum()
+            matrix[p, free] += predicted[p] - matrix[p].sum()
+            held_matrix[p, free] += held_predicted[p] - held_matrix[p].sum()
         for c in range(len(classes)):
             k = code[classes[c]]
             counts[0, c, t], held_counts[0, c, t] = matrix[k, k], held_matrix[k, k]

@@ -84,3 +84,12 @@ def test_read_npz_equals_np_load_and_names_damage(tmp_path):
     damaged.write_bytes(bytes(data[:100]))
     with pytest.raises(zipfile.BadZipFile):
         read_npz(damaged)
+
+
+def test_delta_decode_into_int32_refuses_what_does_not_fit():
+    delta, offsets = np.asarray([0, 5, 7], np.uint32), np.asarray([0, 3])
+    decoded = delta_decode(delta, offsets, np.asarray([2**31 - 20]), np.int32)
+    assert decoded.dtype == np.int32
+    np.testing.assert_array_equal(decoded, [2**31 - 20, 2**31 - 15, 2**31 - 8])
+    with pytest.raises(ValueError, match="does not fit int32"):
+        delta_decode(delta, offsets, np.asarray([2**31 - 10]), np.int32)

@@ -103,3 +103,29 @@ def test_rotated_box_shells_stay_closed_and_keep_their_classes(yaw):
     forward = np.zeros(GRID.num_voxels, bool)
     forward[_forward(flat, transform)] = True
     assert ndimage.label(~forward.reshape(GRID.shape))[1] < 3  # moved forward, the shells leak
+
+
+@pytest.mark.parametrize("shape_grid", [
+    geometry.VoxelGrid((-1.3, -0.7, -0.3), (1.3, 0.7, 0.3), 0.1),  # 26 x 14 x 6: planes of 84 voxels
+    geometry.VoxelGrid((-40.0, -0.2, -0.2), (40.0, 0.2, 0.2), 0.2),  # 400 x 2 x 2: the division estimates' worst
+])
+def test_odd_grid_shapes_and_int32_key_frames(tmp_path, shape_grid):
+    """The move decodes each flat index to (x, y, z) in 32 bits: any grid shape, and a key frame
+    read back (int32 indices) moves as its int64 indices do."""
+    from cam4docc.io.fine import FineFrame, read_frame, write_frame
+
+    rng = np.random.default_rng(1)
+    dense = np.where(rng.random(shape_grid.num_voxels) < 0.3, 9, 0).astype(np.uint8)
+    flat = np.flatnonzero(dense)
+    transform = _transform(13.0, translation=(0.0313, 0.0071, 0.0))
+    present, position = resample_to_present(shape_grid, shape_grid, flat, transform)
+    moved = np.zeros(shape_grid.num_voxels, np.uint8)
+    moved[present] = dense[flat][position]
+    np.testing.assert_array_equal(moved, _brute_force(shape_grid, shape_grid, dense, transform))
+    write_frame(tmp_path / "frame.npz", FineFrame(shape_grid, flat, dense[flat]))
+    frame = read_frame(tmp_path / "frame.npz")
+    assert frame.flat.dtype == np.int32
+    np.testing.assert_array_equal(frame.flat, flat)
+    again = resample_to_present(shape_grid, shape_grid, frame.flat, transform)
+    np.testing.assert_array_equal(again[0], present)
+    np.testing.assert_array_equal(again[1], position)

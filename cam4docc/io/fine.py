@@ -35,6 +35,8 @@ OCC_NOISE = 0
 OCC_MOVABLE = (2, 3, 4, 5, 6, 7, 9, 10)  # bicycle bus car construction motorcycle pedestrian trailer truck
 OCC_STATIC = (1, 8, 11, 12, 13, 14, 15, 16)  # barrier cone driveable other-flat sidewalk terrain manmade vegetation
 MOVABLE = np.isin(np.arange(256), OCC_MOVABLE)  # class id -> movable?
+#: Grids the move handles (its index arithmetic is int32; Cam4DOcc's has 10.5 M voxels).
+MAX_VOXELS = 1 << 30
 STATIC = np.isin(np.arange(256), OCC_STATIC)  # class id -> static?
 
 
@@ -44,8 +46,9 @@ class FineFormatError(ValueError):
 
 @dataclasses.dataclass
 class FineFrame:
-    """The occupied voxels of one key frame in its own LiDAR grid: ``flat`` N int64 sorted,
-    unique flat indices of ``grid``, ``cls`` N uint8 OpenOccupancy classes (255 = noise)."""
+    """The occupied voxels of one key frame in its own LiDAR grid: ``flat`` N sorted, unique
+    flat indices of ``grid`` (int64, or int32 as ``read_frame`` gives them), ``cls`` N uint8
+    OpenOccupancy classes (255 = noise)."""
 
     grid: VoxelGrid
     flat: np.ndarray
@@ -142,9 +145,9 @@ def write_frame(path: str | os.PathLike, frame: FineFrame) -> int:
 
 
 def read_frame(path: str | os.PathLike) -> FineFrame:
-    """A key frame written by ``write_frame`` (its arrays read-only); FineFormatError naming the
-    file otherwise. The last few frames read are kept: consecutive sequences share Nf of their
-    Nf + 1 key frames."""
+    """A key frame written by ``write_frame`` (its arrays read-only, ``flat`` int32 on grids
+    below ``MAX_VOXELS``); FineFormatError naming the file otherwise. The last few frames read
+    are kept: consecutive sequences share Nf of their Nf + 1 key frames."""
     try:
         status = os.stat(path)
     except FileNotFoundError as error:
@@ -163,8 +166,10 @@ def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
     try:
         arrays = read_npz(path, writable=False)  # (a frame's arrays are read-only: it is cached)
         grid, first, delta, cls = arrays["grid"], arrays["first"], arrays["delta"], arrays["cls"]
-        flat = delta_decode(delta, np.asarray([0, len(delta)], np.int64), first[:1] if len(first) else None)
-        frame = FineFrame(VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6])), flat, cls)
+        voxel_grid = VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6]))
+        flat = delta_decode(delta, np.asarray([0, len(delta)], np.int64), first[:1] if len(first) else None,
+                            np.int32 if voxel_grid.num_voxels < MAX_VOXELS else np.int64)  # (what the move reads)
+        frame = FineFrame(voxel_grid, flat, cls)
     except damaged_file_errors() as error:
         raise FineFormatError(f"{path}: cannot read key-frame labels: {type(error).__name__}: {error}") from error
     if len(frame.cls) != len(frame.flat) or (len(frame.flat) and frame.flat[-1] >= frame.grid.num_voxels):
@@ -207,8 +212,8 @@ def _moved_keys(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     if source.voxel_size > grid.voxel_size + 1e-9:
         raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "
                          f"({grid.voxel_size} m) are not supported")
-    if max(grid.num_voxels, source.num_voxels) >= 1 << 31:
-        raise ValueError("resample_to_present: grids of 2**31 voxels or more are not supported")
+    if max(grid.num_voxels, source.num_voxels) >= MAX_VOXELS:
+        raise ValueError("resample_to_present: grids of 2**30 voxels or more are not supported")
     if source == grid and np.array_equal(transform, np.eye(4)):
         return None
     scale = source.voxel_size / grid.voxel_size
@@ -225,7 +230,7 @@ def _moved_keys(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     inverse = np.column_stack([a_inv, b_inv]).astype(np.float32)
     from cam4docc.io import kernels  # (numba, imported when first needed)
 
-    return kernels.resample_keys(np.asarray(flat, np.int64), np.asarray(source.shape, np.int64),
+    return kernels.resample_keys(np.asarray(flat, np.int32), np.asarray(source.shape, np.int64),
                                  np.asarray(grid.shape, np.int64), forward, threshold, inverse)
 
 

@@ -39,14 +39,17 @@ _DIGIT = 12
 
 
 @njit(cache=True, nogil=True)
-def _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, key, flags):
-    """Per source voxel i (branch-free, so vectorised): ``key[i]`` = its first present candidate
-    (the lowest index along each axis) << 32 | i; ``flags[i]`` bits 0-2: a second candidate along
-    axis k, bit 3: the first candidate lies in the grid and maps back into voxel i."""
-    source_y, source_z = source_shape[1], source_shape[2]
-    grid_x, grid_y, grid_z = grid_shape[0], grid_shape[1], grid_shape[2]
+def _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, present, flags):
+    """Per source voxel i (``flat`` int32; grids below 2**30 voxels): ``present[i]`` (int32) =
+    its first present candidate (the lowest index along each axis); ``flags[i]`` bits 0-2: a
+    second candidate along axis k, bit 3: the first candidate lies in the grid and maps back into
+    voxel i. Branch-free and in 32 bits but the division estimates: ~1.8x the speed of the same
+    loop in int64 (vectors hold twice the voxels)."""
+    one = np.int32(1)
+    source_y, source_z = np.int32(source_shape[1]), np.int32(source_shape[2])
+    grid_x, grid_y, grid_z = np.int32(grid_shape[0]), np.int32(grid_shape[1]), np.int32(grid_shape[2])
     plane = source_y * source_z
-    inverse_plane, inverse_z = 1.0 / plane, 1.0 / source_z
+    inverse_plane, inverse_z = 1.0 / plane, 1.0 / source_z  # (float64: exact estimates, corrected by one)
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
     f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
     f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
@@ -56,34 +59,36 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
     threshold_x, threshold_y, threshold_z = threshold[0], threshold[1], threshold[2]
     for i in range(len(flat)):
         value = flat[i]
-        sx = np.int64(value * inverse_plane)  # division by multiplication, corrected by one either way
+        sx = np.int32(np.float64(value) * inverse_plane)  # division by multiplication, corrected by one either way
         rest = value - sx * plane
-        sx = sx - 1 if rest < 0 else (sx + 1 if rest >= plane else sx)
+        sx = sx - (rest < 0) * one + (rest >= plane) * one
         rest = value - sx * plane
-        sy = np.int64(rest * inverse_z)
+        sy = np.int32(np.float64(rest) * inverse_z)
         sz = rest - sy * source_z
-        sy = sy - 1 if sz < 0 else (sy + 1 if sz >= source_z else sy)
-        sz = rest - sy * source_z
+        sy = sy - (sz < 0) * one + (sz >= source_z) * one
+        sz = rest - sy * source_z  # (exact integers: the float32 arithmetic below is that of the numpy passes)
         fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
         low_x = fx * f00 + fy * f01 + fz * f02 + f03  # float32, left to right: as the numpy passes did
         low_y = fx * f10 + fy * f11 + fz * f12 + f13
         low_z = fx * f20 + fy * f21 + fz * f22 + f23
         cx, cy, cz = np.float32(np.ceil(low_x)), np.float32(np.ceil(low_y)), np.float32(np.ceil(low_z))
-        extra = (low_x >= cx + threshold_x) * 1 + (low_y >= cy + threshold_y) * 2 + (low_z >= cz + threshold_z) * 4
-        px, py, pz = np.int64(cx), np.int64(cy), np.int64(cz)
+        extra = (low_x >= cx + threshold_x) * one + (low_y >= cy + threshold_y) * np.int32(2) \
+            + (low_z >= cz + threshold_z) * np.int32(4)
+        px, py, pz = np.int32(cx), np.int32(cy), np.int32(cz)
         inside = (px >= 0) & (px < grid_x) & (py >= 0) & (py < grid_y) & (pz >= 0) & (pz < grid_z)
         back = (np.floor(cx * i00 + cy * i01 + cz * i02 + i03) == fx) \
             & (np.floor(cx * i10 + cy * i11 + cz * i12 + i13) == fy) \
             & (np.floor(cx * i20 + cy * i21 + cz * i22 + i23) == fz)
-        key[i] = ((px * grid_y + py) * grid_z + pz) << 32 | i
-        flags[i] = extra + 8 * (inside & back)
+        present[i] = (px * grid_y + py) * grid_z + pz
+        flags[i] = np.uint8(extra + np.int32(8) * (inside & back))
 
 
 @njit(cache=True, nogil=True)
-def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out, extra_voxels):
+def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, present, flags, out, extra_voxels):
     """The accepted candidates' keys (present flat << 32 | source position) into ``out`` (room
-    for 8 per source voxel), the first candidates from ``_first_candidates``, the others tested
-    here (``extra_voxels``: int64 N scratch, the voxels that have some); returns how many."""
+    for 8 per source voxel), the first candidates from ``_first_candidates`` (``present``,
+    ``flags``), the others tested here (``extra_voxels``: int64 N scratch, the voxels that have
+    some); returns how many."""
     source_y, source_z = source_shape[1], source_shape[2]
     grid_x, grid_y, grid_z = grid_shape[0], grid_shape[1], grid_shape[2]
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
@@ -94,7 +99,7 @@ def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags,
     i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
     count, num_extra = 0, 0
     for i in range(len(flat)):  # branch-free: the first candidates, and which voxels have more
-        out[count] = key[i]
+        out[count] = np.int64(present[i]) << 32 | i
         count += flags[i] >> 3
         extra_voxels[num_extra] = i
         num_extra += (flags[i] & 7) != 0
@@ -126,15 +131,16 @@ def resample_keys(flat, source_shape, grid_shape, forward, threshold, inverse) -
     """The present voxels that take a source voxel, as int64 keys (present flat << 32 | source
     position), in no particular order (a view of this thread's workspace, valid until the next call).
 
-    ``flat`` N int64 sorted source flat indices; ``source_shape`` / ``grid_shape`` int64 3;
+    ``flat`` N int32 sorted source flat indices; ``source_shape`` / ``grid_shape`` int64 3
+    (grids below 2**30 voxels);
     ``forward`` float32 3 x 4: row k gives the lowest candidate along axis k (the ceiling of
     ``forward[k] . (s, 1)``), ``threshold`` float32 3: a second candidate along k when that
     continuous index is >= its ceiling + threshold[k]; ``inverse`` float32 3 x 4: a present
     voxel's continuous source index (its floor must be the source voxel's)."""
-    key, flags = workspace("key", len(flat), np.int64), workspace("flags", len(flat), np.uint8)
-    _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, key, flags)
+    present, flags = workspace("present", len(flat), np.int32), workspace("flags", len(flat), np.uint8)
+    _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, present, flags)
     out = workspace("keys", 8 * len(flat), np.int64)  # (only the pages written are ever mapped)
-    count = _accepted_keys(flat, source_shape, grid_shape, forward, inverse, key, flags, out,
+    count = _accepted_keys(flat, source_shape, grid_shape, forward, inverse, present, flags, out,
                            workspace("extra_voxels", len(flat), np.int64))
     return out[:count]
 
@@ -253,21 +259,26 @@ def count_not_allowed(values, allowed) -> int:
 
 
 @njit(cache=True, nogil=True)
-def delta_decode(delta, offsets, first, index) -> None:
-    """``index`` (int64 M) = the running sum of ``delta`` (unsigned M) restarted at each frame's
-    offset (int64 T + 1), plus the frame's ``first`` index (int64 T; all zeros when there is none)."""
+def delta_decode(delta, offsets, first, index) -> int:
+    """``index`` (int64 or int32 M) = the running sum of ``delta`` (unsigned M) restarted at each
+    frame's offset (int64 T + 1), plus the frame's ``first`` index (int64 T; all zeros when there
+    is none). Returns the largest sum (int64; -1 when there is none): int32 ``index`` holds the
+    sums only when it is below 2**31."""
+    largest = np.int64(-1)
     for t in range(len(offsets) - 1):
         total = first[t]
         for k in range(offsets[t], offsets[t + 1]):
             total += delta[k]
             index[k] = total
+        largest = max(largest, total)
+    return largest
 
 
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the types the readers pass, on tiny
     inputs: a process that reads fine labels pays this once (~0.5 s with numba's import), not in
     its first sequence; call it before forking workers so that they inherit the compiled code."""
-    flat = np.asarray([0, 1], np.int64)
+    flat = np.asarray([0, 1], np.int32)
     shape = np.asarray([2, 2, 2], np.int64)
     forward = np.asarray([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], np.float32)
     keys = resample_keys(flat, shape, shape, forward, np.full(3, -1, np.float32), forward)
@@ -285,4 +296,5 @@ def warm_up() -> None:
         for writable in (True, False):  # (key frames' arrays are read-only, the others' writable)
             delta = np.zeros(2, dtype)
             delta.flags.writeable = writable
-            delta_decode(delta, np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, np.int64))
+            for index_type in (np.int64, np.int32):  # (key frames' indices are int32)
+                delta_decode(delta, np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, index_type))

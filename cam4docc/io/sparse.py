@@ -188,14 +188,19 @@ def delta_encode(index: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return delta.astype(np.uint32)
 
 
-def delta_decode(delta: np.ndarray, offsets: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
-    """Inverse of ``delta_encode``: int64 flat indices, one running sum per frame (plus the
-    frame's ``first`` index, int64 T, when given)."""
+def delta_decode(delta: np.ndarray, offsets: np.ndarray, first: np.ndarray | None = None,
+                 dtype=np.int64) -> np.ndarray:
+    """Inverse of ``delta_encode``: flat indices (int64, or ``dtype`` int32: ValueError when one
+    is 2**31 or more), one running sum per frame (plus the frame's ``first`` index, int64 T,
+    when given)."""
     from cam4docc.io import kernels  # (numba, imported when first needed; numpy's cumsum is ~3x slower)
 
     offsets = np.array(offsets, np.int64)  # (copies of the small arrays: writable, one compiled variant)
-    index = np.empty(len(delta), np.int64)
+    index = np.empty(len(delta), dtype)
     first = np.zeros(len(offsets) - 1, np.int64) if first is None else np.array(first, np.int64)
     delta = np.asarray(delta)
-    kernels.delta_decode(delta.astype(np.int64) if delta.dtype == np.uint64 else delta, offsets, first, index)
+    largest = kernels.delta_decode(delta.astype(np.int64) if delta.dtype == np.uint64 else delta, offsets, first,
+                                   index)
+    if largest > np.iinfo(dtype).max:
+        raise ValueError(f"delta_decode: flat index {largest} does not fit {np.dtype(dtype).name}")
     return index

@@ -101,13 +101,11 @@ class FineLinks:
         if movable != len(self.instances[t]):
             raise ValueError(f"frame {self.frames[t]}: {movable} movable-class voxels, "
                              f"{len(self.instances[t])} instance ids")
-        keys = _moved_keys(grid, source.grid, source.flat, self.present_from_frame[t])
-        if keys is None:  # the present frame itself
+        moved = _moved(grid, source.grid, source.flat, self.present_from_frame[t], label, FREE)
+        if moved is None:  # the present frame itself
             keep = label != FREE
             return (source.flat, {"label": label}) if keep.all() else (source.flat[keep], {"label": label[keep]})
-        present, present_label = np.empty(len(keys), np.int32), np.empty(len(keys), np.uint8)
-        count = kernels.moved_labels(keys, label, FREE, present, present_label)
-        return present[:count], {"label": present_label[:count]}
+        return moved[0].copy(), {"label": moved[1].copy()}  # (out of this thread's workspace)
 
     def present_frame(self, t: int, grid: VoxelGrid, source: FineFrame) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Frame t in the present ``grid``: sorted flat indices M and payloads ``cls`` (uint8; a
@@ -195,19 +193,20 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     the present voxels near a source voxel's image are tested (the 1-2 per axis that the moved
     cube can cover), so the cost grows with N, not the grid. The arithmetic is float32: a
     present voxel's source is computed from its own index alone, so it is claimed once."""
-    keys = _moved_keys(grid, source, flat, present_from_source)
-    if keys is None:
+    moved = _moved(grid, source, flat, present_from_source, np.arange(len(flat), dtype=np.int32), -1)
+    if moved is None:
         return np.asarray(flat, np.int64), np.arange(len(flat), dtype=np.int64)
     from cam4docc.io import kernels  # (numba, imported when first needed)
 
-    return kernels.sort_keys(keys, int(grid.num_voxels - 1).bit_length())
+    return kernels.sort_moved(*moved, int(grid.num_voxels - 1).bit_length())
 
 
-def _moved_keys(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
-                present_from_source: np.ndarray) -> np.ndarray | None:
-    """``resample_to_present``'s pairs in no order, as int64 keys present flat << 32 | source
-    position (a view of this thread's workspace, valid until the next call), or None when
-    ``source`` is ``grid`` and the transform the identity (every voxel stays)."""
+def _moved(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray, present_from_source: np.ndarray,
+           payload: np.ndarray, drop: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """``resample_to_present``'s pairs in no order: (present flat int32 M, the ``payload`` (N) of
+    each one's source voxel), leaving out source voxels whose payload is ``drop`` (views of this
+    thread's workspace, valid until the next call), or None when ``source`` is ``grid`` and the
+    transform the identity (every voxel stays)."""
     transform = np.asarray(present_from_source, np.float64)
     if source.voxel_size > grid.voxel_size + 1e-9:
         raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "
@@ -230,8 +229,8 @@ def _moved_keys(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
     inverse = np.column_stack([a_inv, b_inv]).astype(np.float32)
     from cam4docc.io import kernels  # (numba, imported when first needed)
 
-    return kernels.resample_keys(np.asarray(flat, np.int32), np.asarray(source.shape, np.int64),
-                                 np.asarray(grid.shape, np.int64), forward, threshold, inverse)
+    return kernels.moved_voxels(np.asarray(flat, np.int32), np.asarray(source.shape, np.int64),
+                                np.asarray(grid.shape, np.int64), forward, threshold, inverse, payload, drop)
 
 
 def _inverse3(matrix: np.ndarray) -> np.ndarray:

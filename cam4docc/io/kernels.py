@@ -8,7 +8,7 @@ docs/protocol.md). The kernels are compiled once per machine (``cache=True``: la
 load them from ``__pycache__``) and this module is imported only when a kernel is first needed
 (importing numba costs ~0.3 s).
 
-The float32 arithmetic of ``resample_keys`` is, operation by operation, that of the numpy
+The float32 arithmetic of ``moved_voxels`` is, operation by operation, that of the numpy
 formulation it replaced: products and sums rounded to float32 in the same order, so the
 resampled voxels are identical. No kernel reassigns an array variable inside a loop (numba then
 reference-counts it at every step: several times slower).
@@ -84,11 +84,13 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
 
 
 @njit(cache=True, nogil=True)
-def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, present, flags, out, extra_voxels):
-    """The accepted candidates' keys (present flat << 32 | source position) into ``out`` (room
-    for 8 per source voxel), the first candidates from ``_first_candidates`` (``present``,
-    ``flags``), the others tested here (``extra_voxels``: int64 N scratch, the voxels that have
-    some); returns how many."""
+def _accepted(flat, source_shape, grid_shape, forward, inverse, present, flags, payload, drop, out_present,
+              out_payload, extra_voxels):
+    """The accepted candidates into ``out_present`` (int32 present flat index) and
+    ``out_payload`` (their source voxel's ``payload``: its position, or its label), room for 8
+    per source voxel; the first candidates from ``_first_candidates`` (``present``, ``flags``),
+    the others tested here (``extra_voxels``: int64 N scratch, the voxels that have some). Source
+    voxels whose payload is ``drop`` are left out. Returns how many were written."""
     source_y, source_z = source_shape[1], source_shape[2]
     grid_x, grid_y, grid_z = grid_shape[0], grid_shape[1], grid_shape[2]
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
@@ -99,10 +101,12 @@ def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, present, fl
     i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
     count, num_extra = 0, 0
     for i in range(len(flat)):  # branch-free: the first candidates, and which voxels have more
-        out[count] = np.int64(present[i]) << 32 | i
-        count += flags[i] >> 3
+        kept = payload[i] != drop
+        out_present[count] = present[i]
+        out_payload[count] = payload[i]
+        count += (flags[i] >> 3) & kept
         extra_voxels[num_extra] = i
-        num_extra += (flags[i] & 7) != 0
+        num_extra += ((flags[i] & 7) != 0) & kept
     for j in range(num_extra):
         i = extra_voxels[j]
         extra = flags[i] & 7
@@ -122,38 +126,43 @@ def _accepted_keys(flat, source_shape, grid_shape, forward, inverse, present, fl
             if (np.floor(gx * i00 + gy * i01 + gz * i02 + i03) == fx) \
                     & (np.floor(gx * i10 + gy * i11 + gz * i12 + i13) == fy) \
                     & (np.floor(gx * i20 + gy * i21 + gz * i22 + i23) == fz):
-                out[count] = ((px * grid_y + py) * grid_z + pz) << 32 | i
+                out_present[count] = (px * grid_y + py) * grid_z + pz
+                out_payload[count] = payload[i]
                 count += 1
     return count
 
 
-def resample_keys(flat, source_shape, grid_shape, forward, threshold, inverse) -> np.ndarray:
-    """The present voxels that take a source voxel, as int64 keys (present flat << 32 | source
-    position), in no particular order (a view of this thread's workspace, valid until the next call).
+def moved_voxels(flat, source_shape, grid_shape, forward, threshold, inverse, payload,
+                 drop) -> tuple[np.ndarray, np.ndarray]:
+    """The present voxels that take a source voxel (int32 M present flat indices) and that
+    voxel's ``payload`` (M, e.g. its position in ``flat`` or its label), in no particular order,
+    leaving out the source voxels whose payload is ``drop`` (views of this thread's workspace,
+    valid until the next call).
 
     ``flat`` N int32 sorted source flat indices; ``source_shape`` / ``grid_shape`` int64 3
-    (grids below 2**30 voxels);
-    ``forward`` float32 3 x 4: row k gives the lowest candidate along axis k (the ceiling of
-    ``forward[k] . (s, 1)``), ``threshold`` float32 3: a second candidate along k when that
-    continuous index is >= its ceiling + threshold[k]; ``inverse`` float32 3 x 4: a present
-    voxel's continuous source index (its floor must be the source voxel's)."""
+    (grids below 2**30 voxels); ``forward`` float32 3 x 4: row k gives the lowest candidate
+    along axis k (the ceiling of ``forward[k] . (s, 1)``), ``threshold`` float32 3: a second
+    candidate along k when that continuous index is >= its ceiling + threshold[k]; ``inverse``
+    float32 3 x 4: a present voxel's continuous source index (its floor must be the source
+    voxel's); ``payload`` N (int32 or uint8)."""
     present, flags = workspace("present", len(flat), np.int32), workspace("flags", len(flat), np.uint8)
     _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, present, flags)
-    out = workspace("keys", 8 * len(flat), np.int64)  # (only the pages written are ever mapped)
-    count = _accepted_keys(flat, source_shape, grid_shape, forward, inverse, present, flags, out,
-                           workspace("extra_voxels", len(flat), np.int64))
-    return out[:count]
+    out_present = workspace("moved_present", 8 * len(flat), np.int32)  # (only the pages written are ever mapped)
+    out_payload = workspace(f"moved_{np.dtype(payload.dtype).name}", 8 * len(flat), payload.dtype)
+    count = _accepted(flat, source_shape, grid_shape, forward, inverse, present, flags, payload, drop, out_present,
+                      out_payload, workspace("extra_voxels", len(flat), np.int64))
+    return out_present[:count], out_payload[:count]
 
 
 @njit(cache=True, nogil=True)
-def _sort_two_digits(keys, scratch, present, position) -> None:
-    """``keys`` (present << 32 | position, presents below 2**24) sorted by present into
-    (``present``, ``position``): two stable counting passes of 12 bits, both counted in one read."""
+def _sort_two_digits(present_in, position_in, scratch_present, scratch_position, present, position) -> None:
+    """(``present_in``, ``position_in``) (int32, presents below 2**24) sorted by present into
+    (``present``, ``position``) (int64): two stable counting passes of 12 bits, both counted in one read."""
     low, high = np.zeros(1 << _DIGIT, np.int64), np.zeros(1 << _DIGIT, np.int64)
     mask = (1 << _DIGIT) - 1
-    for k in range(len(keys)):
-        low[(keys[k] >> 32) & mask] += 1
-        high[(keys[k] >> (32 + _DIGIT)) & mask] += 1
+    for k in range(len(present_in)):
+        low[present_in[k] & mask] += 1
+        high[(present_in[k] >> _DIGIT) & mask] += 1
     low_total, high_total = 0, 0
     for bucket in range(1 << _DIGIT):
         size = low[bucket]
@@ -162,30 +171,31 @@ def _sort_two_digits(keys, scratch, present, position) -> None:
         size = high[bucket]
         high[bucket] = high_total
         high_total += size
-    for k in range(len(keys)):
-        bucket = (keys[k] >> 32) & mask
-        scratch[low[bucket]] = keys[k]
+    for k in range(len(present_in)):
+        bucket = present_in[k] & mask
+        scratch_present[low[bucket]] = present_in[k]
+        scratch_position[low[bucket]] = position_in[k]
         low[bucket] += 1
-    for k in range(len(keys)):
-        key = scratch[k]
-        bucket = (key >> (32 + _DIGIT)) & mask
-        present[high[bucket]] = key >> 32
-        position[high[bucket]] = key & 0xFFFFFFFF
+    for k in range(len(present_in)):
+        value = scratch_present[k]
+        bucket = (value >> _DIGIT) & mask
+        present[high[bucket]] = value
+        position[high[bucket]] = scratch_position[k]
         high[bucket] += 1
 
 
-def sort_keys(keys: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
-    """(present flat int64, source position int64) of ``keys`` (int64 present << 32 | position,
-    unique presents below 2**bits), by increasing present: a least-significant-digit radix sort
-    (grids of 2**24 voxels or fewer, as Cam4DOcc's 10.5 M; ``np.sort`` beyond). The positions are
-    a view of this thread's workspace, valid until the next call."""
-    present, position = np.empty(len(keys), np.int64), workspace("position", len(keys), np.int64)
+def sort_moved(present_in: np.ndarray, position_in: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """(present flat int64, source position int64) of ``moved_voxels``' pairs (int32, unique
+    presents below 2**bits), by increasing present: a least-significant-digit radix sort (grids
+    of 2**24 voxels or fewer, as Cam4DOcc's 10.5 M; ``np.argsort`` beyond). The positions are a
+    view of this thread's workspace, valid until the next call."""
+    present, position = np.empty(len(present_in), np.int64), workspace("position", len(present_in), np.int64)
     if bits > 2 * _DIGIT:
-        ordered = np.sort(keys)
-        np.right_shift(ordered, 32, out=present)
-        np.bitwise_and(ordered, 0xFFFFFFFF, out=position)
+        order = np.argsort(present_in)
+        present[:], position[:] = present_in[order], position_in[order]
     else:
-        _sort_two_digits(keys, workspace("sorting", len(keys), np.int64), present, position)
+        _sort_two_digits(present_in, position_in, workspace("sorting_present", len(present_in), np.int32),
+                         workspace("sorting_position", len(present_in), np.int32), present, position)
     return present, position
 
 
@@ -235,21 +245,6 @@ def task_labels(cls, label_of_class, movable, instance_ids, ignore, out) -> int:
 
 
 @njit(cache=True, nogil=True)
-def moved_labels(keys, source_label, drop, out_present, out_label) -> int:
-    """The present voxels of ``keys`` (int64 present << 32 | source position, ``resample_keys``)
-    with their source voxel's label (``source_label`` uint8 N) into ``out_present`` (int32) and
-    ``out_label`` (uint8), in the keys' order, leaving out those labelled ``drop``; returns how many."""
-    count = 0
-    for k in range(len(keys)):  # branch-free compaction
-        key = keys[k]
-        label = source_label[key & 0xFFFFFFFF]
-        out_present[count] = key >> 32
-        out_label[count] = label
-        count += label != drop
-    return count
-
-
-@njit(cache=True, nogil=True)
 def count_not_allowed(values, allowed) -> int:
     """How many of ``values`` (uint8) ``allowed`` (bool 256) does not allow (one pass, vectorised)."""
     count = 0
@@ -281,8 +276,10 @@ def warm_up() -> None:
     flat = np.asarray([0, 1], np.int32)
     shape = np.asarray([2, 2, 2], np.int64)
     forward = np.asarray([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], np.float32)
-    keys = resample_keys(flat, shape, shape, forward, np.full(3, -1, np.float32), forward)
-    _, position = sort_keys(keys, 3)
+    present, position = moved_voxels(flat, shape, shape, forward, np.full(3, -1, np.float32), forward,
+                                     np.arange(2, dtype=np.int32), -1)
+    _, position = sort_moved(present, position, 3)
+    moved_voxels(flat, shape, shape, forward, np.full(3, -1, np.float32), forward, np.zeros(2, np.uint8), 0)
     cls = np.zeros(2, np.uint8)
     cls.flags.writeable = False  # (as io.fine.read_frame's)
     fine_payloads(cls, np.zeros(256, np.bool_), np.zeros(0, np.uint16), position, 255,
@@ -291,7 +288,6 @@ def warm_up() -> None:
     count_not_allowed(np.zeros(2, np.uint8), np.zeros(256, np.bool_))
     label = np.empty(2, np.uint8)
     task_labels(cls, np.zeros(256, np.uint8), np.zeros(256, np.bool_), np.zeros(0, np.uint16), 255, label)
-    moved_labels(keys, label, 0, np.empty(len(keys), np.int32), np.empty(len(keys), np.uint8))
     for dtype in (np.uint8, np.uint16, np.uint32, np.int64):
         for writable in (True, False):  # (key frames' arrays are read-only, the others' writable)
             delta = np.zeros(2, dtype)

@@ -106,8 +106,9 @@ class SparseFrames:
         return arrays
 
     @classmethod
-    def decode(cls, arrays, prefix: str, shape: tuple[int, int, int]) -> "SparseFrames":
-        """Inverse of ``encode``; ``arrays`` is an open npz or a dict."""
+    def decode(cls, arrays, prefix: str, shape: tuple[int, int, int], dtype=np.int64) -> "SparseFrames":
+        """Inverse of ``encode``; ``arrays`` is an open npz or a dict; ``dtype``: of the flat
+        indices, int64 or int32 (half the bytes, for a reader that takes them: the counts)."""
         offsets = np.asarray(arrays[f"{prefix}/offsets"], dtype=np.int64)
         delta = np.asarray(arrays[f"{prefix}/delta"])
         if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or np.any(np.diff(offsets) < 0) \
@@ -118,7 +119,7 @@ class SparseFrames:
             first = np.asarray(arrays[f"{prefix}/first"], dtype=np.int64)
             if first.shape != (len(offsets) - 1,):
                 raise ValueError(f"{prefix}/first: {first.shape} entries for {len(offsets) - 1} frames")
-        index = delta_decode(delta, offsets, first)
+        index = delta_decode(delta, offsets, first, dtype)
         filled = np.diff(offsets) > 0
         # unsigned deltas: each frame is non-decreasing, so its first and last index bound it
         ends = np.concatenate([index[offsets[:-1][filled]], index[offsets[1:][filled] - 1]]) \

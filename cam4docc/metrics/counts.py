@@ -174,7 +174,8 @@ def _counts(gt: SparseFrames | UnorderedFrames, pred: SparseFrames, classes: Seq
     if isinstance(gt, UnorderedFrames):
         status = kernels.count_unordered_frames(
             np.asarray(gt.offsets, np.int64), gt.index, gt_label, np.asarray(pred.offsets, np.int64),
-            np.asarray(pred.index, np.int64), pred_label, held_frame == 0, classes, IGNORE, num_voxels,
+            pred.index if pred.index.dtype == np.int32 else np.asarray(pred.index, np.int64), pred_label,
+            held_frame == 0, classes, IGNORE, num_voxels,
             _dense_scratch(num_voxels), counts, held,
         )  # fmt: skip
     else:

@@ -158,7 +158,8 @@ def _clear_codes(index, dense, keep_mask) -> None:
 def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_label, held, classes,
                            ignore, num_voxels, dense, counts, held_counts) -> int:
     """``count_frames`` of a ground truth whose frames list their voxels in no particular order
-    (each once, inside the grid; ``gt_index`` int32 or int64) and a prediction sorted per frame,
+    (each once, inside the grid; ``gt_index`` int32 or int64) and a prediction sorted per frame
+    (``pred_index`` int64 or int32),
     its frame 0 held still when ``held``. ``dense`` (uint8 ``num_voxels``, all zeros, and left
     so): each prediction frame's codes (low 4 bits) and the held frame's (high 4 bits) are
     written into it, read at the ground truth's voxels and cleared again, so the ground truth
@@ -226,5 +227,6 @@ def warm_up() -> None:
     offsets, index, label = np.asarray([0, 1], np.int64), np.zeros(1, np.int64), np.ones(1, np.uint8)
     counts = np.zeros((3, 1, 1), np.int64)
     count_frames(offsets, index, label, offsets, index, label, 0, np.ones(1, np.int64), 255, 1, counts, counts.copy())
-    count_unordered_frames(offsets, index.astype(np.int32), label, offsets, index, label, True, np.ones(1, np.int64),
-                           255, 1, np.zeros(1, np.uint8), counts, counts.copy())
+    for pred_index in (index, index.astype(np.int32)):  # (eval reads a forecast's indices as int32)
+        count_unordered_frames(offsets, index.astype(np.int32), label, offsets, pred_index, label, True,
+                               np.ones(1, np.int64), 255, 1, np.zeros(1, np.uint8), counts, counts.copy())

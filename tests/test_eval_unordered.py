@@ -11,7 +11,8 @@ from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks, frame_path, write_fr
 from cam4docc.io.labels import read_fine_task_labels
 from cam4docc.io.sparse import SparseFrames, UnorderedFrames
 from cam4docc.metrics.counts import MetricInputError, occupancy_and_held_counts, occupancy_counts
-from cam4docc.metrics.counts import _dense_scratch as dense_scratch
+from cam4docc.metrics.counts import _packed_scratch as packed_scratch
+from cam4docc.metrics.kernels import packed_bits
 
 GRID = geometry.VoxelGrid((-6.0, -6.0, -2.0), (6.0, 6.0, 2.0), 0.2)  # 60 x 60 x 20
 NUM_FUTURE = 3
@@ -86,7 +87,8 @@ def test_unordered_counts_equal_the_sorted_counts():
             np.testing.assert_array_equal(fast_counts, counts)
             np.testing.assert_array_equal(fast_held, held)
             np.testing.assert_array_equal(occupancy_counts(unordered, pred, classes), counts)
-        assert not dense_scratch(int(np.prod(gt.shape))).any()  # left zeroed for the next call
+            scratch = packed_scratch(int(np.prod(gt.shape)), packed_bits(len(classes)))  # (the arrays just used)
+            assert not any(packed.any() for packed in scratch)  # left zeroed for the next call
     many = list(range(1, 20))  # more classes than a byte packs: counted after a sort, the same
     gt, pred = _frames(rng, many), _frames(rng, many)
     np.testing.assert_array_equal(occupancy_counts(_shuffled(gt, rng), pred, many), occupancy_counts(gt, pred, many))
@@ -107,7 +109,7 @@ def test_unordered_counts_refuse_bad_predictions_and_stay_clean(bad_frame):
         for ground_truth in (gt, _shuffled(gt, rng)):
             with pytest.raises(MetricInputError, match=f"prediction frame {bad_frame}: .*{message}"):
                 occupancy_and_held_counts(ground_truth, broken, [1, 2])
-        assert not dense_scratch(num_voxels).any()
+        assert not any(packed.any() for packed in packed_scratch(num_voxels, packed_bits(2)))
     outside = UnorderedFrames(gt.shape, np.asarray([0, 1, 1, 1, 1]), np.asarray([num_voxels], np.int32),
                               {"label": np.ones(1, np.uint8)})
     with pytest.raises(MetricInputError, match="ground truth: voxel index outside"):

@@ -3,8 +3,9 @@
 Everything here works on ``SparseFrames`` (flat voxel indices sorted inside each frame),
 never on dense 10 M-voxel label arrays: the counts merge the sorted frames block by block
 (``metrics.kernels.count_frames``). A ground truth whose voxels come in no order
-(``UnorderedFrames``, a fine task's labels as eval reads them) is counted through one
-zeroed byte per voxel kept per thread (``count_unordered_frames``), so it needs no sort. The
+(``UnorderedFrames``, a fine task's labels as eval reads them) is counted through the
+prediction's codes packed 2 bits a voxel into arrays kept per thread
+(``count_unordered_frames``), so it needs no sort. The
 formulas are written out in ``docs/protocol.md``.
 """
 
@@ -176,7 +177,7 @@ def _counts(gt: SparseFrames | UnorderedFrames, pred: SparseFrames, classes: Seq
             np.asarray(gt.offsets, np.int64), gt.index, gt_label, np.asarray(pred.offsets, np.int64),
             pred.index if pred.index.dtype == np.int32 else np.asarray(pred.index, np.int64), pred_label,
             held_frame == 0, classes, IGNORE, num_voxels,
-            _dense_scratch(num_voxels), counts, held,
+            *_packed_scratch(num_voxels, kernels.packed_bits(len(classes))), counts, held,
         )  # fmt: skip
     else:
         status = kernels.count_frames(
@@ -195,12 +196,13 @@ def _counts(gt: SparseFrames | UnorderedFrames, pred: SparseFrames, classes: Seq
     return counts, held
 
 
-def _dense_scratch(num_voxels: int) -> np.ndarray:
-    """This thread's zeroed uint8 array of one byte per voxel (10.5 MB on Cam4DOcc's grid), kept
-    between calls; ``count_unordered_frames`` leaves it zeroed."""
-    scratch = getattr(_SCRATCH, "dense", None)
-    if scratch is None or len(scratch) != num_voxels:
-        scratch = _SCRATCH.dense = np.zeros(num_voxels, np.uint8)
+def _packed_scratch(num_voxels: int, bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """This thread's two zeroed uint8 arrays of ``bits`` bits per voxel (2.6 MB each on
+    Cam4DOcc's grid at 2 bits), kept between calls; ``count_unordered_frames`` leaves them zeroed."""
+    size = -(-num_voxels * bits // 8)
+    scratch = getattr(_SCRATCH, "packed", None)
+    if scratch is None or len(scratch[0]) != size:
+        scratch = _SCRATCH.packed = (np.zeros(size, np.uint8), np.zeros(size, np.uint8))
     return scratch
 
 

@@ -122,49 +122,57 @@ def count_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_
     return 0
 
 
-#: Codes ``count_unordered_frames`` packs two to a byte (a prediction's and the held frame's).
+#: Codes ``count_unordered_frames`` can pack into 4 bits (a prediction's and the held frame's).
 MAX_PACKED_CODES = 16
 
 
 @njit(cache=True, nogil=True)
-def _scatter_codes(index, label, code, dense, keep_mask, factor, num_voxels, histogram) -> tuple:
-    """``dense[index[k]] = dense[index[k]] & keep_mask | code[label[k]] * factor`` for a frame
-    whose indices must be strictly increasing and in the grid, its codes counted in
-    ``histogram`` (4 x codes, summed over the first axis); returns (voxels written, 0 or a
-    status code: ``OUTSIDE``, ``UNSORTED``)."""
+def _scatter_packed(index, label, code, packed, bits, num_voxels, histogram) -> tuple:
+    """Each voxel's code ``code[label[k]]`` ORed into ``packed`` (``bits`` 2 or 4 bits a voxel,
+    8 / bits voxels a byte, all zero there before) for a frame whose indices must be strictly increasing
+    and in the grid; the codes counted in ``histogram`` (4 x codes, summed over the first axis).
+    Returns (voxels written, 0 or a status code: ``OUTSIDE``, ``UNSORTED``)."""
+    per_byte = 2 if bits == 2 else 1  # log2 of the voxels a byte holds (bits 2 or 4)
     last = np.int64(-1)
     if len(index) and (index[0] < 0 or index[-1] >= num_voxels):
         return 0, OUTSIDE  # (checked first, as _count_frame does)
     for k in range(len(index)):
-        flat = index[k]
+        flat = np.int64(index[k])
         if flat <= last:
             return k, UNSORTED
         if flat >= num_voxels:
             return k, OUTSIDE
         value = code[label[k]]
-        dense[flat] = (dense[flat] & keep_mask) | (value * factor)
+        packed[flat >> per_byte] |= value << ((flat & ((1 << per_byte) - 1)) * bits)
         histogram[k & 3, value] += 1  # 4 copies: no store-to-load stall
         last = flat
     return len(index), 0
 
 
 @njit(cache=True, nogil=True)
-def _clear_codes(index, dense, keep_mask) -> None:
-    for k in range(len(index)):
-        dense[index[k]] &= keep_mask
+def _clear_packed(index, packed, bits) -> None:
+    """``packed`` zeroed again after ``_scatter_packed`` of ``index``: byte by byte when the frame
+    is small, else at once."""
+    if len(index) * 16 < len(packed):
+        per_byte = 2 if bits == 2 else 1
+        for k in range(len(index)):
+            packed[index[k] >> per_byte] = 0
+    else:
+        packed[:] = 0
 
 
 @njit(cache=True, nogil=True)
 def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_label, held, classes,
-                           ignore, num_voxels, dense, counts, held_counts) -> int:
+                           ignore, num_voxels, pred_packed, held_packed, counts, held_counts) -> int:
     """``count_frames`` of a ground truth whose frames list their voxels in no particular order
     (each once, inside the grid; ``gt_index`` int32 or int64) and a prediction sorted per frame
-    (``pred_index`` int64 or int32),
-    its frame 0 held still when ``held``. ``dense`` (uint8 ``num_voxels``, all zeros, and left
-    so): each prediction frame's codes (low 4 bits) and the held frame's (high 4 bits) are
-    written into it, read at the ground truth's voxels and cleared again, so the ground truth
-    needs no order. At most ``MAX_PACKED_CODES - 2`` classes. Returns 0, 4 t + status as
-    ``count_frames``, or ``GT_OUTSIDE`` (-1) when a ground-truth voxel lies outside the grid."""
+    (``pred_index`` int64 or int32), its frame 0 held still when ``held``. ``pred_packed`` /
+    ``held_packed`` (uint8, all zeros, and left so; ``packed_bits(len(classes))`` bits a voxel):
+    each prediction frame's codes and the held frame's are packed into them (2 bits a voxel for
+    up to 2 classes: 2.6 MB on Cam4DOcc's grid, so they stay in the caches), read at the ground
+    truth's voxels and cleared again, so the ground truth needs no order. At most
+    ``MAX_PACKED_CODES - 2`` classes. Returns 0, 4 t + status as ``count_frames``, or
+    ``GT_OUTSIDE`` (-1) when a ground-truth voxel lies outside the grid."""
     lowest, highest = num_voxels, -1
     for k in range(len(gt_index)):  # (vectorised)
         lowest, highest = min(lowest, gt_index[k]), max(highest, gt_index[k])
@@ -176,50 +184,61 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
         code[classes[c]] = 1 + c
     code[ignore] = num_codes - 1
     free = code[0]  # the code of a ground-truth voxel that is not listed
+    bits = 2 if num_codes <= 4 else 4
+    per_byte, mask = (2 if bits == 2 else 1), (1 << bits) - 1
     held = held and len(pred_offsets) > 1
-    held_index = pred_index[pred_offsets[0]:pred_offsets[1]] if held else pred_index[:0]
     held_histogram = np.zeros((4, MAX_PACKED_CODES), np.int64)
-    keep = 0xF0 if held else 0  # what clearing a prediction frame keeps: the held frame's half
+    if held:
+        written, status = _scatter_packed(pred_index[pred_offsets[0]:pred_offsets[1]],
+                                          pred_label[pred_offsets[0]:pred_offsets[1]], code, held_packed, bits,
+                                          num_voxels, held_histogram)
+        if status != 0:
+            _clear_packed(pred_index[pred_offsets[0]:pred_offsets[0] + written], held_packed, bits)
+            return status  # (frame 0)
+    held_index = pred_index[pred_offsets[0]:pred_offsets[1]] if held else pred_index[:0]
+    held_predicted = held_histogram.sum(axis=0)
     for t in range(len(gt_offsets) - 1):
         lo, hi = pred_offsets[t], pred_offsets[t + 1]
         pred_histogram = np.zeros((4, MAX_PACKED_CODES), np.int64)
-        both = held and t == 0  # the held frame is frame 0: both halves written at once
-        written, status = _scatter_codes(pred_index[lo:hi], pred_label[lo:hi], code, dense, 0 if both else keep,
-                                         17 if both else 1, num_voxels, pred_histogram)
+        written, status = _scatter_packed(pred_index[lo:hi], pred_label[lo:hi], code, pred_packed, bits, num_voxels,
+                                          pred_histogram)
         if status != 0:
-            _clear_codes(pred_index[lo:lo + written], dense, 0 if both else keep)
-            if held and t > 0:
-                _clear_codes(held_index, dense, 0)
+            _clear_packed(pred_index[lo:lo + written], pred_packed, bits)
+            _clear_packed(held_index, held_packed, bits)
             return 4 * t + status
-        if both:
-            held_histogram[:] = pred_histogram
-        joint = np.zeros((4, 256, num_codes), np.int64)  # (dense byte, ground-truth code), 4 copies: no stalls
+        joint = np.zeros((4, num_codes * num_codes, num_codes), np.int64)  # (pred, held code), gt code; 4 copies
         gt_histogram = np.zeros((4, num_codes), np.int64)
         for k in range(gt_offsets[t], gt_offsets[t + 1]):
+            flat = np.int64(gt_index[k])
+            byte, shift = flat >> per_byte, (flat & ((1 << per_byte) - 1)) * bits
             value = code[gt_label[k]]
-            joint[k & 3, dense[gt_index[k]], value] += 1
+            pair = ((pred_packed[byte] >> shift) & mask) * num_codes + ((held_packed[byte] >> shift) & mask)
+            joint[k & 3, pair, value] += 1
             gt_histogram[k & 3, value] += 1
-        _clear_codes(pred_index[lo:hi], dense, keep)
-        pairs, gt_total = joint.sum(axis=0), gt_histogram.sum(axis=0)
-        predicted, held_predicted = pred_histogram.sum(axis=0), held_histogram.sum(axis=0)
+        _clear_packed(pred_index[lo:hi], pred_packed, bits)
+        pairs, gt_total, predicted = joint.sum(axis=0), gt_histogram.sum(axis=0), pred_histogram.sum(axis=0)
         matrix = np.zeros((num_codes, num_codes), np.int64)  # predicted x ground-truth code, as count_frames'
         held_matrix = np.zeros((num_codes, num_codes), np.int64)
-        for byte in range(256):
-            if (byte & 15) < num_codes and (byte >> 4) < num_codes:
-                for g in range(num_codes):
-                    matrix[byte & 15, g] += pairs[byte, g]
-                    held_matrix[byte >> 4, g] += pairs[byte, g]
-        for p in range(num_codes):  # the predicted voxels where the ground truth lists none
-            matrix[p, free] += predicted[p] - matrix[p].sum()
-            held_matrix[p, free] += held_predicted[p] - held_matrix[p].sum()
+        for pair in range(num_codes * num_codes):
+            for g in range(num_codes):
+                matrix[pair // num_codes, g] += pairs[pair, g]
+                held_matrix[pair % num_codes, g] += pairs[pair, g]
+        for c in range(num_codes):  # the predicted voxels where the ground truth lists none
+            matrix[c, free] += predicted[c] - matrix[c].sum()
+            held_matrix[c, free] += held_predicted[c] - held_matrix[c].sum()
         for c in range(len(classes)):
             k = code[classes[c]]
             counts[0, c, t], held_counts[0, c, t] = matrix[k, k], held_matrix[k, k]
             counts[1, c, t] = matrix[k].sum() - matrix[k, num_codes - 1]
             held_counts[1, c, t] = held_matrix[k].sum() - held_matrix[k, num_codes - 1]
             counts[2, c, t] = held_counts[2, c, t] = gt_total[k]
-    _clear_codes(held_index, dense, 0)
+    _clear_packed(held_index, held_packed, bits)
     return 0
+
+
+def packed_bits(num_classes: int) -> int:
+    """Bits a voxel takes in ``count_unordered_frames``' packed arrays for ``num_classes`` classes."""
+    return 2 if num_classes + 2 <= 4 else 4
 
 
 def warm_up() -> None:
@@ -229,4 +248,5 @@ def warm_up() -> None:
     count_frames(offsets, index, label, offsets, index, label, 0, np.ones(1, np.int64), 255, 1, counts, counts.copy())
     for pred_index in (index, index.astype(np.int32)):  # (eval reads a forecast's indices as int32)
         count_unordered_frames(offsets, index.astype(np.int32), label, offsets, pred_index, label, True,
-                               np.ones(1, np.int64), 255, 1, np.zeros(1, np.uint8), counts, counts.copy())
+                               np.ones(1, np.int64), 255, 1, np.zeros(1, np.uint8), np.zeros(1, np.uint8), counts,
+                               counts.copy())

@@ -245,15 +245,6 @@ def task_labels(cls, label_of_class, movable, instance_ids, ignore, out) -> int:
 
 
 @njit(cache=True, nogil=True)
-def count_not_allowed(values, allowed) -> int:
-    """How many of ``values`` (uint8) ``allowed`` (bool 256) does not allow (one pass, vectorised)."""
-    count = 0
-    for k in range(len(values)):
-        count += not allowed[values[k]]
-    return count
-
-
-@njit(cache=True, nogil=True)
 def delta_decode(delta, offsets, first, index) -> int:
     """``index`` (int64 or int32 M) = the running sum of ``delta`` (unsigned M) restarted at each
     frame's offset (int64 T + 1), plus the frame's ``first`` index (int64 T; all zeros when there
@@ -284,8 +275,6 @@ def warm_up() -> None:
     cls.flags.writeable = False  # (as io.fine.read_frame's)
     fine_payloads(cls, np.zeros(256, np.bool_), np.zeros(0, np.uint16), position, 255,
                   np.empty(len(position), np.uint8), np.empty(len(position), np.uint16), np.empty(2, np.uint16))
-    count_not_allowed(cls, np.zeros(256, np.bool_))
-    count_not_allowed(np.zeros(2, np.uint8), np.zeros(256, np.bool_))
     label = np.empty(2, np.uint8)
     task_labels(cls, np.zeros(256, np.uint8), np.zeros(256, np.bool_), np.zeros(0, np.uint16), 255, label)
     for dtype in (np.uint8, np.uint16, np.uint32, np.int64):

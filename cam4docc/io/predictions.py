@@ -140,10 +140,9 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
 
 
 def _all_forecast_classes(label: np.ndarray) -> bool:
-    """Whether every uint8 label is a forecast class (GMO, GSO): one compiled pass."""
-    from cam4docc.io import kernels  # (numba, imported when first needed)
-
-    return kernels.count_not_allowed(label, _FORECAST_CLASS) == 0
+    """True when every uint8 label is a forecast class because every id from the smallest label
+    to the largest is one (two vectorised passes; False sends the caller to the exact count)."""
+    return not len(label) or bool(_FORECAST_CLASS[int(label.min()):int(label.max()) + 1].all())
 
 
 def read_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> dict[str, np.ndarray]:

@@ -13,7 +13,8 @@ voxel or two per step and perturbs a fifth of the fine voxels. Timed:
   and task 4 over a root whose consecutive sequences share their key frames as a built root's
   do (``shared_key_frames``: each key frame read once for up to Nf + 1 sequences);
 - ``read_task4_labels``: ``SequenceLabels(...).sparse_labels(4)`` from files alone, what a
-  training sample of a fine task reads;
+  training sample of a fine task reads; ``read_task4_eval_labels``: what ``evaluate`` reads of
+  them (``io.labels.read_fine_task_labels``: no boxes, instance ids or sort);
 - ``kernel_load_once``: what a process pays once before its first sequence (importing numba and
   loading the compiled kernels from its cache, ``cam4docc.engine.evaluate.warm_up_kernels``),
   timed apart and before the end-to-end runs: a real eval spreads it over thousands of sequences.
@@ -38,7 +39,7 @@ from cam4docc import io  # noqa: E402
 from cam4docc.engine.evaluate import EvalConfig, evaluate, evaluate_methods, warm_up_kernels  # noqa: E402
 from cam4docc.geometry import VoxelGrid, make_transform, yaw_to_matrix  # noqa: E402
 from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks, clear_frame_cache, frame_path, write_frame  # noqa: E402
-from cam4docc.io.labels import OCC_STATIC  # noqa: E402
+from cam4docc.io.labels import OCC_STATIC, read_fine_task_labels  # noqa: E402
 from cam4docc.io.sparse import SparseFrames  # noqa: E402
 from cam4docc.metrics import VPQ, OccupancyIoU  # noqa: E402
 from cam4docc.tasks import TASKS  # noqa: E402
@@ -153,10 +154,14 @@ def _cold(function, *args):
     return function(*args)
 
 
-def _read_task4_labels(root: Path, sequence_id: str) -> None:
-    """Read one sequence's task-4 labels with no key frame cached (as a training sample does)."""
+def _read_task4_labels(root: Path, sequence_id: str, for_eval: bool = False) -> None:
+    """Read one sequence's task-4 labels with no key frame cached, as a training sample does
+    (sorted, with instance ids) or, ``for_eval``, as ``evaluate`` does (unordered labels)."""
     clear_frame_cache()
-    io.SequenceLabels(root, sequence_id).sparse_labels(4)
+    if for_eval:
+        read_fine_task_labels(root, sequence_id, 4)
+    else:
+        io.SequenceLabels(root, sequence_id).sparse_labels(4)
 
 
 def _cpu_seconds() -> float:
@@ -220,8 +225,10 @@ def main() -> None:
                               args.repeats)
         figures["end_to_end_task4_two_methods_wall_ms"] = wall / len(data)
         figures["end_to_end_task4_two_methods_cpu_ms"] = cpu / len(data)
-        reads = [time_call(lambda: _read_task4_labels(root, f"seq{k}"), 1) for k in range(len(data))]
-        figures["read_task4_labels_wall_ms"], figures["read_task4_labels_cpu_ms"] = np.mean(reads, axis=0).tolist()
+        for name, for_eval in (("read_task4_labels", False), ("read_task4_eval_labels", True)):
+            reads = [time_call(lambda: _read_task4_labels(root, f"seq{k}", for_eval), args.repeats)
+                     for k in range(len(data))]
+            figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = np.mean(reads, axis=0).tolist()
     with tempfile.TemporaryDirectory() as tmp:  # one scene's key frames, shared as in a built root
         root, pred_dirs = write_files(Path(tmp), data, shared=True)
         wall, cpu = time_call(lambda: _cold(evaluate, root, pred_dirs[4], EvalConfig(task=4, progress=False)),

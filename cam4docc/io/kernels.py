@@ -84,51 +84,92 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
 
 
 @njit(cache=True, nogil=True)
-def _accepted(flat, source_shape, grid_shape, forward, inverse, present, flags, payload, drop, out_present,
-              out_payload, extra_voxels):
-    """The accepted candidates into ``out_present`` (int32 present flat index) and
-    ``out_payload`` (their source voxel's ``payload``: its position, or its label), room for 8
-    per source voxel; the first candidates from ``_first_candidates`` (``present``, ``flags``),
-    the others tested here (``extra_voxels``: int64 N scratch, the voxels that have some). Source
-    voxels whose payload is ``drop`` are left out. Returns how many were written."""
-    source_y, source_z = source_shape[1], source_shape[2]
-    grid_x, grid_y, grid_z = grid_shape[0], grid_shape[1], grid_shape[2]
+def _other_candidates(extra_flat, extra_bits, num_extra, source_shape, grid_shape, forward, inverse, base, masks):
+    """For the j-th voxel that has a second candidate along some axis (``extra_flat[j]`` int32
+    its flat index, ``extra_bits[j]`` those axes as ``_first_candidates``' flags bits 0-2):
+    ``base[j]`` (int32) = the flat index its first candidate would have, ``masks[j]`` bit o
+    (1..7) = the candidate offset by (o & 1, o >> 1 & 1, o >> 2 & 1) lies along those axes, in
+    the grid, and maps back into the voxel. Branch-free and in 32 bits, as ``_first_candidates``
+    (all 7 tested for every voxel, vectorised: cheaper than branching on unpredictable tests)."""
+    one = np.int32(1)
+    source_y, source_z = np.int32(source_shape[1]), np.int32(source_shape[2])
+    grid_x, grid_y, grid_z = np.int32(grid_shape[0]), np.int32(grid_shape[1]), np.int32(grid_shape[2])
+    plane = source_y * source_z
+    inverse_plane, inverse_z = 1.0 / plane, 1.0 / source_z
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
     f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
     f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
     i00, i01, i02, i03 = inverse[0, 0], inverse[0, 1], inverse[0, 2], inverse[0, 3]
     i10, i11, i12, i13 = inverse[1, 0], inverse[1, 1], inverse[1, 2], inverse[1, 3]
     i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
+    for j in range(num_extra):
+        value = extra_flat[j]
+        sx = np.int32(np.float64(value) * inverse_plane)  # (as _first_candidates)
+        rest = value - sx * plane
+        sx = sx - (rest < 0) * one + (rest >= plane) * one
+        rest = value - sx * plane
+        sy = np.int32(np.float64(rest) * inverse_z)
+        sz = rest - sy * source_z
+        sy = sy - (sz < 0) * one + (sz >= source_z) * one
+        sz = rest - sy * source_z
+        fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
+        base_x = np.int32(np.float32(np.ceil(fx * f00 + fy * f01 + fz * f02 + f03)))
+        base_y = np.int32(np.float32(np.ceil(fx * f10 + fy * f11 + fz * f12 + f13)))
+        base_z = np.int32(np.float32(np.ceil(fx * f20 + fy * f21 + fz * f22 + f23)))
+        extra = np.int32(extra_bits[j])
+        mask = np.int32(0)
+        for offset in range(1, 8):  # (a constant trip count: unrolled)
+            px = base_x + np.int32(offset & 1)
+            py = base_y + np.int32(offset >> 1 & 1)
+            pz = base_z + np.int32(offset >> 2 & 1)
+            inside = (px >= 0) & (px < grid_x) & (py >= 0) & (py < grid_y) & (pz >= 0) & (pz < grid_z)
+            gx, gy, gz = np.float32(px), np.float32(py), np.float32(pz)
+            back = (np.floor(gx * i00 + gy * i01 + gz * i02 + i03) == fx) \
+                & (np.floor(gx * i10 + gy * i11 + gz * i12 + i13) == fy) \
+                & (np.floor(gx * i20 + gy * i21 + gz * i22 + i23) == fz)
+            wanted = (extra & np.int32(offset)) == np.int32(offset)
+            mask |= (wanted & inside & back) * np.int32(1 << offset)
+        base[j] = (base_x * grid_y + base_y) * grid_z + base_z
+        masks[j] = np.uint8(mask)
+
+
+@njit(cache=True, nogil=True)
+def _first_accepted(flat, present, flags, payload, drop, out_present, out_payload, extra_voxels, extra_flat,
+                    extra_bits) -> tuple:
+    """The accepted first candidates (``_first_candidates``' ``present``, ``flags``) into
+    ``out_present`` (int32 present flat index) and ``out_payload`` (their source voxel's
+    ``payload``: its position, or its label), and the voxels that have other candidates into
+    ``extra_voxels`` (their position), ``extra_flat``, ``extra_bits`` (N scratch each); source
+    voxels whose payload is ``drop`` are left out. Branch-free. Returns (written, listed)."""
     count, num_extra = 0, 0
-    for i in range(len(flat)):  # branch-free: the first candidates, and which voxels have more
+    for i in range(len(flat)):
         kept = payload[i] != drop
         out_present[count] = present[i]
         out_payload[count] = payload[i]
         count += (flags[i] >> 3) & kept
         extra_voxels[num_extra] = i
+        extra_flat[num_extra] = flat[i]
+        extra_bits[num_extra] = flags[i] & 7
         num_extra += ((flags[i] & 7) != 0) & kept
+    return count, num_extra
+
+
+@njit(cache=True, nogil=True)
+def _other_accepted(count, num_extra, extra_voxels, base, masks, payload, grid_shape, out_present,
+                    out_payload) -> int:
+    """After ``_first_accepted`` (``count`` written) and ``_other_candidates``: the accepted
+    other candidates appended, in order of voxel, then of offset. Returns the count written."""
+    plane = np.int32(grid_shape[1] * grid_shape[2])
+    grid_z = np.int32(grid_shape[2])
     for j in range(num_extra):
+        mask = masks[j]
+        if mask == 0:
+            continue
         i = extra_voxels[j]
-        extra = flags[i] & 7
-        sx, rest = divmod(flat[i], source_y * source_z)
-        sy, sz = divmod(rest, source_z)
-        fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
-        base_x = np.int64(np.float32(np.ceil(fx * f00 + fy * f01 + fz * f02 + f03)))
-        base_y = np.int64(np.float32(np.ceil(fx * f10 + fy * f11 + fz * f12 + f13)))
-        base_z = np.int64(np.float32(np.ceil(fx * f20 + fy * f21 + fz * f22 + f23)))
-        for offset in range(1, 8):
-            if (extra & offset) != offset:
-                continue
-            px, py, pz = base_x + (offset & 1), base_y + (offset >> 1 & 1), base_z + (offset >> 2 & 1)
-            if px < 0 or px >= grid_x or py < 0 or py >= grid_y or pz < 0 or pz >= grid_z:
-                continue
-            gx, gy, gz = np.float32(px), np.float32(py), np.float32(pz)
-            if (np.floor(gx * i00 + gy * i01 + gz * i02 + i03) == fx) \
-                    & (np.floor(gx * i10 + gy * i11 + gz * i12 + i13) == fy) \
-                    & (np.floor(gx * i20 + gy * i21 + gz * i22 + i23) == fz):
-                out_present[count] = (px * grid_y + py) * grid_z + pz
-                out_payload[count] = payload[i]
-                count += 1
+        for offset in range(1, 8):  # branch-free: each written, kept or not
+            out_present[count] = base[j] + (offset & 1) * plane + (offset >> 1 & 1) * grid_z + (offset >> 2 & 1)
+            out_payload[count] = payload[i]
+            count += (mask >> offset) & 1
     return count
 
 
@@ -149,8 +190,14 @@ def moved_voxels(flat, source_shape, grid_shape, forward, threshold, inverse, pa
     _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, present, flags)
     out_present = workspace("moved_present", 8 * len(flat), np.int32)  # (only the pages written are ever mapped)
     out_payload = workspace(f"moved_{np.dtype(payload.dtype).name}", 8 * len(flat), payload.dtype)
-    count = _accepted(flat, source_shape, grid_shape, forward, inverse, present, flags, payload, drop, out_present,
-                      out_payload, workspace("extra_voxels", len(flat), np.int64))
+    extra_voxels = workspace("extra_voxels", len(flat), np.int64)
+    extra_flat, extra_bits = workspace("extra_flat", len(flat), np.int32), workspace("extra_bits", len(flat), np.uint8)
+    base, masks = workspace("extra_base", len(flat), np.int32), workspace("extra_masks", len(flat), np.uint8)
+    count, num_extra = _first_accepted(flat, present, flags, payload, drop, out_present, out_payload, extra_voxels,
+                                       extra_flat, extra_bits)
+    _other_candidates(extra_flat, extra_bits, num_extra, source_shape, grid_shape, forward, inverse, base, masks)
+    count = _other_accepted(count, num_extra, extra_voxels, base, masks, payload, grid_shape, out_present,
+                            out_payload)
     return out_present[:count], out_payload[:count]
 
 

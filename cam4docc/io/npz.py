@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 import struct
 import zipfile
 import zlib
@@ -21,6 +22,9 @@ import numpy as np
 from isal import isal_zlib
 
 _LOCAL_HEADER = struct.Struct("<4s22xHH")  # signature, ..., file name length, extra field length
+#: A ``.npy`` header as numpy writes it for a plain (not structured) dtype.
+_SIMPLE_HEADER = re.compile(r"\{'descr': '([<>|=][a-zA-Z]\d*)', 'fortran_order': (True|False), "
+                            r"'shape': \(((?:\d+, ?)*\d*)\), \} *\n")
 
 
 def read_npz(path: str | os.PathLike, keep: Callable[[str], bool] | None = None,
@@ -64,13 +68,19 @@ def _npy_array(data: bytes | bytearray) -> np.ndarray:
     length_size = 2 if version == (1, 0) else 4
     header_length = int.from_bytes(buffer[8:8 + length_size], "little")
     start = 8 + length_size
-    header = ast.literal_eval(bytes(buffer[start:start + header_length]).decode("latin1"))
-    if not isinstance(header, dict) or not {"descr", "fortran_order", "shape"} <= set(header):
-        raise ValueError(f"malformed .npy header {header!r}")
-    dtype = np.lib.format.descr_to_dtype(header["descr"])
+    text = bytes(buffer[start:start + header_length]).decode("latin1")
+    simple = _SIMPLE_HEADER.fullmatch(text)  # (what numpy writes for a plain array: parsed without ast)
+    if simple:
+        dtype, fortran_order = np.dtype(simple[1]), simple[2] == "True"
+        shape = tuple(int(size) for size in simple[3].replace(",", " ").split())
+    else:
+        header = ast.literal_eval(text)
+        if not isinstance(header, dict) or not {"descr", "fortran_order", "shape"} <= set(header):
+            raise ValueError(f"malformed .npy header {header!r}")
+        dtype, fortran_order = np.lib.format.descr_to_dtype(header["descr"]), header["fortran_order"]
+        shape = tuple(int(size) for size in header["shape"])
     if dtype.hasobject:
         raise ValueError("object arrays are not read (no pickles)")
-    shape = tuple(int(size) for size in header["shape"])
     count = int(np.prod(shape, dtype=np.int64))
     array = np.frombuffer(data, dtype, count=count, offset=start + header_length)
-    return array.reshape(shape[::-1]).T if header["fortran_order"] else array.reshape(shape)
+    return array.reshape(shape[::-1]).T if fortran_order else array.reshape(shape)

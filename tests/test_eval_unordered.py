@@ -139,3 +139,17 @@ def test_evaluate_of_a_fine_task_equals_the_sorted_path(tmp_path, task):
     assert fast["counts"] == full["counts"] and fast["counts"]
     for key in ("IoU_c", "IoU_f", "wIoU_f", "IoU_per_step", "held_IoU_f", "motion_gain"):
         assert fast[key] == full[key]
+
+
+def test_unordered_counts_find_a_voxel_outside_before_the_disorder():
+    """A frame that leaves the grid in its middle and is unsorted after: refused as outside."""
+    rng = np.random.default_rng(4)
+    gt, pred = _frames(rng, [1, 2]), _frames(rng, [1, 2], most=2000)
+    num_voxels = int(np.prod(gt.shape))
+    frames = [pred.frame(t) for t in range(pred.num_frames)]
+    frames[1] = (np.asarray([3, num_voxels + 5, 4]), {"label": np.ones(3, np.uint8)})
+    broken = SparseFrames.concatenate(gt.shape, frames)
+    for ground_truth in (gt, _shuffled(gt, rng)):
+        with pytest.raises(MetricInputError, match="prediction frame 1: .*outside"):
+            occupancy_and_held_counts(ground_truth, broken, [1, 2])
+    assert not any(packed.any() for packed in packed_scratch(num_voxels, packed_bits(2)))

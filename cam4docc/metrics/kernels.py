@@ -129,23 +129,27 @@ MAX_PACKED_CODES = 16
 @njit(cache=True, nogil=True)
 def _scatter_packed(index, label, code, packed, bits, num_voxels, histogram) -> tuple:
     """Each voxel's code ``code[label[k]]`` ORed into ``packed`` (``bits`` 2 or 4 bits a voxel,
-    8 / bits voxels a byte, all zero there before) for a frame whose indices must be strictly increasing
-    and in the grid; the codes counted in ``histogram`` (4 x codes, summed over the first axis).
-    Returns (voxels written, 0 or a status code: ``OUTSIDE``, ``UNSORTED``)."""
+    8 / bits voxels a byte, all zero there before) for a frame whose indices must be strictly
+    increasing and in the grid; the codes counted in ``histogram`` (4 x codes, summed over the
+    first axis). Returns (voxels written, 0 or a status code: ``OUTSIDE``, ``UNSORTED``)."""
     per_byte = 2 if bits == 2 else 1  # log2 of the voxels a byte holds (bits 2 or 4)
-    last = np.int64(-1)
     if len(index) and (index[0] < 0 or index[-1] >= num_voxels):
         return 0, OUTSIDE  # (checked first, as _count_frame does)
+    disorder = 0
+    for k in range(1, len(index)):  # (vectorised: the common, valid frame then needs no branch below)
+        disorder += index[k] <= index[k - 1]
+    last = np.int64(-1)
     for k in range(len(index)):
         flat = np.int64(index[k])
-        if flat <= last:
-            return k, UNSORTED
-        if flat >= num_voxels:
-            return k, OUTSIDE
+        if disorder:  # (the first bad voxel in order, as _count_frame finds it)
+            if flat <= last:
+                return k, UNSORTED
+            if flat >= num_voxels:
+                return k, OUTSIDE
+            last = flat
         value = code[label[k]]
         packed[flat >> per_byte] |= value << ((flat & ((1 << per_byte) - 1)) * bits)
         histogram[k & 3, value] += 1  # 4 copies: no store-to-load stall
-        last = flat
     return len(index), 0
 
 
@@ -207,16 +211,14 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
             _clear_packed(held_index, held_packed, bits)
             return 4 * t + status
         joint = np.zeros((4, num_codes * num_codes, num_codes), np.int64)  # (pred, held code), gt code; 4 copies
-        gt_histogram = np.zeros((4, num_codes), np.int64)
         for k in range(gt_offsets[t], gt_offsets[t + 1]):
             flat = np.int64(gt_index[k])
             byte, shift = flat >> per_byte, (flat & ((1 << per_byte) - 1)) * bits
-            value = code[gt_label[k]]
             pair = ((pred_packed[byte] >> shift) & mask) * num_codes + ((held_packed[byte] >> shift) & mask)
-            joint[k & 3, pair, value] += 1
-            gt_histogram[k & 3, value] += 1
+            joint[k & 3, pair, code[gt_label[k]]] += 1
         _clear_packed(pred_index[lo:hi], pred_packed, bits)
-        pairs, gt_total, predicted = joint.sum(axis=0), gt_histogram.sum(axis=0), pred_histogram.sum(axis=0)
+        pairs, predicted = joint.sum(axis=0), pred_histogram.sum(axis=0)
+        gt_total = pairs.sum(axis=0)
         matrix = np.zeros((num_codes, num_codes), np.int64)  # predicted x ground-truth code, as count_frames'
         held_matrix = np.zeros((num_codes, num_codes), np.int64)
         for pair in range(num_codes * num_codes):

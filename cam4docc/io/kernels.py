@@ -278,16 +278,14 @@ def task_labels(cls, label_of_class, movable, instance_ids, ignore, out) -> int:
     ``ignore`` for a movable class (``movable``: bool 256) of no instance. ``cls`` N uint8,
     ``instance_ids`` uint16, one per movable-class voxel in order (as ``fine_payloads``).
     Returns the number of movable-class voxels (``out`` is right only when it is len(instance_ids))."""
-    padded = np.zeros(len(instance_ids) + 1, np.uint16)  # 0, then the ids: the i-th movable voxel takes padded[i]
-    padded[1:] = instance_ids
+    for i in range(len(cls)):  # (vectorised)
+        out[i] = label_of_class[cls[i]]
     taken = 0
-    for i in range(len(cls)):  # branch-free
-        value = cls[i]
-        is_movable = np.int64(movable[value])
-        taken += is_movable
-        dropped = np.int64(padded[min(taken, len(instance_ids)) * is_movable] == 0) * is_movable
-        label = np.int64(label_of_class[value])
-        out[i] = label + (ignore - label) * dropped
+    for i in range(len(cls)):  # the movable voxels, a few in ten
+        if movable[cls[i]]:
+            if taken >= len(instance_ids) or instance_ids[taken] == 0:
+                out[i] = ignore
+            taken += 1
     return taken
 
 

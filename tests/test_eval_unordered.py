@@ -153,3 +153,17 @@ def test_unordered_counts_find_a_voxel_outside_before_the_disorder():
         with pytest.raises(MetricInputError, match="prediction frame 1: .*outside"):
             occupancy_and_held_counts(ground_truth, broken, [1, 2])
     assert not any(packed.any() for packed in packed_scratch(num_voxels, packed_bits(2)))
+
+
+def test_fine_task_labels_refuse_links_that_miss_instance_ids(tmp_path):
+    _write_root(tmp_path, np.random.default_rng(2), sequences=1)
+    path = tmp_path / "val" / "seq0.npz"
+    with np.load(path) as npz:
+        arrays = {key: npz[key] for key in npz.files}
+    arrays["fine/instance"] = arrays["fine/instance"][:-1]
+    arrays["fine/instance_offsets"][-1] -= 1  # the last frame lists one instance id fewer than its movable voxels
+    np.savez_compressed(path, **arrays)
+    for read in (lambda: read_fine_task_labels(tmp_path, "seq0", 4),
+                 lambda: io.SequenceLabels(tmp_path, "seq0").sparse_labels(4)):
+        with pytest.raises(io.LabelFormatError, match="seq0.*movable-class voxels"):
+            read()

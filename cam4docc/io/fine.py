@@ -237,8 +237,17 @@ def _inverse3(matrix: np.ndarray) -> np.ndarray:
     """Inverse of a 3 x 3 matrix by its cofactors (``np.linalg.inv`` wakes LAPACK's threads:
     milliseconds of CPU on a busy machine); ValueError when it is singular."""
     r0, r1, r2 = matrix
-    cofactors = np.stack([np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)], axis=1)
+    columns = [_cross(r1, r2), _cross(r2, r0), _cross(r0, r1)]
+    cofactors = np.asarray(columns, np.float64).T
     determinant = float(r0 @ cofactors[:, 0])
     if abs(determinant) < 1e-12:
         raise ValueError("resample_to_present: the transform's rotation is singular")
     return cofactors / determinant
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> list[float]:
+    """``np.cross`` of two 3-vectors, the same float64 operations in plain floats (np.cross costs
+    ~30 us of Python)."""
+    a0, a1, a2 = (float(v) for v in a)
+    b0, b1, b2 = (float(v) for v in b)
+    return [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]

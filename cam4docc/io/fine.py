@@ -85,14 +85,15 @@ class FineLinks:
             raise ValueError(f"{len(frames)} frames, transforms {transforms.shape}, instance offsets {offsets.shape}")
         return cls(frames, transforms, [ids[lo:hi] for lo, hi in zip(offsets[:-1], offsets[1:])])
 
-    def present_labels(self, t: int, grid: VoxelGrid, source: FineFrame,
-                       label_of_class: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def present_labels(self, t: int, grid: VoxelGrid, source: FineFrame, label_of_class: np.ndarray,
+                       out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Frame t's task labels in the present ``grid``, for scoring: flat indices M (int32, or
-        the frame's own int64 ones when it is the present frame) in no particular order and
-        payload ``label`` (uint8 M): ``label_of_class`` (uint8 256: OpenOccupancy class -> task label) of
-        each voxel's class, IGNORE for a movable class of no instance; voxels labelled FREE are
-        left out. The same voxels and labels as ``present_frame`` (and the sort, instance ids
-        and payload copies it makes are skipped)."""
+        the key frame's own when it is the present frame and ``out`` is None) in no particular
+        order and payload ``label`` (uint8 M): ``label_of_class`` (uint8 256: OpenOccupancy class
+        -> task label) of each voxel's class, IGNORE for a movable class of no instance; voxels
+        labelled FREE are left out. The same voxels and labels as ``present_frame`` (and the
+        sort, instance ids and payload copies it makes are skipped). ``out``: (int32, uint8)
+        arrays with room for 8 per key-frame voxel, written and returned as views."""
         from cam4docc.io import kernels  # (numba, imported when first needed)
 
         label = np.empty(len(source.cls), np.uint8)
@@ -101,11 +102,17 @@ class FineLinks:
         if movable != len(self.instances[t]):
             raise ValueError(f"frame {self.frames[t]}: {movable} movable-class voxels, "
                              f"{len(self.instances[t])} instance ids")
-        moved = _moved(grid, source.grid, source.flat, self.present_from_frame[t], label, FREE)
+        moved = _moved(grid, source.grid, source.flat, self.present_from_frame[t], label, FREE, out)
         if moved is None:  # the present frame itself
             keep = label != FREE
-            return (source.flat, {"label": label}) if keep.all() else (source.flat[keep], {"label": label[keep]})
-        return moved[0].copy(), {"label": moved[1].copy()}  # (out of this thread's workspace)
+            flat, label = (source.flat, label) if keep.all() else (source.flat[keep], label[keep])
+            if out is None:
+                return flat, {"label": label}
+            out[0][:len(flat)], out[1][:len(flat)] = flat, label
+            moved = out[0][:len(flat)], out[1][:len(flat)]
+        elif out is None:
+            moved = moved[0].copy(), moved[1].copy()  # (out of this thread's workspace)
+        return moved[0], {"label": moved[1]}
 
     def present_frame(self, t: int, grid: VoxelGrid, source: FineFrame) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Frame t in the present ``grid``: sorted flat indices M and payloads ``cls`` (uint8; a
@@ -202,11 +209,11 @@ def resample_to_present(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray,
 
 
 def _moved(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray, present_from_source: np.ndarray,
-           payload: np.ndarray, drop: int) -> tuple[np.ndarray, np.ndarray] | None:
+           payload: np.ndarray, drop: int, out=None) -> tuple[np.ndarray, np.ndarray] | None:
     """``resample_to_present``'s pairs in no order: (present flat int32 M, the ``payload`` (N) of
-    each one's source voxel), leaving out source voxels whose payload is ``drop`` (views of this
-    thread's workspace, valid until the next call), or None when ``source`` is ``grid`` and the
-    transform the identity (every voxel stays)."""
+    each one's source voxel), leaving out source voxels whose payload is ``drop`` (views of
+    ``out`` or of this thread's workspace: ``kernels.moved_voxels``), or None when ``source`` is
+    ``grid`` and the transform the identity (every voxel stays)."""
     transform = np.asarray(present_from_source, np.float64)
     if source.voxel_size > grid.voxel_size + 1e-9:
         raise ValueError(f"resample_to_present: source voxels ({source.voxel_size} m) larger than the grid's "
@@ -230,7 +237,7 @@ def _moved(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray, present_from_so
     from cam4docc.io import kernels  # (numba, imported when first needed)
 
     return kernels.moved_voxels(np.asarray(flat, np.int32), np.asarray(source.shape, np.int64),
-                                np.asarray(grid.shape, np.int64), forward, threshold, inverse, payload, drop)
+                                np.asarray(grid.shape, np.int64), forward, threshold, inverse, payload, drop, out)
 
 
 def _inverse3(matrix: np.ndarray) -> np.ndarray:

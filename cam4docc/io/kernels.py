@@ -173,12 +173,13 @@ def _other_accepted(count, num_extra, extra_voxels, base, masks, payload, grid_s
     return count
 
 
-def moved_voxels(flat, source_shape, grid_shape, forward, threshold, inverse, payload,
-                 drop) -> tuple[np.ndarray, np.ndarray]:
+def moved_voxels(flat, source_shape, grid_shape, forward, threshold, inverse, payload, drop,
+                 out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The present voxels that take a source voxel (int32 M present flat indices) and that
     voxel's ``payload`` (M, e.g. its position in ``flat`` or its label), in no particular order,
-    leaving out the source voxels whose payload is ``drop`` (views of this thread's workspace,
-    valid until the next call).
+    leaving out the source voxels whose payload is ``drop``: views of ``out`` (int32 and
+    ``payload``'s type, room for 8 per source voxel) or, without it, of this thread's workspace
+    (valid until the next call).
 
     ``flat`` N int32 sorted source flat indices; ``source_shape`` / ``grid_shape`` int64 3
     (grids below 2**30 voxels); ``forward`` float32 3 x 4: row k gives the lowest candidate
@@ -188,8 +189,12 @@ def moved_voxels(flat, source_shape, grid_shape, forward, threshold, inverse, pa
     voxel's); ``payload`` N (int32 or uint8)."""
     present, flags = workspace("present", len(flat), np.int32), workspace("flags", len(flat), np.uint8)
     _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, present, flags)
-    out_present = workspace("moved_present", 8 * len(flat), np.int32)  # (only the pages written are ever mapped)
-    out_payload = workspace(f"moved_{np.dtype(payload.dtype).name}", 8 * len(flat), payload.dtype)
+    if out is None:  # (only the pages written are ever mapped)
+        out = workspace("moved_present", 8 * len(flat), np.int32), \
+            workspace(f"moved_{np.dtype(payload.dtype).name}", 8 * len(flat), payload.dtype)
+    out_present, out_payload = out
+    if len(out_present) < 8 * len(flat) or len(out_payload) < 8 * len(flat):
+        raise ValueError(f"moved_voxels: room for {min(map(len, out))} voxels, {8 * len(flat)} needed")
     extra_voxels = workspace("extra_voxels", len(flat), np.int64)
     extra_flat, extra_bits = workspace("extra_flat", len(flat), np.int32), workspace("extra_bits", len(flat), np.uint8)
     base, masks = workspace("extra_base", len(flat), np.int32), workspace("extra_masks", len(flat), np.uint8)

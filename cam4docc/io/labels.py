@@ -368,16 +368,23 @@ class SequenceLabels:
         return result
 
 
-def _fine_frames(path: Path, sequence_id: str, present) -> list | None:
-    """``present(links, t, key frame)`` of each frame t of the sequence file ``path``'s fine
-    labels, None when it has none; LabelFormatError naming the file or the sequence."""
+def _fine_links(path: Path) -> FineLinks | None:
+    """The fine-label links of the sequence file ``path``, None when it has none."""
     arrays = _load_arrays(path, ("fine/",))
     if "fine/frames" not in arrays:
         return None
     try:
-        links = FineLinks.decode(arrays)
+        return FineLinks.decode(arrays)
     except (KeyError, ValueError) as error:
         raise LabelFormatError(f"{path}: malformed fine-label links: {error}") from error
+
+
+def _fine_frames(path: Path, sequence_id: str, present) -> list | None:
+    """``present(links, t, key frame)`` of each frame t of the sequence file ``path``'s fine
+    labels, None when it has none; LabelFormatError naming the file or the sequence."""
+    links = _fine_links(path)
+    if links is None:
+        return None
     frames = []
     for t, name in enumerate(links.frames):
         try:
@@ -392,18 +399,30 @@ def read_fine_task_labels(root: str | os.PathLike, sequence_id: str, task: int,
     """What scoring needs of a fine task's labels (task 2 or 4, ``UNORDERED_TASKS``): the
     voxels and payload ``label`` of ``SequenceLabels(...).sparse_labels(task)``, each frame's
     voxels in no particular order (int32 flat indices), read without the GMO boxes, instance
-    ids or sort (``io.fine.FineLinks.present_labels``). ``index``: the root's, when read already."""
+    ids or sort (``io.fine.FineLinks.present_labels``), the frames moved straight into one pair
+    of arrays (room for 8 moved voxels per key-frame voxel, of which only the pages written are
+    ever mapped). ``index``: the root's, when read already."""
     if task not in _TASK_LABEL_OF_CLASS:
         raise ValueError(f"read_fine_task_labels: task {task} is not one of {UNORDERED_TASKS}")
     grid = (index or read_index(root)).grid
     path = sequence_path(root, sequence_id)
-    label_of_class = _TASK_LABEL_OF_CLASS[task]
-    frames = _fine_frames(path, sequence_id,
-                          lambda links, t, source: links.present_labels(t, grid, source, label_of_class))
-    if frames is None:
+    links = _fine_links(path)
+    if links is None:
         raise LabelFormatError(f"sequence {sequence_id!r}: task {task} needs fine-grained labels, but this root was "
                                "built without nuScenes-Occupancy (--occ-root)")
-    return UnorderedFrames.concatenate(grid.shape, frames)
+    try:
+        sources = [read_frame(frame_path(path.parent.parent, path.parent.name, name)) for name in links.frames]
+        room = 8 * sum(len(source.flat) for source in sources)
+        present, label = np.empty(room, np.int32), np.empty(room, np.uint8)
+        offsets = [0]
+        for t, source in enumerate(sources):
+            moved, _ = links.present_labels(t, grid, source, _TASK_LABEL_OF_CLASS[task],
+                                            (present[offsets[-1]:], label[offsets[-1]:]))
+            offsets.append(offsets[-1] + len(moved))
+    except (FineFormatError, ValueError) as error:
+        raise LabelFormatError(f"sequence {sequence_id!r}: {error}") from error
+    total = offsets[-1]
+    return UnorderedFrames(grid.shape, np.asarray(offsets, np.int64), present[:total], {"label": label[:total]})
 
 
 def read_labels(root: str | os.PathLike, sequence_id: str, task: int) -> np.ndarray:

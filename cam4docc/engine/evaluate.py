@@ -113,7 +113,8 @@ def _read_forecast(pred_dir: str, sequence_id: str, like, config: EvalConfig):
     if path.is_file():
         unordered = isinstance(like, io.sparse.UnorderedFrames)  # (counted by a kernel that takes int32 indices)
         return io.read_sparse_prediction(pred_dir, sequence_id, ("instance",) if config.vpq else (),
-                                         np.int32 if unordered and np.prod(like.shape) < 1 << 31 else np.int64), False
+                                         np.int32 if unordered and np.prod(like.shape) < 1 << 31 else np.int64,
+                                         writable=False), False  # (only counted: read-only is enough)
     if not config.allow_missing:
         raise EvaluationError(
             f"sequence {sequence_id!r}: no prediction {path} "

@@ -231,9 +231,9 @@ def _moved(grid: VoxelGrid, source: VoxelGrid, flat: np.ndarray, present_from_so
     b_inv = a_inv @ (0.5 - b) + 0.5  # source index of present voxel p = floor(a_inv p + b_inv)
     half = 0.5 * np.abs(a).sum(axis=1) + _SLACK  # half extent of a moved source cube along each axis
     # present candidates: centres p + 0.5 within the cube's extent, from ceil(a s + b - 0.5 - half)
-    forward = np.column_stack([a, b - 0.5 - half]).astype(np.float32)
+    forward = np.column_stack([a, b - 0.5 - half]).astype(np.float32, order="C")  # (C order: one compiled variant)
     threshold = (1 - 2 * half).astype(np.float32)  # a second candidate when a s + b - 0.5 - half >= first + this
-    inverse = np.column_stack([a_inv, b_inv]).astype(np.float32)
+    inverse = np.column_stack([a_inv, b_inv]).astype(np.float32, order="C")
     from cam4docc.io import kernels  # (numba, imported when first needed)
 
     return kernels.moved_voxels(np.asarray(flat, np.int32), np.asarray(source.shape, np.int64),

@@ -317,10 +317,13 @@ def warm_up() -> None:
     flat = np.asarray([0, 1], np.int32)
     shape = np.asarray([2, 2, 2], np.int64)
     forward = np.asarray([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], np.float32)
-    present, position = moved_voxels(flat, shape, shape, forward, np.full(3, -1, np.float32), forward,
-                                     np.arange(2, dtype=np.int32), -1)
-    _, position = sort_moved(present, position, 3)
-    moved_voxels(flat, shape, shape, forward, np.full(3, -1, np.float32), forward, np.zeros(2, np.uint8), 0)
+    for writable in (True, False):  # (a key frame's flat indices are read-only, a built frame's not)
+        flat = flat.copy()
+        flat.flags.writeable = writable
+        present, position = moved_voxels(flat, shape, shape, forward, np.full(3, -1, np.float32), forward,
+                                         np.arange(2, dtype=np.int32), -1)
+        _, position = sort_moved(present, position, 3)
+        moved_voxels(flat, shape, shape, forward, np.full(3, -1, np.float32), forward, np.zeros(2, np.uint8), 0)
     cls = np.zeros(2, np.uint8)
     cls.flags.writeable = False  # (as io.fine.read_frame's)
     fine_payloads(cls, np.zeros(256, np.bool_), np.zeros(0, np.uint16), position, 255,

@@ -111,17 +111,19 @@ def prediction_path(pred_dir: str | os.PathLike, sequence_id: str) -> Path:
 
 
 def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
-                           payloads: tuple[str, ...] | None = None, index_dtype=np.int64) -> SparseFrames:
+                           payloads: tuple[str, ...] | None = None, index_dtype=np.int64,
+                           writable: bool = True) -> SparseFrames:
     """A stored forecast as SparseFrames (payloads ``label``, maybe ``instance``, ``flow``);
     ``payloads``: only these are read (``label`` always), None = all; ``index_dtype``: int64,
-    or int32 for a reader that takes them (``metrics.counts``: half the bytes to pass over)."""
+    or int32 for a reader that takes them (``metrics.counts``: half the bytes to pass over);
+    ``writable`` False: the payloads are read-only views of the inflated bytes (one copy less)."""
     path = prediction_path(pred_dir, sequence_id)
     if not path.is_file():
         raise LabelFormatError(f"sequence {sequence_id!r}: no prediction file {path}")
     members = None if payloads is None else \
         {"shape", *(f"pred/{name}" for name in ("offsets", "first", "delta", "label", *payloads))}
     try:
-        arrays = read_npz(path, None if members is None else members.__contains__)  # only these are inflated
+        arrays = read_npz(path, None if members is None else members.__contains__, writable)  # only these inflated
         sparse = SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()), index_dtype)
     except damaged_file_errors() as error:
         what = f"no array {error}" if isinstance(error, KeyError) else f"{type(error).__name__}: {error}"

@@ -172,17 +172,18 @@ def _counts(gt: SparseFrames | UnorderedFrames, pred: SparseFrames, classes: Seq
     gt_label = _labels_of(gt, "ground truth")
     pred_label = _labels_of(pred, "prediction")
     num_voxels = int(np.prod(gt.shape))
+    gt_offsets, pred_offsets = np.array(gt.offsets, np.int64), np.array(pred.offsets, np.int64)  # (writable)
     if isinstance(gt, UnorderedFrames):
         status = kernels.count_unordered_frames(
-            np.asarray(gt.offsets, np.int64), gt.index, gt_label, np.asarray(pred.offsets, np.int64),
+            gt_offsets, gt.index, gt_label, pred_offsets,
             pred.index if pred.index.dtype == np.int32 else np.asarray(pred.index, np.int64), pred_label,
             held_frame == 0, classes, IGNORE, num_voxels,
             *_packed_scratch(num_voxels, kernels.packed_bits(len(classes))), counts, held,
         )  # fmt: skip
     else:
         status = kernels.count_frames(
-            np.asarray(gt.offsets, np.int64), np.asarray(gt.index, np.int64), gt_label,
-            np.asarray(pred.offsets, np.int64), np.asarray(pred.index, np.int64), pred_label,
+            gt_offsets, np.asarray(gt.index, np.int64), gt_label, pred_offsets, np.asarray(pred.index, np.int64),
+            pred_label,
             -1 if held_frame is None or pred.num_frames == 0 else held_frame, classes, IGNORE,
             num_voxels, counts, held,
         )  # fmt: skip

@@ -244,11 +244,16 @@ def packed_bits(num_classes: int) -> int:
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) ``count_frames`` on tiny inputs (``io.kernels.warm_up``)."""
+    """Compile (or load from the cache) the counts on tiny inputs, for the types eval passes
+    (``io.kernels.warm_up``): a forecast's labels read-only, its indices int64 or int32."""
     offsets, index, label = np.asarray([0, 1], np.int64), np.zeros(1, np.int64), np.ones(1, np.uint8)
+    read_only = label.copy()
+    read_only.flags.writeable = False
     counts = np.zeros((3, 1, 1), np.int64)
-    count_frames(offsets, index, label, offsets, index, label, 0, np.ones(1, np.int64), 255, 1, counts, counts.copy())
-    for pred_index in (index, index.astype(np.int32)):  # (eval reads a forecast's indices as int32)
-        count_unordered_frames(offsets, index.astype(np.int32), label, offsets, pred_index, label, True,
-                               np.ones(1, np.int64), 255, 1, np.zeros(1, np.uint8), np.zeros(1, np.uint8), counts,
-                               counts.copy())
+    for pred_label in (label, read_only):
+        count_frames(offsets, index, label, offsets, index, pred_label, 0, np.ones(1, np.int64), 255, 1, counts,
+                     counts.copy())
+        for pred_index in (index, index.astype(np.int32)):
+            count_unordered_frames(offsets, index.astype(np.int32), label, offsets, pred_index, pred_label, True,
+                                   np.ones(1, np.int64), 255, 1, np.zeros(1, np.uint8), np.zeros(1, np.uint8),
+                                   counts, counts.copy())

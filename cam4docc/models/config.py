@@ -145,12 +145,6 @@ class ModelConfig:
     #: at its own pixel and depth, ``cam4docc.models.voxel_sampling``).
     lifting: str = "splat"
     depth_net: str = "bevdepth"
-    #: The ground plane's z in the LIDAR_TOP frame (metres; nuScenes and the synthetic world:
-    #: about -1.84). With a value, the depth net also reads, per feature cell, 10 m / the depth at
-    #: which the cell's ray meets that plane (0 at and above the horizon; ours, not the paper's):
-    #: a convolution cannot tell an image row from another, so it cannot know on its own that
-    #: a lower row of the road is nearer. None: no such channel (the paper).
-    ground_plane_z: float | None = None
     depth_net_channels: int = 512
     depth_net_blocks: int = 3
     context_channels: int = 64  # c: voxel feature channels per frame

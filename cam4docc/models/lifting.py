@@ -146,36 +146,14 @@ def voxel_pool(
     return pooled[:-1].view(num_volumes, nx, ny, nz, channels).permute(0, 4, 1, 2, 3)
 
 
-#: Scale of the inverse ground depth channel (metres): 10 m / depth, ~1 at 10 m, 0.2 at 50 m.
-GROUND_DEPTH_SCALE = 10.0
-
-
-def inverse_ground_depth(intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor, size: tuple[int, int],
-                         stride: int, ground_z: float) -> torch.Tensor:
-    """Where each feature cell's centre ray meets the ground: intrinsics ``I x 3 x 3`` (pixels),
-    ``lidar_from_camera`` ``I x 4 x 4`` (metres), feature map ``size`` (h, w) of ``stride``-pixel
-    cells, the ground plane ``z = ground_z`` of the LIDAR_TOP frame (metres) -> ``I x 1 x h x w``
-    ``GROUND_DEPTH_SCALE`` / (depth along the optical axis, metres); 0 where the ray does not
-    descend (the horizon and above)."""
-    h, w = size
-    pixels = cell_centres(h, w, stride, intrinsics.device)
-    rays = geometry.torch_unproject(pixels, torch.ones(len(pixels), device=intrinsics.device), intrinsics)  # z = 1
-    descent = -(rays @ lidar_from_camera[:, :3, :3].transpose(-1, -2))[..., 2]  # metres down per metre of depth
-    height = (lidar_from_camera[:, 2, 3] - ground_z).clamp_min(1e-3)[:, None]  # camera above the ground
-    return (GROUND_DEPTH_SCALE * descent.clamp_min(0.0) / height).view(-1, 1, h, w)
-
-
 class ImageOutputs(nn.Module):
     """What every lifting computes per image first: the depth net's depth logits ``I x D x h x w``
     and context ``I x C x h x w`` and, with ``cfg.semantic`` on, the class logits of the
-    image-space class head, from features ``I x Cin x h x w``. With ``cfg.ground_plane_z`` set,
-    the depth net also reads each cell's ``inverse_ground_depth`` as one more channel."""
+    image-space class head, from features ``I x Cin x h x w``."""
 
     def __init__(self, cfg: ModelConfig, in_channels: int):
         super().__init__()
-        self.ground_z = cfg.ground_plane_z
-        self.feature_stride = cfg.feature_stride
-        self.depth_net = DEPTH_NETS.get(cfg.depth_net)(cfg, in_channels + (self.ground_z is not None))
+        self.depth_net = DEPTH_NETS.get(cfg.depth_net)(cfg, in_channels)
         self.semantic = cfg.semantic
         self.num_classes = cfg.num_classes
         self.semantic_head = nn.Conv2d(in_channels, cfg.num_classes, 1) if cfg.semantic != "none" else None
@@ -186,14 +164,8 @@ class ImageOutputs(nn.Module):
     def image_outputs(self, features: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """(depth logits, context, {"depth_logits"[, "semantic_logits"]})."""
-        intrinsics, lidar_from_camera = intrinsics.float(), lidar_from_camera.float()
-        depth_input = features
-        if self.ground_z is not None:
-            ground = inverse_ground_depth(intrinsics, lidar_from_camera, tuple(features.shape[-2:]),
-                                          self.feature_stride, self.ground_z)
-            depth_input = torch.cat([features, ground.to(features.dtype)], dim=1)
         depth_logits, context = self.depth_net(
-            depth_input, camera_parameters(intrinsics, lidar_from_camera, self.image_size)
+            features, camera_parameters(intrinsics.float(), lidar_from_camera.float(), self.image_size)
         )
         outputs = {"depth_logits": depth_logits}
         if self.semantic_head is not None:

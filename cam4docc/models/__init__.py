@@ -2,7 +2,8 @@
 
 Parts (each its own module, each chosen by name; an unknown name raises ValueError naming the
 choices): ``image_encoder`` (torchvision ResNet + FPN), ``lifting`` (LSS depth net + scatter-add
-voxel pooling), ``warp`` (past volumes -> present frame, one grid_sample), ``voxel_encoder``
+voxel pooling, ``lifting=splat``; or each voxel sampling its pixel, ``voxel_sampling``,
+``lifting=sample``), ``warp`` (past volumes -> present frame, one grid_sample), ``voxel_encoder``
 (3D ResNet-18), ``prediction`` (residual 3D blocks 2/1/2, kernel 3 x 3 x 1), ``decoder`` (3D FPN
 + heads), ``ocfnet`` (the assembly), ``losses``, ``upsample`` (chunked trilinear upsampling to
 the full grid at prediction time).

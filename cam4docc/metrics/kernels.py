@@ -82,6 +82,21 @@ def _count_frame(gt_index, gt_label, pred_index, pred_label, held_index, held_la
 
 
 @njit(cache=True, nogil=True)
+def _class_counts(matrix, held_matrix, gt_total, classes, code, t, counts, held_counts) -> None:
+    """Frame t's (intersection, predicted, ground truth) voxels of each of ``classes`` into
+    ``counts`` / ``held_counts`` (3 x classes x T) from the code x code confusion matrices of the
+    forecast and of its held present (the last code, ignore, not counted as predicted) and the
+    ground truth's code histogram ``gt_total``."""
+    num_codes = matrix.shape[1]
+    for c in range(len(classes)):
+        k = code[classes[c]]
+        counts[0, c, t], held_counts[0, c, t] = matrix[k, k], held_matrix[k, k]
+        counts[1, c, t] = matrix[k].sum() - matrix[k, num_codes - 1]
+        held_counts[1, c, t] = held_matrix[k].sum() - held_matrix[k, num_codes - 1]
+        counts[2, c, t] = held_counts[2, c, t] = gt_total[k]
+
+
+@njit(cache=True, nogil=True)
 def count_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_label, held_frame, classes,
                  ignore, num_voxels, counts, held_counts) -> int:
     """Confusion counts of every frame t into ``counts`` (int64 3 x C x T: intersection, predicted
@@ -113,12 +128,7 @@ def count_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_
         if status != 0:
             return 4 * t + status
         gt_total, matrix, held_matrix = gt_histogram.sum(axis=0), confusion.sum(axis=0), held_confusion.sum(axis=0)
-        for c in range(len(classes)):
-            k = code[classes[c]]
-            counts[0, c, t], held_counts[0, c, t] = matrix[k, k], held_matrix[k, k]
-            counts[1, c, t] = matrix[k].sum() - matrix[k, num_codes - 1]
-            held_counts[1, c, t] = held_matrix[k].sum() - held_matrix[k, num_codes - 1]
-            counts[2, c, t] = held_counts[2, c, t] = gt_total[k]
+        _class_counts(matrix, held_matrix, gt_total, classes, code, t, counts, held_counts)
     return 0
 
 
@@ -228,12 +238,7 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
         for c in range(num_codes):  # the predicted voxels where the ground truth lists none
             matrix[c, free] += predicted[c] - matrix[c].sum()
             held_matrix[c, free] += held_predicted[c] - held_matrix[c].sum()
-        for c in range(len(classes)):
-            k = code[classes[c]]
-            counts[0, c, t], held_counts[0, c, t] = matrix[k, k], held_matrix[k, k]
-            counts[1, c, t] = matrix[k].sum() - matrix[k, num_codes - 1]
-            held_counts[1, c, t] = held_matrix[k].sum() - held_matrix[k, num_codes - 1]
-            counts[2, c, t] = held_counts[2, c, t] = gt_total[k]
+        _class_counts(matrix, held_matrix, gt_total, classes, code, t, counts, held_counts)
     _clear_packed(held_index, held_packed, bits)
     return 0
 

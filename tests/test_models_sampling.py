@@ -136,6 +136,12 @@ def test_ray_heights_need_the_sample_lifting_with_the_semantic_lift(changes):
         small_config(**changes)
 
 
+@pytest.mark.parametrize("changes", [dict(lift_stride=4), dict(voxel_pooling="mean")])
+def test_the_splat_options_are_refused_with_the_sample_lifting(changes):
+    with pytest.raises(ConfigError, match="apply to splat only"):
+        small_config(lifting="sample", **changes)
+
+
 def test_an_unknown_lifting_fails_naming_the_choices():
     with pytest.raises(ValueError, match="sample, splat"):
         build_model(small_config(lifting="scatter"))

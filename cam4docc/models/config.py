@@ -142,7 +142,8 @@ class ModelConfig:
     # ---- lifting (LSS)
     #: How image features reach the voxels: "splat" (LSS and the paper: each frustum point's depth
     #: x context scattered into its voxel) or "sample" (ours: each voxel reads the depth x context
-    #: at its own pixel and depth, ``cam4docc.models.voxel_sampling``).
+    #: at its own pixel and depth, ``cam4docc.models.voxel_sampling``; ``lift_stride`` and
+    #: ``voxel_pooling`` are the splat's and refused with it).
     lifting: str = "splat"
     depth_net: str = "bevdepth"
     depth_net_channels: int = 512
@@ -215,6 +216,9 @@ class ModelConfig:
             fail("lift_stride", f"must divide feature_stride {self.feature_stride}, got {self.lift_stride}")
         if self.voxel_pooling not in ("sum", "mean"):
             fail("voxel_pooling", f"must be sum or mean, got {self.voxel_pooling!r}")
+        if self.lifting == "sample" and (self.lift_stride is not None or self.voxel_pooling != "sum"):
+            fail("lifting", "sample reads every voxel once: lift_stride and voxel_pooling apply to splat only, "
+                            f"got lift_stride={self.lift_stride}, voxel_pooling={self.voxel_pooling}")
         if self.ray_heights < 0 or (self.ray_heights > 0 and (self.lifting, self.semantic) != ("sample", "lift")):
             fail("ray_heights", f"needs lifting=sample and semantic=lift and must be >= 0, got {self.ray_heights} "
                                 f"(lifting={self.lifting}, semantic={self.semantic})")

@@ -17,8 +17,7 @@ point, and the model-grid GMO IoU at t = 0.
 - ``lidar-input``: the present volume replaced by the t = 0 LiDAR points seen by the cameras (every
   pixel of the depth map, placed ``SEMANTIC_PUSH`` behind the surface), counted per voxel as GMO
   (x 10) or not by their voxel's label, the past volumes by zeros: what the 3D part makes of
-  perfect depth and semantics of the visible surfaces (the best any lifting of these images can
-  hand it).
+  perfect depth and classes of the visible surfaces, at the LiDAR's density.
 
 The probes patch ``OCFNet`` / ``LiftSplat`` for the run (they read the batch's LiDAR depth and
 labels, which a real forecaster never sees), so this is a diagnostic, never a method. A run of

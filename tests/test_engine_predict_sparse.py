@@ -135,3 +135,6 @@ def test_instance_options_reach_the_tracking(tmp_path, capsys):
         ]
     )
     assert code == 2 and "instances.bogus" in capsys.readouterr().err
+    code = main(["predict", "--ckpt", str(tmp_path / "none.ckpt"), "--data", str(tmp_path), "--out",
+                 str(tmp_path / "p"), "model.voxel_factor=4", "instances.window=3"])
+    assert code == 2 and "model.voxel_factor=4" in capsys.readouterr().err  # not silently dropped

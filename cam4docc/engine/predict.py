@@ -111,6 +111,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             "give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity|coarse-oracle"
         )
+    ignored = [o for o in args.overrides if not o.startswith("instances.")]
+    if ignored:  # a checkpoint carries its own model and data settings
+        raise UserError(f"predict --ckpt: {' '.join(ignored)}: model.* and data.* overrides apply to --reference "
+                        "only; a checkpoint forecasts with the model and data settings it was trained with")
     instance_config = load_section(InstanceConfig, None, "instances", args.overrides)
     check_inputs(args)
     try:

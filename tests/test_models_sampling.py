@@ -10,18 +10,18 @@ from test_models import random_batch, small_config
 
 from cam4docc.config import ConfigError
 from cam4docc.models import build_model
-from cam4docc.models.voxel_sampling import image_coordinates, voxel_centres
+from cam4docc.models.voxel_sampling import image_coordinates, voxel_heights
 
 
-def test_voxel_centres_spread_heights_through_each_voxel():
+def test_voxel_heights_spread_points_through_each_voxel():
     cfg = small_config()
     grid = cfg.voxel_grid()
-    centres = voxel_centres(grid)
+    centres = voxel_heights(grid)
     assert centres.shape == (math.prod(grid.shape), 3)
     size = grid.voxel_size
     assert torch.allclose(centres[0], torch.tensor(grid.lower) + size / 2)
     assert torch.allclose(centres[1], torch.tensor(grid.lower) + torch.tensor([0.5, 0.5, 1.5]) * size)  # z fastest
-    spread = voxel_centres(grid, heights=4).view(-1, 4, 3)
+    spread = voxel_heights(grid, heights=4).view(-1, 4, 3)
     assert torch.allclose(spread.mean(dim=1), centres, atol=1e-5)
     assert torch.allclose(spread[:, :, 2].diff(dim=1), torch.full((len(centres), 3), size / 4), atol=1e-5)
 

@@ -28,6 +28,7 @@ from cam4docc import geometry
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.lifting import ImageOutputs, full_precision
 from cam4docc.models.registry import LIFTINGS
+from cam4docc.models.warp import voxel_centres
 
 #: Camera points nearer than this (metres along the optical axis) are not seen by that camera.
 MIN_DEPTH = 0.1
@@ -35,13 +36,11 @@ MIN_DEPTH = 0.1
 OUTSIDE = 2.0
 
 
-def voxel_centres(grid: geometry.VoxelGrid, heights: int = 1, device=None) -> torch.Tensor:
-    """``X Y Z heights x 3`` points (metres, the grid's frame): per voxel (x-major, then y, z) its
-    centre, or with ``heights`` > 1 that many points evenly spread through its height
-    (bottom to top, each at the centre of its share)."""
-    axes = [grid.lower[i] + (torch.arange(n, device=device, dtype=torch.float32) + 0.5) * grid.voxel_size
-            for i, n in enumerate(grid.shape)]
-    centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 1, 3)
+def voxel_heights(grid: geometry.VoxelGrid, heights: int = 1, device=None) -> torch.Tensor:
+    """``X Y Z heights x 3`` points (metres, the grid's frame): per voxel (x-major, then y, z)
+    ``heights`` points evenly spread through its height (bottom to top, each at the centre of its
+    share; one: the voxel centre, ``warp.voxel_centres``)."""
+    centres = voxel_centres(grid, device).reshape(-1, 1, 3)
     offsets = ((torch.arange(heights, device=device, dtype=torch.float32) + 0.5) / heights - 0.5) * grid.voxel_size
     points = centres.repeat(1, heights, 1)
     points[..., 2] += offsets
@@ -79,8 +78,8 @@ class VoxelSampling(ImageOutputs):
         super().__init__(cfg, in_channels)
         self.low, _, self.step = cfg.depth_bins
         self.ray_heights = cfg.ray_heights
-        self.register_buffer("centres", voxel_centres(self.grid), persistent=False)
-        self.register_buffer("ray_points", voxel_centres(self.grid, max(cfg.ray_heights, 1)), persistent=False)
+        self.register_buffer("centres", voxel_heights(self.grid), persistent=False)
+        self.register_buffer("ray_points", voxel_heights(self.grid, max(cfg.ray_heights, 1)), persistent=False)
 
     def forward(
         self, features: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor, num_volumes: int

@@ -8,10 +8,11 @@ voxel or two per step and perturbs a fifth of the fine voxels. Timed:
 - ``metric``: ``OccupancyIoU.update`` per task and ``VPQ.update`` on in-memory SparseFrames;
 - ``end-to-end``: ``cam4docc.engine.evaluate.evaluate`` over a written root (file decoding, the
   fine voxels moved from their key frames into the present frame, task label assembly and
-  metrics), per sequence, in one process and with ``workers=2`` (CPU time of both processes), and
-  ``evaluate_methods`` of two task-4 folders in one pass (``two_methods``: both methods' time);
-  and task 4 over a root whose consecutive sequences share their key frames as a built root's
-  do (``shared_key_frames``: each key frame read once for up to Nf + 1 sequences);
+  metrics), per sequence, in one process, and ``evaluate_methods`` of two task-4 folders in one
+  pass (``two_methods``: both methods' time); and task 4 over a root of ``--scene-sequences``
+  whose consecutive sequences share their key frames as a built root's do (``shared_key_frames``:
+  each key frame read once for up to Nf + 1 sequences), in one process and with ``workers=2``
+  (CPU time of both processes; ``workers2_speed_up_wall``: the wall-time ratio);
 - ``read_task4_labels``: ``SequenceLabels(...).sparse_labels(4)`` from files alone, what a
   training sample of a fine task reads; ``read_task4_eval_labels``: what ``evaluate`` reads of
   them (``io.labels.read_fine_task_labels``: no boxes, instance ids or sort);
@@ -185,6 +186,8 @@ def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--sequences", type=int, default=3, help="synthetic sequences (each ~2 s to make)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sequence or run (median)")
+    parser.add_argument("--scene-sequences", type=int, default=24,
+                        help="sequences of the root whose key frames are shared, as a scene's in a built root")
     args = parser.parse_args()
     figures: dict[str, float] = {}
     # the compiled kernels' one load per process (numba's import, their cached machine code), first and apart
@@ -214,7 +217,7 @@ def main() -> None:
     # end-to-end over files, task 1 + VPQ and task 4, in one process and in two
     with tempfile.TemporaryDirectory() as tmp:
         root, pred_dirs = write_files(Path(tmp), data)
-        for task, vpq, workers in ((1, True, 1), (4, False, 1), (4, False, 2)):
+        for task, vpq, workers in ((1, True, 1), (4, False, 1)):
             config = EvalConfig(task=task, vpq=vpq, workers=workers, progress=False)
             wall, cpu = time_call(lambda: _cold(evaluate, root, pred_dirs[task], config), args.repeats)
             name = f"end_to_end_task{task}{'_vpq' if vpq else ''}{f'_workers{workers}' if workers > 1 else ''}"
@@ -230,14 +233,15 @@ def main() -> None:
                      for k in range(len(data))]
             figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = np.mean(reads, axis=0).tolist()
     with tempfile.TemporaryDirectory() as tmp:  # one scene's key frames, shared as in a built root
-        root, pred_dirs = write_files(Path(tmp), data, shared=True)
-        wall, cpu = time_call(lambda: _cold(evaluate, root, pred_dirs[4], EvalConfig(task=4, progress=False)),
-                              args.repeats)
-        figures["end_to_end_task4_shared_key_frames_wall_ms"] = wall / len(data)
-        figures["end_to_end_task4_shared_key_frames_cpu_ms"] = cpu / len(data)
-    figures["workers2_speed_up_wall"] = (
-        figures["end_to_end_task4_wall_ms"] / figures["end_to_end_task4_workers2_wall_ms"]
-    )
+        scene = (data * args.scene_sequences)[:args.scene_sequences]  # (the synthetic sequences, cycled)
+        root, pred_dirs = write_files(Path(tmp), scene, shared=True)
+        for workers in (1, 2):  # (enough sequences for the workers' start to be spread thin, as in a real eval)
+            config = EvalConfig(task=4, workers=workers, progress=False)
+            wall, cpu = time_call(lambda: _cold(evaluate, root, pred_dirs[4], config), args.repeats)
+            name = f"end_to_end_task4_shared_key_frames{f'_workers{workers}' if workers > 1 else ''}"
+            figures[f"{name}_wall_ms"], figures[f"{name}_cpu_ms"] = wall / len(scene), cpu / len(scene)
+    shared = "end_to_end_task4_shared_key_frames"
+    figures["workers2_speed_up_wall"] = figures[f"{shared}_wall_ms"] / figures[f"{shared}_workers2_wall_ms"]
     headline = sum(figures[f"task{t}_iou_cpu_ms"] for t in (1, 2, 3, 4)) + figures["task1_vpq_cpu_ms"]
     rounded = {name: round(value, 1) for name, value in {**voxels, **figures}.items()}
     report("eval_four_tasks_plus_vpq_cpu", round(headline, 1), "ms/sequence", rounded, args.json)

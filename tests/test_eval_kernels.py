@@ -9,7 +9,7 @@ import pytest
 from cam4docc.errors import damaged_file_errors
 from cam4docc.io.atomic import write_npz_deterministic
 from cam4docc.io.npz import read_npz
-from cam4docc.io.sparse import SparseFrames, delta_decode
+from cam4docc.io.sparse import SparseFrames, delta_decode, varint_decode, varint_encode
 from cam4docc.metrics.counts import MetricInputError, occupancy_and_held_counts, occupancy_counts_dense
 from cam4docc.metrics.motion import held_present
 
@@ -76,7 +76,9 @@ def test_read_npz_equals_np_load_and_names_damage(tmp_path):
     data = bytearray(path.read_bytes())
     with zipfile.ZipFile(path) as archive:
         member = archive.getinfo("a/delta.npy")
-    data[member.header_offset + 30 + len(member.filename) + 20 + member.compress_size // 2] ^= 0xFF  # its deflate data
+    assert member.compress_type == zipfile.ZIP_DEFLATED
+    extra = int.from_bytes(data[member.header_offset + 28:member.header_offset + 30], "little")  # (local header's)
+    data[member.header_offset + 30 + len(member.filename) + extra + member.compress_size // 2] ^= 0xFF  # deflate data
     damaged = tmp_path / "damaged.npz"
     damaged.write_bytes(bytes(data))
     with pytest.raises(damaged_file_errors()):
@@ -93,3 +95,69 @@ def test_delta_decode_into_int32_refuses_what_does_not_fit():
     np.testing.assert_array_equal(decoded, [2**31 - 20, 2**31 - 15, 2**31 - 8])
     with pytest.raises(ValueError, match="does not fit int32"):
         delta_decode(delta, offsets, np.asarray([2**31 - 10]), np.int32)
+
+
+def test_varint_gaps_round_trip_per_frame_and_refuse_bad_streams():
+    values = np.asarray([0, 1, 127, 128, 300, 2**14 - 1, 2**14, 2**21, 2**28, 2**32 - 1, 2**35 - 1, 5, 0, 9], np.int64)
+    data = varint_encode(values)
+    assert data.dtype == np.uint8 and len(data) == 1 + 1 + 1 + 2 + 2 + 2 + 3 + 4 + 5 + 5 + 5 + 1 + 1 + 1
+    offsets, first = np.asarray([0, 11, 11, 14]), np.asarray([4, 0, 2**40])
+    expected = np.concatenate([4 + np.cumsum(values[:11]), 2**40 + np.cumsum(values[11:])])
+    np.testing.assert_array_equal(varint_decode(data, offsets, first), expected)
+    rng = np.random.default_rng(3)  # long frames: the 8-value blocks, and the tested tail
+    gaps = np.where(rng.random(10_003) < 0.9, rng.integers(0, 128, 10_003), rng.integers(0, 2**30, 10_003))
+    offsets = np.asarray([0, 4_000, 4_001, 10_003])
+    expected = np.concatenate([np.cumsum(gaps[lo:hi]) for lo, hi in zip(offsets[:-1], offsets[1:])])
+    np.testing.assert_array_equal(varint_decode(varint_encode(gaps), offsets), expected)
+    with pytest.raises(ValueError, match="below 2"):
+        varint_encode([2**35])
+    for bad in (data[:-1], data[:-2], np.concatenate([data, [1]]).astype(np.uint8),  # truncated, one byte too many
+                np.concatenate([[255] * 5, [1], data[1:]]).astype(np.uint8)):  # a value of six bytes
+        with pytest.raises(ValueError, match="do not hold"):
+            varint_decode(bad, np.asarray([0, 14]))
+    with pytest.raises(ValueError, match="does not fit int32"):
+        varint_decode(varint_encode([0, 2**31]), np.asarray([0, 2]), dtype=np.int32)
+
+
+def test_sparse_frames_and_key_frames_written_before_the_varints_still_read(tmp_path):
+    """Files whose indices are ``delta`` in the smallest unsigned type (the format before ``gaps``)."""
+    from cam4docc.geometry import VoxelGrid
+    from cam4docc.io.fine import FineFrame, clear_frame_cache, read_frame, write_frame
+
+    frames = SparseFrames.from_frames(SHAPE, [(np.asarray([3, 9, 700]), {"label": np.ones(3, np.uint8)}),
+                                              (np.zeros(0, np.int64), {"label": np.zeros(0, np.uint8)})])
+    arrays = frames.encode("x")
+    assert "x/gaps" in arrays and "x/delta" not in arrays
+    legacy = {**{k: v for k, v in arrays.items() if k != "x/gaps"}, "x/delta": np.asarray([0, 6, 691], np.uint16)}
+    for stored in (arrays, legacy):
+        decoded = SparseFrames.decode(stored, "x", SHAPE)
+        np.testing.assert_array_equal(decoded.index, frames.index)
+        np.testing.assert_array_equal(decoded.offsets, frames.offsets)
+    grid = VoxelGrid((0.0, 0.0, 0.0), (8.0, 7.0, 0.9), 0.1)
+    path = tmp_path / "frame.npz"
+    write_frame(path, FineFrame(grid, np.asarray([3, 9, 700]), np.asarray([1, 2, 3], np.uint8)))
+    with np.load(path) as npz:
+        arrays = {name: npz[name] for name in npz.files}
+    assert "gaps" in arrays
+    arrays["delta"] = np.asarray([0, 6, 691], np.uint16)
+    del arrays["gaps"]
+    write_npz_deterministic(path, arrays)
+    clear_frame_cache()
+    np.testing.assert_array_equal(read_frame(path).flat, [3, 9, 700])
+
+
+def test_npz_members_deflated_only_where_it_pays(tmp_path):
+    rng = np.random.default_rng(0)
+    arrays = {"noise": rng.integers(0, 256, 100_000).astype(np.uint8),
+              "runs": np.repeat(np.arange(100, dtype=np.uint8), 1000)}
+    path = tmp_path / "f.npz"
+    write_npz_deterministic(path, arrays)
+    with zipfile.ZipFile(path) as archive:
+        types = {info.filename: info.compress_type for info in archive.infolist()}
+    assert types == {"noise.npy": zipfile.ZIP_STORED, "runs.npy": zipfile.ZIP_DEFLATED}
+    with np.load(path) as npz:
+        for name, value in arrays.items():
+            np.testing.assert_array_equal(npz[name], value)
+    first = path.read_bytes()
+    write_npz_deterministic(path, arrays)
+    assert path.read_bytes() == first

@@ -44,9 +44,9 @@ def _rewrite(path, edit):
 
 
 def _flip(path):
-    """Flip one byte in the middle of the compressed data of the member every reader needs."""
+    """Flip one byte in the middle of the (compressed or stored) data of the member every reader needs."""
     with zipfile.ZipFile(path) as archive:
-        info = next(i for i in archive.infolist() if i.filename in ("gmo/delta.npy", "pred/label.npy"))
+        info = next(i for i in archive.infolist() if i.filename in ("gmo/gaps.npy", "pred/label.npy"))
     with open(path, "rb") as handle:  # the local header's name and extra field lengths
         handle.seek(info.header_offset + 26)
         name_length, extra_length = np.frombuffer(handle.read(4), "<u2")

@@ -4,6 +4,7 @@ A reader (or a build killed half-way) never sees a partial file."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
@@ -13,6 +14,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+from isal import isal_zlib
 
 
 def _current_umask() -> int:
@@ -54,12 +56,23 @@ def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
     atomic_write_text(path, json.dumps(data, indent=1, sort_keys=False) + "\n")
 
 
+#: A member is deflated only when that saves at least this share of its bytes. Inflating costs
+#: ~3 ns of CPU a byte (ISA-L), every time a file is read; a member that deflate shrinks by a
+#: fifth (the gaps of scattered voxels) is cheaper to read stored, for a few bytes more on disk.
+DEFLATE_MIN_SAVING = 0.25
+
+
 def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
-    """Like ``np.savez_compressed``, but byte-identical for identical arrays: every member
-    gets a fixed timestamp (numpy stamps the current time), so a rebuilt file equals the old one."""
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+    """Like ``np.savez_compressed`` (``np.load`` reads it), but byte-identical for identical
+    arrays (every member gets a fixed timestamp, where numpy stamps the current time, so a
+    rebuilt file equals the old one) and each member deflated only where that pays
+    (``DEFLATE_MIN_SAVING``, judged by ISA-L's fast level 1), else stored."""
+    with zipfile.ZipFile(path, "w") as archive:
         for name, value in arrays.items():
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asanyarray(value), allow_pickle=False)
+            data = buffer.getbuffer()
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with archive.open(info, "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+            deflated = len(isal_zlib.compress(data, 1)) <= (1 - DEFLATE_MIN_SAVING) * len(data)
+            info.compress_type = zipfile.ZIP_DEFLATED if deflated else zipfile.ZIP_STORED
+            archive.writestr(info, data)

@@ -24,7 +24,7 @@ from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, write_npz_deterministic
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
-from cam4docc.io.sparse import as_smallest_unsigned, delta_decode
+from cam4docc.io.sparse import delta_decode, varint_decode, varint_encode
 from cam4docc.tasks import FREE, IGNORE
 
 #: Folder of the shared key-frame files inside a split.
@@ -139,10 +139,10 @@ def write_frame(path: str | os.PathLike, frame: FineFrame) -> int:
     grid = np.asarray([*frame.grid.lower, *frame.grid.upper, frame.grid.voxel_size], np.float64)
     flat = np.asarray(frame.flat, np.int64)
     first = flat[:1].copy()
-    delta = np.diff(flat, prepend=first)  # 0, then the gaps: small, stored in the smallest type
+    delta = np.diff(flat, prepend=first)  # 0, then the gaps: small, stored as varints (io.sparse)
     if len(delta) > 1 and delta[1:].min() <= 0:
         raise ValueError("write_frame: flat indices must be sorted and unique")
-    arrays = {"grid": grid, "first": first, "delta": as_smallest_unsigned(delta),
+    arrays = {"grid": grid, "first": first, "gaps": varint_encode(delta),
               "cls": np.asarray(frame.cls, np.uint8)}
     with atomic_path(path) as tmp:
         write_npz_deterministic(tmp, arrays)
@@ -170,10 +170,14 @@ def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
     """``read_frame`` of one version of a file (its modification time and size)."""
     try:
         arrays = read_npz(path, writable=False)  # (a frame's arrays are read-only: it is cached)
-        grid, first, delta, cls = arrays["grid"], arrays["first"], arrays["delta"], arrays["cls"]
+        grid, first, cls = arrays["grid"], arrays["first"], arrays["cls"]
         voxel_grid = VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6]))
-        flat = delta_decode(delta, np.asarray([0, len(delta)], np.int64), first[:1] if len(first) else None,
-                            np.int32 if voxel_grid.num_voxels < MAX_VOXELS else np.int64)  # (what the move reads)
+        dtype = np.int32 if voxel_grid.num_voxels < MAX_VOXELS else np.int64  # (what the move reads)
+        first = first[:1] if len(first) else None
+        if "gaps" in arrays:
+            flat = varint_decode(arrays["gaps"], np.asarray([0, len(cls)], np.int64), first, dtype)
+        else:  # (a frame written before the varints)
+            flat = delta_decode(arrays["delta"], np.asarray([0, len(arrays["delta"])], np.int64), first, dtype)
         frame = FineFrame(voxel_grid, flat, cls)
     except damaged_file_errors() as error:
         raise FineFormatError(f"{path}: cannot read key-frame labels: {type(error).__name__}: {error}") from error

@@ -310,6 +310,42 @@ def delta_decode(delta, offsets, first, index) -> int:
     return largest
 
 
+@njit(cache=True, nogil=True)
+def varint_decode(data, offsets, first, index) -> tuple:
+    """``delta_decode`` of gaps stored as LEB128 varints (``data`` uint8: 7 bits a byte, low
+    group first, the high bit set on every byte but a value's last; ``io.sparse.varint_encode``):
+    one value per entry of ``index``. Returns (largest sum as ``delta_decode``, bytes read), or
+    (-1, -1) when ``data`` ends inside a value or a value takes more than 5 bytes (>= 2**35)."""
+    largest, position, size = np.int64(-1), np.int64(0), np.int64(len(data))
+    for t in range(len(offsets) - 1):
+        total = first[t]
+        k, end = offsets[t], offsets[t + 1]
+        while k < end:
+            # 8 values at once while even 5 bytes each stay inside ``data`` (no end test: 1.5x
+            # faster), else one with the test
+            block = end - k >= 8 and size - position >= 40
+            if not block and position >= size:
+                return np.int64(-1), np.int64(-1)
+            for j in range(8 if block else 1):
+                byte = np.int64(data[position])
+                position += 1
+                value, shift = byte & 127, 7
+                while byte >= 128 and shift <= 28:  # (rare: gaps of 128 voxels or more)
+                    if position >= size:
+                        return np.int64(-1), np.int64(-1)
+                    byte = np.int64(data[position])
+                    position += 1
+                    value |= (byte & 127) << shift
+                    shift += 7
+                if byte >= 128:  # a sixth byte
+                    return np.int64(-1), np.int64(-1)
+                total += value
+                index[k + j] = total
+            k += 8 if block else 1
+        largest = max(largest, total)
+    return largest, position
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the types the readers pass, on tiny
     inputs: a process that reads fine labels pays this once (~0.5 s with numba's import), not in
@@ -336,3 +372,8 @@ def warm_up() -> None:
             delta.flags.writeable = writable
             for index_type in (np.int64, np.int32):  # (key frames' indices are int32)
                 delta_decode(delta, np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, index_type))
+    for writable in (True, False):
+        data = np.zeros(2, np.uint8)
+        data.flags.writeable = writable
+        for index_type in (np.int64, np.int32):
+            varint_decode(data, np.asarray([0, 2], np.int64), np.zeros(1, np.int64), np.empty(2, index_type))

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from cam4docc.errors import UserError, damaged_file_errors
-from cam4docc.io.atomic import atomic_path, atomic_write_json
+from cam4docc.io.atomic import atomic_path, atomic_write_json, write_npz_deterministic
 from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
@@ -94,8 +94,8 @@ def write_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str, predi
     writer = read_writer(pred_dir)
     stamp = {"writer": np.asarray(writer_id(writer))} if writer else {}
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, shape=np.asarray(prediction.shape, np.int64), **stamp, **sparse.encode("pred"))
+        arrays = {"shape": np.asarray(prediction.shape, np.int64), **stamp, **sparse.encode("pred")}
+        write_npz_deterministic(tmp, arrays)
     return path
 
 
@@ -121,7 +121,7 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
     if not path.is_file():
         raise LabelFormatError(f"sequence {sequence_id!r}: no prediction file {path}")
     members = None if payloads is None else \
-        {"shape", *(f"pred/{name}" for name in ("offsets", "first", "delta", "label", *payloads))}
+        {"shape", *(f"pred/{name}" for name in ("offsets", "first", "gaps", "delta", "label", *payloads))}
     try:
         arrays = read_npz(path, None if members is None else members.__contains__, writable)  # only these inflated
         sparse = SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()), index_dtype)

@@ -4,9 +4,13 @@ A ``SparseFrames`` holds T frames of a voxel grid; frame t's non-empty voxels ar
 ``index[offsets[t]:offsets[t+1]]`` (flat indices, strictly increasing inside a frame) with
 per-voxel payloads (class ids, instance ids, ...) in ``values``.
 
-On disk, indices are delta-encoded per frame (the first index apart, then differences in the
-smallest unsigned type) before deflate: neighbouring voxels of one object differ by 1, so the
-stream compresses ~50x.
+On disk, indices are delta-encoded per frame (the first index apart, then the gaps between
+neighbours as LEB128 varints, ``gaps``: one byte for a gap under 128) before deflate:
+neighbouring voxels of one object differ by 1, so the stream compresses ~50x. Files written
+before the varints hold ``delta`` (the gaps in the smallest unsigned type) and are read as well.
+Why varints: a byte per voxel where scattered voxels need two in uint16, which then halves what
+is inflated, or need not be inflated at all (``io.atomic.write_npz_deterministic`` stores a
+member that deflate barely shrinks).
 """
 
 from __future__ import annotations
@@ -14,6 +18,9 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
+#: The members that hold a frame's flat indices (``gaps``; ``delta`` in files before it).
+_INDEX_MEMBERS = ("offsets", "first", "gaps", "delta")
 
 
 @dataclasses.dataclass
@@ -92,15 +99,14 @@ class SparseFrames:
     # ----------------------------------------------------------------------- encoding
     def encode(self, prefix: str) -> dict[str, np.ndarray]:
         """Arrays to store in an npz under ``prefix``: ``first`` (each frame's first flat index,
-        int64 T) and ``delta`` (the gaps after it, 0 at each frame's start, in the smallest
-        unsigned type that holds them: neighbouring voxels differ by 1, so mostly one byte)."""
+        int64 T) and ``gaps`` (the gaps after it, 0 at each frame's start, as ``varint_encode``
+        bytes: neighbouring voxels differ by 1, so mostly one byte a voxel)."""
         delta = delta_encode(self.index, self.offsets)
         starts = self.offsets[:-1][np.diff(self.offsets) > 0]
         first = np.zeros(self.num_frames, np.int64)
         first[np.diff(self.offsets) > 0] = delta[starts]
         delta[starts] = 0
-        arrays = {f"{prefix}/offsets": self.offsets, f"{prefix}/first": first,
-                  f"{prefix}/delta": as_smallest_unsigned(delta)}
+        arrays = {f"{prefix}/offsets": self.offsets, f"{prefix}/first": first, f"{prefix}/gaps": varint_encode(delta)}
         for name, value in self.values.items():
             arrays[f"{prefix}/{name}"] = value
         return arrays
@@ -110,18 +116,22 @@ class SparseFrames:
         """Inverse of ``encode``; ``arrays`` is an open npz or a dict; ``dtype``: of the flat
         indices, int64 or int32 (half the bytes, for a reader that takes them: the counts)."""
         offsets = np.asarray(arrays[f"{prefix}/offsets"], dtype=np.int64)
-        delta = np.asarray(arrays[f"{prefix}/delta"])
+        varints = f"{prefix}/gaps" in arrays
+        delta = np.asarray(arrays[f"{prefix}/gaps" if varints else f"{prefix}/delta"])
         if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or np.any(np.diff(offsets) < 0) \
-                or offsets[-1] != len(delta):
+                or (not varints and offsets[-1] != len(delta)):
             raise ValueError(f"{prefix}: offsets are not 0 .. {len(delta)}, increasing")
         first = None
         if f"{prefix}/first" in arrays:  # (files before the first index was stored apart have it in delta)
             first = np.asarray(arrays[f"{prefix}/first"], dtype=np.int64)
             if first.shape != (len(offsets) - 1,):
                 raise ValueError(f"{prefix}/first: {first.shape} entries for {len(offsets) - 1} frames")
-        index = delta_decode(delta, offsets, first, dtype)
+        try:
+            index = (varint_decode if varints else delta_decode)(delta, offsets, first, dtype)
+        except ValueError as error:
+            raise ValueError(f"{prefix}: {error}") from None
         filled = np.diff(offsets) > 0
-        # unsigned deltas: each frame is non-decreasing, so its first and last index bound it
+        # unsigned gaps: each frame is non-decreasing, so its first and last index bound it
         ends = np.concatenate([index[offsets[:-1][filled]], index[offsets[1:][filled] - 1]]) \
             if delta.dtype.kind == "u" else index
         if len(ends) and (ends.min() < 0 or ends.max() >= int(np.prod(shape))):
@@ -129,7 +139,7 @@ class SparseFrames:
         start = f"{prefix}/"
         values = {
             key[len(start):]: np.asarray(arrays[key])
-            for key in arrays.keys() if key.startswith(start) and key[len(start):] not in ("offsets", "first", "delta")
+            for key in arrays.keys() if key.startswith(start) and key[len(start):] not in _INDEX_MEMBERS
         }
         for name, value in values.items():
             if len(value) != len(index) or value.dtype.kind not in "biuf":
@@ -172,12 +182,6 @@ class UnorderedFrames:
         return SparseFrames.from_frames(self.shape, frames)
 
 
-def as_smallest_unsigned(values: np.ndarray) -> np.ndarray:
-    """Non-negative integers in the smallest of uint8, uint16, uint32, uint64 that holds them all."""
-    top = int(values.max()) if len(values) else 0
-    return values.astype(next(d for d in (np.uint8, np.uint16, np.uint32, np.uint64) if top <= np.iinfo(d).max))
-
-
 def delta_encode(index: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Flat indices sorted per frame -> uint32 deltas (each frame restarts from 0)."""
     index = np.asarray(index, dtype=np.int64)
@@ -187,6 +191,44 @@ def delta_encode(index: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     if len(delta) and (delta.min() < 0 or delta.max() >= 2**32):
         raise ValueError("delta_encode: indices must be sorted inside each frame and < 2**32")
     return delta.astype(np.uint32)
+
+
+def varint_encode(values: np.ndarray) -> np.ndarray:
+    """Non-negative integers (< 2**35) as LEB128 varints, uint8: each value in groups of 7 bits,
+    the lowest first, the high bit set on every byte but its last (values under 128: one byte)."""
+    values = np.asarray(values).astype(np.uint64)
+    if len(values) and values.max() >= 1 << 35:
+        raise ValueError("varint_encode: values must be below 2**35")
+    lengths = np.ones(len(values), np.int64)
+    for group in range(1, 5):
+        lengths += values >= np.uint64(1 << (7 * group))
+    starts = np.cumsum(lengths) - lengths
+    data = np.empty(int(lengths.sum()), np.uint8)
+    for group in range(int(lengths.max()) if len(values) else 0):
+        longer = lengths > group
+        more = (lengths[longer] > group + 1).astype(np.uint8) << 7
+        group_bits = (values[longer] >> np.uint64(7 * group)) & np.uint64(127)
+        data[starts[longer] + group] = group_bits.astype(np.uint8) | more
+    return data
+
+
+def varint_decode(data: np.ndarray, offsets: np.ndarray, first: np.ndarray | None = None,
+                  dtype=np.int64) -> np.ndarray:
+    """``delta_decode`` of ``varint_encode``'s bytes (uint8): ``offsets[-1]`` values, all of
+    ``data`` and nothing beyond it (ValueError otherwise)."""
+    from cam4docc.io import kernels  # (numba, imported when first needed)
+
+    offsets = np.array(offsets, np.int64)
+    first = np.zeros(len(offsets) - 1, np.int64) if first is None else np.array(first, np.int64)
+    index = np.empty(offsets[-1], dtype)
+    if np.asarray(data).dtype != np.uint8:
+        raise ValueError(f"varint gaps must be uint8, not {np.asarray(data).dtype}")
+    largest, used = kernels.varint_decode(np.asarray(data), offsets, first, index)
+    if used != len(data):
+        raise ValueError(f"{len(data)} bytes of varint gaps do not hold the {offsets[-1]} voxels listed")
+    if largest > np.iinfo(dtype).max:
+        raise ValueError(f"varint_decode: flat index {largest} does not fit {np.dtype(dtype).name}")
+    return index
 
 
 def delta_decode(delta: np.ndarray, offsets: np.ndarray, first: np.ndarray | None = None,

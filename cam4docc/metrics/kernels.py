@@ -176,6 +176,18 @@ def _clear_packed(index, packed, bits) -> None:
 
 
 @njit(cache=True, nogil=True)
+def _gather_pairs(gt_index, gt_label, pred_packed, held_packed, code, bits, num_codes, joint) -> None:
+    """Each ground-truth voxel counted in ``joint`` (4 x pairs x codes, summed over the first
+    axis) by its (prediction, held) code pair, read from the packed arrays, and its own code."""
+    per_byte, mask = (2 if bits == 2 else 1), (1 << bits) - 1
+    for k in range(len(gt_index)):
+        flat = np.int64(gt_index[k])
+        byte, shift = flat >> per_byte, (flat & ((1 << per_byte) - 1)) * bits
+        pair = ((pred_packed[byte] >> shift) & mask) * num_codes + ((held_packed[byte] >> shift) & mask)
+        joint[k & 3, pair, code[gt_label[k]]] += 1
+
+
+@njit(cache=True, nogil=True)
 def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_index, pred_label, held, classes,
                            ignore, num_voxels, pred_packed, held_packed, counts, held_counts) -> int:
     """``count_frames`` of a ground truth whose frames list their voxels in no particular order
@@ -199,7 +211,6 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
     code[ignore] = num_codes - 1
     free = code[0]  # the code of a ground-truth voxel that is not listed
     bits = 2 if num_codes <= 4 else 4
-    per_byte, mask = (2 if bits == 2 else 1), (1 << bits) - 1
     held = held and len(pred_offsets) > 1
     held_histogram = np.zeros((4, MAX_PACKED_CODES), np.int64)
     if held:
@@ -213,20 +224,20 @@ def count_unordered_frames(gt_offsets, gt_index, gt_label, pred_offsets, pred_in
     held_predicted = held_histogram.sum(axis=0)
     for t in range(len(gt_offsets) - 1):
         lo, hi = pred_offsets[t], pred_offsets[t + 1]
-        pred_histogram = np.zeros((4, MAX_PACKED_CODES), np.int64)
-        written, status = _scatter_packed(pred_index[lo:hi], pred_label[lo:hi], code, pred_packed, bits, num_voxels,
-                                          pred_histogram)
-        if status != 0:
-            _clear_packed(pred_index[lo:lo + written], pred_packed, bits)
-            _clear_packed(held_index, held_packed, bits)
-            return 4 * t + status
+        frame_is_held = held and t == 0  # (its codes are in held_packed already: not packed twice)
+        pred_histogram = held_histogram.copy() if frame_is_held else np.zeros((4, MAX_PACKED_CODES), np.int64)
+        if not frame_is_held:
+            written, status = _scatter_packed(pred_index[lo:hi], pred_label[lo:hi], code, pred_packed, bits,
+                                              num_voxels, pred_histogram)
+            if status != 0:
+                _clear_packed(pred_index[lo:lo + written], pred_packed, bits)
+                _clear_packed(held_index, held_packed, bits)
+                return 4 * t + status
         joint = np.zeros((4, num_codes * num_codes, num_codes), np.int64)  # (pred, held code), gt code; 4 copies
-        for k in range(gt_offsets[t], gt_offsets[t + 1]):
-            flat = np.int64(gt_index[k])
-            byte, shift = flat >> per_byte, (flat & ((1 << per_byte) - 1)) * bits
-            pair = ((pred_packed[byte] >> shift) & mask) * num_codes + ((held_packed[byte] >> shift) & mask)
-            joint[k & 3, pair, code[gt_label[k]]] += 1
-        _clear_packed(pred_index[lo:hi], pred_packed, bits)
+        _gather_pairs(gt_index[gt_offsets[t]:gt_offsets[t + 1]], gt_label[gt_offsets[t]:gt_offsets[t + 1]],
+                      held_packed if frame_is_held else pred_packed, held_packed, code, bits, num_codes, joint)
+        if not frame_is_held:
+            _clear_packed(pred_index[lo:hi], pred_packed, bits)
         pairs, predicted = joint.sum(axis=0), pred_histogram.sum(axis=0)
         gt_total = pairs.sum(axis=0)
         matrix = np.zeros((num_codes, num_codes), np.int64)  # predicted x ground-truth code, as count_frames'

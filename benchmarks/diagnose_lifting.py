@@ -17,7 +17,9 @@ point, and the model-grid GMO IoU at t = 0.
 - ``lidar-input``: the present volume replaced by the t = 0 LiDAR points seen by the cameras (every
   pixel of the depth map, placed ``SEMANTIC_PUSH`` behind the surface), counted per voxel as GMO
   (x 10) or not by their voxel's label, the past volumes by zeros: what the 3D part makes of
-  perfect depth and classes of the visible surfaces, at the LiDAR's density.
+  perfect depth and classes of the visible surfaces, at the LiDAR's density;
+- ``lidar-cells``: the same with one point per ray of the lifting (the nearest of each
+  ``model.lift_stride`` pixel cell): perfect depth and classes at the density the cameras lift.
 
 The probes patch ``OCFNet`` / ``LiftSplat`` for the run (they read the batch's LiDAR depth and
 labels, which a real forecaster never sees), so this is a diagnostic, never a method. A run of
@@ -41,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_forecast import cpu_seconds, make_world, score  # noqa: E402
 from common import make_parser, report  # noqa: E402
 
-PROBES = ("none", "lidar-depth", "labels-input", "lidar-input")
+PROBES = ("none", "lidar-depth", "labels-input", "lidar-input", "lidar-cells")
 
 
 @contextlib.contextmanager
@@ -86,9 +88,12 @@ def probe(name: str):
 
     def lidar_input(self, batch):
         volumes, outputs = lift_frames(self, batch)
-        depth = downsample_depth(batch["depth"].float(), 1).flatten(2)  # B x N x P, inf = no point
+        # every pixel's point, or (lidar-cells) the nearest one of each cell the lifting casts a ray from
+        stride = 1 if name == "lidar-input" else self.cfg.lift_stride or self.cfg.feature_stride
+        depth = downsample_depth(batch["depth"].float(), stride).flatten(2)  # B x N x P, inf = no point
         has_point = torch.isfinite(depth)
-        pixels = lifting.cell_centres(*batch["depth"].shape[-2:], 1, depth.device)
+        height, width = batch["depth"].shape[-2:]
+        pixels = lifting.cell_centres(height // stride, width // stride, stride, depth.device)
         camera_points = geometry.torch_unproject(
             pixels, torch.where(has_point, depth + SEMANTIC_PUSH, torch.zeros_like(depth)),
             batch["intrinsics"][:, -1].float())
@@ -107,7 +112,7 @@ def probe(name: str):
             lifting.LiftSplat.forward = lift_with_lidar_depth
         elif name == "labels-input":
             ocfnet.OCFNet.lift_frames = labels_input
-        elif name == "lidar-input":
+        elif name in ("lidar-input", "lidar-cells"):
             ocfnet.OCFNet.lift_frames = lidar_input
         yield
     finally:

@@ -43,13 +43,15 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
     """Per source voxel i (``flat`` int32; grids below 2**30 voxels): ``present[i]`` (int32) =
     its first present candidate (the lowest index along each axis); ``flags[i]`` bits 0-2: a
     second candidate along axis k, bit 3: the first candidate lies in the grid and maps back into
-    voxel i. Branch-free and in 32 bits but the division estimates: ~1.8x the speed of the same
-    loop in int64 (vectors hold twice the voxels)."""
+    voxel i. Branch-free and in 32 bits but the quotient estimates (64-bit products): ~1.8x the
+    speed of the same loop in int64 (vectors hold twice the voxels)."""
     one = np.int32(1)
     source_y, source_z = np.int32(source_shape[1]), np.int32(source_shape[2])
     grid_x, grid_y, grid_z = np.int32(grid_shape[0]), np.int32(grid_shape[1]), np.int32(grid_shape[2])
     plane = source_y * source_z
-    inverse_plane, inverse_z = 1.0 / plane, 1.0 / source_z  # (float64: exact estimates, corrected by one)
+    # quotients by multiplying by 2**32 / divisor (rounded up) and shifting: off by at most one
+    # for indices below 2**30, corrected below; 1.5x faster than float64 estimates
+    inverse_plane, inverse_z = np.int64((1 << 32) // plane + 1), np.int64((1 << 32) // source_z + 1)
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
     f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
     f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
@@ -59,11 +61,11 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
     threshold_x, threshold_y, threshold_z = threshold[0], threshold[1], threshold[2]
     for i in range(len(flat)):
         value = flat[i]
-        sx = np.int32(np.float64(value) * inverse_plane)  # division by multiplication, corrected by one either way
+        sx = np.int32((np.int64(value) * inverse_plane) >> 32)  # division by multiplication, corrected by one
         rest = value - sx * plane
         sx = sx - (rest < 0) * one + (rest >= plane) * one
         rest = value - sx * plane
-        sy = np.int32(np.float64(rest) * inverse_z)
+        sy = np.int32((np.int64(rest) * inverse_z) >> 32)
         sz = rest - sy * source_z
         sy = sy - (sz < 0) * one + (sz >= source_z) * one
         sz = rest - sy * source_z  # (exact integers: the float32 arithmetic below is that of the numpy passes)
@@ -95,7 +97,7 @@ def _other_candidates(extra_flat, extra_bits, num_extra, source_shape, grid_shap
     source_y, source_z = np.int32(source_shape[1]), np.int32(source_shape[2])
     grid_x, grid_y, grid_z = np.int32(grid_shape[0]), np.int32(grid_shape[1]), np.int32(grid_shape[2])
     plane = source_y * source_z
-    inverse_plane, inverse_z = 1.0 / plane, 1.0 / source_z
+    inverse_plane, inverse_z = np.int64((1 << 32) // plane + 1), np.int64((1 << 32) // source_z + 1)
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
     f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
     f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
@@ -104,11 +106,11 @@ def _other_candidates(extra_flat, extra_bits, num_extra, source_shape, grid_shap
     i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
     for j in range(num_extra):
         value = extra_flat[j]
-        sx = np.int32(np.float64(value) * inverse_plane)  # (as _first_candidates)
+        sx = np.int32((np.int64(value) * inverse_plane) >> 32)  # (as _first_candidates)
         rest = value - sx * plane
         sx = sx - (rest < 0) * one + (rest >= plane) * one
         rest = value - sx * plane
-        sy = np.int32(np.float64(rest) * inverse_z)
+        sy = np.int32((np.int64(rest) * inverse_z) >> 32)
         sz = rest - sy * source_z
         sy = sy - (sz < 0) * one + (sz >= source_z) * one
         sz = rest - sy * source_z

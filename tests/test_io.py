@@ -43,6 +43,8 @@ def test_a_root_of_an_older_format_is_refused_with_rebuild(tmp_path):
     (tmp_path / "index.json").write_text(json.dumps({**index, "format_version": 1}))
     with pytest.raises(io.LabelFormatError, match="format_version 1.*rebuild"):
         io.SequenceLabels(tmp_path, "scene-0001_0002")
+    (tmp_path / "index.json").write_text(json.dumps({**index, "format_version": 2}))  # (before the varints: read)
+    assert io.SequenceLabels(tmp_path, "scene-0001_0002").sparse_labels(1).num_frames > 0
 
 
 def test_delta_codec_round_trip():

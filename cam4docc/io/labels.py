@@ -58,8 +58,11 @@ from cam4docc.io.sparse import SparseFrames, UnorderedFrames
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
 FORMAT_NAME = "cam4docc-labels"
-#: 2: fine labels in shared key-frame files, moved into the present frame by inverse mapping.
-FORMAT_VERSION = 2
+#: 2: fine labels in shared key-frame files, moved into the present frame by inverse mapping;
+#: 3: flat-index gaps as varints (``gaps``, io.sparse), members stored where deflate barely pays.
+FORMAT_VERSION = 3
+#: The versions this code reads (a version-2 root's ``delta`` gaps are read as well).
+READABLE_FORMAT_VERSIONS = (2, 3)
 
 #: OpenOccupancy class id -> task label of a fine voxel: GSO, GMO (movable), IGNORE (noise).
 _LABEL_OF_CLASS = np.where(STATIC, GSO, np.where(MOVABLE, GMO, IGNORE)).astype(np.uint8)
@@ -175,9 +178,10 @@ def read_index(root: str | os.PathLike) -> DatasetIndex:
         raise LabelFormatError(f"{path}: expected a JSON object, got {type(data).__name__}")
     if data.get("format") != FORMAT_NAME:
         raise LabelFormatError(f"{path}: not a {FORMAT_NAME} index (format={data.get('format')!r})")
-    if data.get("format_version") != FORMAT_VERSION:
+    if data.get("format_version") not in READABLE_FORMAT_VERSIONS:
         raise LabelFormatError(f"{path}: built with format_version {data.get('format_version')}, this cam4docc reads "
-                               f"{FORMAT_VERSION}: rebuild the root with cam4docc build into a new --out")
+                               f"{' and '.join(map(str, READABLE_FORMAT_VERSIONS))}: rebuild the root with cam4docc "
+                               "build into a new --out")
     fields = {f.name for f in dataclasses.fields(DatasetIndex)}
     try:
         grid = VoxelGrid(tuple(data["grid"]["lower"]), tuple(data["grid"]["upper"]), data["grid"]["voxel_size"])

@@ -119,8 +119,8 @@ class SparseFrames:
         varints = f"{prefix}/gaps" in arrays
         delta = np.asarray(arrays[f"{prefix}/gaps" if varints else f"{prefix}/delta"])
         if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or np.any(np.diff(offsets) < 0) \
-                or (not varints and offsets[-1] != len(delta)):
-            raise ValueError(f"{prefix}: offsets are not 0 .. {len(delta)}, increasing")
+                or (not varints and offsets[-1] != len(delta)):  # (varints: their count is checked as decoded)
+            raise ValueError(f"{prefix}: offsets are not 0 .. {'the voxels' if varints else len(delta)}, increasing")
         first = None
         if f"{prefix}/first" in arrays:  # (files before the first index was stored apart have it in delta)
             first = np.asarray(arrays[f"{prefix}/first"], dtype=np.int64)

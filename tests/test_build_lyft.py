@@ -4,7 +4,7 @@ import pytest
 
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
-from cam4docc.builder.runner import run_build
+from cam4docc.builder.runner import BuildError, run_build
 from cam4docc.sources import Source, SourceError, UnknownSourceError, open_source
 
 
@@ -17,6 +17,8 @@ def test_lyft_world_builds_task1(tmp_path):
     source = open_source("lyft", info.dataroot, version)
     assert isinstance(source, Source) and not source.has_occupancy and source.resolved_options()["visibility"]
     assert {scene.name for scene in source.scenes()} == {name for names in source.splits.values() for name in names}
+    with pytest.raises(BuildError, match="preset=reference .* lyft names them otherwise"):  # (it would find no GMO)
+        run_build(source, tmp_path / "ref", BuildConfig(preset="reference"), progress=False)
     summary = run_build(source, tmp_path / "out", BuildConfig(), progress=False)
     index = io.read_index(tmp_path / "out")
     assert (index.source, index.has_fine, index.frame_interval) == ("lyft", False, pytest.approx(0.2))

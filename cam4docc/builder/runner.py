@@ -58,6 +58,12 @@ def run_build(
     """Build every sequence of ``source``'s scenes in ``shard`` into ``out``; returns the summary
     (also written as ``out/build_summary.json``, with ``out/build_config.yaml``)."""
     global _STATE
+    if config.preset == "reference" and source.name != "nuscenes":
+        # (its categories are matched by the nuScenes names, builder.reference_mode: any other
+        # source's boxes would all be dropped, and every sequence built without a GMO voxel)
+        raise BuildError(f"build.preset=reference follows the reference's nuScenes label code, which keeps the "
+                         f"categories named vehicle.* and human.*; {source.name} names them otherwise: build "
+                         "it with the default preset")
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

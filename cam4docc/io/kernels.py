@@ -38,6 +38,29 @@ def workspace(name: str, size: int, dtype) -> np.ndarray:
 _DIGIT = 12
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _reciprocal(divisor) -> np.int64:
+    """2**32 / ``divisor`` rounded up: ``_source_index``'s quotients by multiply and shift."""
+    return np.int64((1 << 32) // divisor + 1)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _source_index(value, plane, source_z, inverse_plane, inverse_z) -> tuple:
+    """Source voxel (x, y, z) of flat index ``value`` (int32, below 2**30) as float32 (exact
+    integers: the float32 arithmetic of the callers is that of the numpy passes). The quotients
+    by multiply and shift are off by at most one, corrected (1.5x faster than float64 estimates)."""
+    one = np.int32(1)
+    sx = np.int32((np.int64(value) * inverse_plane) >> 32)
+    rest = value - sx * plane
+    sx = sx - (rest < 0) * one + (rest >= plane) * one
+    rest = value - sx * plane
+    sy = np.int32((np.int64(rest) * inverse_z) >> 32)
+    sz = rest - sy * source_z
+    sy = sy - (sz < 0) * one + (sz >= source_z) * one
+    sz = rest - sy * source_z
+    return np.float32(sx), np.float32(sy), np.float32(sz)
+
+
 @njit(cache=True, nogil=True)
 def _first_candidates(flat, source_shape, grid_shape, forward, threshold, inverse, present, flags):
     """Per source voxel i (``flat`` int32; grids below 2**30 voxels): ``present[i]`` (int32) =
@@ -49,9 +72,7 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
     source_y, source_z = np.int32(source_shape[1]), np.int32(source_shape[2])
     grid_x, grid_y, grid_z = np.int32(grid_shape[0]), np.int32(grid_shape[1]), np.int32(grid_shape[2])
     plane = source_y * source_z
-    # quotients by multiplying by 2**32 / divisor (rounded up) and shifting: off by at most one
-    # for indices below 2**30, corrected below; 1.5x faster than float64 estimates
-    inverse_plane, inverse_z = np.int64((1 << 32) // plane + 1), np.int64((1 << 32) // source_z + 1)
+    inverse_plane, inverse_z = _reciprocal(plane), _reciprocal(source_z)
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
     f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
     f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
@@ -61,15 +82,7 @@ def _first_candidates(flat, source_shape, grid_shape, forward, threshold, invers
     threshold_x, threshold_y, threshold_z = threshold[0], threshold[1], threshold[2]
     for i in range(len(flat)):
         value = flat[i]
-        sx = np.int32((np.int64(value) * inverse_plane) >> 32)  # division by multiplication, corrected by one
-        rest = value - sx * plane
-        sx = sx - (rest < 0) * one + (rest >= plane) * one
-        rest = value - sx * plane
-        sy = np.int32((np.int64(rest) * inverse_z) >> 32)
-        sz = rest - sy * source_z
-        sy = sy - (sz < 0) * one + (sz >= source_z) * one
-        sz = rest - sy * source_z  # (exact integers: the float32 arithmetic below is that of the numpy passes)
-        fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
+        fx, fy, fz = _source_index(value, plane, source_z, inverse_plane, inverse_z)
         low_x = fx * f00 + fy * f01 + fz * f02 + f03  # float32, left to right: as the numpy passes did
         low_y = fx * f10 + fy * f11 + fz * f12 + f13
         low_z = fx * f20 + fy * f21 + fz * f22 + f23
@@ -93,11 +106,10 @@ def _other_candidates(extra_flat, extra_bits, num_extra, source_shape, grid_shap
     (1..7) = the candidate offset by (o & 1, o >> 1 & 1, o >> 2 & 1) lies along those axes, in
     the grid, and maps back into the voxel. Branch-free and in 32 bits, as ``_first_candidates``
     (all 7 tested for every voxel, vectorised: cheaper than branching on unpredictable tests)."""
-    one = np.int32(1)
     source_y, source_z = np.int32(source_shape[1]), np.int32(source_shape[2])
     grid_x, grid_y, grid_z = np.int32(grid_shape[0]), np.int32(grid_shape[1]), np.int32(grid_shape[2])
     plane = source_y * source_z
-    inverse_plane, inverse_z = np.int64((1 << 32) // plane + 1), np.int64((1 << 32) // source_z + 1)
+    inverse_plane, inverse_z = _reciprocal(plane), _reciprocal(source_z)
     f00, f01, f02, f03 = forward[0, 0], forward[0, 1], forward[0, 2], forward[0, 3]
     f10, f11, f12, f13 = forward[1, 0], forward[1, 1], forward[1, 2], forward[1, 3]
     f20, f21, f22, f23 = forward[2, 0], forward[2, 1], forward[2, 2], forward[2, 3]
@@ -106,15 +118,7 @@ def _other_candidates(extra_flat, extra_bits, num_extra, source_shape, grid_shap
     i20, i21, i22, i23 = inverse[2, 0], inverse[2, 1], inverse[2, 2], inverse[2, 3]
     for j in range(num_extra):
         value = extra_flat[j]
-        sx = np.int32((np.int64(value) * inverse_plane) >> 32)  # (as _first_candidates)
-        rest = value - sx * plane
-        sx = sx - (rest < 0) * one + (rest >= plane) * one
-        rest = value - sx * plane
-        sy = np.int32((np.int64(rest) * inverse_z) >> 32)
-        sz = rest - sy * source_z
-        sy = sy - (sz < 0) * one + (sz >= source_z) * one
-        sz = rest - sy * source_z
-        fx, fy, fz = np.float32(sx), np.float32(sy), np.float32(sz)
+        fx, fy, fz = _source_index(value, plane, source_z, inverse_plane, inverse_z)
         base_x = np.int32(np.float32(np.ceil(fx * f00 + fy * f01 + fz * f02 + f03)))
         base_y = np.int32(np.float32(np.ceil(fx * f10 + fy * f11 + fz * f12 + f13)))
         base_z = np.int32(np.float32(np.ceil(fx * f20 + fy * f21 + fz * f22 + f23)))

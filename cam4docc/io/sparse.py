@@ -24,12 +24,9 @@ _INDEX_MEMBERS = ("offsets", "first", "gaps", "delta")
 
 
 @dataclasses.dataclass
-class SparseFrames:
-    """T sparse frames over a grid of ``shape`` (X, Y, Z).
-
-    offsets: int64 (T + 1,); index: int64 (M,) flat voxel indices, sorted inside each frame;
-    values: name -> array (M, ...) of per-voxel payloads.
-    """
+class _Frames:
+    """T frames of voxels over a grid of ``shape`` (X, Y, Z): frame t's are
+    ``index[offsets[t]:offsets[t+1]]`` (flat indices), with per-voxel payloads in ``values``."""
 
     shape: tuple[int, int, int]
     offsets: np.ndarray
@@ -39,6 +36,15 @@ class SparseFrames:
     @property
     def num_frames(self) -> int:
         return len(self.offsets) - 1
+
+
+@dataclasses.dataclass
+class SparseFrames(_Frames):
+    """T sparse frames over a grid of ``shape`` (X, Y, Z).
+
+    offsets: int64 (T + 1,); index: int64 (M,) flat voxel indices, sorted inside each frame;
+    values: name -> array (M, ...) of per-voxel payloads.
+    """
 
     def frame(self, t: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Flat indices of frame t and their payloads."""
@@ -148,20 +154,11 @@ class SparseFrames:
 
 
 @dataclasses.dataclass
-class UnorderedFrames:
+class UnorderedFrames(_Frames):
     """T frames of a grid of ``shape`` whose voxels are listed in no particular order: frame t's
     are ``index[offsets[t]:offsets[t+1]]`` (flat indices, int32 or int64, each listed once),
     with payloads in ``values``. What scoring needs of a fine task's labels
     (``io.labels.read_fine_task_labels``), the sort of ``SparseFrames`` skipped."""
-
-    shape: tuple[int, int, int]
-    offsets: np.ndarray
-    index: np.ndarray
-    values: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.offsets) - 1
 
     @classmethod
     def concatenate(cls, shape: tuple[int, int, int],

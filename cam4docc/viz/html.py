@@ -120,11 +120,11 @@ def layer_payload(layers: OccupancyLayers, config: ViewerConfig) -> dict[str, An
     }
 
 
-def sequence_iou(gt: io.SparseFrames, pred_dir: str | os.PathLike, sequence_id: str, task: int) -> dict:
-    """The forecast's IoU (percent, None = undefined) per class name and step t = 0..Nf, against the
-    task's labels ``gt`` (payload ``label``), as ``cam4docc eval`` counts them."""
+def sequence_iou(gt: io.SparseFrames, pred: io.SparseFrames, task: int) -> dict:
+    """The forecast ``pred``'s IoU (percent, None = undefined) per class name and step t = 0..Nf,
+    against the task's labels ``gt`` (payload ``label``), as ``cam4docc eval`` counts them."""
     classes = get_task(task).classes
-    counts = occupancy_counts(gt, io.read_sparse_prediction(pred_dir, sequence_id), classes)
+    counts = occupancy_counts(gt, pred, classes)
     return {CLASS_NAMES[c]: [to_percent(v) for v in row] for c, row in zip(classes, iou_from_counts(*counts))}
 
 
@@ -152,11 +152,12 @@ def sequence_payload(root: str | os.PathLike, sequence_id: str, forecasts: Mappi
     layers = [layer_payload(gt, config)]
     labels = io.SequenceLabels(root, sequence_id).sparse_labels(config.task) if forecasts else None
     for name, folder in forecasts.items():
-        pred = load_prediction(folder, sequence_id, gt.grid, name)
+        sparse = io.read_sparse_prediction(folder, sequence_id)  # (read once: the layers and the IoU)
+        pred = load_prediction(folder, sequence_id, gt.grid, name, sparse)
         if pred.num_frames != gt.num_frames:
             raise io.LabelFormatError(f"{io.predictions.prediction_path(folder, sequence_id)}: {pred.num_frames} "
                                       f"frames, the labels have {gt.num_frames} (t = 0..Nf)")
-        layers.append(layer_payload(pred, config) | {"iou": sequence_iou(labels, folder, sequence_id, config.task)})
+        layers.append(layer_payload(pred, config) | {"iou": sequence_iou(labels, sparse, config.task)})
     grid = gt.grid
     return {
         "id": sequence_id, "scene": meta.scene_name, "source": f"{index.source} {index.version}",

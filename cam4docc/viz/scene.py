@@ -81,10 +81,12 @@ def load_ground_truth(root: str | os.PathLike, sequence_id: str, task: int = 1) 
 
 
 def load_prediction(
-    pred_dir: str | os.PathLike, sequence_id: str, grid: VoxelGrid, name: str = "forecast"
+    pred_dir: str | os.PathLike, sequence_id: str, grid: VoxelGrid, name: str = "forecast",
+    sparse: io.SparseFrames | None = None,
 ) -> OccupancyLayers:
-    """A stored forecast (``cam4docc.io.write_prediction``) as layers; its grid must be ``grid``."""
-    sparse = io.read_sparse_prediction(pred_dir, sequence_id)
+    """A stored forecast (``cam4docc.io.write_prediction``) as layers; its grid must be ``grid``.
+    ``sparse``: the forecast as ``io.read_sparse_prediction`` read it already (not read again)."""
+    sparse = io.read_sparse_prediction(pred_dir, sequence_id) if sparse is None else sparse
     if tuple(sparse.shape) != tuple(grid.shape):
         raise io.LabelFormatError(
             f"{io.predictions.prediction_path(pred_dir, sequence_id)}: forecast grid {tuple(sparse.shape)} "

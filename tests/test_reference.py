@@ -241,3 +241,18 @@ def test_coarse_oracle_needs_the_grid_preset(tmp_path, capsys):
     assert main(argv) == 2 and "--config" in capsys.readouterr().err
     assert main(argv + ["--config", "tiny", "model.voxel_factor=2"]) == 0
     assert json.loads((tmp_path / "pred" / "reference.json").read_text())["voxel_factor"] == 2
+
+
+def test_coarse_oracle_tracks_instances_by_the_given_options_and_the_others_refuse_them(tmp_path, capsys):
+    from cam4docc.cli import main
+
+    write_root(tmp_path / "gt", AGENTS[:1])
+    base = ["predict", "--reference", "coarse-oracle", "--data", str(tmp_path / "gt"), "--config", "tiny",
+            "model.voxel_factor=2", "--task", "1", "--split", "val"]
+    for out, options in (("default", []), ("heavy", ["instances.min_mass=1000000"])):
+        assert main(base + ["--out", str(tmp_path / out), *options]) == 0
+    default, heavy = (io.read_sparse_prediction(tmp_path / out, "scene-0001_0002") for out in ("default", "heavy"))
+    assert default.values["instance"].max() > 0 and heavy.values["instance"].max() == 0  # (no centre that heavy)
+    argv = ["predict", "--reference", "constant-velocity", "--data", str(tmp_path / "gt"), "--out",
+            str(tmp_path / "cv"), "--split", "val", "instances.min_mass=5"]
+    assert main(argv) == 2 and "takes the labels' instances" in capsys.readouterr().err

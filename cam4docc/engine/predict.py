@@ -101,8 +101,14 @@ def run(args: argparse.Namespace) -> int:
 
                 overrides = [o for o in args.overrides if not o.startswith("instances.")]
                 config = load_experiment(args.config, overrides + [f"task={args.task}"])
+            tracked = [o for o in args.overrides if o.startswith("instances.")]
+            if tracked and args.reference != "coarse-oracle":
+                raise UserError(f"predict --reference {args.reference}: {' '.join(tracked)}: it takes the labels' "
+                                "instances; instances.* apply to instances tracked from a forecast's flow "
+                                "(--ckpt, --reference coarse-oracle)")
             written = predict_reference(args.data, args.out, args.reference, args.task, split=args.split,
-                                        with_flow=not args.no_flow, config=config)
+                                        with_flow=not args.no_flow, config=config,
+                                        instance_config=load_section(InstanceConfig, None, "instances", tracked))
         except ValueError as error:
             raise UserError(str(error)) from error
         print(f"wrote {len(written)} {args.reference} predictions (task {args.task}) to {args.out}")

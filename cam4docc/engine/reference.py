@@ -183,13 +183,16 @@ def predict_reference(
     with_flow: bool = True,
     progress: bool = True,
     config=None,
+    instance_config=None,
 ) -> list[str]:
     """Write the ``kind`` reference forecast of every sequence of ``gt_root`` (one split or
     all) to ``out_dir`` via ``io.write_prediction`` (occupancy of the task's classes,
     instances, and flow unless ``with_flow`` is False), plus ``out_dir/reference.json``
     (what was run, how many sequences, seconds). Returns the sequence ids written.
     ``config``: the ExperimentConfig whose model grid and block rule the coarse oracle uses
-    (required for it, unused by the others)."""
+    (required for it, unused by the others); ``instance_config``: how the coarse oracle tracks
+    its 3D instances from the flow (an ``instances.InstanceConfig``; None: the defaults; the
+    other kinds take the labels' instances)."""
     if kind not in KINDS:
         raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(KINDS)})")
     if kind == "coarse-oracle" and config is None:
@@ -210,7 +213,8 @@ def predict_reference(
     for sequence_id in tqdm(sequences, desc=kind, unit="seq", disable=not progress):
         labels = io.SequenceLabels(gt_root, sequence_id)
         if kind == "coarse-oracle":
-            io.write_sparse_prediction(out_dir, sequence_id, coarse_oracle_forecast(labels, task, config, with_flow))
+            oracle = coarse_oracle_forecast(labels, task, config, with_flow, instance_config)
+            io.write_sparse_prediction(out_dir, sequence_id, oracle)
             continue
         forecast = reference_forecast(labels, io.read_meta(gt_root, sequence_id), kind, task)
         io.write_prediction(out_dir, sequence_id, **_dense(forecast, with_flow))

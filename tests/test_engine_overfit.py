@@ -37,6 +37,8 @@ def test_tiny_ocfnet_overfits_one_sequence(tmp_path):
     assert "state_dict" in torch.load(checkpoint, map_location="cpu", weights_only=True)
 
     predict(str(checkpoint), str(root), str(tmp_path / "pred"), split="train", workers=0)
+    everything = predict(str(checkpoint), str(root), str(tmp_path / "all"), split=None, workers=0)  # (every split)
+    assert everything["sequences"] == len(io.list_sequences(root)) > 1
     scores = evaluate(root, tmp_path / "pred", 1, split="train", progress=False)
     assert scores["IoU_c"]["GMO"] > 80 and scores["IoU_f"]["GMO"] > 80, scores
 

@@ -159,6 +159,8 @@ def test_cli_predict_reference_then_eval(tmp_path, capsys):
     ]
     assert main(argv) == 0
     assert "1 constant-velocity predictions" in capsys.readouterr().out
+    assert main([*argv[:-4], "--split", "all", "--task", "1", "--overwrite"]) == 0  # (every split, as eval's)
+    assert "1 constant-velocity predictions" in capsys.readouterr().out
     assert main(["eval", "--data", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--task", "1", "--vpq",
                  "--json", str(tmp_path / "result.json"), "--no-progress"]) == 0
     result = json.loads((tmp_path / "result.json").read_text())

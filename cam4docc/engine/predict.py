@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", type=int, default=1, help="task (1-4) of the --reference forecast")
     add_data(parser)
     parser.add_argument("--out", required=True, help="folder for the prediction files")
-    parser.add_argument("--split", default="val", help="split to forecast (default: val)")
+    parser.add_argument("--split", default="val", help="split to forecast, or 'all' (default: val, as cam4docc eval)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
@@ -78,13 +78,18 @@ def check_inputs(args: argparse.Namespace) -> None:
     if args.ckpt and args.reference:
         raise UserError("give --ckpt or --reference, not both (a reference forecast uses no checkpoint)")
     check_complete_build(args.data, allow_partial=args.allow_partial)
-    split = io.paths.safe_name(args.split, "--split")
-    if not (Path(args.data) / split).is_dir() or not io.list_sequences(args.data, split):
+    split = None if args.split == "all" else io.paths.safe_name(args.split, "--split")
+    if (split is not None and not (Path(args.data) / split).is_dir()) or not io.list_sequences(args.data, split):
         splits = sorted(p.name for p in Path(args.data).iterdir() if p.is_dir())
         raise UserError(f"--split {args.split!r}: {args.data} has no sequences in it (splits: {', '.join(splits)})")
     writer = writer_of(args.ckpt, args.reference, args.task) if args.ckpt or args.reference else None
     if writer:
         io.predictions.claim_folder(args.out, writer, overwrite=args.overwrite)
+
+
+def _split(args: argparse.Namespace) -> str | None:
+    """The split to forecast: None for every split (``--split all``)."""
+    return None if args.split == "all" else args.split
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
                 raise UserError(f"predict --reference {args.reference}: {' '.join(tracked)}: it takes the labels' "
                                 "instances; instances.* apply to instances tracked from a forecast's flow "
                                 "(--ckpt, --reference coarse-oracle)")
-            written = predict_reference(args.data, args.out, args.reference, args.task, split=args.split,
+            written = predict_reference(args.data, args.out, args.reference, args.task, split=_split(args),
                                         with_flow=not args.no_flow, config=config,
                                         instance_config=load_section(InstanceConfig, None, "instances", tracked))
         except ValueError as error:
@@ -125,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     check_inputs(args)
     try:
         result = predict(
-            args.ckpt, args.data, args.out, split=args.split, device=args.device, batch_size=args.batch_size,
+            args.ckpt, args.data, args.out, split=_split(args), device=args.device, batch_size=args.batch_size,
             workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
             max_sequences=args.max_sequences, chunk_size=args.chunk_size, instance_config=instance_config,
         )
@@ -206,7 +211,7 @@ def predict(
     workers: int = 2, dataroot: str | None = None, with_flow: bool = True, max_sequences: int | None = None,
     chunk_size: int = 32, instance_config: InstanceConfig | None = None,
 ) -> dict[str, Any]:
-    """Forecast every sequence of ``split``; returns (and writes to OUT/result.json) a summary.
+    """Forecast every sequence of ``split`` (None: of every split); returns (and writes to OUT/result.json) a summary.
     ``instance_config``: the 3D instance options (an InstanceConfig; None: its defaults)."""
     from cam4docc.models import build_model
 

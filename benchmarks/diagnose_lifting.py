@@ -19,7 +19,9 @@ point, and the model-grid GMO IoU at t = 0.
   (x 10) or not by their voxel's label, the past volumes by zeros: what the 3D part makes of
   perfect depth and classes of the visible surfaces, at the LiDAR's density;
 - ``lidar-cells``: the same with one point per ray of the lifting (the nearest of each
-  ``model.lift_stride`` pixel cell): perfect depth and classes at the density the cameras lift.
+  ``model.lift_stride`` pixel cell): perfect depth and classes at the density the cameras lift;
+- ``lidar-cells-semantic``: the same, each point counted GMO by the probability the model's own
+  semantic head (``model.semantic``) gives its feature cell: perfect depth, the model's classes.
 
 The probes patch ``OCFNet`` / ``LiftSplat`` for the run (they read the batch's LiDAR depth and
 labels, which a real forecaster never sees), so this is a diagnostic, never a method. A run of
@@ -43,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_forecast import cpu_seconds, make_world, score  # noqa: E402
 from common import make_parser, report  # noqa: E402
 
-PROBES = ("none", "lidar-depth", "labels-input", "lidar-input", "lidar-cells")
+PROBES = ("none", "lidar-depth", "labels-input", "lidar-input", "lidar-cells", "lidar-cells-semantic")
 
 
 @contextlib.contextmanager
@@ -98,9 +100,17 @@ def probe(name: str):
             pixels, torch.where(has_point, depth + SEMANTIC_PUSH, torch.zeros_like(depth)),
             batch["intrinsics"][:, -1].float())
         points = geometry.torch_transform_points(batch["lidar_from_camera"][:, -1].float(), camera_points)
-        labels = label_points(points.flatten(1, 2)[:, None], has_point.flatten(1)[:, None],
-                              batch["labels"][:, :1], self.grid, 255)[:, 0]  # B x NP
-        seen = torch.stack([(labels == 1).float() * 10, ((labels != 1) & (labels != 255)).float()], dim=-1)
+        if name == "lidar-cells-semantic":  # each point's class as the model's own semantic head sees its cell
+            if "semantic_logits" not in outputs or outputs["semantic_logits"].shape[-2:] != (height // stride,
+                                                                                            width // stride):
+                raise ValueError("--probe lidar-cells-semantic needs model.semantic (aux or lift) and "
+                                 "model.feature_stride equal to model.lift_stride")
+            gmo = outputs["semantic_logits"].float().softmax(dim=2)[:, :, 1].flatten(1) * has_point.flatten(1)
+            seen = torch.stack([gmo * 10, has_point.flatten(1).float() - gmo], dim=-1)
+        else:
+            labels = label_points(points.flatten(1, 2)[:, None], has_point.flatten(1)[:, None],
+                                  batch["labels"][:, :1], self.grid, 255)[:, 0]  # B x NP
+            seen = torch.stack([(labels == 1).float() * 10, ((labels != 1) & (labels != 255)).float()], dim=-1)
         present = torch.zeros_like(volumes[:, -1])
         present[:, :2] = lifting.voxel_pool(seen, points.flatten(1, 2), self.grid, len(seen),
                                             torch.arange(len(seen), device=seen.device)).clamp_max(10.0)
@@ -112,7 +122,7 @@ def probe(name: str):
             lifting.LiftSplat.forward = lift_with_lidar_depth
         elif name == "labels-input":
             ocfnet.OCFNet.lift_frames = labels_input
-        elif name in ("lidar-input", "lidar-cells"):
+        elif name in ("lidar-input", "lidar-cells", "lidar-cells-semantic"):
             ocfnet.OCFNet.lift_frames = lidar_input
         yield
     finally:

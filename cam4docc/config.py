@@ -16,6 +16,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
@@ -174,19 +175,31 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     return cls(**kwargs)
 
 
+def _check_finite(value: Any, key: str) -> Any:
+    """``value``, unless it is a NaN or infinite float: no option of ours means anything at those
+    (``optim.lr=.inf`` trained until a non-finite loss, ``trainer.max_minutes=.nan`` failed deep
+    inside Lightning without the key)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{key}: must be a finite number, got {value}")
+    return value
+
+
 def _coerce(hint: Any, value: Any, key: str) -> Any:
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
+    _check_finite(value, key)  # whatever the type says (Any, a union, a list item)
     if dataclasses.is_dataclass(hint):
         return from_dict(hint, value, key + ".")
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        for option in (a for a in args if a is not type(None)):
+        options = [a for a in args if a is not type(None)]
+        for option in options:
             try:
                 return _coerce(option, value, key)
-            except ConfigError:
-                continue
+            except ConfigError as error:
+                if len(options) == 1:  # `float | None`: that type's own message says more
+                    raise error from None
         raise ConfigError(f"{key}: {value!r} fits none of {hint}")
     if origin is typing.Literal:
         if value not in args:
@@ -221,7 +234,7 @@ def _coerce(hint: Any, value: Any, key: str) -> Any:
                 raise ConfigError(f"{key}: expected a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
-        return float(value)
+        return _check_finite(float(value), key)  # "nan", "1e999" as strings; an int too big for a float
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key}: expected an integer, got {value!r}")

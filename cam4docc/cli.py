@@ -15,7 +15,7 @@ import os
 import sys
 
 from cam4docc.arguments import check_overrides
-from cam4docc.errors import UserError
+from cam4docc.errors import Interrupted, UserError, one_line_message, write_error_message
 
 #: name -> (module, one-line help). Order is the order of ``--help``.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -83,14 +83,27 @@ def main(argv: list[str] | None = None) -> int:
         # Output piped into `head` and closed early: not an error of ours; silence the flush.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except Interrupted as stop:  # a signal, after the command saved its work (train: its checkpoint)
+        print(f"cam4docc {args.command}: {stop.message}", file=sys.stderr)
+        return stop.exit_status
     except KeyboardInterrupt:
         print("cam4docc: interrupted", file=sys.stderr)
         return 130
     except _user_errors() as error:
-        if getattr(args, "debug", False):
+        return _report(args, error)
+    except OSError as error:
+        if write_error_message(error) is None:  # not a full disk, a quota or permissions: a fault to show whole
             raise
-        print(f"cam4docc {args.command}: error: {error}", file=sys.stderr)
-        return 2
+        return _report(args, error)
+
+
+def _report(args: argparse.Namespace, error: BaseException) -> int:
+    """Print a user's error as one line (``--debug``: raise it, with its traceback); exit status 2."""
+    if getattr(args, "debug", False):
+        raise error
+    out = getattr(args, "out", None)
+    print(f"cam4docc {args.command}: error: {one_line_message(error, str(out) if out else None)}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from cam4docc.io.fine import MOVABLE, FineFrame, FineLinks
 from cam4docc.io.labels import IGNORE, CameraMeta, FrameMeta, InstanceMeta, SequenceMeta
 from cam4docc.io.paths import safe_child
 from cam4docc.io.sparse import SparseFrames
-from cam4docc.sources.records import KeyFrameRecord, SceneRecord
+from cam4docc.sources.records import LIDAR_POINT_BYTES, KeyFrameRecord, SceneRecord
 
 OCC_CLASS_NAMES = {
     1: "barrier", 2: "bicycle", 3: "bus", 4: "car", 5: "construction_vehicle", 6: "motorcycle",
@@ -69,12 +69,18 @@ class SceneContext:
         self._occupancy: dict[int, tuple[FineFrame, np.ndarray, np.ndarray]] = {}
 
     def check_inputs(self, window: Window) -> None:
-        """InputError naming the first camera, LiDAR or occupancy file of the window that is missing."""
+        """InputError naming the first camera, LiDAR or occupancy file of the window that is missing
+        (or a LiDAR file whose size is not a whole number of points: the data loader reads it)."""
         for frame in (self.scene.frames[k] for k in window.frame_indices):
             where = f"scene {self.scene.name}, sample {frame.sample_token}"
             for path in [camera.path for camera in frame.cameras] + [frame.lidar_path]:
                 if not safe_child(self.dataroot, path, f"{where}: file name").is_file():
                     raise InputError(f"{where}: missing file {self.dataroot / path}")
+            lidar_bytes = (self.dataroot / frame.lidar_path).stat().st_size
+            if lidar_bytes % LIDAR_POINT_BYTES:
+                raise InputError(f"{where}: LiDAR file {self.dataroot / frame.lidar_path}: {lidar_bytes} bytes is "
+                                 f"not a whole number of {LIDAR_POINT_BYTES}-byte points (x y z intensity ring, "
+                                 "float32): a damaged download?")
             if self.with_fine and frame.index >= window.present:
                 if frame.occupancy_path is None or not Path(frame.occupancy_path).is_file():
                     raise InputError(f"scene {self.scene.name}, sample {frame.sample_token}: "

@@ -65,6 +65,7 @@ def run_build(
                          f"categories named vehicle.* and human.*; {source.name} names them otherwise: build "
                          "it with the default preset")
     start = time.perf_counter()
+    todo, num_sequences, skipped = _plan_scenes(source, config, shard)  # (refuses bad names before any writing)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if shard == (0, 1):  # a killed build's half-written files (other shards may be writing theirs right now)
@@ -73,7 +74,6 @@ def run_build(
     _write_or_check_index(out, source, config)
     save_config(config, out / "build_config.yaml")
 
-    todo, num_sequences, skipped = _plan_scenes(source, config, shard)
     _STATE = _State(source, out, config, skip_bad)
     stats: Counter = Counter()
     existing = 0
@@ -125,10 +125,16 @@ def _plan_scenes(source, config: BuildConfig, shard: tuple[int, int]) -> tuple[l
     """The scenes of ``shard`` to build, their number of sequences, and the skipped scenes with
     the reason (in no split, too short)."""
     infos = sorted(source.scenes(), key=lambda info: info.name)
+    token_of_name: dict[str, str] = {}
     for info in infos:  # every name becomes a file name under `out`: refuse the whole build before writing any
         safe_name(info.name, f"scene {info.token}: scene name (scene.json)")
         if info.split is not None:
             safe_name(info.split, f"scene {info.name}: split name")
+        # two scenes of one name would write the same files: the second found the first's and built nothing
+        other = token_of_name.setdefault(info.name, info.token)
+        if other != info.token:
+            raise BuildError(f"scene.json: scenes {other} and {info.token} are both named {info.name!r}; "
+                             "a scene's name names its sequences' files, so it must be unique")
     skipped: list[dict[str, Any]] = []
     todo, num_sequences = [], 0
     for info in shard_of(infos, shard):
@@ -214,6 +220,12 @@ def _build_scene(info) -> dict[str, Any]:
 
     try:
         scene = state.source.scene(info.token)
+        if len(scene.frames) != info.num_frames:  # the windows above were cut from nbr_samples
+            raise SourceError(
+                f"scene {info.name} ({info.token}): scene.json says nbr_samples = {info.num_frames}, but its chain "
+                f"of samples from first_sample_token has {len(scene.frames)}; the scene and sample tables disagree "
+                "(a cut or damaged table)"
+            )
         context = SceneContext(scene, config, state.source.dataroot, bool(state.source.has_occupancy))
     except (SourceError, GeometryError, ValueError) as error:
         _bad(state, result, info.name, [w.sequence_id for w in todo], error)

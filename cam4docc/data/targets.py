@@ -28,6 +28,7 @@ from cam4docc.data.config import DataError
 from cam4docc.geometry import VoxelGrid, invert_transform, project_to_image, transform_points
 from cam4docc.io.labels import FREE, GMO, GSO, IGNORE
 from cam4docc.io.sparse import SparseFrames
+from cam4docc.sources.records import LIDAR_POINT_BYTES, LIDAR_POINT_FLOATS
 
 #: Class codes used for counting; position in this tuple = count column.
 _CODES = (FREE, GMO, GSO, IGNORE)
@@ -151,7 +152,9 @@ def depth_image(
 
 
 def read_lidar_points(path) -> np.ndarray:
-    """A nuScenes ``.pcd.bin`` (float32 x 5: x y z intensity ring) -> points ``P x 3`` metres."""
+    """A nuScenes ``.pcd.bin`` (float32 x 5: x y z intensity ring) -> points ``P x 3`` metres.
+    DataError naming the file when it is missing, its size is not a whole number of points, or
+    a point is not finite."""
     from pathlib import Path
 
     path = Path(path)
@@ -159,9 +162,11 @@ def read_lidar_points(path) -> np.ndarray:
         raw = np.fromfile(path, dtype=np.float32)
     except FileNotFoundError:
         raise DataError(f"{path}: LIDAR_TOP point cloud not found (is data.dataroot right?)") from None
-    if raw.size % 5:
-        raise DataError(f"{path}: {raw.size} floats is not a multiple of 5 (x y z intensity ring)")
-    points = raw.reshape(-1, 5)[:, :3]
+    size = path.stat().st_size  # (np.fromfile drops a tail shorter than one float without a word)
+    if size % LIDAR_POINT_BYTES:
+        raise DataError(f"{path}: {size} bytes is not a whole number of {LIDAR_POINT_BYTES}-byte LiDAR points "
+                        f"({LIDAR_POINT_FLOATS} float32: x y z intensity ring)")
+    points = raw.reshape(-1, LIDAR_POINT_FLOATS)[:, :3]
     bad = int(np.sum(~np.isfinite(points).all(axis=1)))
     if bad:  # NaN points would project nowhere and leave a silent, empty depth target
         raise DataError(f"{path}: {bad} of {len(points)} LiDAR points are not finite")

@@ -82,6 +82,47 @@ def open_source(name: str, dataroot: str | os.PathLike, version: str, occ_root: 
     return getattr(module, opener)(dataroot, version, occ_root=occ_root, options=options or None)
 
 
+def check_unique_tokens(tables: dict[str, list[dict]], table_root: str | os.PathLike,
+                        token_index: dict[str, dict] | None = None) -> None:
+    """SourceError naming the table and both records when two records of one table share a token.
+
+    ``tables``: table name -> its records as the devkit loaded them (``<table_root>/<name>.json``).
+    A devkit's token index keeps the last of two records silently, so the first would be lost.
+    ``token_index``: that index, table -> {token: position} (both devkits build it as
+    ``_token2ind``): fewer keys than records means a repeat, at no cost of our own; without it a
+    set of the tokens tells (about 0.2 s per million records, docs/failure-modes.md D2). Only a
+    table that repeats a token is walked again to find the pair."""
+    for name, records in tables.items():
+        index = (token_index or {}).get(name)
+        distinct = len(index) if index is not None else len({record["token"] for record in records})
+        if distinct == len(records):
+            continue
+        first: dict[str, int] = {}
+        for position, record in enumerate(records):
+            token = record["token"]
+            if token in first:
+                raise SourceError(
+                    f"{Path(table_root) / (name + '.json')}: token {token!r} is held by two records, at positions "
+                    f"{first[token]} and {position} of the table; a token must name one record"
+                )
+            first[token] = position
+
+
+def walk_samples(scene: dict, get_sample, what: str) -> list[dict]:
+    """The sample records of ``scene``, from its ``first_sample_token`` along each sample's ``next``.
+
+    ``get_sample(token)``: the sample record (a devkit's ``get``); ``what`` names the scene in
+    errors. SourceError when the chain comes back to a sample already walked (it would never end)."""
+    samples, seen, token = [], set(), scene["first_sample_token"]
+    while token:
+        if token in seen:
+            raise SourceError(f"{what}: its chain of samples comes back to sample {token} (a loop of 'next' tokens)")
+        seen.add(token)
+        samples.append(get_sample(token))
+        token = samples[-1]["next"]
+    return samples
+
+
 def no_options(name: str, options: dict | None) -> None:
     """For a source without named options: a SourceError when some were given."""
     if options:

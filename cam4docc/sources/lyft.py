@@ -43,7 +43,7 @@ from cam4docc.geometry import (
     quaternion_to_matrix,
     transform_points,
 )
-from cam4docc.sources.base import SceneInfo, SourceError
+from cam4docc.sources.base import SceneInfo, SourceError, check_unique_tokens, walk_samples
 from cam4docc.sources.records import BoxRecord, CameraRecord, KeyFrameRecord, SceneRecord
 
 NAME = "lyft"
@@ -213,6 +213,8 @@ class LyftSource:
             raise LyftSourceError(f"lyft data_path {self.data_path}: not a folder")
         self.json_path = resolve_json_dir(self.data_path, version, self.options.json_dir)
         self.lyft = open_lyft(self.data_path, self.json_path)
+        check_unique_tokens({table: getattr(self.lyft, table) for table in self.lyft.table_names}, self.json_path,
+                            getattr(self.lyft, "_token2ind", None))
         self._splits = split_scenes(
             [s["name"] for s in self.lyft.scene], self.options.split_file, self.options.split_seed
         )
@@ -254,11 +256,9 @@ class LyftSource:
 
     def read_scene(self, scene: Mapping) -> SceneRecord:
         """One ``scene`` table record -> SceneRecord with all its key frames in time order."""
-        frames, token, index = [], scene["first_sample_token"], 0
-        while token:
-            sample = self._get("sample", token, f"scene {scene['name']}")
-            frames.append(self.read_key_frame(sample, index))
-            token, index = sample["next"], index + 1
+        what = f"lyft scene {scene['name']}"
+        samples = walk_samples(scene, lambda token: self._get("sample", token, what), what)
+        frames = [self.read_key_frame(sample, index) for index, sample in enumerate(samples)]
         self._check_interval(scene, frames)
         return SceneRecord(scene["token"], scene["name"], self._splits.get(scene["name"], ""), tuple(frames))
 

@@ -13,6 +13,7 @@ train/val otherwise). A scene in no split has split None.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import warnings
@@ -21,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from cam4docc import geometry
-from cam4docc.sources.base import SceneInfo, SourceError, no_options
+from cam4docc.io.paths import UnsafePathError, safe_name
+from cam4docc.sources.base import SceneInfo, SourceError, check_unique_tokens, no_options, walk_samples
 from cam4docc.sources.records import BoxRecord, CameraRecord, KeyFrameRecord, SceneRecord
 
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -31,9 +33,18 @@ NUSCENES_TABLES = (
 )
 
 
+def occupancy_file(scene_token: str, lidar_token: str) -> Path:
+    """The nuScenes-Occupancy file of a key frame relative to the occupancy root (its scene's and
+    its LIDAR_TOP sample_data's tokens). Both tokens become file names, so each must be a plain
+    name (``io.paths.safe_name``): a token like ``../../x`` would reach outside the root."""
+    scene_folder = safe_name(f"scene_{scene_token}", f"scene {scene_token!r}: token (scene.json)")
+    file_name = safe_name(f"{lidar_token}.npy", f"sample_data {lidar_token!r}: LIDAR_TOP token (sample_data.json)")
+    return Path(scene_folder) / "occupancy" / file_name
+
+
 def occupancy_path(occ_root: str | os.PathLike, scene_token: str, lidar_token: str) -> Path:
-    """The nuScenes-Occupancy file of a key frame (its LIDAR_TOP sample_data token)."""
-    return Path(occ_root) / f"scene_{scene_token}" / "occupancy" / f"{lidar_token}.npy"
+    """The nuScenes-Occupancy file of a key frame under ``occ_root`` (``occupancy_file``)."""
+    return Path(occ_root) / occupancy_file(scene_token, lidar_token)
 
 
 def read_splits_file(path: str | os.PathLike) -> dict[str, list[str]]:
@@ -95,6 +106,8 @@ class NuScenesSource:
         if self.occ_root is not None and not self.occ_root.is_dir():
             raise SourceError(f"occupancy root {self.occ_root}: no such folder")
         self.devkit = self._open_devkit()
+        check_unique_tokens({table: getattr(self.devkit, table) for table in NUSCENES_TABLES}, self.dataroot / version,
+                            getattr(self.devkit, "_token2ind", None))
         splits_file = self.dataroot / version / "splits.json"
         self.splits = read_splits_file(splits_file) if splits_file.exists() else official_splits(version)
         self._split_of = {name: split for split, names in self.splits.items() for name in names}
@@ -148,17 +161,18 @@ class NuScenesSource:
             scene = nusc.get("scene", token)
         except KeyError:
             raise SourceError(f"scene {token}: not in {self.dataroot / self.version}/scene.json") from None
+        try:
+            samples = walk_samples(scene, functools.partial(nusc.get, "sample"), f"scene {scene['name']}")
+        except KeyError as error:
+            raise SourceError(f"scene {scene['name']}: its chain of samples names a missing sample {error}") from None
         frames = []
-        sample_token = scene["first_sample_token"]
-        while sample_token:
+        for sample in samples:
             try:
-                sample = nusc.get("sample", sample_token)
                 frames.append(self._key_frame(sample, len(frames), scene))
             except KeyError as error:
-                raise SourceError(f"scene {scene['name']}, sample {sample_token}: missing record {error}") from error
-            except geometry.GeometryError as error:
-                raise SourceError(f"scene {scene['name']}, sample {sample_token}: {error}") from error
-            sample_token = sample["next"]
+                raise SourceError(f"scene {scene['name']}, sample {sample['token']}: missing record {error}") from error
+            except (geometry.GeometryError, UnsafePathError) as error:
+                raise SourceError(f"scene {scene['name']}, sample {sample['token']}: {error}") from error
         return SceneRecord(
             token=token, name=scene["name"], split=self._split_of.get(scene["name"]), frames=tuple(frames)
         )
@@ -174,7 +188,9 @@ class NuScenesSource:
                 raise SourceError(f"scene {scene['name']}, sample {sample['token']}: no {channel} sample_data")
             cameras.append(self._camera(nusc.get("sample_data", sample["data"][channel]), channel))
         boxes = tuple(self._box(nusc.get("sample_annotation", token)) for token in sample["anns"])
-        occ = str(occupancy_path(self.occ_root, scene["token"], lidar["token"])) if self.occ_root else None
+        # checked with or without --occ-root: the tokens are stored in the built metadata, and
+        # whoever reads the nuScenes-Occupancy layout joins them into a path
+        occupancy = occupancy_file(scene["token"], lidar["token"])
         return KeyFrameRecord(
             sample_token=sample["token"],
             index=index,
@@ -189,7 +205,7 @@ class NuScenesSource:
             ),
             cameras=tuple(cameras),
             boxes=boxes,
-            occupancy_path=occ,
+            occupancy_path=str(self.occ_root / occupancy) if self.occ_root else None,
         )
 
     def _camera(self, record: dict, channel: str) -> CameraRecord:

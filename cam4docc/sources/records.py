@@ -11,6 +11,11 @@ import dataclasses
 
 import numpy as np
 
+#: Floats per point of a LiDAR file (nuScenes ``.pcd.bin``, Lyft ``.bin``): x, y, z, intensity,
+#: ring, each float32; a file whose size is not a whole number of points is damaged.
+LIDAR_POINT_FLOATS = 5
+LIDAR_POINT_BYTES = 4 * LIDAR_POINT_FLOATS
+
 
 @dataclasses.dataclass(frozen=True)
 class BoxRecord:

@@ -23,7 +23,13 @@ from cam4docc.viz.bev import time_colours
 from cam4docc.viz.blocks import merge_frames
 from cam4docc.viz.figure import ARROW_COLOUR
 from cam4docc.viz.html import PRESENT_COLOUR, ViewerConfig, arrows_3d, gso_greys
-from cam4docc.viz.scene import OccupancyLayers, load_camera_images, load_ground_truth, load_prediction, resolve_dataroot
+from cam4docc.viz.scene import (
+    OccupancyLayers,
+    camera_paths,
+    load_camera_images,
+    load_ground_truth,
+    load_prediction,
+)
 
 
 def entity(name: str) -> str:
@@ -60,9 +66,8 @@ def log_cameras(rec, root: str | os.PathLike, sequence_id: str, path: str, width
 
     index, meta = io.read_index(root), io.read_meta(root, sequence_id)
     present = next((frame for frame in meta.frames if frame.t == 0), None)
-    base = resolve_dataroot(root, index.dataroot)
     cameras = present.cameras if present else []
-    images = load_camera_images({camera.channel: base / camera.path for camera in cameras}, max_width=width)
+    images = load_camera_images(camera_paths(root, index, meta, 0), max_width=width)
     for camera in cameras:
         pose = np.asarray(camera.lidar_from_camera, dtype=np.float64)
         image = images[camera.channel]

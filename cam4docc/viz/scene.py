@@ -16,6 +16,7 @@ import numpy as np
 
 from cam4docc import io
 from cam4docc.geometry import VoxelGrid
+from cam4docc.io.paths import safe_child
 from cam4docc.tasks import TASKS
 
 #: The camera layout of the figures: front row, back row (nuScenes / Lyft channel names).
@@ -152,7 +153,12 @@ def load_camera_images(paths: dict[str, Path], max_width: int = 480) -> dict[str
 
 
 def camera_paths(root: str | os.PathLike, index: io.DatasetIndex, meta: io.SequenceMeta, t: int) -> dict[str, Path]:
-    """Camera channel -> image file of frame ``t`` of a sequence ({} when it has no frame t)."""
+    """Camera channel -> image file of frame ``t`` of a sequence ({} when it has no frame t).
+    A stored path must be relative to the dataroot (``io.paths.safe_child``): an absolute or
+    ``..`` path in a sequence's JSON is refused naming the sequence, never read."""
     base = resolve_dataroot(root, index.dataroot)
     frame = next((f for f in meta.frames if f.t == t), None)
-    return {} if frame is None else {camera.channel: base / camera.path for camera in frame.cameras}
+    if frame is None:
+        return {}
+    return {camera.channel: safe_child(base, camera.path, f"sequence {meta.sequence_id} (its .json), frame t={t}: "
+                                       f"{camera.channel} file") for camera in frame.cameras}

@@ -25,6 +25,14 @@ NUSCENES_CAMERAS: tuple[str, ...] = (
 )
 
 
+#: ``LossConfig.reduction`` choices.
+LOSS_REDUCTIONS = ("per_frame", "pooled")
+#: ``ModelConfig.warp`` choices: one trilinear resampling of the whole volume (ours), or the
+#: reference's nearest-voxel scatter (``cam4docc.models.reference_voxel.nearest_warp``).
+WARPS = ("resample", "nearest")
+#: ``ModelConfig.pose_encoding`` choices.
+POSE_ENCODINGS = ("relative_pose", "reference")
+
 #: ``ModelConfig.semantic`` choices.
 SEMANTIC_MODES = ("none", "aux", "lift")
 
@@ -48,8 +56,14 @@ class LossConfig:
     #: "bce": BEVDepth's binary cross-entropy on the softmaxed depth distribution;
     #: "ce": categorical cross-entropy on the depth logits.
     depth_loss: str = "bce"
+    #: How the occupancy and flow terms average over frames: "per_frame" (Eq. 4: the mean over t of
+    #: each frame's mean) or "pooled" (the reference's: one mean over the voxels of all frames, so a
+    #: frame with more GMO voxels weighs more in the flow term).
+    reduction: str = "per_frame"
 
     def __post_init__(self) -> None:
+        if self.reduction not in LOSS_REDUCTIONS:
+            raise ConfigError(f"model.loss.reduction: {self.reduction!r} is not one of {list(LOSS_REDUCTIONS)}")
         for name in ("occupancy_weight", "flow_weight", "depth_weight", "semantic_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
@@ -186,6 +200,29 @@ class ModelConfig:
     decoder: str = "fpn_3d"
     decoder_channels_per_frame: int = 32
     separate_flow_stream: bool = True
+    # ---- the reference's network (the ocfnet-v1.* presets; cam4docc/models/README.md, "Reference presets")
+    #: Heads: "frame" (one 1 x 1 x 1 conv head on the decoder's finest scale) or "multiscale" (the
+    #: reference's: per-scale convs fused by learned softmax weights; needs decoder fpn_3d_reference).
+    head: str = "frame"
+    #: Output frames before the present (the reference predicts n_future_frames_plus = Nf + 2
+    #: frames, t = -1..Nf: 1). They are ``occupancy_logits_past`` / ``flow_past``; the loss reads
+    #: them only where the batch has ``labels_past`` (our data loader gives t = 0..Nf).
+    num_past_outputs: int = 0
+    #: Kernel of the voxel encoder's stem conv (3: ours; 1: the reference's channel projection).
+    voxel_stem_kernel: int = 3
+    #: "resample" (ours) or "nearest": the reference's warp (voxel corners moved to the nearest
+    #: voxel, a t = -2 translation converted to voxels twice; ``warp_last_chunk`` below).
+    warp: str = "resample"
+    #: With ``warp: nearest``: also write the last of the reference's 32 chunks (it does not: the
+    #: highest-x slab of each past volume stays zero).
+    warp_last_chunk: bool = False
+    #: The 6 pose channels per frame: "relative_pose" (the batch's, frame t in frame t-1, metres,
+    #: z-y-x angles) or "reference" (computed from present_from_lidar as the reference does: frame
+    #: t-1 in frame t, its x-y-z angles, the present's translation in voxels).
+    pose_encoding: str = "relative_pose"
+    #: mmdet's ResNet ``frozen_stages=0`` (the reference): the trunk's stem conv and BatchNorm are
+    #: not trained (``image_encoder: resnet50_secondfpn`` only).
+    frozen_stem: bool = False
     #: Normalisation of every 3D part (voxel encoder, predictor, decoder, heads): "batch" (the
     #: paper's BatchNorm3d) or "instance" (each volume's own statistics at train and test; for
     #: one sample per batch, see ``cam4docc.models.voxel_encoder.NORMS_3D``).
@@ -254,10 +291,31 @@ class ModelConfig:
             fail("occupancy_prior", f"needs {self.num_classes} positive frequencies, got {list(self.occupancy_prior)}")
         if self.norm_3d not in NORMS_3D_NAMES:
             fail("norm_3d", f"unknown {self.norm_3d!r}; choose one of {list(NORMS_3D_NAMES)}")
+        self._check_reference_options(fail)
         if any(k % 2 == 0 for k in self.predictor_kernel):
             fail("predictor_kernel", f"sizes must be odd, got {list(self.predictor_kernel)}")
 
+    def _check_reference_options(self, fail) -> None:
+        if self.warp not in WARPS:
+            fail("warp", f"unknown {self.warp!r}; choose one of {list(WARPS)}")
+        if self.pose_encoding not in POSE_ENCODINGS:
+            fail("pose_encoding", f"unknown {self.pose_encoding!r}; choose one of {list(POSE_ENCODINGS)}")
+        if not 0 <= self.num_past_outputs <= self.num_past:
+            fail("num_past_outputs", f"must be in 0..num_past ({self.num_past}), got {self.num_past_outputs}")
+        if self.voxel_stem_kernel not in (1, 3):
+            fail("voxel_stem_kernel", f"must be 1 or 3, got {self.voxel_stem_kernel}")
+        if (self.head == "multiscale") != (self.decoder == "fpn_3d_reference"):
+            fail("head", f"multiscale goes with decoder fpn_3d_reference (got head {self.head!r}, "
+                         f"decoder {self.decoder!r})")
+        if self.head == "multiscale" and self.occupancy_prior is not None:
+            fail("occupancy_prior", "the multiscale head's occupancy conv has no bias to start at the prior")
+
     # ---- derived sizes
+    @property
+    def num_predicted_frames(self) -> int:
+        """Frames the network predicts: ``num_past_outputs`` before the present, then t = 0..Nf."""
+        return self.num_past_outputs + self.num_output_frames
+
     @property
     def num_input_frames(self) -> int:
         """T_in = num_past + 1 (frames t = -Np..0)."""

@@ -37,7 +37,8 @@ class FPNDecoder3d(nn.Module):
 
 @DECODERS.register("fpn_3d")
 def _fpn_3d(cfg: ModelConfig, in_channels: tuple[int, ...]) -> nn.Module:
-    return FPNDecoder3d(tuple(in_channels), cfg.num_output_frames * cfg.decoder_channels_per_frame, norm=cfg.norm_3d)
+    return FPNDecoder3d(tuple(in_channels), cfg.num_predicted_frames * cfg.decoder_channels_per_frame,
+                        norm=cfg.norm_3d)
 
 
 class FrameHead(nn.Module):

@@ -164,8 +164,9 @@ class ImageOutputs(nn.Module):
     def image_outputs(self, features: torch.Tensor, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """(depth logits, context, {"depth_logits"[, "semantic_logits"]})."""
+        encode_cameras = getattr(self.depth_net, "encode_cameras", camera_parameters)  # a depth net may have its own
         depth_logits, context = self.depth_net(
-            features, camera_parameters(intrinsics.float(), lidar_from_camera.float(), self.image_size)
+            features, encode_cameras(intrinsics.float(), lidar_from_camera.float(), self.image_size)
         )
         outputs = {"depth_logits": depth_logits}
         if self.semantic_head is not None:

@@ -46,6 +46,13 @@ def _per_frame_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor
     return torch.where(count > 0, total / count.clamp_min(1e-12), torch.zeros_like(total))
 
 
+def _pooled_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """``B x T x ...`` values and weights -> ``1``: sum(values) / sum(weights) over all frames (the
+    reference's reduction), 0 without weight."""
+    total, count = values.sum().reshape(1), weights.sum().reshape(1)
+    return torch.where(count > 0, total / count.clamp_min(1e-12), torch.zeros_like(total))
+
+
 def downsample_depth(depth: torch.Tensor, stride: int) -> torch.Tensor:
     """LiDAR depth ``B x N x H x W`` (metres; 0 or non-finite = no point) -> ``B x N x H/s x W/s``:
     the nearest point of each ``s x s`` patch, ``inf`` where the patch has none."""
@@ -109,12 +116,14 @@ class OCFNetLoss(nn.Module):
         self.cfg = cfg
         self.grid = grid
         self.depth_bins = tuple(float(v) for v in depth_bins)
+        self._mean = _pooled_mean if cfg.reduction == "pooled" else _per_frame_mean
         self.register_buffer("class_weights", torch.tensor(cfg.class_weights, dtype=torch.float32), persistent=False)
 
     # ------------------------------------------------------------------ terms
     def occupancy_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """Logits ``B x T x C x X x Y x Z``, labels ``B x T x X x Y x Z`` (int, ``ignore_index``
-        ignored) -> ``T`` class-weighted mean cross-entropy per frame."""
+        ignored) -> ``T`` class-weighted mean cross-entropy per frame (``1``: pooled over the frames
+        with ``reduction: pooled``)."""
         classes = logits.shape[2]
         ignore = self.cfg.ignore_index
         labels = labels.long()
@@ -126,7 +135,7 @@ class OCFNetLoss(nn.Module):
         ).view(labels.shape)
         valid = labels != ignore
         voxel_weight = torch.where(valid, weights[labels.clamp(0, classes - 1)], torch.zeros((), device=logits.device))
-        return _per_frame_mean(per_voxel, voxel_weight)
+        return self._mean(per_voxel, voxel_weight)
 
     def flow_loss(self, flow: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Flow ``B x T x 3 x X x Y x Z`` vs target (model-voxel units) on ``mask``
@@ -139,7 +148,7 @@ class OCFNetLoss(nn.Module):
         per_value = F.smooth_l1_loss(
             difference, torch.zeros_like(difference), reduction="none", beta=self.cfg.flow_beta
         )
-        return _per_frame_mean(per_value, mask.float())
+        return self._mean(per_value, mask.float())
 
     def depth_loss(self, depth_logits: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """Depth logits ``B x N x D x h x w`` vs LiDAR depth ``B x N x H x W`` (metres) -> scalar:
@@ -200,8 +209,23 @@ class OCFNetLoss(nn.Module):
         return cfg.depth_weight * depth + cfg.semantic_weight * semantic, {"depth": depth, "semantic": semantic}
 
     # ------------------------------------------------------------------ total
+    @staticmethod
+    def with_past_frames(outputs: dict, batch: dict) -> tuple[dict, dict]:
+        """The frames before the present (``occupancy_logits_past`` / ``flow_past``, the reference's
+        t = -1) put in front of t = 0..Nf, where the batch has their targets (``labels_past``,
+        ``flow_past``, ``flow_mask_past``); otherwise the outputs and batch as they are."""
+        if "occupancy_logits_past" not in outputs or "labels_past" not in batch:
+            return outputs, batch
+        outputs = dict(outputs, occupancy_logits=torch.cat([outputs["occupancy_logits_past"],
+                                                            outputs["occupancy_logits"]], 1),
+                       flow=torch.cat([outputs["flow_past"], outputs["flow"]], 1))
+        batch = dict(batch, **{key: torch.cat([batch[f"{key}_past"], batch[key]], 1)
+                               for key in ("labels", "flow", "flow_mask") if f"{key}_past" in batch})
+        return outputs, batch
+
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         cfg = self.cfg
+        outputs, batch = self.with_past_frames(outputs, batch)
         logits = outputs["occupancy_logits"]
         b, t, _, nx, ny, nz = logits.shape
         occupancy = self.occupancy_loss(logits, _require(batch, "labels", (b, t, nx, ny, nz)))

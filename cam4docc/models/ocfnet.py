@@ -7,12 +7,19 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cam4docc.models import prediction, voxel_encoder, voxel_sampling  # noqa: F401  (register their parts)
+from cam4docc.models import (  # noqa: F401  (register their parts)
+    prediction,
+    reference_image,
+    reference_voxel,
+    voxel_encoder,
+    voxel_sampling,
+)
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.decoder import FrameHead
 from cam4docc.models.image_encoder import build_image_encoder
 from cam4docc.models.lifting import full_precision
-from cam4docc.models.registry import DECODERS, LIFTINGS, MODELS, PREDICTORS, VOXEL_ENCODERS
+from cam4docc.models.reference_voxel import reference_poses, reference_warp
+from cam4docc.models.registry import DECODERS, HEADS, LIFTINGS, MODELS, PREDICTORS, VOXEL_ENCODERS
 from cam4docc.models.warp import grid_sample_flops, warp_to_present
 
 POSE_CHANNELS = 6
@@ -94,7 +101,10 @@ class MultiFrameLifting:
         )
         volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
         with full_precision(images.device):
-            if cfg.warp_past and t_in > 1:
+            if cfg.warp == "nearest" and cfg.warp_past and t_in > 1:
+                volumes = reference_warp(volumes.float(), batch["present_from_lidar"].float(), self.grid,
+                                         cfg.warp_last_chunk)
+            if cfg.warp == "resample" and cfg.warp_past and t_in > 1:
                 past = warp_to_present(
                     volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid
                 )
@@ -125,9 +135,8 @@ class OCFNet(MultiFrameLifting, nn.Module):
         in_channels = cfg.num_input_frames * per_frame + (COORDINATE_CHANNELS if cfg.coordinate_channels else 0)
         self.occupancy_stream = PredictionStream(cfg, in_channels)
         self.flow_stream = PredictionStream(cfg, in_channels) if cfg.separate_flow_stream else None
-        frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
-        self.occupancy_head = FrameHead(frames, channels, cfg.num_classes, cfg.norm_3d)
-        self.flow_head = FrameHead(frames, channels, 3, cfg.norm_3d)
+        self.occupancy_head = HEADS.get(cfg.head)(cfg, cfg.num_classes, "occupancy")
+        self.flow_head = HEADS.get(cfg.head)(cfg, 3, "flow")
         if cfg.occupancy_prior is not None:
             prior = torch.tensor(cfg.occupancy_prior[: cfg.num_classes], dtype=torch.float32)
             with torch.no_grad():
@@ -136,7 +145,9 @@ class OCFNet(MultiFrameLifting, nn.Module):
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         volumes, image_outputs = self.lift_frames(batch)
         if self.cfg.pose_channels:
-            pose = batch["relative_pose"].to(volumes.dtype)[..., None, None, None]
+            pose = (reference_poses(batch["present_from_lidar"].float(), self.grid)
+                    if self.cfg.pose_encoding == "reference" else batch["relative_pose"])
+            pose = pose.to(volumes.dtype)[..., None, None, None]
             volumes = torch.cat([volumes, pose.expand(-1, -1, -1, *volumes.shape[3:])], dim=2)
         motion_aware = volumes.flatten(1, 2)  # F_pm: B x T_in (c + 6) x X' x Y' x Z'
         if self.cfg.coordinate_channels:  # (+ 3 coordinate channels)
@@ -144,11 +155,16 @@ class OCFNet(MultiFrameLifting, nn.Module):
             motion_aware = torch.cat([motion_aware, coordinates.expand(len(motion_aware), -1, -1, -1, -1)], dim=1)
         occupancy = self.occupancy_stream(motion_aware)
         flow = self.flow_stream(motion_aware) if self.flow_stream is not None else occupancy
-        return {
-            "occupancy_logits": self.occupancy_head(occupancy),
-            "flow": self.flow_head(flow),
-            **image_outputs,
-        }
+        occupancy, flow, past = self.occupancy_head(occupancy), self.flow_head(flow), self.cfg.num_past_outputs
+        outputs = {"occupancy_logits": occupancy[:, past:], "flow": flow[:, past:], **image_outputs}
+        if past:  # the reference's frames before the present (t = -past..-1)
+            outputs.update(occupancy_logits_past=occupancy[:, :past], flow_past=flow[:, :past])
+        return outputs
+
+
+@HEADS.register("frame")
+def _frame_head(cfg: ModelConfig, out_channels: int, role: str) -> nn.Module:
+    return FrameHead(cfg.num_predicted_frames, cfg.decoder_channels_per_frame, out_channels, cfg.norm_3d)
 
 
 @MODELS.register("ocfnet")

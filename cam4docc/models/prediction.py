@@ -60,7 +60,7 @@ def _residual_3d(cfg: ModelConfig) -> nn.Module:
     c = cfg.voxel_channels_per_frame
     return ResidualPredictor(
         [cfg.num_input_frames * ci for ci in c],
-        [cfg.num_output_frames * ci for ci in c],
+        [cfg.num_predicted_frames * ci for ci in c],
         tuple(cfg.predictor_blocks),
         tuple(cfg.predictor_kernel),
         cfg.norm_3d,

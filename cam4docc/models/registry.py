@@ -42,5 +42,6 @@ LIFTINGS: Registry = Registry("lifting")
 VOXEL_ENCODERS: Registry = Registry("voxel encoder")
 PREDICTORS: Registry = Registry("predictor")
 DECODERS: Registry = Registry("decoder")
+HEADS: Registry = Registry("head")  # (cfg, out_channels, role "occupancy" | "flow") -> module
 MODELS: Registry = Registry("model")
 LOSSES: Registry = Registry("loss")  # by model name; models without an entry use OCFNetLoss

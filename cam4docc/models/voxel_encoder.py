@@ -69,9 +69,11 @@ class ResNet18Encoder3d(nn.Module):
     ``NORMS_3D``."""
 
     def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...], kernel=3,
-                 norm: str = "batch"):
+                 norm: str = "batch", stem_kernel=None):
         super().__init__()
-        self.stem = conv_norm_relu_3d(in_channels, channels[0], kernel, norm=norm)
+        # stem_kernel 1: the reference's channel projection (default: ``kernel``)
+        self.stem = conv_norm_relu_3d(in_channels, channels[0], kernel if stem_kernel is None else stem_kernel,
+                                      norm=norm)
         stages, previous = [], channels[0]
         for width, stride in zip(channels, strides):
             stages.append(nn.Sequential(BasicBlock3d(previous, width, stride, kernel, norm),
@@ -92,4 +94,5 @@ class ResNet18Encoder3d(nn.Module):
 @VOXEL_ENCODERS.register("resnet18_3d")
 def _resnet18_3d(cfg: ModelConfig, in_channels: int) -> nn.Module:
     channels = tuple(cfg.num_input_frames * c for c in cfg.voxel_channels_per_frame)  # (Np + 1) c_i
-    return ResNet18Encoder3d(in_channels, channels, tuple(cfg.voxel_encoder_strides), norm=cfg.norm_3d)
+    return ResNet18Encoder3d(in_channels, channels, tuple(cfg.voxel_encoder_strides), norm=cfg.norm_3d,
+                             stem_kernel=cfg.voxel_stem_kernel)

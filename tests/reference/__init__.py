@@ -1,0 +1,1 @@
+"""Harnesses that run the reference implementation's own code side by side (``model_harness``)."""

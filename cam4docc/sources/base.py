@@ -90,7 +90,7 @@ def check_unique_tokens(tables: dict[str, list[dict]], table_root: str | os.Path
     A devkit's token index keeps the last of two records silently, so the first would be lost.
     ``token_index``: that index, table -> {token: position} (both devkits build it as
     ``_token2ind``): fewer keys than records means a repeat, at no cost of our own; without it a
-    set of the tokens tells (about 0.2 s per million records, docs/failure-modes.md D2). Only a
+    set of the tokens tells (0.4 s of CPU per million records, docs/failure-modes.md D2). Only a
     table that repeats a token is walked again to find the pair."""
     for name, records in tables.items():
         index = (token_index or {}).get(name)

@@ -169,7 +169,7 @@ def clear_frame_cache() -> None:
 def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
     """``read_frame`` of one version of a file (its modification time and size)."""
     try:
-        arrays = read_npz(path, writable=False)  # (a frame's arrays are read-only: it is cached)
+        arrays = read_npz(path, writable=False, limit=_member_limit, first=("grid", "cls"))  # (read-only: cached)
         grid, first, cls = arrays["grid"], arrays["first"], arrays["cls"]
         voxel_grid = VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6]))
         dtype = np.int32 if voxel_grid.num_voxels < MAX_VOXELS else np.int64  # (what the move reads)
@@ -185,6 +185,27 @@ def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
         raise FineFormatError(f"{path}: {len(frame.cls)} classes for {len(frame.flat)} voxels of {frame.grid.shape}")
     frame.flat.flags.writeable = frame.cls.flags.writeable = False
     return frame
+
+
+def _member_limit(name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
+    """The most bytes of a key-frame file's member ``name`` (``io.npz.Limit``): its own grid
+    (read first; below ``MAX_VOXELS``, as the move needs) bounds the voxels, their classes
+    (read next) the gaps. ValueError for a grid that is not one."""
+    if name == "grid":
+        return 7 * 8, "a float64 grid (lower, upper, voxel size)"
+    if name == "first":
+        return 8, "one first flat index"
+    grid = arrays.get("grid")
+    if grid is None or grid.shape != (7,) or grid.dtype.kind != "f":
+        raise ValueError(f"{name}: no float64 (7,) array 'grid' (lower, upper, voxel size) to bound it")
+    voxels = VoxelGrid(tuple(grid[:3]), tuple(grid[3:6]), float(grid[6])).num_voxels
+    if voxels >= MAX_VOXELS:
+        raise ValueError(f"grid: {voxels} voxels, grids of 2**30 voxels or more are not supported")
+    if name == "cls":
+        return voxels, f"the uint8 classes of {voxels} voxels"
+    count = len(arrays["cls"]) if "cls" in arrays else voxels
+    size = {"gaps": 5, "delta": 8}.get(name, 0)
+    return size * count, f"the gaps of {count} voxels" if size else "nothing (not a key-frame member)"
 
 
 # --------------------------------------------------------------------------- inverse mapping

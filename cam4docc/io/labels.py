@@ -54,7 +54,7 @@ from cam4docc.io.fine import (  # noqa: F401 (re-exported)
 )
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
-from cam4docc.io.sparse import SparseFrames, UnorderedFrames
+from cam4docc.io.sparse import SparseFrames, UnorderedFrames, member_limit
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
 FORMAT_NAME = "cam4docc-labels"
@@ -270,12 +270,30 @@ def read_meta(root: str | os.PathLike, sequence_id: str) -> SequenceMeta:
         raise LabelFormatError(f"{path}: malformed sequence metadata: {error}") from error
 
 
-def _load_arrays(path: Path, prefixes: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """The npz members of ``path`` whose names start with one of ``prefixes``."""
+def _load_arrays(path: Path, prefixes: tuple[str, ...], index: DatasetIndex) -> dict[str, np.ndarray]:
+    """The npz members of ``path`` whose names start with one of ``prefixes``, each bounded by
+    the grid and frames of ``index`` before it is inflated (``_member_limit``)."""
     try:
-        return read_npz(path, lambda name: name.startswith(prefixes))
+        return read_npz(path, lambda name: name.startswith(prefixes), limit=functools.partial(_member_limit, index),
+                        first=("gmo/offsets",))
     except damaged_file_errors() as error:
         raise LabelFormatError(f"{path}: cannot read labels: {type(error).__name__}: {error}") from error
+
+
+def _member_limit(index: DatasetIndex, name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
+    """The most bytes of a sequence file's member ``name`` (``io.npz.Limit``): the GMO voxels
+    by their offsets (``io.sparse.member_limit``), the rest by the root's frames and grid
+    (instance ids are uint16: at most 65535 instances; a key frame's grid holds at most 8 times
+    the root's voxels, source voxels being no larger than the root's)."""
+    frames, voxels = index.num_future + 1, index.grid.num_voxels
+    fixed = {"centres": (12 * (index.num_past + frames) << 16, "the float32 centres of 65535 instances"),
+             "fine/frames": (4 * 1024 * frames, f"{frames} key-frame names"),
+             "fine/present_from_frame": (128 * frames, f"{frames} float64 4 x 4 transforms"),
+             "fine/instance_offsets": (8 * (frames + 1), f"the offsets of {frames} frames"),
+             "fine/instance": (2 * 8 * voxels * frames, f"the uint16 instance ids of {frames} key frames")}
+    if name in fixed:
+        return fixed[name]
+    return member_limit("gmo", index.grid.shape, name, arrays) or (0, "nothing (not a labels member)")
 
 
 def _decode(path: Path, arrays: dict[str, np.ndarray], prefix: str, shape: tuple[int, int, int]) -> SparseFrames:
@@ -299,17 +317,21 @@ class SequenceLabels:
         self.index = index or read_index(root)
         self.sequence_id = sequence_id
         self.path = sequence_path(root, sequence_id)
-        arrays = _load_arrays(self.path, ("gmo/", "centres"))
+        arrays = _load_arrays(self.path, ("gmo/", "centres"), self.index)
         self.gmo = _decode(self.path, arrays, "gmo", self.index.grid.shape)
         if "centres" not in arrays:
             raise LabelFormatError(f"{self.path}: malformed labels: no 'centres' array")
         self.centres = arrays["centres"]
+        frames = self.index.num_past + self.index.num_future + 1
+        if self.centres.dtype.kind != "f" or self.centres.ndim != 3 or self.centres.shape[::2] != (frames, 3):
+            raise LabelFormatError(f"{self.path}: malformed labels: centres {self.centres.dtype} {self.centres.shape}, "
+                                   f"not float32 ({frames}, instances + 1, 3)")
 
     @functools.cached_property
     def fine(self) -> SparseFrames | None:
         """Fine-grained labels in the present frame (payloads ``cls``, ``instance``), or None
         when not built: each linked key frame moved by ``io.fine.resample_to_present``."""
-        frames = _fine_frames(self.path, self.sequence_id, lambda links, t, source: links.present_frame(
+        frames = _fine_frames(self.path, self.sequence_id, self.index, lambda links, t, source: links.present_frame(
             t, self.index.grid, source))
         return None if frames is None else SparseFrames.concatenate(self.index.grid.shape, frames)
 
@@ -372,9 +394,9 @@ class SequenceLabels:
         return result
 
 
-def _fine_links(path: Path) -> FineLinks | None:
-    """The fine-label links of the sequence file ``path``, None when it has none."""
-    arrays = _load_arrays(path, ("fine/",))
+def _fine_links(path: Path, index: DatasetIndex) -> FineLinks | None:
+    """The fine-label links of the sequence file ``path`` (of the root of ``index``), None when it has none."""
+    arrays = _load_arrays(path, ("fine/",), index)
     if "fine/frames" not in arrays:
         return None
     try:
@@ -383,10 +405,10 @@ def _fine_links(path: Path) -> FineLinks | None:
         raise LabelFormatError(f"{path}: malformed fine-label links: {error}") from error
 
 
-def _fine_frames(path: Path, sequence_id: str, present) -> list | None:
+def _fine_frames(path: Path, sequence_id: str, index: DatasetIndex, present) -> list | None:
     """``present(links, t, key frame)`` of each frame t of the sequence file ``path``'s fine
-    labels, None when it has none; LabelFormatError naming the file or the sequence."""
-    links = _fine_links(path)
+    labels (of the root of ``index``), None when it has none; LabelFormatError naming the file or the sequence."""
+    links = _fine_links(path, index)
     if links is None:
         return None
     frames = []
@@ -408,9 +430,10 @@ def read_fine_task_labels(root: str | os.PathLike, sequence_id: str, task: int,
     ever mapped). ``index``: the root's, when read already."""
     if task not in _TASK_LABEL_OF_CLASS:
         raise ValueError(f"read_fine_task_labels: task {task} is not one of {UNORDERED_TASKS}")
-    grid = (index or read_index(root)).grid
+    index = index or read_index(root)
+    grid = index.grid
     path = sequence_path(root, sequence_id)
-    links = _fine_links(path)
+    links = _fine_links(path, index)
     if links is None:
         raise LabelFormatError(f"sequence {sequence_id!r}: task {task} needs fine-grained labels, but this root was "
                                "built without nuScenes-Occupancy (--occ-root)")

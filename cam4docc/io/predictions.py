@@ -14,6 +14,7 @@ from two writers is refused (``check_one_writer``) instead of scored.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -28,7 +29,7 @@ from cam4docc.io.atomic import atomic_path, atomic_write_json, write_npz_determi
 from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
-from cam4docc.io.sparse import SparseFrames
+from cam4docc.io.sparse import SparseFrames, member_limit
 
 WRITER_FILE = "writer.json"
 _FORECAST_CLASS = np.isin(np.arange(256), (GMO, GSO))  # uint8 label -> a class a forecast may list?
@@ -112,26 +113,33 @@ def prediction_path(pred_dir: str | os.PathLike, sequence_id: str) -> Path:
 
 def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
                            payloads: tuple[str, ...] | None = None, index_dtype=np.int64,
-                           writable: bool = True) -> SparseFrames:
+                           writable: bool = True, grid_shape: tuple[int, int, int] | None = None,
+                           num_frames: int | None = None) -> SparseFrames:
     """A stored forecast as SparseFrames (payloads ``label``, maybe ``instance``, ``flow``);
     ``payloads``: only these are read (``label`` always), None = all; ``index_dtype``: int64,
     or int32 for a reader that takes them (``metrics.counts``: half the bytes to pass over);
-    ``writable`` False: the payloads are read-only views of the inflated bytes (one copy less)."""
+    ``writable`` False: the payloads are read-only views of the inflated bytes (one copy less).
+    ``grid_shape`` (X, Y, Z) / ``num_frames``: what the caller expects, checked before any voxel
+    is read. Every member is bounded by the grid and the voxel count before it is inflated
+    (``_member_limit``); LabelFormatError naming the file and the member otherwise."""
     path = prediction_path(pred_dir, sequence_id)
     if not path.is_file():
         raise LabelFormatError(f"sequence {sequence_id!r}: no prediction file {path}")
     members = None if payloads is None else \
         {"shape", *(f"pred/{name}" for name in ("offsets", "first", "gaps", "delta", "label", *payloads))}
     try:
-        arrays = read_npz(path, None if members is None else members.__contains__, writable)  # only these inflated
-        sparse = SparseFrames.decode(arrays, "pred", tuple(arrays["shape"].tolist()), index_dtype)
+        arrays = read_npz(path, _is_forecast_member if members is None else members.__contains__,  # only these
+                          writable,  # inflated
+                          limit=functools.partial(_member_limit, grid_shape, num_frames), first=_READ_FIRST)
+        sparse = SparseFrames.decode(arrays, "pred", _grid_shape(arrays, grid_shape), index_dtype)
     except damaged_file_errors() as error:
         what = f"no array {error}" if isinstance(error, KeyError) else f"{type(error).__name__}: {error}"
         raise LabelFormatError(f"{path}: cannot read prediction: {what}") from error
     if "label" not in sparse.values:
         raise LabelFormatError(f"{path}: cannot read prediction: no array 'pred/label'")
+    _check_payload_types(path, sparse)
     label = sparse.values["label"]
-    bad = [] if label.dtype == np.uint8 and _all_forecast_classes(label) else \
+    bad = [] if _all_forecast_classes(label) else \
         np.setdiff1d(np.flatnonzero(np.bincount(label, minlength=1)), (GMO, GSO))
     if len(bad):  # FREE is never listed, IGNORE (255) is the ground truth's alone (docs/format.md)
         raise LabelFormatError(f"{path}: labels {bad.tolist()} are not forecast classes ({GMO} GMO, {GSO} GSO)")
@@ -139,6 +147,64 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
         count = int(np.sum(~np.isfinite(sparse.values["flow"]).all(axis=-1)))
         raise LabelFormatError(f"{path}: {count} voxels with a non-finite flow")
     return sparse
+
+
+#: The members a forecast's others are bounded by: its grid, then its frames' voxel counts.
+_READ_FIRST = ("shape", "pred/offsets")
+#: Grids a forecast may declare (Cam4DOcc's has 10.5 M voxels); ``grid_shape`` bounds it tighter.
+MAX_GRID_VOXELS = 1 << 31
+
+
+def _grid_shape(arrays: dict[str, np.ndarray], expected: tuple[int, int, int] | None) -> tuple[int, int, int]:
+    """The forecast's grid (X, Y, Z) from its ``shape`` member; ValueError unless that is three
+    positive integers of at most ``MAX_GRID_VOXELS`` voxels, and ``expected`` when given."""
+    stored = arrays["shape"]
+    if stored.dtype.kind not in "iu" or stored.shape != (3,) or stored.min() < 1 \
+            or np.prod(stored, dtype=object) > MAX_GRID_VOXELS:
+        raise ValueError(f"shape: {stored.dtype} {stored.tolist()} is not a grid (X, Y, Z) of at most "
+                         f"{MAX_GRID_VOXELS} voxels")
+    shape = tuple(int(size) for size in stored)
+    if expected is not None and shape != tuple(expected):
+        raise ValueError(f"shape: a forecast over a {shape} grid, not the {tuple(expected)} of the ground truth")
+    return shape
+
+
+def _member_limit(grid_shape: tuple[int, int, int] | None, num_frames: int | None, name: str,
+                  arrays: dict[str, np.ndarray]) -> tuple[int, str]:
+    """The most bytes of a forecast's member ``name`` (``io.npz.Limit``), from the members read
+    before it (``_READ_FIRST``): the grid bounds each frame's voxels, the offsets the payloads."""
+    if name == "shape":
+        return 3 * 8, "a grid shape (X, Y, Z)"
+    if "shape" not in arrays:
+        raise ValueError(f"{name}: no array 'shape' (the grid) to bound it")
+    shape = _grid_shape(arrays, grid_shape)
+    if num_frames is not None and "pred/offsets" in arrays and len(arrays["pred/offsets"]) != num_frames + 1:
+        raise ValueError(f"pred/offsets: {len(arrays['pred/offsets']) - 1} frames, not the {num_frames} (t = 0..Nf) "
+                         "of the ground truth")
+    return member_limit("pred", shape, name, arrays)
+
+
+def _member_limit_of_writer(name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
+    return 4 * 64, "a writer id"  # (16 characters of numpy's 4-byte unicode)
+
+
+def _is_forecast_member(name: str) -> bool:
+    """A member ``read_sparse_prediction`` reads (any other is never inflated)."""
+    return name == "shape" or name.startswith("pred/")
+
+
+def _check_payload_types(path: Path, sparse: SparseFrames) -> None:
+    """LabelFormatError naming the file and member unless the payloads are what the format
+    stores: ``label`` uint8, ``instance`` integers, ``flow`` float M x 3 (docs/format.md)."""
+    count = len(sparse.index)
+    expected = {"label": ("u", 1, (count,), "uint8"), "instance": ("iu", 4, (count,), "int32 or uint16"),
+                "flow": ("f", 8, (count, 3), "float32 M x 3")}
+    for name, (kinds, itemsize, shape, what) in expected.items():
+        value = sparse.values.get(name)
+        if value is not None and (value.dtype.kind not in kinds or value.dtype.itemsize > itemsize
+                                  or value.shape != shape):
+            raise LabelFormatError(f"{path}: pred/{name} is {value.dtype} {value.shape}, not {what} "
+                                   f"(M = {count} voxels)")
 
 
 def _all_forecast_classes(label: np.ndarray) -> bool:
@@ -218,7 +284,7 @@ def check_one_writer(pred_dir: str | os.PathLike, sequence_ids: list[str] | None
     example = {}
     for path in paths:
         try:
-            arrays = read_npz(path, lambda name: name == "writer")
+            arrays = read_npz(path, lambda name: name == "writer", limit=_member_limit_of_writer)
             stamp = str(arrays["writer"]) if "writer" in arrays else "none"
         except damaged_file_errors() as error:
             raise LabelFormatError(f"{path}: cannot read prediction: {type(error).__name__}: {error}") from error

@@ -21,6 +21,13 @@ import numpy as np
 
 #: The members that hold a frame's flat indices (``gaps``; ``delta`` in files before it).
 _INDEX_MEMBERS = ("offsets", "first", "gaps", "delta")
+#: The most frames a stored SparseFrames holds (its offsets are read first, and bound the rest).
+MAX_FRAMES = 4096
+#: Bytes per voxel of each stored member, the largest type a reader takes (``member_limit``):
+#: class ids uint8, instance ids int32 (uint16 when they fit), flow 3 x float32, varint gaps at
+#: most 5 bytes (values below 2**35), ``delta`` gaps of older files any unsigned type.
+_BYTES_PER_VOXEL = {"label": (1, "uint8 labels"), "cls": (1, "uint8 classes"), "instance": (4, "int32 instance ids"),
+                    "flow": (12, "float32 x 3 flow vectors"), "gaps": (5, "varint gaps"), "delta": (8, "gaps")}
 
 
 @dataclasses.dataclass
@@ -121,12 +128,12 @@ class SparseFrames(_Frames):
     def decode(cls, arrays, prefix: str, shape: tuple[int, int, int], dtype=np.int64) -> "SparseFrames":
         """Inverse of ``encode``; ``arrays`` is an open npz or a dict; ``dtype``: of the flat
         indices, int64 or int32 (half the bytes, for a reader that takes them: the counts)."""
-        offsets = np.asarray(arrays[f"{prefix}/offsets"], dtype=np.int64)
+        offsets = stored_offsets(arrays, prefix, shape)
         varints = f"{prefix}/gaps" in arrays
         delta = np.asarray(arrays[f"{prefix}/gaps" if varints else f"{prefix}/delta"])
-        if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or np.any(np.diff(offsets) < 0) \
-                or (not varints and offsets[-1] != len(delta)):  # (varints: their count is checked as decoded)
-            raise ValueError(f"{prefix}: offsets are not 0 .. {'the voxels' if varints else len(delta)}, increasing")
+        # varints: one byte a voxel at least (all of them are checked as decoded); older gaps: one entry a voxel
+        if (varints and offsets[-1] > len(delta)) or (not varints and offsets[-1] != len(delta)):
+            raise ValueError(f"{prefix}: offsets list {offsets[-1]} voxels, {len(delta)} gaps are stored")
         first = None
         if f"{prefix}/first" in arrays:  # (files before the first index was stored apart have it in delta)
             first = np.asarray(arrays[f"{prefix}/first"], dtype=np.int64)
@@ -151,6 +158,46 @@ class SparseFrames(_Frames):
             if len(value) != len(index) or value.dtype.kind not in "biuf":
                 raise ValueError(f"{prefix}/{name}: {len(value)} {value.dtype} values for {len(index)} voxels")
         return cls(tuple(int(s) for s in shape), offsets, index, values)
+
+
+def stored_offsets(arrays, prefix: str, shape: tuple[int, int, int]) -> np.ndarray:
+    """The stored ``{prefix}/offsets`` (int64 T + 1) of a SparseFrames over a grid of ``shape``;
+    ValueError unless they are integers 0 .. M, non-decreasing, at most ``MAX_FRAMES`` frames and
+    no frame listing more voxels than the grid has (checked before any voxel is read)."""
+    stored = np.asarray(arrays[f"{prefix}/offsets"])
+    if stored.dtype.kind not in "iu" or stored.ndim != 1 or not 1 <= len(stored) <= MAX_FRAMES + 1:
+        raise ValueError(f"{prefix}/offsets: {stored.dtype} {stored.shape}, not int64 (frames + 1,) with at most "
+                         f"{MAX_FRAMES} frames")
+    offsets = stored.astype(np.int64)
+    counts = np.diff(offsets)
+    if offsets[0] != 0 or (len(counts) and (counts.min() < 0 or counts.max() > np.prod(shape, dtype=np.int64))):
+        raise ValueError(f"{prefix}: offsets {_summary(offsets)} are not 0 .. the voxels, increasing by at most "
+                         f"the {int(np.prod(shape, dtype=np.int64))} voxels of the {tuple(shape)} grid a frame")
+    return offsets
+
+
+def _summary(values: np.ndarray) -> str:
+    return str(values.tolist()) if len(values) <= 8 else f"[{values[0]}, ..., {values[-1]}] ({len(values)})"
+
+
+def member_limit(prefix: str, shape: tuple[int, int, int], name: str, arrays: dict) -> tuple[int, str] | None:
+    """The most array bytes the npz member ``name`` of a SparseFrames stored under ``prefix`` over
+    a grid of ``shape`` can hold (``io.npz.Limit``), from its offsets (read before the other
+    members: ``read_npz(first=...)``): the voxels they list, each member's type at its largest
+    (``_BYTES_PER_VOXEL``). None for a member of another prefix. ValueError for bad offsets, or
+    a member of the prefix read before them."""
+    if not name.startswith(f"{prefix}/"):
+        return None
+    member = name[len(prefix) + 1:]
+    if member == "offsets":
+        return 8 * (MAX_FRAMES + 1), f"the offsets of {MAX_FRAMES} frames"
+    if f"{prefix}/offsets" not in arrays:
+        raise ValueError(f"{name}: no array '{prefix}/offsets' to bound it (read first)")
+    offsets = stored_offsets(arrays, prefix, shape)
+    if member == "first":
+        return 8 * (len(offsets) - 1), f"the first flat index of {len(offsets) - 1} frames"
+    size, what = _BYTES_PER_VOXEL.get(member, (8, "values"))
+    return size * int(offsets[-1]), f"{offsets[-1]} voxels' {what}"
 
 
 @dataclasses.dataclass

@@ -133,6 +133,19 @@ def test_stored_camera_path_outside_the_dataroot_is_refused_by_viz(built, source
     assert not (tmp_path / "v.html").exists()
 
 
+def test_stored_camera_path_outside_the_dataroot_is_refused_by_the_loader(built, tmp_path):
+    """D4 for `predict` and `train`: the data loader joins stored paths through the same check."""
+    from cam4docc.data import DataConfig, InputSpec, OccupancyDataset
+    from cam4docc.io.paths import UnsafePathError
+    from cam4docc.sources.nuscenes import CAMERA_CHANNELS
+
+    data = copy(built, tmp_path / "built")
+    _edit_camera_path(data, VAL, tmp_path / "outside.jpg")
+    dataset = OccupancyDataset(data, "val", 1, InputSpec((32, 64), CAMERA_CHANNELS, 2, 4, 4), DataConfig(augment=False))
+    with pytest.raises(UnsafePathError, match=f"{VAL}: camera file: .*is an absolute path"):
+        dataset[0]
+
+
 def test_lidar_file_not_a_whole_number_of_points_is_refused(source, built, tmp_path, capsys):
     """D5: a LiDAR file 2 bytes too long was trained on (np.fromfile drops the tail): the build and
     the data loader refuse it naming the file."""

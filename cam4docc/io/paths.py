@@ -1,5 +1,8 @@
 """Paths built from dataset contents (scene names, split names, sequence ids, file names in
-tables): the one place that checks them, so that nothing is read or written outside its root.
+tables, the tokens that name nuScenes-Occupancy files) and from what a built root stores (the
+camera and LiDAR paths of a sequence's JSON, the key frames its npz links to): the one place
+that checks them, for reading as well as writing, so that nothing is read or written outside
+its root.
 
 A name from a dataset is trusted only as a plain relative path: no absolute path or drive, no
 ``..`` component, no NUL, no backslash (a Windows separator), and (``safe_name``) no separator

@@ -123,7 +123,8 @@ def run_build(
 
 def _plan_scenes(source, config: BuildConfig, shard: tuple[int, int]) -> tuple[list, int, list[dict[str, Any]]]:
     """The scenes of ``shard`` to build, their number of sequences, and the skipped scenes with
-    the reason (in no split, too short)."""
+    the reason (in no split, too short). Refuses the whole build (UnsafePathError, BuildError)
+    when any scene's name or split is not a plain name, or two scenes share a name."""
     infos = sorted(source.scenes(), key=lambda info: info.name)
     token_of_name: dict[str, str] = {}
     for info in infos:  # every name becomes a file name under `out`: refuse the whole build before writing any

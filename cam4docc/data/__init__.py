@@ -3,6 +3,8 @@ and ``make_loader``. See ``collate`` for the batch keys, shapes and units."""
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 from cam4docc.data.config import DataConfig, DataError
@@ -10,9 +12,11 @@ from cam4docc.data.dataset import InputSpec, OccupancyDataset, collate, select_s
 
 
 def make_loader(dataset: OccupancyDataset, config: DataConfig, shuffle: bool,
-                sampler: torch.utils.data.Sampler | None = None) -> torch.utils.data.DataLoader:
+                sampler: torch.utils.data.Sampler | None = None,
+                worker_init_fn: Callable[[int], None] | None = None) -> torch.utils.data.DataLoader:
     """A DataLoader with the configured batch size and workers (Lightning adds the
-    distributed sampler itself under DDP); ``sampler``: the order instead of ``shuffle``."""
+    distributed sampler itself under DDP); ``sampler``: the order instead of ``shuffle``;
+    ``worker_init_fn``: run in each worker process as it starts."""
     return torch.utils.data.DataLoader(
         dataset,
         batch_size=config.batch_size,
@@ -23,6 +27,7 @@ def make_loader(dataset: OccupancyDataset, config: DataConfig, shuffle: bool,
         pin_memory=torch.cuda.is_available(),
         persistent_workers=config.workers > 0,
         drop_last=False,
+        worker_init_fn=worker_init_fn,
     )
 
 

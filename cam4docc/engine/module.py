@@ -280,6 +280,7 @@ class OccupancyDataModule(L.LightningDataModule):
         return bool(io.list_sequences(self.root, split)) if (self.root / split).is_dir() else False
 
     def train_dataloader(self):
+        from cam4docc.engine.preempt import ignore_stop_signals
         from cam4docc.engine.resume import EpochShuffle, SeededItems, batches_done
 
         dataset = SeededItems(self.dataset(self.config.data.train_split, train=True), self.config.trainer.seed)
@@ -287,10 +288,14 @@ class OccupancyDataModule(L.LightningDataModule):
         order = EpochShuffle(len(dataset), self.config.data.batch_size, self.config.trainer.seed,
                              lambda: self.trainer.current_epoch if self.trainer else 0,
                              (lambda: batches_done(self.trainer)) if self._resumed else None)
-        return make_loader(dataset, self.config.data, shuffle=True, sampler=order)
+        # the workers outlive a stop signal sent to the whole job: the batch under way arrives (engine/preempt.py)
+        return make_loader(dataset, self.config.data, shuffle=True, sampler=order, worker_init_fn=ignore_stop_signals)
 
     def val_dataloader(self):
-        return make_loader(self.dataset(self.config.data.val_split, train=False), self.config.data, shuffle=False)
+        from cam4docc.engine.preempt import ignore_stop_signals
+
+        return make_loader(self.dataset(self.config.data.val_split, train=False), self.config.data, shuffle=False,
+                           worker_init_fn=ignore_stop_signals)
 
 
 def load_checkpoint(path: str | os.PathLike) -> tuple[ExperimentConfig, dict[str, torch.Tensor], dict[str, Any]]:

@@ -101,14 +101,26 @@ class LastCheckpoint(L.pytorch.callbacks.Checkpoint):
 
     def __init__(self, path: str | Path, every_n_steps: int):
         self.path, self.every_n_steps = Path(path), every_n_steps
+        self.saved_step: int | None = None  # the global step of the last.ckpt this run wrote last
+
+    @staticmethod
+    def after_step(trainer: L.Trainer, batch_idx: int) -> bool:
+        """True at a batch's end where a checkpoint resumes exactly: after an optimizer step (with
+        gradient accumulation, only its last micro-batch: the others' gradients are in no file)
+        or after the epoch's last batch."""
+        stepped = (batch_idx + 1) % trainer.accumulate_grad_batches == 0
+        return stepped or batch_idx + 1 == trainer.num_training_batches
+
+    def save(self, trainer: L.Trainer) -> None:
+        trainer.save_checkpoint(self.path)
+        self.saved_step = trainer.global_step
 
     def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        # global_step moves once per optimizer step: with gradient accumulation, only its last micro-batch
-        stepped = (batch_idx + 1) % trainer.accumulate_grad_batches == 0
-        every = self.every_n_steps and stepped and trainer.global_step % self.every_n_steps == 0
-        if every or batch_idx + 1 == trainer.num_training_batches:
-            trainer.save_checkpoint(self.path)
+        # global_step moves once per optimizer step
+        every = self.every_n_steps and trainer.global_step % self.every_n_steps == 0
+        if (self.after_step(trainer, batch_idx) and every) or batch_idx + 1 == trainer.num_training_batches:
+            self.save(trainer)
 
 
 def checkpoint_callbacks(checkpoint_dir: str | Path, keep: int, every_n_steps: int, monitor: str | None,

@@ -4,7 +4,9 @@ Trains OCFNet with PyTorch Lightning: checkpoints every epoch (``OUT/checkpoints
 ``last.ckpt``), CSV or TensorBoard logs (``OUT/logs/``), a progress bar, DDP across GPUs and
 nodes (``trainer.devices``, ``trainer.num_nodes``; under ``torchrun`` each process runs this
 command), a wall-clock budget (``trainer.max_minutes``). Writes ``OUT/config.yaml`` (the
-resolved config) and ``OUT/result.json``. See docs/training.md.
+resolved config) and ``OUT/result.json``. SIGTERM, SIGINT and SIGUSR1 stop it with a
+checkpoint of the current step and exit status 128 + the signal (``engine/preempt.py``).
+See docs/training.md.
 """
 
 from __future__ import annotations
@@ -14,12 +16,14 @@ import dataclasses
 import datetime
 import logging
 import os
+import signal
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import lightning as L
 import torch
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from torch import nn
 
 from cam4docc import io
@@ -27,8 +31,9 @@ from cam4docc.arguments import add_data, add_overrides
 from cam4docc.config import GridConfig, save_config
 from cam4docc.engine.config import ExperimentConfig, load_experiment
 from cam4docc.engine.module import NonFiniteLossError, OccupancyDataModule, OCFNetModule, PreciseBatchNorm
-from cam4docc.engine.resume import AtomicCheckpointIO, check_resume_checkpoint, checkpoint_callbacks
-from cam4docc.errors import UserError
+from cam4docc.engine.preempt import StopOnSignal, StopSignals
+from cam4docc.engine.resume import AtomicCheckpointIO, LastCheckpoint, check_resume_checkpoint, checkpoint_callbacks
+from cam4docc.errors import Interrupted, UserError
 from cam4docc.io.atomic import atomic_write_json
 
 
@@ -108,9 +113,17 @@ def train(
     loss: Callable | None = None,
 ) -> dict[str, Any]:
     """Train; returns (and writes to ``OUT/result.json``) status, steps, epochs, last losses
-    and validation IoU. ``resume``: a checkpoint path or ``"last"`` (OUT/checkpoints/last.ckpt)."""
+    and validation IoU. ``resume``: a checkpoint path or ``"last"`` (OUT/checkpoints/last.ckpt).
+    A stop signal raises ``Interrupted`` after writing ``last.ckpt`` and result.json (status
+    ``interrupted``; engine/preempt.py)."""
 
-    out = Path(out)
+    with StopSignals() as signals:
+        return _run_training(config, data_root, Path(out), resume, callbacks, model, loss, signals)
+
+
+def _run_training(config: ExperimentConfig, data_root: str | os.PathLike, out: Path, resume: str | None,
+                  callbacks: Sequence[L.Callback], model: nn.Module | None, loss: Callable | None,
+                  signals: StopSignals) -> dict[str, Any]:
     config = adopt_built_grid(config, data_root)
     ckpt_path = resume_path(resume, out / "checkpoints")
     if is_global_zero():
@@ -124,7 +137,7 @@ def train(
     module = OCFNetModule(config, model=model, loss=loss)
     if ckpt_path is not None:
         check_resume_checkpoint(ckpt_path, module, config.task)
-    trainer = make_trainer(config, out, has_val, callbacks)
+    trainer = make_trainer(config, out, has_val, callbacks, signals)
     started = time.time()
     try:
         # weights_only=True: our checkpoints hold only tensors and plain values, and resuming
@@ -133,10 +146,28 @@ def train(
     except NonFiniteLossError as error:
         _write_result(trainer, module, out, "nonfinite", started, message=str(error))
         raise
-    status = "interrupted" if trainer.interrupted else "time_limit" if _time_is_up(trainer) else "finished"
+    except (Interrupted, SIGTERMException) as stop:  # SIGTERMException: Lightning's, should its handler win a race
+        raise _interrupted(trainer, module, out, started, getattr(stop, "signum", signal.SIGTERM)) from None
+    status = "time_limit" if _time_is_up(trainer) else "finished"  # a signal after the last step changes nothing
     last = out / "checkpoints" / "last.ckpt"
     trainer.save_checkpoint(last, weights_only=False)  # the full newest state, also after a stop mid-epoch
     return _write_result(trainer, module, out, status, started, checkpoint=str(last))
+
+
+def _interrupted(trainer: L.Trainer, module: OCFNetModule, out: Path, started: float, signum: int) -> Interrupted:
+    """Write result.json of a run a signal stopped; the ``Interrupted`` that says where it stands."""
+    last = next(c for c in trainer.callbacks if isinstance(c, LastCheckpoint))
+    step, name = int(trainer.global_step), signal.Signals(signum).name
+    saved = last.saved_step
+    _write_result(trainer, module, out, "interrupted", started, signal=name, checkpoint_step=saved,
+                  checkpoint=str(last.path) if last.path.is_file() else None)
+    if saved == step:
+        where = f"checkpoint {last.path} at step {step}; continue with --resume"
+    elif last.path.is_file():  # a second signal: the step under way is lost
+        where = f"no checkpoint of step {step}: {last.path} is of " + (f"step {saved}" if saved else "an earlier run")
+    else:
+        where = "no checkpoint yet"
+    return Interrupted(signum, f"{name} at step {step}: stopped; {where} (result {out / 'result.json'})")
 
 
 def resume_path(resume: str | None, checkpoint_dir: Path) -> Path | None:
@@ -150,13 +181,17 @@ def resume_path(resume: str | None, checkpoint_dir: Path) -> Path | None:
     return path
 
 
-def make_trainer(config: ExperimentConfig, out: Path, has_val: bool, callbacks: Sequence[L.Callback] = ()) -> L.Trainer:
+def make_trainer(config: ExperimentConfig, out: Path, has_val: bool, callbacks: Sequence[L.Callback] = (),
+                 signals: StopSignals | None = None) -> L.Trainer:
     """The Lightning Trainer of ``config.trainer``: checkpoints in ``out/checkpoints``, logs in
-    ``out/logs``, precise BN when asked, and ``callbacks``."""
+    ``out/logs``, precise BN when asked, ``callbacks``, and a stop at the next exact-resume
+    point after one of ``signals`` (``engine/preempt.py``)."""
 
     tc = config.trainer
     checkpoints = checkpoint_callbacks(out / "checkpoints", tc.keep, tc.checkpoint_every_n_steps,
                                        monitor="val/total" if has_val else None)
+    if signals is not None:
+        checkpoints.append(StopOnSignal(signals, next(c for c in checkpoints if isinstance(c, LastCheckpoint))))
     if tc.logger == "tensorboard":
         logger = L.pytorch.loggers.TensorBoardLogger(out, name="logs")  # logs/version_N: a resume adds one
     else:

@@ -1,0 +1,241 @@
+"""Faults a cluster job meets (issue 27, docs/failure-modes.md "Signals, options and writes"):
+a stop signal (SLURM's SIGTERM, Ctrl-C, SLURM's --signal USR1) in the middle of training, a data
+error inside a DataLoader worker, a write to a full, read-only or forbidden disk, a NaN or infinite
+option. The ids (S1, S2, ...) are the rows of that table."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import lightning as L
+import pytest
+import torch
+from fault_helpers import one_line_error
+from test_engine import _train
+from test_faults_resume import STEPS, StepEpochs, _config
+
+from cam4docc.errors import Interrupted
+
+#: How the command ends on each stop signal: the status a shell gives a process the signal killed
+EXIT_STATUS = {signal.SIGTERM: 143, signal.SIGINT: 130, signal.SIGUSR1: 138}
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    from test_data import make_built_root
+    from test_engine import ENGINE_GRID
+
+    built = tmp_path_factory.mktemp("signals") / "built"
+    make_built_root(built, num_sequences=3, grid=ENGINE_GRID, box_size=(2.0, 2.4, 1.2))
+    return built
+
+
+@pytest.fixture(scope="module")
+def full_losses(root, tmp_path_factory):
+    """The uninterrupted run's loss at every step (3 epochs of 3 batches)."""
+    losses = StepEpochs()
+    _train(_config(), root, tmp_path_factory.mktemp("full"), callbacks=[losses])
+    return losses
+
+
+def _assert_resumes_exactly(root, out, full_losses, saved: int, *overrides: str) -> None:
+    resumed = StepEpochs()
+    result = _train(_config(5, *overrides), root, out, resume="last", callbacks=[resumed])
+    # (with gradient accumulation, a micro-batch that does not step logs its loss under the step before)
+    later_steps = sorted(step for step in resumed.losses if step > saved)
+    assert result["global_step"] == STEPS and later_steps == list(range(saved + 1, STEPS + 1))
+    assert min(resumed.losses) >= saved
+    for later in later_steps:  # the same loss, under the same epoch, as the run that went through
+        assert resumed.losses[later] == pytest.approx(full_losses.losses[later], rel=1e-6, abs=1e-7), later
+        assert resumed.epochs[later] == full_losses.epochs[later], later
+
+
+#: A child process: `cam4docc train` (the test engine's small model) that, when the step
+#: `--wait-at` begins, writes OUT/waiting and waits for the test to signal its process group.
+TRAIN_SCRIPT = textwrap.dedent("""
+    import os, sys, time
+    sys.path.insert(0, {tests!r})
+    import lightning as L
+    import torch
+    import cam4docc.engine.train as engine_train
+    from cam4docc.cli import main
+    from cam4docc.engine.preempt import StopOnSignal
+    from test_engine import ContractLoss, ContractModel
+    from test_faults_resume import _config
+
+    class WaitForSignal(L.Callback):
+        def on_train_batch_start(self, trainer, *args):
+            if trainer.global_step == {wait_at}:
+                stop = next(c for c in trainer.callbacks if isinstance(c, StopOnSignal))
+                open(os.path.join({out!r}, "waiting"), "w").close()
+                deadline = time.time() + 120
+                while stop.signals.received is None and time.time() < deadline:
+                    time.sleep(0.01)
+
+    engine_train.load_experiment = lambda *args: _config(5, "data.workers=2")  # every 5 steps, as in issue 27
+    plain_train = engine_train.train
+
+    def contract_train(config, root, out, resume=None):
+        torch.manual_seed(0)
+        return plain_train(config, root, out, resume=resume, callbacks=[WaitForSignal()],
+                           model=ContractModel(config), loss=ContractLoss(()))
+
+    engine_train.train = contract_train
+    sys.exit(main(["train", "--data", {root!r}, "--out", {out!r}]))
+""")
+
+
+@pytest.mark.parametrize("signum", [
+    pytest.param(signal.SIGTERM, id="S1 SIGTERM (SLURM pre-emption, scancel)"),
+    pytest.param(signal.SIGINT, id="S2 SIGINT (Ctrl-C)"),
+    pytest.param(signal.SIGUSR1, id="S3 SIGUSR1 (sbatch --signal=USR1@120)"),
+])
+def test_signal_mid_epoch_with_workers_saves_the_step_and_resumes_exactly(root, full_losses, tmp_path, signum):
+    """A real signal to the whole process group (as SLURM and a terminal send it: the loader's
+    two workers get it too) while step 5 (the middle of epoch 1) trains; checkpoints every 5
+    steps would have saved none at step 5."""
+    out = tmp_path / "run"
+    out.mkdir()
+    script = TRAIN_SCRIPT.format(tests=os.path.dirname(__file__), wait_at=4, root=str(root), out=str(out))
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             env={**os.environ, "OMP_NUM_THREADS": "1"}, start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while not (out / "waiting").exists() and child.poll() is None and time.time() < deadline:
+            time.sleep(0.02)
+        os.killpg(child.pid, signum)
+        _, stderr = child.communicate(timeout=300)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+    stderr = stderr.decode()
+    assert child.returncode == EXIT_STATUS[signum], stderr[-3000:]
+    last = out / "checkpoints" / "last.ckpt"
+    assert f"cam4docc train: {signum.name} at step 5: stopped; checkpoint {last} at step 5" in stderr, stderr[-3000:]
+    assert "Traceback" not in stderr and "DataLoader worker" not in stderr, stderr[-3000:]
+    result = json.loads((out / "result.json").read_text())
+    assert (result["status"], result["global_step"], result["signal"]) == ("interrupted", 5, signum.name)
+    assert result["checkpoint_step"] == 5 and result["checkpoint"] == str(last)
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 5
+    _assert_resumes_exactly(root, out, full_losses, 5, "data.workers=2")
+
+
+class SignalAt(L.Callback):
+    """Sends ``signum`` to this process (``count`` times) when ``hook`` is reached at ``step``."""
+
+    def __init__(self, hook: str, step: int, signum: int = signal.SIGTERM, count: int = 1):
+        self.hook, self.step, self.signum, self.count = hook, step, signum, count
+
+    def _check(self, trainer, hook):
+        if hook == self.hook and trainer.global_step == self.step:
+            for _ in range(self.count):
+                os.kill(os.getpid(), self.signum)
+
+    def on_train_batch_start(self, trainer, *args):
+        self._check(trainer, "on_train_batch_start")
+
+    def on_validation_start(self, trainer, *args):
+        self._check(trainer, "on_validation_start")
+
+    def on_train_epoch_end(self, trainer, *args):
+        self._check(trainer, "on_train_epoch_end")
+
+
+@pytest.mark.parametrize("hook, step, saved, extra", [
+    pytest.param("on_validation_start", 3, 3, (), id="S4 in validation: stops there, last.ckpt of step 3"),
+    pytest.param("on_train_epoch_end", 6, 6, ("trainer.limit_val_batches=0",), id="S4 at an epoch's end"),
+    pytest.param("on_train_batch_start", 7, 8, ("trainer.accumulate=2",), id="S4 inside an accumulation"),
+])
+def test_signal_between_steps_stops_at_a_checkpoint_it_resumes_from(root, full_losses, tmp_path, hook, step,
+                                                                    saved, extra):
+    """S4: the signal comes where last.ckpt already holds the step (after an epoch's last batch),
+    or in the middle of a gradient accumulation (it stops after the optimizer step)."""
+    if "trainer.accumulate=2" in extra:
+        full_losses = StepEpochs()
+        _train(_config(5, *extra), root, tmp_path / "full", callbacks=[full_losses])
+    with pytest.raises(Interrupted, match=rf"SIGTERM at step {saved}: stopped; checkpoint .*last.ckpt at step {saved}"):
+        _train(_config(5, *extra), root, tmp_path, callbacks=[SignalAt(hook, step)])
+    assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == saved
+    assert json.loads((tmp_path / "result.json").read_text())["status"] == "interrupted"
+    _assert_resumes_exactly(root, tmp_path, full_losses, saved, *extra)
+
+
+def test_second_signal_stops_at_once_keeping_the_last_checkpoint(root, tmp_path):
+    """S5: a second Ctrl-C does not wait for the step: the step under way is lost, the last
+    checkpoint (step 3, the epoch's end) stays whole."""
+    with pytest.raises(Interrupted, match=r"SIGINT at step 4: stopped; no checkpoint of step 4: .*last.ckpt is of "
+                                          r"step 3") as stop:
+        _train(_config(5), root, tmp_path, callbacks=[SignalAt("on_train_batch_start", 4, signal.SIGINT, count=2)])
+    assert stop.value.exit_status == 130
+    assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
+    assert json.loads((tmp_path / "result.json").read_text())["checkpoint_step"] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are given back
+
+
+# --------------------------------------------------------------------------- errors in loader workers
+def test_data_error_in_a_loader_worker_is_one_line(root, tmp_path, capsys, monkeypatch):
+    """S6: a data error raised in a DataLoader worker (the tiny preset's data.workers: 2, predict
+    --workers 2) printed as the worker's own line naming the file, not torch's 30-line wrapper."""
+    from cam4docc.errors import one_line_message
+
+    broken = tmp_path / "built"
+    import shutil
+
+    shutil.copytree(root, broken)
+    npz = sorted((broken / "train").glob("*.npz"))[1]
+    npz.write_bytes(npz.read_bytes()[:100])  # truncated
+    from cam4docc.data import DataConfig, OccupancyDataset, make_loader
+    from cam4docc.engine.train import adopt_built_grid
+
+    config = adopt_built_grid(_config(5), broken)
+    dataset = OccupancyDataset(broken, "train", 1, config.input_spec(), DataConfig(augment=False, workers=2))
+    with pytest.raises(ValueError) as error:
+        list(make_loader(dataset, DataConfig(augment=False, workers=2), shuffle=False))
+    assert "Original Traceback" in str(error.value) and len(str(error.value).splitlines()) > 10
+    assert one_line_message(error.value) .startswith(str(npz)), one_line_message(error.value)
+    # the same through the commands
+    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    _train(_config(0, "trainer.max_steps=1"), root, tmp_path / "run")
+    one_line_error(capsys, ["predict", "--ckpt", str(ckpt), "--data", str(broken), "--out", str(tmp_path / "pred"),
+                            "--split", "train", "--workers", "2"], rf"^cam4docc predict: error: {npz}")
+
+
+# --------------------------------------------------------------------------- writes
+def _full_disk(*args, **kwargs):
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a write() on a full file system: no file name
+
+
+@pytest.mark.parametrize("errno_name, pattern", [
+    pytest.param("ENOSPC", r"No space left on device \(ENOSPC\); free space on that file system or choose another "
+                 r"--out", id="S7 full disk"),
+    pytest.param("EROFS", r"Read-only file system \(EROFS\); the file system is read-only: choose a writable --out",
+                 id="S8 read-only"),
+    pytest.param("EACCES", r"Permission denied \(EACCES\); fix its permissions", id="S9 permission"),
+])
+def test_checkpoint_write_error_is_one_line_and_keeps_the_last_checkpoint(tmp_path, monkeypatch, errno_name,
+                                                                           pattern):
+    """S7-S9 for a checkpoint: the error names last.ckpt and what to do; the previous one stays whole."""
+    from lightning.fabric.plugins.io import torch_io
+
+    from cam4docc.engine.resume import AtomicCheckpointIO
+    from cam4docc.errors import one_line_message
+
+    last = tmp_path / "last.ckpt"
+    AtomicCheckpointIO().save_checkpoint({"step": 1}, last)
+    code = getattr(errno, errno_name)
+
+    def fail(checkpoint, path):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(torch_io, "_atomic_save", fail)
+    with pytest.raises(OSError) as error:
+        AtomicCheckpointIO().save_checkpoint({"step": 2}, last)
+    assert __import__("re").match(rf"{last}: {pattern}", one_line_message(error.value)), one_line_message(error.value)
+    assert torch.load(last, weights_only=True) == {"step": 1} and [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]

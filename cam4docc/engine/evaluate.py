@@ -24,7 +24,7 @@ from cam4docc.metrics import NORMALISATIONS, MetricInputError, sequence_panoptic
 from cam4docc.metrics.counts import IOU_F_MODES, check_pair, occupancy_and_held_counts
 from cam4docc.metrics.motion import summarise_motion
 from cam4docc.metrics.vpq import CONSISTENCY, summarise_vpq
-from cam4docc.tasks import IGNORE, TASKS
+from cam4docc.tasks import CLASS_NAMES, IGNORE, TASKS
 
 
 class EvaluationError(ValueError):
@@ -197,7 +197,54 @@ def _check_inputs(data_root, pred_dir, config: EvalConfig) -> tuple[io.DatasetIn
     if not sequences:
         raise EvaluationError(f"{data_root}: no sequences{f' in split {config.split!r}' if config.split else ''}")
     io.predictions.check_one_writer(pred_dir, sequences)  # a folder mixed from two methods is not one forecast
+    check_writer_fits(pred_dir, config.task, index.grid)
     return index, sequences
+
+
+#: Which GMO labels each task scores: a forecast serves another task of the same GMO labels
+#: whose classes it has (a task-3 forecast is scored as task 1, as the demo does; not the reverse).
+GMO_LABELS = {1: "inflated", 2: "fine-grained", 3: "inflated", 4: "fine-grained"}
+
+
+def check_writer_fits(pred_dir, task: int, grid) -> None:
+    """EvaluationError naming both when ``PRED/writer.json`` says its forecasts are of a task, of
+    classes or on a grid that cannot be scored as ``task`` on ``grid`` (a VoxelGrid). A
+    ``writer.json`` without those fields (written before them, or by other code) is not checked
+    here: the files' own grid and frame count are still checked (``metrics.counts.check_pair``)."""
+    writer = io.predictions.read_writer(pred_dir) or {}
+    path = Path(pred_dir) / io.predictions.WRITER_FILE
+    asked = io.predictions.forecast_fields(task, grid)
+    stated = writer.get("task")
+    if stated is not None and not serves(stated, task):
+        served = [str(other) for other in TASKS if serves(stated, other)]
+        advice = f"; score them with --task {' or '.join(served)}" if served else ""
+        raise EvaluationError(f"{path}: forecasts of task {stated}{_classes(stated)}, not of task {task}"
+                              f"{_classes(task)} as asked{advice}")
+    if isinstance(writer.get("classes"), list) and not set(asked["classes"]) <= set(map(str, writer["classes"])):
+        raise EvaluationError(f"{path}: forecasts of the classes {', '.join(map(str, writer['classes']))}, "
+                              f"task {task} scores {', '.join(asked['classes'])}")
+    if "grid" in writer and writer["grid"] != asked["grid"]:
+        raise EvaluationError(f"{path}: forecasts on the grid {_grid_text(writer['grid'])}, the built root's is "
+                              f"{_grid_text(asked['grid'])}")
+
+
+def serves(forecast_task, task: int) -> bool:
+    """Whether forecasts of ``forecast_task`` can be scored as ``task``: the same GMO labels
+    (``GMO_LABELS``) and every class ``task`` scores."""
+    return isinstance(forecast_task, int) and GMO_LABELS.get(forecast_task) == GMO_LABELS[task] \
+        and set(TASKS[task].classes) <= set(TASKS[forecast_task].classes)
+
+
+def _classes(task) -> str:
+    """`` (its title: its classes)`` of a task id, nothing for an unknown one."""
+    return f" ({TASKS[task].title}: {', '.join(CLASS_NAMES[c] for c in TASKS[task].classes)})" if task in TASKS else ""
+
+
+def _grid_text(grid: Any) -> str:
+    """A ``writer.json`` grid (``io.predictions.grid_fields``) in a few words."""
+    if not isinstance(grid, dict):
+        return repr(grid)
+    return f"{grid.get('lower')} .. {grid.get('upper')} m at {grid.get('voxel_size')} m"
 
 
 @contextlib.contextmanager

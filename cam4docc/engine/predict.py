@@ -62,16 +62,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_override_renames(parser, ("--instances",), "instances.min_mass=5")
 
 
-def writer_of(ckpt: str | None = None, reference: str | None = None, task: int | None = None) -> dict[str, Any]:
-    """The writer record of a prediction folder (``io.predictions.claim_folder``)."""
-    if ckpt is not None:
-        return {"method": "checkpoint", "checkpoint": str(Path(ckpt).resolve())}
-    return {"method": "reference", "reference": reference, "task": task}
+def checkpoint_writer(ckpt: str | Path, task: int, grid) -> dict[str, Any]:
+    """The writer record of a checkpoint's prediction folder (``io.predictions.claim_folder``):
+    its path, its content's SHA-256 (the same path retrained is another writer: ~0.5 s a GB,
+    docs/format.md) and what it forecasts (task, classes, ``grid``: the root's VoxelGrid)."""
+    return {"method": "checkpoint", "checkpoint": str(Path(ckpt).resolve()),
+            "checkpoint_sha256": io.predictions.file_sha256(ckpt), **io.predictions.forecast_fields(task, grid)}
 
 
 def check_inputs(args: argparse.Namespace) -> None:
     """Refuse, before any work: --ckpt with --reference, an unfinished build, a split the root
-    lacks, an --out folder that holds another writer's forecasts (unless --overwrite)."""
+    lacks. (The --out folder is claimed by the writer once its model is known: a checkpoint
+    after it has loaded, ``predict``; a reference in ``engine.reference.predict_reference``.)"""
     from cam4docc.errors import UserError
     from cam4docc.io.build_check import check_complete_build
 
@@ -82,9 +84,6 @@ def check_inputs(args: argparse.Namespace) -> None:
     if (split is not None and not (Path(args.data) / split).is_dir()) or not io.list_sequences(args.data, split):
         splits = sorted(p.name for p in Path(args.data).iterdir() if p.is_dir())
         raise UserError(f"--split {args.split!r}: {args.data} has no sequences in it (splits: {', '.join(splits)})")
-    writer = writer_of(args.ckpt, args.reference, args.task) if args.ckpt or args.reference else None
-    if writer:
-        io.predictions.claim_folder(args.out, writer, overwrite=args.overwrite)
 
 
 def _split(args: argparse.Namespace) -> str | None:
@@ -113,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
                                 "(--ckpt, --reference coarse-oracle)")
             written = predict_reference(args.data, args.out, args.reference, args.task, split=_split(args),
                                         with_flow=not args.no_flow, config=config,
-                                        instance_config=load_section(InstanceConfig, None, "instances", tracked))
+                                        instance_config=load_section(InstanceConfig, None, "instances", tracked),
+                                        overwrite=args.overwrite)
         except ValueError as error:
             raise UserError(str(error)) from error
         print(f"wrote {len(written)} {args.reference} predictions (task {args.task}) to {args.out}")
@@ -133,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
             args.ckpt, args.data, args.out, split=_split(args), device=args.device, batch_size=args.batch_size,
             workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
             max_sequences=args.max_sequences, chunk_size=args.chunk_size, instance_config=instance_config,
+            overwrite=args.overwrite,
         )
     except ValueError as error:  # DataError and friends from the data layer
         raise UserError(str(error)) from error
@@ -209,10 +210,12 @@ def forecast_to_sparse(
 def predict(
     ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
     workers: int = 2, dataroot: str | None = None, with_flow: bool = True, max_sequences: int | None = None,
-    chunk_size: int = 32, instance_config: InstanceConfig | None = None,
+    chunk_size: int = 32, instance_config: InstanceConfig | None = None, overwrite: bool = False,
 ) -> dict[str, Any]:
     """Forecast every sequence of ``split`` (None: of every split); returns (and writes to OUT/result.json) a summary.
-    ``instance_config``: the 3D instance options (an InstanceConfig; None: its defaults)."""
+    ``instance_config``: the 3D instance options (an InstanceConfig; None: its defaults). OUT is
+    claimed (``checkpoint_writer``; ``overwrite`` deletes another writer's forecasts) only once
+    the checkpoint has loaded, so a refused checkpoint leaves OUT as it was."""
     from cam4docc.models import build_model
 
     instance_config = instance_config or InstanceConfig()
@@ -233,7 +236,8 @@ def predict(
         raise ValueError(
             f"{data_root}: grid {index.grid} differs from the checkpoint's model grid {config.model.grid}"
         )
-    out_path = io.predictions.claim_folder(out, writer_of(ckpt))  # refused when another writer's files are there
+    # refused when another writer's files are there (the same checkpoint path retrained included)
+    out_path = io.predictions.claim_folder(out, checkpoint_writer(ckpt, config.task, index.grid), overwrite)
     save_config(config, out_path / "config.yaml")
     started = time.time()
     count = 0

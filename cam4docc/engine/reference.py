@@ -27,6 +27,7 @@ instance ids and the 3D backward centripetal flow (metres) of what they forecast
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -174,6 +175,22 @@ def _dense(forecast: io.SparseFrames, with_flow: bool) -> dict[str, np.ndarray]:
     return arrays
 
 
+def reference_writer(kind: str, task: int, index: io.DatasetIndex, gt_root: str | os.PathLike, with_flow: bool,
+                     config=None, instance_config=None) -> dict[str, Any]:
+    """The writer record of a reference's prediction folder (``io.predictions.claim_folder``):
+    its name and every option its forecasts depend on (the root it forecasts, flow or not, and
+    the coarse oracle's grid, block rule and instance tracking), then what they are (task,
+    classes, grid)."""
+    options: dict[str, Any] = {"data": str(Path(gt_root).resolve()), "with_flow": bool(with_flow)}
+    if kind == "coarse-oracle":
+        from cam4docc.instances import InstanceConfig
+
+        options.update(voxel_factor=config.model.voxel_factor, block_rule=config.data.block_rule,
+                       instances=dataclasses.asdict(instance_config or InstanceConfig()))
+    return {"method": "reference", "reference": kind, "options": options,
+            **io.predictions.forecast_fields(task, index.grid)}
+
+
 def predict_reference(
     gt_root: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -184,6 +201,7 @@ def predict_reference(
     progress: bool = True,
     config=None,
     instance_config=None,
+    overwrite: bool = False,
 ) -> list[str]:
     """Write the ``kind`` reference forecast of every sequence of ``gt_root`` (one split or
     all) to ``out_dir`` via ``io.write_prediction`` (occupancy of the task's classes,
@@ -192,7 +210,9 @@ def predict_reference(
     ``config``: the ExperimentConfig whose model grid and block rule the coarse oracle uses
     (required for it, unused by the others); ``instance_config``: how the coarse oracle tracks
     its 3D instances from the flow (an ``instances.InstanceConfig``; None: the defaults; the
-    other kinds take the labels' instances)."""
+    other kinds take the labels' instances). ``out_dir`` is claimed for this forecaster
+    (``reference_writer``; ``overwrite`` deletes another writer's forecasts, which are refused
+    otherwise: ``io.predictions.claim_folder``)."""
     if kind not in KINDS:
         raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(KINDS)})")
     if kind == "coarse-oracle" and config is None:
@@ -209,6 +229,8 @@ def predict_reference(
         from cam4docc.engine.train import adopt_built_grid
 
         config = adopt_built_grid(copy.deepcopy(config), gt_root)
+    writer = reference_writer(kind, task, index, gt_root, with_flow, config, instance_config)
+    io.predictions.claim_folder(out_dir, writer, overwrite=overwrite)
     start = time.perf_counter()
     for sequence_id in tqdm(sequences, desc=kind, unit="seq", disable=not progress):
         labels = io.SequenceLabels(gt_root, sequence_id)

@@ -32,6 +32,7 @@ from cam4docc.instances.centres import InstanceConfig
 from cam4docc.instances.tracking import track_flat
 from cam4docc.io.atomic import atomic_write_json
 from cam4docc.io.predictions import prediction_path
+from cam4docc.tasks import TASKS
 
 
 class CombineError(ValueError):
@@ -109,8 +110,7 @@ def combine_ocfnet_star(
         raise CombineError(f"--ocfnet {ocfnet_dir}, --powerbev {powerbev_dir} and --out {out} must be three folders")
     for folder in (ocfnet_dir, powerbev_dir):  # each input is one method's forecast
         io.predictions.check_one_writer(folder, list(sequence_ids))
-    writer = {"method": "ocfnet-star", "ocfnet": str(ocfnet_dir.resolve()), "powerbev": str(powerbev_dir.resolve())}
-    io.predictions.claim_folder(out, writer, overwrite=overwrite)
+    io.predictions.claim_folder(out, _writer(ocfnet_dir, powerbev_dir, grid), overwrite=overwrite)
     started = time.time()
     gmo_voxels = replaced_voxels = 0
     for sequence_id in tqdm(sequence_ids, desc="OCFNet*", unit="seq", disable=not progress):
@@ -152,6 +152,23 @@ def combine_ocfnet_star(
     }
     atomic_write_json(out / "result.json", result)
     return result
+
+
+def _writer(ocfnet_dir: Path, powerbev_dir: Path, grid: VoxelGrid) -> dict[str, Any]:
+    """The OCFNet* folder's writer record: its two input folders and their writers' ids (their
+    models' content), and OCFNet's task, whose classes it keeps (``io.predictions.forecast_fields``),
+    when OCFNet's ``writer.json`` names one."""
+    record: dict[str, Any] = {"method": "ocfnet-star"}
+    writers = {}
+    for name, folder in (("ocfnet", ocfnet_dir), ("powerbev", powerbev_dir)):
+        record[name] = str(folder.resolve())
+        writers[name] = io.predictions.read_writer(folder)
+        if writers[name] is not None:
+            record[f"{name}_writer"] = io.predictions.writer_id(writers[name])
+    task = (writers["ocfnet"] or {}).get("task")
+    if task in TASKS:
+        return {**record, **io.predictions.forecast_fields(task, grid)}
+    return {**record, "grid": io.predictions.grid_fields(grid)}
 
 
 # --------------------------------------------------------------------------- command line

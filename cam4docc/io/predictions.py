@@ -7,9 +7,11 @@ Layout (``docs/format.md``)::
 Only voxels whose class is not FREE are stored, with payloads ``label`` (uint8 task class
 ids), ``instance`` (int32, when given) and ``flow`` (float32 x 3 metres, when given).
 
-``PRED/writer.json`` records who wrote the folder (method, checkpoint or reference, task;
-``claim_folder``); every file written after it carries that writer's id, so that a folder mixed
-from two writers is refused (``check_one_writer``) instead of scored.
+``PRED/writer.json`` records who wrote the folder (``claim_folder``): the method, what identifies
+its model by content (a checkpoint's SHA-256, a reference's name and options), and what the
+forecasts are (task, classes, grid: ``forecast_fields``); every file written after it carries
+that writer's id, so that a folder mixed from two writers is refused (``check_one_writer``)
+instead of scored, and ``cam4docc eval`` refuses a folder of another task or grid.
 """
 
 from __future__ import annotations
@@ -25,11 +27,13 @@ from typing import Any
 import numpy as np
 
 from cam4docc.errors import UserError, damaged_file_errors
+from cam4docc.geometry import VoxelGrid
 from cam4docc.io.atomic import atomic_path, atomic_write_json, write_npz_deterministic
 from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import SparseFrames, member_limit
+from cam4docc.tasks import CLASS_NAMES, TASKS
 
 WRITER_FILE = "writer.json"
 _FORECAST_CLASS = np.isin(np.arange(256), (GMO, GSO))  # uint8 label -> a class a forecast may list?
@@ -228,6 +232,29 @@ def read_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> dict[str, 
 
 
 # --------------------------------------------------------------------------- who wrote a folder
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 (hex) of a file's bytes, streamed once in 1 MiB reads (a checkpoint's
+    identity: the same path retrained is another writer)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(functools.partial(handle.read, 1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def forecast_fields(task: int, grid: VoxelGrid) -> dict[str, Any]:
+    """What a writer's forecasts are, for its ``writer.json``: ``task`` (1-4), ``classes`` (the
+    names of the class ids it forecasts, e.g. ["GMO", "GSO"]) and ``grid`` (lower, upper metres,
+    voxel size); ``cam4docc eval`` refuses to score them as another task or on another grid."""
+    return {"task": int(task), "classes": [CLASS_NAMES[c] for c in TASKS[task].classes], "grid": grid_fields(grid)}
+
+
+def grid_fields(grid: VoxelGrid) -> dict[str, Any]:
+    """A grid as ``writer.json`` records it (as ``index.json`` does)."""
+    return {"lower": [float(v) for v in grid.lower], "upper": [float(v) for v in grid.upper],
+            "voxel_size": float(grid.voxel_size)}
+
+
 def writer_id(writer: dict[str, Any]) -> str:
     """A short stable id of a writer record (stored in every file it writes)."""
     return hashlib.sha256(json.dumps(writer, sort_keys=True).encode()).hexdigest()[:16]
@@ -248,13 +275,17 @@ def read_writer(pred_dir: str | os.PathLike) -> dict[str, Any] | None:
 
 
 def describe_writer(writer: dict[str, Any]) -> str:
-    return ", ".join(f"{key} {value}" for key, value in writer.items() if value is not None)
+    """One line naming a writer: its fields but the ones ``forecast_fields`` derives from the
+    task (classes, grid), a SHA-256 shortened to 12 digits."""
+    return ", ".join(f"{key} {str(value)[:12] if key.endswith('sha256') else value}"
+                     for key, value in writer.items() if value is not None and key not in ("classes", "grid"))
 
 
 def claim_folder(pred_dir: str | os.PathLike, writer: dict[str, Any], overwrite: bool = False) -> Path:
-    """Make ``pred_dir`` the folder of ``writer`` (e.g. {"method": "ocfnet", "checkpoint": ...,
-    "task": 1}) before writing into it. Refused (UserError) when it holds forecasts of another
-    writer, or forecasts without a writer record; ``overwrite`` deletes its forecasts first."""
+    """Make ``pred_dir`` the folder of ``writer`` (e.g. {"method": "checkpoint", "checkpoint": ...,
+    "checkpoint_sha256": ..., **forecast_fields(task, grid)}) before writing into it. Refused
+    (UserError) when it holds forecasts of another writer, or forecasts without a writer record;
+    ``overwrite`` deletes its forecasts first."""
     pred_dir = Path(pred_dir)
     existing = read_writer(pred_dir)
     files = sorted(pred_dir.glob("*.npz")) if pred_dir.is_dir() else []

@@ -180,62 +180,154 @@ def test_second_signal_stops_at_once_keeping_the_last_checkpoint(root, tmp_path)
 
 
 # --------------------------------------------------------------------------- errors in loader workers
-def test_data_error_in_a_loader_worker_is_one_line(root, tmp_path, capsys, monkeypatch):
-    """S6: a data error raised in a DataLoader worker (the tiny preset's data.workers: 2, predict
-    --workers 2) printed as the worker's own line naming the file, not torch's 30-line wrapper."""
-    from cam4docc.errors import one_line_message
+@pytest.fixture
+def contract_cli(monkeypatch):
+    """``use(*overrides)``: from then on ``cam4docc train`` trains the test engine's small model
+    with ``_config(5, *overrides)``."""
+    import cam4docc.engine.train as engine_train
 
-    broken = tmp_path / "built"
+    def use(*overrides):
+        monkeypatch.setattr(engine_train, "load_experiment", lambda *args: _config(5, *overrides))
+        monkeypatch.setattr(engine_train, "train", lambda config, data, out, resume=None: _train(config, data, out))
+
+    return use
+
+
+@pytest.fixture(scope="module")
+def broken_root(root, tmp_path_factory):
+    """``root`` with its second train sequence's npz truncated."""
     import shutil
 
-    shutil.copytree(root, broken)
+    broken = shutil.copytree(root, tmp_path_factory.mktemp("broken") / "built")
     npz = sorted((broken / "train").glob("*.npz"))[1]
-    npz.write_bytes(npz.read_bytes()[:100])  # truncated
+    npz.write_bytes(npz.read_bytes()[:100])
+    return broken
+
+
+@pytest.fixture(scope="module")
+def checkpoint(root, tmp_path_factory):
+    """An (untrained) checkpoint of a small OCFNet for ``root``, as ``predict --ckpt`` reads it."""
+    from test_data import CAMERAS
+
+    from cam4docc.config import to_dict
+    from cam4docc.engine.config import load_experiment
+    from cam4docc.engine.train import adopt_built_grid
+    from cam4docc.models import build_model
+
+    config = adopt_built_grid(load_experiment("tiny", [
+        "model.image_size=[16, 32]", f"model.cameras={list(CAMERAS)}", "model.num_past=1", "model.num_future=2",
+        "model.voxel_factor=2", "model.depth_bins=[0.5, 8.5, 1.0]", "model.voxel_encoder_strides=[1, 1, 2, 2]"]), root)
+    state = build_model(config.model).state_dict()
+    path = tmp_path_factory.mktemp("ckpt") / "small.ckpt"
+    torch.save({"state_dict": {f"model.{k}": v for k, v in state.items()}, "cam4docc": {"config": to_dict(config)}},
+               path)
+    return path
+
+
+def test_data_error_in_a_loader_worker_is_one_line(broken_root, checkpoint, tmp_path, capsys, contract_cli):
+    """S6: a data error raised in a DataLoader worker (the tiny preset's data.workers: 2, predict
+    --workers 2) is printed as the worker's own line naming the file, not torch's 19-38 lines."""
     from cam4docc.data import DataConfig, OccupancyDataset, make_loader
     from cam4docc.engine.train import adopt_built_grid
+    from cam4docc.errors import one_line_message
 
-    config = adopt_built_grid(_config(5), broken)
-    dataset = OccupancyDataset(broken, "train", 1, config.input_spec(), DataConfig(augment=False, workers=2))
+    npz = sorted((broken_root / "train").glob("*.npz"))[1]
+    spec = adopt_built_grid(_config(5), broken_root).input_spec()
+    loader = make_loader(OccupancyDataset(broken_root, "train", 1, spec, DataConfig(augment=False, workers=2)),
+                         DataConfig(augment=False, workers=2), shuffle=False)
     with pytest.raises(ValueError) as error:
-        list(make_loader(dataset, DataConfig(augment=False, workers=2), shuffle=False))
+        list(loader)
     assert "Original Traceback" in str(error.value) and len(str(error.value).splitlines()) > 10
-    assert one_line_message(error.value) .startswith(str(npz)), one_line_message(error.value)
-    # the same through the commands
-    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
-    _train(_config(0, "trainer.max_steps=1"), root, tmp_path / "run")
-    one_line_error(capsys, ["predict", "--ckpt", str(ckpt), "--data", str(broken), "--out", str(tmp_path / "pred"),
-                            "--split", "train", "--workers", "2"], rf"^cam4docc predict: error: {npz}")
+    assert one_line_message(error.value).startswith(f"{npz}: "), one_line_message(error.value)
+    contract_cli("data.workers=2")
+    one_line_error(capsys, ["train", "--data", str(broken_root), "--out", str(tmp_path / "run")],
+                   rf"^cam4docc train: error: {npz}: ")
+    one_line_error(capsys, ["predict", "--ckpt", str(checkpoint), "--data", str(broken_root), "--out",
+                            str(tmp_path / "pred"), "--split", "train", "--workers", "2"],
+                   rf"^cam4docc predict: error: {npz}: ")
 
 
 # --------------------------------------------------------------------------- writes
-def _full_disk(*args, **kwargs):
-    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a write() on a full file system: no file name
+def _fail_with(code: int, named: bool = False):
+    def fail(*args, **kwargs):  # a write() names no file; open(), mkstemp() name theirs
+        raise OSError(code, os.strerror(code), *(["/somewhere/.tmp"] if named else []))
+    return fail
+
+
+@pytest.fixture
+def full_disk(monkeypatch):
+    """Every write of a file's bytes fails as on a full file system (ENOSPC, no file name)."""
+    import pathlib
+    import zipfile
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", _fail_with(errno.ENOSPC))  # JSON and YAML (io.atomic)
+    monkeypatch.setattr(zipfile.ZipFile, "writestr", _fail_with(errno.ENOSPC))  # npz members (io.atomic)
+
+
+@pytest.fixture
+def read_only(monkeypatch):
+    """Every new file fails as on a read-only file system (EROFS, naming a temporary file)."""
+    import types
+
+    monkeypatch.setattr("cam4docc.io.atomic.tempfile", types.SimpleNamespace(mkstemp=_fail_with(errno.EROFS, True)))
+
+
+def _build_args(tmp_path):
+    from fault_helpers import build_args, write_source
+
+    return build_args(write_source(tmp_path / "src"), tmp_path / "out")
+
+
+@pytest.mark.parametrize("fault, pattern", [
+    pytest.param("full_disk", r"No space left on device \(ENOSPC\); free space on that file system", id="S7"),
+    pytest.param("read_only", r"Read-only file system \(EROFS\); the file system is read-only", id="S8"),
+])
+def test_write_errors_of_every_command_are_one_line(root, checkpoint, tmp_path, capsys, contract_cli, request,
+                                                    fault, pattern):
+    """S7, S8: build, predict and train on a full or read-only --out: one line naming the file and what to do."""
+    build = _build_args(tmp_path)  # the tiny nuScenes source, before the disk fills up
+    contract_cli()
+    request.getfixturevalue(fault)
+    out = tmp_path / "out"
+    one_line_error(capsys, build, rf"^cam4docc build: error: {out}/\S+: {pattern}")
+    one_line_error(capsys, ["predict", "--ckpt", str(checkpoint), "--data", str(root), "--out", str(tmp_path / "p"),
+                            "--split", "train", "--workers", "0"],
+                   rf"^cam4docc predict: error: {tmp_path}/p/\S+: {pattern}")
+    one_line_error(capsys, ["train", "--data", str(root), "--out", str(tmp_path / "run")],
+                   rf"^cam4docc train: error: {tmp_path}/run/config.yaml: {pattern}")
 
 
 @pytest.mark.parametrize("errno_name, pattern", [
     pytest.param("ENOSPC", r"No space left on device \(ENOSPC\); free space on that file system or choose another "
-                 r"--out", id="S7 full disk"),
+                 r"--out", id="S7 checkpoint on a full disk"),
     pytest.param("EROFS", r"Read-only file system \(EROFS\); the file system is read-only: choose a writable --out",
-                 id="S8 read-only"),
-    pytest.param("EACCES", r"Permission denied \(EACCES\); fix its permissions", id="S9 permission"),
+                 id="S8 checkpoint on a read-only disk"),
+    pytest.param("EACCES", r"Permission denied \(EACCES\); fix its permissions", id="S9 checkpoint without permission"),
 ])
-def test_checkpoint_write_error_is_one_line_and_keeps_the_last_checkpoint(tmp_path, monkeypatch, errno_name,
-                                                                           pattern):
-    """S7-S9 for a checkpoint: the error names last.ckpt and what to do; the previous one stays whole."""
+def test_checkpoint_write_error_is_one_line_and_keeps_the_last_checkpoint(root, tmp_path, capsys, monkeypatch,
+                                                                           contract_cli, errno_name, pattern):
+    """S7-S9 for checkpoints, in the middle of training: the error names last.ckpt and what to do;
+    the previous last.ckpt stays whole."""
     from lightning.fabric.plugins.io import torch_io
 
-    from cam4docc.engine.resume import AtomicCheckpointIO
-    from cam4docc.errors import one_line_message
+    contract_cli()
+    run = tmp_path / "run"
+    _train(_config(5, "trainer.max_steps=5"), root, run)
+    last = run / "checkpoints" / "last.ckpt"
+    monkeypatch.setattr(torch_io, "_atomic_save", _fail_with(getattr(errno, errno_name)))
+    one_line_error(capsys, ["train", "--data", str(root), "--out", str(run)],
+                   rf"^cam4docc train: error: {last}: {pattern}")
+    assert torch.load(last, weights_only=True)["global_step"] == 5
+    assert not [p for p in last.parent.iterdir() if p.name.endswith(".tmp")]
 
-    last = tmp_path / "last.ckpt"
-    AtomicCheckpointIO().save_checkpoint({"step": 1}, last)
-    code = getattr(errno, errno_name)
 
-    def fail(checkpoint, path):
-        raise OSError(code, os.strerror(code))
-
-    monkeypatch.setattr(torch_io, "_atomic_save", fail)
-    with pytest.raises(OSError) as error:
-        AtomicCheckpointIO().save_checkpoint({"step": 2}, last)
-    assert __import__("re").match(rf"{last}: {pattern}", one_line_message(error.value)), one_line_message(error.value)
-    assert torch.load(last, weights_only=True) == {"step": 1} and [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
+# --------------------------------------------------------------------------- options
+@pytest.mark.parametrize("override, key", [
+    pytest.param("optim.lr=.inf", "optim.lr", id="S10 inf"),
+    pytest.param("trainer.max_minutes=.nan", "trainer.max_minutes", id="S10 nan"),
+    pytest.param("model.grid.lower=[-3.2, -.inf, -0.8]", r"model.grid.lower\[1\]", id="S10 in a list"),
+])
+def test_non_finite_options_are_refused_naming_the_key(root, tmp_path, capsys, override, key):
+    """S10: NaN / inf in a numeric option (here through `train`; config.py's layer for every command)."""
+    one_line_error(capsys, ["train", "--data", str(root), "--out", str(tmp_path / "run"), override],
+                   rf"^cam4docc train: error: {key}: must be a finite number, got -?(inf|nan)$")

@@ -29,8 +29,8 @@ from isal import isal_zlib
 
 _LOCAL_HEADER = struct.Struct("<4s22xHH")  # signature, ..., file name length, extra field length
 #: A ``.npy`` header as numpy writes it for a plain (not structured) dtype.
-#: The most bytes a member's ``.npy`` header may take (numpy writes 128; 64 KiB is its own limit).
-MAX_HEADER_BYTES = 1 << 16
+#: The most bytes a member's ``.npy`` header may take (numpy writes 128 for the plain arrays stored here).
+MAX_HEADER_BYTES = 4096
 #: ``limit(name, arrays read so far)`` -> (the most bytes of member ``name``'s array data, what they
 #: are, e.g. "1200 uint8 labels"), or None for no bound beyond the zip header's declared size.
 Limit = Callable[[str, dict], "tuple[int, str] | None"]

@@ -112,9 +112,13 @@ def _read_forecast(pred_dir: str, sequence_id: str, like, config: EvalConfig):
     path = prediction_path(pred_dir, sequence_id)
     if path.is_file():
         unordered = isinstance(like, io.sparse.UnorderedFrames)  # (counted by a kernel that takes int32 indices)
-        return io.read_sparse_prediction(pred_dir, sequence_id, ("instance",) if config.vpq else (),
-                                         np.int32 if unordered and np.prod(like.shape) < 1 << 31 else np.int64,
-                                         writable=False), False  # (only counted: read-only is enough)
+        try:  # (the ground truth's grid and frames bound what is read of the forecast)
+            return io.read_sparse_prediction(pred_dir, sequence_id, ("instance",) if config.vpq else (),
+                                             np.int32 if unordered and np.prod(like.shape) < 1 << 31 else np.int64,
+                                             writable=False,  # (only counted: read-only is enough)
+                                             grid_shape=like.shape, num_frames=like.num_frames), False
+        except io.LabelFormatError as error:
+            raise EvaluationError(f"sequence {sequence_id!r}: {error}") from error
     if not config.allow_missing:
         raise EvaluationError(
             f"sequence {sequence_id!r}: no prediction {path} "

@@ -115,12 +115,10 @@ def combine_ocfnet_star(
     gmo_voxels = replaced_voxels = 0
     for sequence_id in tqdm(sequence_ids, desc="OCFNet*", unit="seq", disable=not progress):
         paths = prediction_path(ocfnet_dir, sequence_id), prediction_path(powerbev_dir, sequence_id)
-        ocfnet = io.read_sparse_prediction(ocfnet_dir, sequence_id)
+        ocfnet = io.read_sparse_prediction(ocfnet_dir, sequence_id, grid_shape=grid.shape)  # (refused on another grid)
         if not paths[1].is_file():
             raise CombineError(f"sequence {sequence_id!r}: no PowerBEV-3D forecast {paths[1]}")
-        powerbev = io.read_sparse_prediction(powerbev_dir, sequence_id)
-        if tuple(ocfnet.shape) != tuple(grid.shape):
-            raise CombineError(f"{paths[0]}: grid {ocfnet.shape} is not the given grid {grid.shape}")
+        powerbev = io.read_sparse_prediction(powerbev_dir, sequence_id, grid_shape=grid.shape)
         indices, flows, replaced = combine_frames(ocfnet, powerbev, *paths)
         instances = track_flat(indices, flows, grid, config=instance_config, device=device)
         frames = []

@@ -169,7 +169,7 @@ def _grid_shape(arrays: dict[str, np.ndarray], expected: tuple[int, int, int] | 
                          f"{MAX_GRID_VOXELS} voxels")
     shape = tuple(int(size) for size in stored)
     if expected is not None and shape != tuple(expected):
-        raise ValueError(f"shape: a forecast over a {shape} grid, not the {tuple(expected)} of the ground truth")
+        raise ValueError(f"shape: a forecast over a {shape} grid, not the {tuple(expected)} expected (the root's)")
     return shape
 
 

@@ -64,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def checkpoint_writer(ckpt: str | Path, task: int, grid) -> dict[str, Any]:
     """The writer record of a checkpoint's prediction folder (``io.predictions.claim_folder``):
-    its path, its content's SHA-256 (the same path retrained is another writer: ~0.5 s a GB,
+    its path, its content's SHA-256 (the same path retrained is another writer: ~1.3 s of CPU a GB,
     docs/format.md) and what it forecasts (task, classes, ``grid``: the root's VoxelGrid)."""
     return {"method": "checkpoint", "checkpoint": str(Path(ckpt).resolve()),
             "checkpoint_sha256": io.predictions.file_sha256(ckpt), **io.predictions.forecast_fields(task, grid)}

@@ -128,19 +128,19 @@ def test_resume_from_a_bad_checkpoint_is_one_clear_error(root, tmp_path):
 
 def test_a_run_killed_while_saving_keeps_its_last_checkpoint(tmp_path, monkeypatch):
     """T9: Lightning writes a checkpoint in place; a kill half-way through left a truncated last.ckpt."""
-    from lightning.fabric.plugins.io import torch_io
+    import pathlib
 
     from cam4docc.engine.resume import AtomicCheckpointIO
 
     last = tmp_path / "last.ckpt"
     AtomicCheckpointIO().save_checkpoint({"step": 1}, last)
 
-    def killed_half_way(checkpoint, path):
+    def killed_half_way(path, data):
         with open(path, "wb") as handle:
-            handle.write(b"PK\x03\x04 half")
+            handle.write(bytes(data)[: len(data) // 2])
         raise Killed("while saving")
 
-    monkeypatch.setattr(torch_io, "_atomic_save", killed_half_way)  # the in-place write of TorchCheckpointIO
+    monkeypatch.setattr(pathlib.Path, "write_bytes", killed_half_way)
     with pytest.raises(Killed):
         AtomicCheckpointIO().save_checkpoint({"step": 2}, last)
     assert torch.load(last, weights_only=True) == {"step": 1} and [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]

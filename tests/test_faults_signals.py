@@ -308,13 +308,15 @@ def test_checkpoint_write_error_is_one_line_and_keeps_the_last_checkpoint(root, 
                                                                            contract_cli, errno_name, pattern):
     """S7-S9 for checkpoints, in the middle of training: the error names last.ckpt and what to do;
     the previous last.ckpt stays whole."""
-    from lightning.fabric.plugins.io import torch_io
-
     contract_cli()
     run = tmp_path / "run"
     _train(_config(5, "trainer.max_steps=5"), root, run)
     last = run / "checkpoints" / "last.ckpt"
-    monkeypatch.setattr(torch_io, "_atomic_save", _fail_with(getattr(errno, errno_name)))
+    import pathlib
+
+    plain_write_bytes, fail = pathlib.Path.write_bytes, _fail_with(getattr(errno, errno_name))
+    monkeypatch.setattr(pathlib.Path, "write_bytes",  # the checkpoint's write() fails (io.atomic)
+                        lambda path, data: (fail if ".last.ckpt." in path.name else plain_write_bytes)(path, data))
     one_line_error(capsys, ["train", "--data", str(root), "--out", str(run)],
                    rf"^cam4docc train: error: {last}: {pattern}")
     assert torch.load(last, weights_only=True)["global_step"] == 5

@@ -15,6 +15,7 @@ without validation).
 
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -84,12 +85,17 @@ def batches_done(trainer: L.Trainer | None) -> int:
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """Checkpoints written to a temporary name and then renamed: a run killed while it saves keeps
-    its previous ``last.ckpt`` whole (Lightning writes the file in place)."""
+    """Checkpoints written to a temporary name beside them and then renamed: a run killed while it
+    saves keeps its previous ``last.ckpt`` whole. Serialised in memory first (as Lightning does),
+    then written once, straight into that file: a full disk then raises the file's OSError
+    (torch.save to a file turns it into an "unexpected pos" RuntimeError, and Lightning's writer
+    goes through a temporary file in /tmp, whose name the error gives)."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
+        buffer = io.BytesIO()
+        torch.save(checkpoint, buffer)
         with atomic_path(path) as tmp:
-            super().save_checkpoint(checkpoint, tmp, storage_options)
+            tmp.write_bytes(buffer.getbuffer())
 
 
 class LastCheckpoint(L.pytorch.callbacks.Checkpoint):

@@ -54,3 +54,23 @@ def test_float_fields_accept_yaml_exponent_strings():
     assert load_config(Outer, None, ["lr=3e-4"]).lr == 3e-4
     with pytest.raises(ConfigError, match="lr: expected a number"):
         load_config(Outer, None, ["lr=fast"])
+
+
+@pytest.mark.parametrize("override, key", [
+    ("lr=.inf", "lr"), ("lr=-.inf", "lr"), ("lr=.nan", "lr"), ("lr=nan", "lr"), ("lr=1e999", "lr"),
+    ("grid.voxel_size=.nan", "grid.voxel_size"), ("grid.lower=[0, .inf, 0]", r"grid.lower\[1\]"),
+])
+def test_non_finite_numbers_are_refused_naming_the_key(override, key):
+    """S10 (docs/failure-modes.md): no option means anything at NaN or infinity."""
+    with pytest.raises(ConfigError, match=rf"^{key}: must be a finite number, got -?(inf|nan)$"):
+        load_config(Outer, None, [override])
+
+
+def test_an_optional_number_gives_its_own_message():
+    @dataclasses.dataclass
+    class Budget:
+        minutes: float | None = None
+
+    assert load_config(Budget, None, ["minutes=null"]).minutes is None
+    with pytest.raises(ConfigError, match=r"^minutes: expected a number, got 'soon'$"):
+        load_config(Budget, None, ["minutes=soon"])

@@ -113,6 +113,7 @@ def count_model(cfg, batch_size: int = 1) -> dict[str, Any]:
     uncounted = model.uncounted_flops(batch_size) if hasattr(model, "uncounted_flops") else {}
     return {
         "parameters": sum(p.numel() for p in model.parameters()),
+        "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "gflops_torch": total / 1e9,
         "gmacs": total / 2e9,
         "parts": parts,

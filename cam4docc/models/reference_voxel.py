@@ -62,6 +62,8 @@ def nearest_warp(volume: torch.Tensor, transform: torch.Tensor, shift: tuple[flo
     its index minus ``shift`` (voxel corners, not centres), zeros where nothing lands. The writes go
     in ``WARP_CHUNKS`` chunks of the kept voxels; the reference skips the last (``warp_last_chunk``
     False), leaving the highest-x slab of the last sample unwarped."""
+    if volume.is_meta:  # which voxels land where depends on the values: no shapes without them (a
+        return torch.zeros_like(volume)  # scatter, which the FLOP count of the meta device does not see)
     b, _, nx, ny, nz = volume.shape
     axes = [torch.arange(n, dtype=torch.float, device=volume.device) for n in (nx, ny, nz)]
     index = torch.stack([*torch.meshgrid(*axes, indexing="ij"), torch.ones(nx, ny, nz, device=volume.device)], -1)

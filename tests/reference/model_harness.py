@@ -325,6 +325,7 @@ def load_reference() -> types.SimpleNamespace:
 #: a 64 x 64 x 5 grid (1.6 m voxels) and few channels; every module and option as in V1.1.
 TINY = {
     "image_size": (64, 96), "fpn_channels": 16, "context_channels": 8, "voxel_step": 1.6,
+    "point_cloud_range": (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
     "depth_bins": (2.0, 58.0, 4.0), "channels_per_frame": (4, 8, 16, 32), "decoder_channels_per_frame": 8,
 }
 
@@ -343,9 +344,10 @@ def tiny_model_config(config: dict, tiny: dict = TINY) -> dict:
 
     model = copy.deepcopy(config["model"])
     frames_in, frames_out = config["time_receptive_field"], config["n_future_frames_plus"]
-    step = tiny["voxel_step"]
-    grid = dict(config["grid_config"], xbound=[-51.2, 51.2, step], ybound=[-51.2, 51.2, step],
-                zbound=[-5.0, 3.0, step], dbound=list(tiny["depth_bins"]))
+    step, pc = tiny["voxel_step"], list(tiny["point_cloud_range"])
+    grid = dict(config["grid_config"], xbound=[pc[0], pc[3], step], ybound=[pc[1], pc[4], step],
+                zbound=[pc[2], pc[5], step], dbound=list(tiny["depth_bins"]))
+    model["point_cloud_range"] = pc
     c = tiny["channels_per_frame"]
     per_frame_out = tiny["decoder_channels_per_frame"]
     model["img_neck"]["out_channels"] = [tiny["fpn_channels"]] * 4

@@ -231,6 +231,9 @@ class ModelConfig:
     #: head's bias starts at their logs, so training does not spend its first hundreds of steps
     #: learning that most voxels are free. None: torch's default init (the paper says nothing).
     occupancy_prior: tuple[float, ...] | None = None
+    #: Recompute the residual blocks' activations in the backward (the reference's ``with_cp``):
+    #: less training memory for about a third more compute (cam4docc.models.checkpointing).
+    checkpointing: bool = False
     bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # PowerBEV-3D's height band
     spc: SPCConfig = dataclasses.field(default_factory=SPCConfig)  # the SPC baseline's stages
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)

@@ -173,5 +173,11 @@ def _ocfnet(cfg: ModelConfig) -> nn.Module:
 
 
 def build_model(cfg: ModelConfig) -> nn.Module:
-    """The model named by ``cfg.name`` (ValueError naming the choices if unknown)."""
-    return MODELS.get(cfg.name)(cfg)
+    """The model named by ``cfg.name`` (ValueError naming the choices if unknown), its residual
+    blocks checkpointed with ``cfg.checkpointing``."""
+    model = MODELS.get(cfg.name)(cfg)
+    if cfg.checkpointing:
+        from cam4docc.models.checkpointing import checkpoint_blocks
+
+        checkpoint_blocks(model)
+    return model

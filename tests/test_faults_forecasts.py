@@ -15,42 +15,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fault_helpers import build_args, copy, one_line_error, write_source
+import test_faults_read
+from fault_helpers import copy, one_line_error
+from test_faults_read import VAL, _rewrite
 
 from cam4docc import io
 from cam4docc.cli import main
 
-VAL = "scene-0002_0002"  # the val sequence
+#: The tiny build and its static oracle's task-1 val forecast (module fixtures, as test_faults_read's).
+built, oracle = test_faults_read.built, test_faults_read.oracle
 #: The inflated size of the bombs: 3 GiB, as in issue 27 (about 3 MB on disk).
 BOMB_BYTES = 3 << 30
 #: What reading one may take, all of the process included (importing numpy, numba and cam4docc: ~100 MB).
 PEAK_RSS_MB = 200
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("forecast_faults")
-    assert main(build_args(write_source(folder / "nuscenes"), folder / "built")) == 0
-    return folder / "built"
-
-
-@pytest.fixture(scope="module")
-def oracle(built):
-    """The static oracle's task-1 val forecast (with flow and instances)."""
-    pred = built.parent / "oracle"
-    assert main(["predict", "--reference", "static-oracle", "--data", str(built), "--out", str(pred)]) == 0
-    return pred
-
-
 def _eval(data, pred, task=1, *extra):
     return ["eval", "--data", str(data), "--pred", str(pred), "--task", str(task), "--no-progress", *extra]
-
-
-def _rewrite(path, edit):
-    with np.load(path) as npz:
-        arrays = {key: npz[key] for key in npz.files}
-    edit(arrays)
-    np.savez_compressed(path, **arrays)
 
 
 # --------------------------------------------------------------------------- zip bombs

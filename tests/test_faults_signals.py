@@ -127,6 +127,15 @@ def test_signal_mid_epoch_with_workers_saves_the_step_and_resumes_exactly(root, 
     _assert_resumes_exactly(root, out, full_losses, 5, "data.workers=2")
 
 
+def test_resume_auto_starts_a_first_run_and_resumes_a_requeued_one(tmp_path):
+    """S1's job script: `--resume auto` is `--resume` when last.ckpt exists, else a new run."""
+    from cam4docc.engine.train import resume_path
+
+    assert resume_path("auto", tmp_path) is None
+    (tmp_path / "last.ckpt").write_bytes(b"")
+    assert resume_path("auto", tmp_path) == tmp_path / "last.ckpt" == resume_path("last", tmp_path)
+
+
 class SignalAt(L.Callback):
     """Sends ``signum`` to this process (``count`` times) when ``hook`` is reached at ``step``."""
 

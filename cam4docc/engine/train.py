@@ -54,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data(parser)
     parser.add_argument("--out", default=None, help="run folder (default: runs/<config>-<time>)")
     parser.add_argument("--resume", nargs="?", const="last", default=None, metavar="CKPT",
-                        help="continue from a checkpoint (no value: OUT/checkpoints/last.ckpt)")
+                        help="continue from a checkpoint (no value: OUT/checkpoints/last.ckpt; 'auto': from "
+                             "that one if it exists, else from the start, as a requeued job does)")
     parser.add_argument("--allow-partial", action="store_true",
                         help="accept a built root whose build did not finish or skipped sequences")
     add_overrides(parser, [f.name for f in dataclasses.fields(ExperimentConfig)], "trainer.max_minutes=5")
@@ -171,10 +172,13 @@ def _interrupted(trainer: L.Trainer, module: OCFNetModule, out: Path, started: f
 
 
 def resume_path(resume: str | None, checkpoint_dir: Path) -> Path | None:
-    """The checkpoint to resume from (``"last"``: ``checkpoint_dir/last.ckpt``), None for a new run."""
+    """The checkpoint to resume from (``"last"``: ``checkpoint_dir/last.ckpt``; ``"auto"``: that
+    one if it exists), None for a new run."""
 
-    if resume is None:
+    if resume is None or (resume == "auto" and not (checkpoint_dir / "last.ckpt").is_file()):
         return None
+    if resume == "auto":
+        resume = "last"
     path = checkpoint_dir / "last.ckpt" if resume == "last" else Path(resume)
     if not path.is_file():
         raise UserError(f"--resume: no checkpoint {path}")

@@ -37,7 +37,10 @@ class KillAt(L.Callback):
 
     def _check(self, trainer, hook):
         if hook == self.hook and trainer.global_step == self.step:
-            raise Killed(f"{hook} at step {self.step}")
+            self.act()
+
+    def act(self):
+        raise Killed(f"{self.hook} at step {self.step}")
 
     def on_train_batch_start(self, trainer, *args):
         self._check(trainer, "on_train_batch_start")

@@ -14,12 +14,11 @@ import sys
 import textwrap
 import time
 
-import lightning as L
 import pytest
 import torch
 from fault_helpers import one_line_error
 from test_engine import _train
-from test_faults_resume import STEPS, StepEpochs, _config
+from test_faults_resume import STEPS, KillAt, StepEpochs, _config
 
 from cam4docc.errors import Interrupted
 
@@ -136,25 +135,16 @@ def test_resume_auto_starts_a_first_run_and_resumes_a_requeued_one(tmp_path):
     assert resume_path("auto", tmp_path) == tmp_path / "last.ckpt" == resume_path("last", tmp_path)
 
 
-class SignalAt(L.Callback):
+class SignalAt(KillAt):
     """Sends ``signum`` to this process (``count`` times) when ``hook`` is reached at ``step``."""
 
     def __init__(self, hook: str, step: int, signum: int = signal.SIGTERM, count: int = 1):
-        self.hook, self.step, self.signum, self.count = hook, step, signum, count
+        super().__init__(hook, step)
+        self.signum, self.count = signum, count
 
-    def _check(self, trainer, hook):
-        if hook == self.hook and trainer.global_step == self.step:
-            for _ in range(self.count):
-                os.kill(os.getpid(), self.signum)
-
-    def on_train_batch_start(self, trainer, *args):
-        self._check(trainer, "on_train_batch_start")
-
-    def on_validation_start(self, trainer, *args):
-        self._check(trainer, "on_validation_start")
-
-    def on_train_epoch_end(self, trainer, *args):
-        self._check(trainer, "on_train_epoch_end")
+    def act(self):
+        for _ in range(self.count):
+            os.kill(os.getpid(), self.signum)
 
 
 @pytest.mark.parametrize("hook, step, saved, extra", [

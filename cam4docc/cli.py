@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "viz": ("cam4docc.viz.cli", "draw BEV / 3D pictures and GIFs of labels and forecasts"),
     "demo": ("cam4docc.demo.cli", "the whole benchmark end to end on a synthetic world, with its tables"),
     "profile": ("cam4docc.engine.profile", "count a preset's parameters and FLOPs (vs the paper); time a step"),
+    "convert-checkpoint": ("cam4docc.engine.convert", "a reference (haomo-ai/Cam4DOcc) checkpoint -> ours"),
 }
 
 

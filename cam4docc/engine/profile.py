@@ -208,6 +208,10 @@ def format_report(name: str, report: dict[str, Any]) -> str:
     lines = [f"model {name}: batch {report['batch_size']}"]
     lines.append(f"parameters                      {report['parameters'] / 1e6:10.2f} M      "
                  f"(paper 370 M: x{report['parameters_vs_paper']:.3g})")
+    trainable = report.get("trainable_parameters", report["parameters"])
+    if trainable != report["parameters"]:  # e.g. a frozen stem (the reference presets)
+        lines.append(f"  trainable                     {trainable / 1e6:10.2f} M      ({trainable:,}; "
+                     f"paper x{trainable / PAPER_PARAMETERS:.3g})")
     lines.append(f"FLOPs, torch counter (2 / MAC)  {report['gflops_torch']:10.2f} GFLOPs")
     lines.append(f"multiply-accumulates            {report['gmacs']:10.2f} GMACs  "
                  f"(paper 6434 \"GFLOPs\", most likely MACs: x{report['gmacs_vs_paper_gflops']:.3g})")

@@ -189,12 +189,14 @@ def _read_frame(path: str, mtime_ns: int, size: int) -> FineFrame:
 
 def _member_limit(name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
     """The most bytes of a key-frame file's member ``name`` (``io.npz.Limit``): its own grid
-    (read first; below ``MAX_VOXELS``, as the move needs) bounds the voxels, their classes
-    (read next) the gaps. ValueError for a grid that is not one."""
+    (read first; below ``MAX_VOXELS``, as the move needs) bounds the voxels' classes, which
+    (read next) bound the gaps. ValueError for a grid that is not one."""
     if name == "grid":
         return 7 * 8, "a float64 grid (lower, upper, voxel size)"
     if name == "first":
         return 8, "one first flat index"
+    if name in ("gaps", "delta") and "cls" in arrays:  # (the classes were bounded by the grid)
+        return {"gaps": 5, "delta": 8}[name] * len(arrays["cls"]), f"the gaps of {len(arrays['cls'])} voxels"
     grid = arrays.get("grid")
     if grid is None or grid.shape != (7,) or grid.dtype.kind != "f":
         raise ValueError(f"{name}: no float64 (7,) array 'grid' (lower, upper, voxel size) to bound it")
@@ -203,9 +205,7 @@ def _member_limit(name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
         raise ValueError(f"grid: {voxels} voxels, grids of 2**30 voxels or more are not supported")
     if name == "cls":
         return voxels, f"the uint8 classes of {voxels} voxels"
-    count = len(arrays["cls"]) if "cls" in arrays else voxels
-    size = {"gaps": 5, "delta": 8}.get(name, 0)
-    return size * count, f"the gaps of {count} voxels" if size else "nothing (not a key-frame member)"
+    return 0, "nothing (not a key-frame member, or gaps without classes)"
 
 
 # --------------------------------------------------------------------------- inverse mapping

@@ -54,7 +54,7 @@ from cam4docc.io.fine import (  # noqa: F401 (re-exported)
 )
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
-from cam4docc.io.sparse import SparseFrames, UnorderedFrames, member_limit
+from cam4docc.io.sparse import MemberLimit, SparseFrames, UnorderedFrames
 from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
 
 FORMAT_NAME = "cam4docc-labels"
@@ -272,28 +272,34 @@ def read_meta(root: str | os.PathLike, sequence_id: str) -> SequenceMeta:
 
 def _load_arrays(path: Path, prefixes: tuple[str, ...], index: DatasetIndex) -> dict[str, np.ndarray]:
     """The npz members of ``path`` whose names start with one of ``prefixes``, each bounded by
-    the grid and frames of ``index`` before it is inflated (``_member_limit``)."""
+    the grid and frames of ``index`` before it is inflated (``_SequenceLimit``)."""
     try:
-        return read_npz(path, lambda name: name.startswith(prefixes), limit=functools.partial(_member_limit, index),
+        return read_npz(path, lambda name: name.startswith(prefixes), limit=_SequenceLimit(index),
                         first=("gmo/offsets",))
     except damaged_file_errors() as error:
         raise LabelFormatError(f"{path}: cannot read labels: {type(error).__name__}: {error}") from error
 
 
-def _member_limit(index: DatasetIndex, name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
-    """The most bytes of a sequence file's member ``name`` (``io.npz.Limit``): the GMO voxels
-    by their offsets (``io.sparse.member_limit``), the rest by the root's frames and grid
+class _SequenceLimit:
+    """``io.npz.Limit`` of one sequence file's members (``_load_arrays``): the GMO voxels by their
+    offsets (``io.sparse.MemberLimit``), the rest by the frames and grid of the root's ``index``
     (instance ids are uint16: at most 65535 instances; a key frame's grid holds at most 8 times
     the root's voxels, source voxels being no larger than the root's)."""
-    frames, voxels = index.num_future + 1, index.grid.num_voxels
-    fixed = {"centres": (12 * (index.num_past + frames) << 16, "the float32 centres of 65535 instances"),
-             "fine/frames": (4 * 1024 * frames, f"{frames} key-frame names"),
-             "fine/present_from_frame": (128 * frames, f"{frames} float64 4 x 4 transforms"),
-             "fine/instance_offsets": (8 * (frames + 1), f"the offsets of {frames} frames"),
-             "fine/instance": (2 * 8 * voxels * frames, f"the uint16 instance ids of {frames} key frames")}
-    if name in fixed:
-        return fixed[name]
-    return member_limit("gmo", index.grid.shape, name, arrays) or (0, "nothing (not a labels member)")
+
+    def __init__(self, index: DatasetIndex):
+        frames, voxels = index.num_future + 1, index.grid.num_voxels
+        self.gmo = MemberLimit("gmo", index.grid.shape)
+        self.fixed = {
+            "centres": (12 * (index.num_past + frames) << 16, "the float32 centres of 65535 instances"),
+            "fine/frames": (4 * 1024 * frames, f"{frames} key-frame names"),
+            "fine/present_from_frame": (128 * frames, f"{frames} float64 4 x 4 transforms"),
+            "fine/instance_offsets": (8 * (frames + 1), f"the offsets of {frames} frames"),
+            "fine/instance": (2 * 8 * voxels * frames, f"the uint16 instance ids of {frames} key frames")}
+
+    def __call__(self, name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
+        if name in self.fixed:
+            return self.fixed[name]
+        return self.gmo(name, arrays) or (0, "nothing (not a labels member)")
 
 
 def _decode(path: Path, arrays: dict[str, np.ndarray], prefix: str, shape: tuple[int, int, int]) -> SparseFrames:

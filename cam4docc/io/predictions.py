@@ -32,7 +32,7 @@ from cam4docc.io.atomic import atomic_path, atomic_write_json, write_npz_determi
 from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
-from cam4docc.io.sparse import SparseFrames, member_limit
+from cam4docc.io.sparse import MemberLimit, SparseFrames
 from cam4docc.tasks import CLASS_NAMES, TASKS
 
 WRITER_FILE = "writer.json"
@@ -125,7 +125,7 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
     ``writable`` False: the payloads are read-only views of the inflated bytes (one copy less).
     ``grid_shape`` (X, Y, Z) / ``num_frames``: what the caller expects, checked before any voxel
     is read. Every member is bounded by the grid and the voxel count before it is inflated
-    (``_member_limit``); LabelFormatError naming the file and the member otherwise."""
+    (``_ForecastLimit``); LabelFormatError naming the file and the member otherwise."""
     path = prediction_path(pred_dir, sequence_id)
     if not path.is_file():
         raise LabelFormatError(f"sequence {sequence_id!r}: no prediction file {path}")
@@ -134,7 +134,7 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
     try:
         arrays = read_npz(path, _is_forecast_member if members is None else members.__contains__,  # only these
                           writable,  # inflated
-                          limit=functools.partial(_member_limit, grid_shape, num_frames), first=_READ_FIRST)
+                          limit=_ForecastLimit(grid_shape, num_frames), first=_READ_FIRST)
         sparse = SparseFrames.decode(arrays, "pred", _grid_shape(arrays, grid_shape), index_dtype)
     except damaged_file_errors() as error:
         what = f"no array {error}" if isinstance(error, KeyError) else f"{type(error).__name__}: {error}"
@@ -173,19 +173,28 @@ def _grid_shape(arrays: dict[str, np.ndarray], expected: tuple[int, int, int] | 
     return shape
 
 
-def _member_limit(grid_shape: tuple[int, int, int] | None, num_frames: int | None, name: str,
-                  arrays: dict[str, np.ndarray]) -> tuple[int, str]:
-    """The most bytes of a forecast's member ``name`` (``io.npz.Limit``), from the members read
-    before it (``_READ_FIRST``): the grid bounds each frame's voxels, the offsets the payloads."""
-    if name == "shape":
-        return 3 * 8, "a grid shape (X, Y, Z)"
-    if "shape" not in arrays:
-        raise ValueError(f"{name}: no array 'shape' (the grid) to bound it")
-    shape = _grid_shape(arrays, grid_shape)
-    if num_frames is not None and "pred/offsets" in arrays and len(arrays["pred/offsets"]) != num_frames + 1:
-        raise ValueError(f"pred/offsets: {len(arrays['pred/offsets']) - 1} frames, not the {num_frames} (t = 0..Nf) "
-                         "of the ground truth")
-    return member_limit("pred", shape, name, arrays)
+class _ForecastLimit:
+    """``io.npz.Limit`` of one forecast file's members (``read_sparse_prediction``), from the
+    members read before them (``_READ_FIRST``): its grid (``_grid_shape``, against ``grid_shape``
+    when given) bounds each frame's voxels, the offsets (``num_frames`` + 1 when given) the
+    payloads (``io.sparse.MemberLimit``); each is checked once."""
+
+    def __init__(self, grid_shape: tuple[int, int, int] | None, num_frames: int | None):
+        self.grid_shape, self.num_frames = grid_shape, num_frames
+        self.voxels: MemberLimit | None = None
+
+    def __call__(self, name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:
+        if name == "shape":
+            return 3 * 8, "a grid shape (X, Y, Z)"
+        if self.voxels is None:
+            if "shape" not in arrays:
+                raise ValueError(f"{name}: no array 'shape' (the grid) to bound it")
+            self.voxels = MemberLimit("pred", _grid_shape(arrays, self.grid_shape))
+        if self.voxels.frames is None and self.num_frames is not None and "pred/offsets" in arrays \
+                and len(arrays["pred/offsets"]) != self.num_frames + 1:
+            raise ValueError(f"pred/offsets: {len(arrays['pred/offsets']) - 1} frames, not the {self.num_frames} "
+                             "(t = 0..Nf) of the ground truth")
+        return self.voxels(name, arrays)
 
 
 def _member_limit_of_writer(name: str, arrays: dict[str, np.ndarray]) -> tuple[int, str]:

@@ -23,7 +23,7 @@ import numpy as np
 _INDEX_MEMBERS = ("offsets", "first", "gaps", "delta")
 #: The most frames a stored SparseFrames holds (its offsets are read first, and bound the rest).
 MAX_FRAMES = 4096
-#: Bytes per voxel of each stored member, the largest type a reader takes (``member_limit``):
+#: Bytes per voxel of each stored member, the largest type a reader takes (``MemberLimit``):
 #: class ids uint8, instance ids int32 (uint16 when they fit), flow 3 x float32, varint gaps at
 #: most 5 bytes (values below 2**35), ``delta`` gaps of older files any unsigned type.
 _BYTES_PER_VOXEL = {"label": (1, "uint8 labels"), "cls": (1, "uint8 classes"), "instance": (4, "int32 instance ids"),
@@ -180,24 +180,33 @@ def _summary(values: np.ndarray) -> str:
     return str(values.tolist()) if len(values) <= 8 else f"[{values[0]}, ..., {values[-1]}] ({len(values)})"
 
 
-def member_limit(prefix: str, shape: tuple[int, int, int], name: str, arrays: dict) -> tuple[int, str] | None:
-    """The most array bytes the npz member ``name`` of a SparseFrames stored under ``prefix`` over
-    a grid of ``shape`` can hold (``io.npz.Limit``), from its offsets (read before the other
-    members: ``read_npz(first=...)``): the voxels they list, each member's type at its largest
-    (``_BYTES_PER_VOXEL``). None for a member of another prefix. ValueError for bad offsets, or
-    a member of the prefix read before them."""
-    if not name.startswith(f"{prefix}/"):
-        return None
-    member = name[len(prefix) + 1:]
-    if member == "offsets":
-        return 8 * (MAX_FRAMES + 1), f"the offsets of {MAX_FRAMES} frames"
-    if f"{prefix}/offsets" not in arrays:
-        raise ValueError(f"{name}: no array '{prefix}/offsets' to bound it (read first)")
-    offsets = stored_offsets(arrays, prefix, shape)
-    if member == "first":
-        return 8 * (len(offsets) - 1), f"the first flat index of {len(offsets) - 1} frames"
-    size, what = _BYTES_PER_VOXEL.get(member, (8, "values"))
-    return size * int(offsets[-1]), f"{offsets[-1]} voxels' {what}"
+class MemberLimit:
+    """``io.npz.Limit`` of the members of a SparseFrames stored under ``prefix`` over a grid of
+    ``shape``: the most array bytes each can hold, from its offsets (read before the other members:
+    ``read_npz(first=...)``, checked once per file by ``stored_offsets``): the voxels they list,
+    each member's type at its largest (``_BYTES_PER_VOXEL``). None for a member of another prefix;
+    ValueError for bad offsets, or a member of the prefix read before them. One per file read."""
+
+    def __init__(self, prefix: str, shape: tuple[int, int, int]):
+        self.prefix, self.shape = prefix, shape
+        self.frames: int | None = None  # (and the voxels: from the offsets, once they are read)
+        self.voxels = 0
+
+    def __call__(self, name: str, arrays: dict) -> tuple[int, str] | None:
+        if not name.startswith(f"{self.prefix}/"):
+            return None
+        member = name[len(self.prefix) + 1:]
+        if member == "offsets":
+            return 8 * (MAX_FRAMES + 1), f"the offsets of {MAX_FRAMES} frames"
+        if self.frames is None:
+            if f"{self.prefix}/offsets" not in arrays:
+                raise ValueError(f"{name}: no array '{self.prefix}/offsets' to bound it (read first)")
+            offsets = stored_offsets(arrays, self.prefix, self.shape)
+            self.frames, self.voxels = len(offsets) - 1, int(offsets[-1])
+        if member == "first":
+            return 8 * self.frames, f"the first flat index of {self.frames} frames"
+        size, what = _BYTES_PER_VOXEL.get(member, (8, "values"))
+        return size * self.voxels, f"{self.voxels} voxels' {what}"
 
 
 @dataclasses.dataclass

@@ -163,11 +163,10 @@ def _grid_shape(arrays: dict[str, np.ndarray], expected: tuple[int, int, int] | 
     """The forecast's grid (X, Y, Z) from its ``shape`` member; ValueError unless that is three
     positive integers of at most ``MAX_GRID_VOXELS`` voxels, and ``expected`` when given."""
     stored = arrays["shape"]
-    if stored.dtype.kind not in "iu" or stored.shape != (3,) or stored.min() < 1 \
-            or np.prod(stored, dtype=object) > MAX_GRID_VOXELS:
+    shape = tuple(stored.tolist()) if stored.dtype.kind in "iu" and stored.shape == (3,) else None
+    if shape is None or min(shape) < 1 or shape[0] * shape[1] * shape[2] > MAX_GRID_VOXELS:
         raise ValueError(f"shape: {stored.dtype} {stored.tolist()} is not a grid (X, Y, Z) of at most "
                          f"{MAX_GRID_VOXELS} voxels")
-    shape = tuple(int(size) for size in stored)
     if expected is not None and shape != tuple(expected):
         raise ValueError(f"shape: a forecast over a {shape} grid, not the {tuple(expected)} expected (the root's)")
     return shape

@@ -169,10 +169,11 @@ def stored_offsets(arrays, prefix: str, shape: tuple[int, int, int]) -> np.ndarr
         raise ValueError(f"{prefix}/offsets: {stored.dtype} {stored.shape}, not int64 (frames + 1,) with at most "
                          f"{MAX_FRAMES} frames")
     offsets = stored.astype(np.int64)
-    counts = np.diff(offsets)
-    if offsets[0] != 0 or (len(counts) and (counts.min() < 0 or counts.max() > np.prod(shape, dtype=np.int64))):
+    values = offsets.tolist()  # (a few frames: plain Python is quicker than numpy's reductions)
+    voxels = int(shape[0]) * int(shape[1]) * int(shape[2])
+    if values[0] != 0 or any(not 0 <= b - a <= voxels for a, b in zip(values, values[1:])):
         raise ValueError(f"{prefix}: offsets {_summary(offsets)} are not 0 .. the voxels, increasing by at most "
-                         f"the {int(np.prod(shape, dtype=np.int64))} voxels of the {tuple(shape)} grid a frame")
+                         f"the {voxels} voxels of the {tuple(shape)} grid a frame")
     return offsets
 
 

@@ -17,7 +17,12 @@ import numpy as np
 
 from cam4docc import geometry
 from cam4docc.builder.config import BuildConfig
-from cam4docc.builder.reference_mode import reference_labels
+from cam4docc.builder.reference_mode import (
+    REFERENCE_CLASSES,
+    REFERENCE_V12_CLASSES,
+    reference_category,
+    reference_labels,
+)
 from cam4docc.builder.sequences import Window, sequence_id
 from cam4docc.builder.tracks import scene_tracks, window_instances
 from cam4docc.builder.voxelise import OccupancyError, assign_fine_instances, gmo_labels, load_occupancy
@@ -26,6 +31,7 @@ from cam4docc.io.labels import IGNORE, CameraMeta, FrameMeta, InstanceMeta, Sequ
 from cam4docc.io.paths import safe_child
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.sources.records import LIDAR_POINT_BYTES, KeyFrameRecord, SceneRecord
+from cam4docc.tasks import GMO_CATEGORIES, category_id
 
 OCC_CLASS_NAMES = {
     1: "barrier", 2: "bicycle", 3: "bus", 4: "car", 5: "construction_vehicle", 6: "motorcycle",
@@ -117,17 +123,24 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
     frames = [scene.frames[k] for k in window.frame_indices]
     present = frames[window.num_past]
     lidar_from_global = geometry.invert_transform(present.global_from_lidar)
+    eight = config.gmo_classes == "eight"
     if config.preset == "reference":
-        instances, gmo, centres = reference_labels(scene, context.tracks, window, lidar_from_global, grid)
+        classes = tuple(REFERENCE_V12_CLASSES) if eight else REFERENCE_CLASSES
+        instances, gmo, centres = reference_labels(scene, context.tracks, window, lidar_from_global, grid, classes)
         dropped = Counter()
     else:
         instances, dropped = window_instances(context.tracks, window, lidar_from_global, config)
         gmo, centres = gmo_labels(
             grid, instances, window.num_past, window.num_future, config.box_mode, config.flow_centre
         )
+    # each instance's GMO category: its track's, or in the reference's V1.2 the one its rules give
+    category = {i.id: reference_category(i.track.category) if config.preset == "reference" and eight
+                else i.track.gmo_class for i in instances}
     stats = Counter({"sequences": 1, "instances": len(instances), "voxels/gmo_inflated": len(gmo.index)})
     stats.update({f"dropped_instances/{reason}": n for reason, n in dropped.items()})
-    stats.update(f"instances/{i.track.gmo_class}" for i in instances)
+    stats.update(f"instances/{name}" for name in category.values())
+    if eight:
+        gmo = _with_categories(gmo, category, stats)
 
     fine, used = None, {}
     if context.with_fine:
@@ -140,11 +153,24 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
         scene_name=scene.name,
         frames=[_frame_meta(frame, t - window.num_past, lidar_from_global) for t, frame in enumerate(frames)],
         instances=[
-            InstanceMeta(i.id, i.track.instance_token, i.track.category, i.track.gmo_class, i.first_t, i.last_t, boxes)
+            InstanceMeta(i.id, i.track.instance_token, i.track.category, category[i.id], i.first_t, i.last_t, boxes)
             for i, boxes in zip(instances, _boxes_meta(instances))
         ],
     )
     return BuiltSequence(meta, gmo, centres, fine, stats, used)
+
+
+def _with_categories(gmo: SparseFrames, category: dict[int, str], stats: Counter) -> SparseFrames:
+    """``gmo`` with the payload ``category`` (uint8 M, 1..8: ``cam4docc.tasks.category_id``) of each
+    voxel's instance; ``category``: instance id -> GMO category name. Counts each category's
+    voxels in ``stats`` (``voxels/gmo_<category>``)."""
+    of_instance = np.zeros(max(category, default=0) + 1, np.uint8)
+    for ident, name in category.items():
+        of_instance[ident] = category_id(name)
+    voxel_category = of_instance[gmo.values["instance"]]
+    counts = np.bincount(voxel_category, minlength=len(GMO_CATEGORIES) + 1)
+    stats.update({f"voxels/gmo_{GMO_CATEGORIES[c - 1]}": int(counts[c]) for c in np.flatnonzero(counts[1:]) + 1})
+    return SparseFrames(gmo.shape, gmo.offsets, gmo.index, {**gmo.values, "category": voxel_category})
 
 
 def _fine_links(context: SceneContext, window: Window, frames: list[KeyFrameRecord], lidar_from_global: np.ndarray,

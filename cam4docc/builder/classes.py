@@ -1,9 +1,7 @@
-"""Which dataset categories are GMO, and as which of the paper's eight classes."""
+"""Which dataset categories are GMO, and as which of the paper's eight classes
+(``cam4docc.tasks.GMO_CATEGORIES``, where their label ids are)."""
 
 from __future__ import annotations
-
-#: The paper's eight general movable object classes.
-GMO_CLASSES = ("bicycle", "bus", "car", "construction_vehicle", "motorcycle", "trailer", "truck", "pedestrian")
 
 # nuScenes category names (and Lyft's, which are bare class names) -> GMO class.
 _EXACT = {

@@ -11,6 +11,7 @@ from typing import Literal
 
 from cam4docc.config import GridConfig, SequenceConfig
 from cam4docc.geometry import VoxelGrid
+from cam4docc.tasks import check_gmo_classes
 
 
 @dataclasses.dataclass
@@ -39,6 +40,11 @@ class BuildConfig:
     - ``include_emergency``: count emergency vehicles (nuScenes ``vehicle.emergency.*``, Lyft
       ``emergency_vehicle``) as GMO (police -> car, ambulance -> truck), as the reference did.
     - ``occupancy_grid``: the grid of the nuScenes-Occupancy files, in each frame's LiDAR frame.
+    - ``gmo_classes``: GMO labelled as ``one`` class (the reference's V1.1) or as its ``eight``
+      categories (V1.2: each inflated GMO voxel stores its instance's category,
+      ``cam4docc.tasks.GMO_CATEGORIES``; fine-grained GMO takes its nuScenes-Occupancy class).
+      With ``preset=reference``, the reference's V1.2 rules choose the instances and their
+      categories (``reference_mode.REFERENCE_V12_CLASSES``).
     """
 
     preset: Literal["paper", "reference"] = "paper"
@@ -51,12 +57,14 @@ class BuildConfig:
     fine_instance_margin: float = 0.2
     include_emergency: bool = True
     occupancy_grid: GridConfig = dataclasses.field(default_factory=GridConfig)
+    gmo_classes: Literal["one", "eight"] = "one"
 
     def __post_init__(self) -> None:
         if self.sequence.num_past < 0 or self.sequence.num_future < 0:
             raise ValueError(f"sequence: num_past and num_future must be >= 0, got {self.sequence}")
         if not 1 <= self.min_visibility <= 4:
             raise ValueError(f"min_visibility must be a nuScenes visibility level 1..4, got {self.min_visibility}")
+        check_gmo_classes(self.gmo_classes)
         if self.fine_instance_margin < 0:
             raise ValueError(f"fine_instance_margin must be >= 0 metres, got {self.fine_instance_margin}")
         if self.preset == "reference":
@@ -76,8 +84,10 @@ class BuildConfig:
                              "(the reference's flow uses 4 x 4 x 4-voxel blocks)")
 
     def label_options(self) -> dict:
-        """The options that change label content, for ``index.json``."""
-        return {
+        """The options that change label content, for ``index.json``. ``gmo_classes`` is recorded
+        only when it is ``eight``: a one-class root's index is the same as before the option, so
+        older roots resume and read as ``one`` (``cam4docc.tasks.gmo_classes_of``)."""
+        options = {
             "preset": self.preset,
             "box_mode": self.box_mode,
             "range_rule": self.range_rule,
@@ -86,3 +96,6 @@ class BuildConfig:
             "fine_instance_margin": self.fine_instance_margin,
             "include_emergency": self.include_emergency,
         }
+        if self.gmo_classes != "one":
+            options["gmo_classes"] = self.gmo_classes
+        return options

@@ -22,6 +22,10 @@ lists each rule beside the paper's. In short, per window of key frames t = -Np..
    block-index mean of its blocks, rounded (half to even), at that block's centre in metres.
    Stored as ``centres``, it gives the reference's backward flow target exactly (its flow is
    target - block centre, in 0.8 m units; ours is target - voxel centre, in metres).
+
+With ``build.gmo_classes=eight`` it follows the reference's V1.2 (``use_separate_classes=True``):
+step 1 keeps the annotations whose category name contains one of ``REFERENCE_V12_CLASSES``
+instead, and each instance's voxels carry its category, ``reference_category``.
 """
 
 from __future__ import annotations
@@ -36,8 +40,17 @@ from cam4docc.builder.tracks import PresentBox, Track, WindowInstance
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.sources.records import SceneRecord
 
-#: Category-name parts that make an annotation GMO (the reference's ``classes``).
+#: Category-name parts that make an annotation GMO (the reference's ``classes`` of its V1.1).
 REFERENCE_CLASSES = ("vehicle", "human")
+#: Its V1.2 (``OCFNet_in_Cam4DOcc_V1.2.py``: ``class_names``, ``use_separate_classes=True``): the
+#: category-name parts that make an annotation GMO, in the order its ``record_instance`` tests
+#: them, each with the category it gives (the first part contained wins: so
+#: ``human.pedestrian.construction_worker`` is a construction vehicle, and ``vehicle.emergency.*``
+#: is not GMO).
+REFERENCE_V12_CLASSES = {
+    "vehicle.bicycle": "bicycle", "bus": "bus", "car": "car", "construction": "construction_vehicle",
+    "motorcycle": "motorcycle", "trailer": "trailer", "truck": "truck", "pedestrian": "pedestrian",
+}
 #: A move of at most this many metres along x and along y holds the previous pose.
 FREEZE_METRES = 1.0
 #: Voxels per block edge of the reference's flow grid (0.8 m blocks at 0.2 m voxels).
@@ -56,16 +69,24 @@ class ReferenceTrack:
     poses: dict[int, tuple[np.ndarray, np.ndarray]]
 
 
-def reference_tracks(scene: SceneRecord, tracks: list[Track], window: Window) -> list[ReferenceTrack]:
+def reference_category(category: str) -> str | None:
+    """The GMO category the reference's V1.2 gives a dataset category name (``REFERENCE_V12_CLASSES``),
+    None when it is not GMO there."""
+    return next((name for part, name in REFERENCE_V12_CLASSES.items() if part in category), None)
+
+
+def reference_tracks(scene: SceneRecord, tracks: list[Track], window: Window,
+                     classes: tuple[str, ...] = REFERENCE_CLASSES) -> list[ReferenceTrack]:
     """The window's instances by the reference's selection rules (step 1 of the module
     docstring), in id order, poses not yet refined. ``tracks``: the scene's GMO tracks
-    (``tracks.scene_tracks``); an annotation of an instance not among them is not GMO."""
+    (``tracks.scene_tracks``); an annotation of an instance not among them is not GMO.
+    ``classes``: the category-name parts that make an annotation GMO (V1.1's, or V1.2's)."""
     by_token = {track.instance_token: track for track in tracks}
     taken: dict[str, ReferenceTrack] = {}
     for k in window.frame_indices:
         t = k - window.present
         for box in scene.frames[k].boxes:
-            if box.instance_token not in by_token or not any(name in box.category for name in REFERENCE_CLASSES):
+            if box.instance_token not in by_token or not any(name in box.category for name in classes):
                 continue
             seen = box.instance_token in taken
             if not seen and (box.visibility == 1 or t > 0):
@@ -158,14 +179,16 @@ def block_centres(grid: geometry.VoxelGrid, flat: np.ndarray, ids: np.ndarray, n
 
 
 def reference_labels(
-    scene: SceneRecord, tracks: list[Track], window: Window, present_from_global: np.ndarray, grid: geometry.VoxelGrid
+    scene: SceneRecord, tracks: list[Track], window: Window, present_from_global: np.ndarray, grid: geometry.VoxelGrid,
+    classes: tuple[str, ...] = REFERENCE_CLASSES,
 ) -> tuple[list[WindowInstance], SparseFrames, np.ndarray]:
-    """The reference's task-1 labels of one window, in the present frame.
+    """The reference's task-1 labels of one window, in the present frame; ``classes``: as
+    ``reference_tracks`` (``tuple(REFERENCE_V12_CLASSES)`` for its V1.2).
 
     Returns the instances (ids 1..K; ``boxes``: the refined poses, ``labelled``: the output
     frames that draw them), ``SparseFrames`` of t = 0..Nf (payload ``instance`` uint16) and
     ``centres`` float32 (Np + Nf + 1) x (K + 1) x 3 metres (``block_centres``; row 0 unused)."""
-    instances = reference_tracks(scene, tracks, window)
+    instances = reference_tracks(scene, tracks, window, classes)
     present_rotation = present_from_global[:3, :3]
     boxes = {}
     for instance in instances:

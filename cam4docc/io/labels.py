@@ -11,7 +11,8 @@ Layout of a built root (documented in ``docs/format.md``)::
 Labels cover the Nf + 1 output frames t = 0..Nf, all in the present (t = 0) LIDAR_TOP frame:
 
 - ``gmo``  (SparseFrames): inflated GMO voxels (centre inside a valid box) with ``instance``
-  (uint16, 1..K, stable over the sequence).
+  (uint16, 1..K, stable over the sequence) and, in a root built with ``build.gmo_classes=eight``,
+  ``category`` (uint8, the voxel's GMO category 1..8, ``cam4docc.tasks.GMO_CATEGORIES``).
 - ``fine`` (SparseFrames, absent without nuScenes-Occupancy; the linked key frames moved into
   the present frame when read): occupied voxels with ``cls`` (uint8, OpenOccupancy ids 1..16;
   ``IGNORE`` = noise, or a movable-class voxel that belongs to no valid instance) and
@@ -55,7 +56,19 @@ from cam4docc.io.fine import (  # noqa: F401 (re-exported)
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import MemberLimit, SparseFrames, UnorderedFrames
-from cam4docc.tasks import CLASS_NAMES, FREE, GMO, GSO, IGNORE, get_task  # noqa: F401 (the class ids, re-exported)
+from cam4docc.tasks import (  # noqa: F401 (the class ids, re-exported)
+    CLASS_NAMES,
+    EIGHT_GSO,
+    FREE,
+    GMO,
+    GMO_CATEGORIES,
+    GSO,
+    IGNORE,
+    category_id,
+    check_gmo_classes,
+    get_task,
+    gmo_classes_of,
+)
 
 FORMAT_NAME = "cam4docc-labels"
 #: 2: fine labels in shared key-frame files, moved into the present frame by inverse mapping;
@@ -64,12 +77,20 @@ FORMAT_VERSION = 3
 #: The versions this code reads (a version-2 root's ``delta`` gaps are read as well).
 READABLE_FORMAT_VERSIONS = (2, 3)
 
-#: OpenOccupancy class id -> task label of a fine voxel: GSO, GMO (movable), IGNORE (noise).
-_LABEL_OF_CLASS = np.where(STATIC, GSO, np.where(MOVABLE, GMO, IGNORE)).astype(np.uint8)
-#: The same for each fine task that lists only fine voxels (task 2: GSO is "other", FREE).
-_TASK_LABEL_OF_CLASS = {2: np.where(STATIC, FREE, _LABEL_OF_CLASS).astype(np.uint8), 4: _LABEL_OF_CLASS}
+#: OpenOccupancy movable class id -> its GMO category (eight-class labels, ``build.gmo_classes=eight``).
+OCC_CATEGORIES = {2: "bicycle", 3: "bus", 4: "car", 5: "construction_vehicle", 6: "motorcycle", 7: "pedestrian",
+                  9: "trailer", 10: "truck"}
+_CATEGORY_OF_CLASS = np.zeros(256, np.uint8)
+_CATEGORY_OF_CLASS[list(OCC_CATEGORIES)] = [category_id(name) for name in OCC_CATEGORIES.values()]
+#: OpenOccupancy class id -> task label of a fine voxel, per ``gmo_classes``: GSO, GMO (movable; with
+#: ``eight`` its category), IGNORE (noise).
+_LABEL_OF_CLASS = {"one": np.where(STATIC, GSO, np.where(MOVABLE, GMO, IGNORE)).astype(np.uint8),
+                   "eight": np.where(STATIC, EIGHT_GSO, np.where(MOVABLE, _CATEGORY_OF_CLASS, IGNORE)).astype(np.uint8)}
+#: The same for each fine task that lists only fine voxels (task 2: GSO is "other", FREE), by (task, gmo_classes).
+_TASK_LABEL_OF_CLASS = {(task, mode): np.where(STATIC, FREE, table).astype(np.uint8) if task == 2 else table
+                        for mode, table in _LABEL_OF_CLASS.items() for task in (2, 4)}
 #: The tasks ``read_fine_task_labels`` reads (task 3 lays the inflated GMO boxes over them).
-UNORDERED_TASKS = tuple(_TASK_LABEL_OF_CLASS)
+UNORDERED_TASKS = (2, 4)
 
 
 class LabelFormatError(ValueError):
@@ -341,6 +362,17 @@ class SequenceLabels:
             t, self.index.grid, source))
         return None if frames is None else SparseFrames.concatenate(self.index.grid.shape, frames)
 
+    def _require_eight(self) -> np.ndarray:
+        """The inflated GMO voxels' categories (uint8 M, 1..8); LabelFormatError naming the file when
+        the root was not built with ``build.gmo_classes=eight`` or its categories are malformed."""
+        _require_eight_root(self.index, self.sequence_id)
+        category = self.gmo.values.get("category")
+        if category is None or category.dtype != np.uint8 or (len(category) and not (
+                1 <= category.min() and category.max() <= len(GMO_CATEGORIES))):
+            raise LabelFormatError(f"{self.path}: malformed labels: gmo/category must be uint8 "
+                                   f"1..{len(GMO_CATEGORIES)} in a root built with build.gmo_classes=eight")
+        return category
+
     def _require_fine(self, task: int) -> SparseFrames:
         if self.fine is None:
             raise LabelFormatError(
@@ -349,28 +381,32 @@ class SequenceLabels:
             )
         return self.fine
 
-    def sparse_labels(self, task: int) -> SparseFrames:
-        """The task's labels as SparseFrames with payload ``label`` (GMO, GSO or IGNORE;
-        voxels not listed are FREE/other)."""
-        get_task(task)
+    def sparse_labels(self, task: int, gmo_classes: str = "one") -> SparseFrames:
+        """The task's labels as SparseFrames with payload ``label`` (uint8: GMO, GSO or IGNORE;
+        with ``gmo_classes="eight"``, a root built so only, each GMO voxel's category 1..8 and GSO
+        9: ``cam4docc.tasks.LABEL_CLASSES``); voxels not listed are FREE/other."""
+        gso = get_task(task, gmo_classes).gso
+        gmo_label = self._require_eight() if gmo_classes == "eight" else np.full(len(self.gmo.index), GMO, np.uint8)
         if task == 1:
-            return SparseFrames(self.gmo.shape, self.gmo.offsets, self.gmo.index,
-                                {"label": np.full(len(self.gmo.index), GMO, np.uint8)})
+            return SparseFrames(self.gmo.shape, self.gmo.offsets, self.gmo.index, {"label": gmo_label})
         fine = self._require_fine(task)
-        fine_label = _LABEL_OF_CLASS[fine.values["cls"]]  # a movable class without an instance is IGNORE already
+        # a movable class without an instance is IGNORE already
+        fine_label = _LABEL_OF_CLASS[gmo_classes][fine.values["cls"]]
         if task == 4:
             return SparseFrames(fine.shape, fine.offsets, fine.index, {"label": fine_label})
         if task == 2:
-            return _select_voxels(fine, fine_label != GSO, {"label": fine_label})
+            return _select_voxels(fine, fine_label != gso, {"label": fine_label})
         frames = []  # task 3: inflated GMO over fine GSO; fine GMO outside the boxes is ambiguous
         for t in range(self.gmo.num_frames):
             gmo_index, _ = self.gmo.frame(t)
+            gmo_lo, gmo_hi = self.gmo.offsets[t], self.gmo.offsets[t + 1]
             lo, hi = fine.offsets[t], fine.offsets[t + 1]
             fine_index, label = fine.index[lo:hi], fine_label[lo:hi]  # (fine_label is this call's own)
-            label[label == GMO] = IGNORE
+            label[label != gso] = IGNORE  # (fine labels are GSO, GMO or IGNORE)
             outside = ~np.isin(fine_index, gmo_index, assume_unique=True)
             # both sorted and disjoint: one sort of (index, label) keys merges them
-            key = np.sort(np.concatenate([gmo_index << 8 | GMO, fine_index[outside] << 8 | label[outside]]))
+            key = np.sort(np.concatenate([gmo_index << 8 | gmo_label[gmo_lo:gmo_hi],
+                                          fine_index[outside] << 8 | label[outside]]))
             frames.append((key >> 8, {"label": (key & 255).astype(np.uint8)}))
         return SparseFrames.concatenate(self.gmo.shape, frames)
 
@@ -426,17 +462,27 @@ def _fine_frames(path: Path, sequence_id: str, index: DatasetIndex, present) -> 
     return frames
 
 
+def _require_eight_root(index: DatasetIndex, sequence_id: str) -> None:
+    """LabelFormatError unless the root of ``index`` was built with ``build.gmo_classes=eight``."""
+    if gmo_classes_of(index.options) != "eight":
+        raise LabelFormatError(f"sequence {sequence_id!r}: eight-class GMO labels need a root built with "
+                               "build.gmo_classes=eight; this one was built with build.gmo_classes=one")
+
+
 def read_fine_task_labels(root: str | os.PathLike, sequence_id: str, task: int,
-                          index: DatasetIndex | None = None) -> UnorderedFrames:
+                          index: DatasetIndex | None = None, gmo_classes: str = "one") -> UnorderedFrames:
     """What scoring needs of a fine task's labels (task 2 or 4, ``UNORDERED_TASKS``): the
     voxels and payload ``label`` of ``SequenceLabels(...).sparse_labels(task)``, each frame's
     voxels in no particular order (int32 flat indices), read without the GMO boxes, instance
     ids or sort (``io.fine.FineLinks.present_labels``), the frames moved straight into one pair
     of arrays (room for 8 moved voxels per key-frame voxel, of which only the pages written are
-    ever mapped). ``index``: the root's, when read already."""
-    if task not in _TASK_LABEL_OF_CLASS:
+    ever mapped). ``index``: the root's, when read already; ``gmo_classes``: as ``sparse_labels``."""
+    if task not in UNORDERED_TASKS:
         raise ValueError(f"read_fine_task_labels: task {task} is not one of {UNORDERED_TASKS}")
+    label_of_class = _TASK_LABEL_OF_CLASS[(task, check_gmo_classes(gmo_classes))]
     index = index or read_index(root)
+    if gmo_classes == "eight":
+        _require_eight_root(index, sequence_id)
     grid = index.grid
     path = sequence_path(root, sequence_id)
     links = _fine_links(path, index)
@@ -449,7 +495,7 @@ def read_fine_task_labels(root: str | os.PathLike, sequence_id: str, task: int,
         present, label = np.empty(room, np.int32), np.empty(room, np.uint8)
         offsets = [0]
         for t, source in enumerate(sources):
-            moved, _ = links.present_labels(t, grid, source, _TASK_LABEL_OF_CLASS[task],
+            moved, _ = links.present_labels(t, grid, source, label_of_class,
                                             (present[offsets[-1]:], label[offsets[-1]:]))
             offsets.append(offsets[-1] + len(moved))
     except (FineFormatError, ValueError) as error:
@@ -458,9 +504,10 @@ def read_fine_task_labels(root: str | os.PathLike, sequence_id: str, task: int,
     return UnorderedFrames(grid.shape, np.asarray(offsets, np.int64), present[:total], {"label": label[:total]})
 
 
-def read_labels(root: str | os.PathLike, sequence_id: str, task: int) -> np.ndarray:
-    """Labels of ``task`` (1-4): uint8 (Nf + 1) x X x Y x Z, 0 free/other, 1 GMO, 2 GSO, 255 ignore."""
-    return SequenceLabels(root, sequence_id).sparse_labels(task).to_dense("label", np.uint8, FREE)
+def read_labels(root: str | os.PathLike, sequence_id: str, task: int, gmo_classes: str = "one") -> np.ndarray:
+    """Labels of ``task`` (1-4): uint8 (Nf + 1) x X x Y x Z, 0 free/other, 1 GMO, 2 GSO, 255 ignore;
+    with ``gmo_classes="eight"`` (a root built so) 1..8 the GMO categories and 9 GSO."""
+    return SequenceLabels(root, sequence_id).sparse_labels(task, gmo_classes).to_dense("label", np.uint8, FREE)
 
 
 def read_instances(root: str | os.PathLike, sequence_id: str, task: int = 1) -> np.ndarray:

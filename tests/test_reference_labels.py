@@ -1,5 +1,6 @@
 """``build.preset=reference``: the reference implementation's task-1 rules, one by one, and (with
-a mirror of the reference) its own label code run on a synthetic world against our build.
+a mirror of the reference) its own label code run on a synthetic world against our build, as V1.1
+(one GMO class) and V1.2 (``build.gmo_classes=eight``: ``tests/reference/label_harness.py``).
 
 The comparison runs when ``CAM4DOCC_REF_MIRROR`` names a bare git mirror of github
 haomo-ai/Cam4DOcc and ``CAM4DOCC_REF_HARNESS`` the reference harness (the folder with
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from reference import label_harness
 
 from cam4docc import io
 from cam4docc.builder.config import BuildConfig
@@ -35,6 +37,7 @@ from cam4docc.geometry import VoxelGrid, box_corners
 from cam4docc.sources.nuscenes import NuScenesSource
 from cam4docc.sources.records import BoxRecord, KeyFrameRecord, SceneRecord
 from cam4docc.synthetic import generate
+from cam4docc.tasks import GMO_CATEGORIES
 
 GRID = VoxelGrid((-8.0, -8.0, -2.0), (8.0, 8.0, 2.0), 0.2)  # 80 x 80 x 20
 CAR = (1.8, 4.2, 1.4)
@@ -229,3 +232,59 @@ def test_reference_preset_reproduces_the_reference_on_six_sequences(tmp_path):
             totals += row
     print(f"flow target: {totals[1]} of {totals[0]} voxels in a block of their own instance exact; "
           f"{totals[3]} of {totals[2]} voxels with reference flow ({totals[3] / totals[2]:.4f})")
+
+
+# --------------------------------------------------------------------------- V1.2 against the reference's own code
+#: Demo-world sequences that hold all eight categories between them (scene-0002_0005: a construction
+#: worker, which V1.2 labels a construction vehicle, and a truck; scene-0003_0002: a trailer).
+SEQUENCES_V12 = ["scene-0002_0005", "scene-0003_0002", "scene-0004_0002"]
+
+
+def compare_v12(ref_arrays, ref_map, labels, meta):
+    """Per output frame t = 0..Nf of one sequence: (voxels, voxels of each category 1..8) of the
+    reference's frame 2 + t, after asserting that our voxels, categories and instance ids are its own."""
+    assert {i.instance_token: i.id for i in meta.instances} == ref_map
+    eight = labels.sparse_labels(1, "eight")
+    rows = []
+    for t in range(eight.num_frames):
+        flat, values = eight.frame(t)
+        ref_flat, ref_label, ref_instance = (ref_arrays[f"{name}{2 + t}"] for name in ("seg", "segval", "inst"))
+        np.testing.assert_array_equal(flat, ref_flat, err_msg=f"{meta.sequence_id} t={t}: GMO voxels")
+        np.testing.assert_array_equal(values["label"], ref_label, err_msg=f"{meta.sequence_id} t={t}: categories")
+        np.testing.assert_array_equal(labels.gmo.frame(t)[1]["instance"], ref_instance,
+                                      err_msg=f"{meta.sequence_id} t={t}: instance ids")
+        rows.append((len(flat), np.bincount(values["label"], minlength=9)[1:]))
+    return rows
+
+
+def test_reference_preset_eight_classes_reproduces_the_reference_v12(tmp_path):
+    """``build.preset=reference build.gmo_classes=eight`` against the reference's label code with its
+    V1.2 settings (``class_names``, ``use_separate_classes=True``), on the demo world: every voxel, its
+    semantic id and its instance id identical; the union of the categories is our V1.1 build's GMO."""
+    located = label_harness.locate()
+    if isinstance(located, str):
+        pytest.skip(located)
+    mirror, harness = located
+    work = Path(os.environ.get("CAM4DOCC_REF_WORK") or tmp_path)
+    world, ref_out = work / "world", work / "refout-v12"
+    if not (world / "v1.0-mini").is_dir():  # the demo's world: 4 scenes x 10 key frames, seed 0
+        generate(world, "mini", seed=0, num_scenes=4, frames_per_scene=10, image_size=(90, 160), progress=False)
+    seconds = label_harness.run_v12(mirror, harness, world, "v1.0-mini", SEQUENCES_V12, ref_out)
+    source = NuScenesSource(world, "v1.0-mini")
+    for mode in ("one", "eight"):
+        run_build(source, tmp_path / mode, BuildConfig(preset="reference", gmo_classes=mode), progress=False)
+    totals = np.zeros(8, np.int64)
+    for sequence_id in SEQUENCES_V12:
+        ref_map = json.loads((ref_out / f"{sequence_id}.json").read_text())["instance_map"]
+        labels = io.SequenceLabels(tmp_path / "eight", sequence_id)
+        rows = compare_v12(np.load(ref_out / f"{sequence_id}.npz"), ref_map, labels,
+                           io.read_meta(tmp_path / "eight", sequence_id))
+        one = io.SequenceLabels(tmp_path / "one", sequence_id).gmo
+        np.testing.assert_array_equal(labels.gmo.index, one.index)  # (no emergency vehicle in the world)
+        np.testing.assert_array_equal(labels.gmo.offsets, one.offsets)
+        for t, (voxels, per_category) in enumerate(rows):
+            print(f"{sequence_id} t={t}: {voxels} voxels identical, per category {per_category.tolist()}")
+            totals += per_category
+    print(f"V1.2: {len(SEQUENCES_V12)} sequences x 5 frames identical; voxels per category "
+          f"{dict(zip(GMO_CATEGORIES, totals.tolist()))}; reference seconds {seconds}")
+    assert (totals > 0).all(), "the compared sequences should hold every category"

@@ -1,6 +1,14 @@
 """The tiny OCFNet (cam4docc/configs/ocfnet/tiny.yaml, shrunk further: 16 x 32 images, two cameras, a
 6.4 m grid) overfits one synthetic sequence: train -> checkpoint -> ``predict`` -> ``evaluate``,
-task-1 IoU on that sequence > 80 % at the full grid, within a fixed number of CPU steps."""
+task-1 IoU on that sequence > 70 % at the full grid, within a fixed number of CPU steps.
+
+The thresholds hold on any x86 CPU, thread count and kernel choice: 50 steps at lr 0.03 end at a
+point that tiny float differences move by several IoU points (AMD EPYC, 2 cores, torch 2.14.1,
+trainer.seed 0-2, one thread as the autouse fixture forces and two, torch.backends.mkldnn on and
+off: IoU_c 77.9-83.0, IoU_f 79.3-85.5). Where the test was written it scored just above 80; a fresh
+clone here scored IoU_c 79.61 against the old > 80. A model that has not overfit fails by far: the
+untrained one predicts no GMO (IoU 0), 15 steps reach IoU_c 59.1 / IoU_f 58.3 (seed 0), and
+copying the present into the future (no motion learned) would give IoU_f about 47."""
 
 from __future__ import annotations
 
@@ -40,7 +48,9 @@ def test_tiny_ocfnet_overfits_one_sequence(tmp_path):
     everything = predict(str(checkpoint), str(root), str(tmp_path / "all"), split=None, workers=0)  # (every split)
     assert everything["sequences"] == len(io.list_sequences(root)) > 1
     scores = evaluate(root, tmp_path / "pred", 1, split="train", progress=False)
-    assert scores["IoU_c"]["GMO"] > 80 and scores["IoU_f"]["GMO"] > 80, scores
+    # measured IoU_c 77.9-83.0, IoU_f 79.3-85.5 (trainer.seed 0-2, 1/2 threads, mkldnn on/off, AMD EPYC):
+    # margin 7.9; untrained 0, 15 steps 59.1
+    assert scores["IoU_c"]["GMO"] > 70 and scores["IoU_f"]["GMO"] > 70, scores
 
     # the forecast flow is in metres on predicted GMO voxels: the box moves +SPEED per frame, so
     # the backward centripetal flow averages to about -SPEED along x over the box
@@ -49,7 +59,10 @@ def test_tiny_ocfnet_overfits_one_sequence(tmp_path):
     for t in (1, 2):
         flat, vectors = forecast["flow"][t]
         on_box = labels[t].reshape(-1)[flat] == io.GMO
-        assert on_box.mean() > 0.8
+        # the share of predicted GMO voxels on the box: measured 0.806-0.893 (same settings): margin 0.1;
+        # 15 steps 0.57-0.60, untrained: no GMO voxel (NaN fails too)
+        assert on_box.mean() > 0.7
+        # measured 0.00007-0.058 m (same settings): margin 0.14; 15 steps 0.12-0.19
         assert abs(vectors[on_box, 0].mean() + SPEED) < 0.2
 
 

@@ -8,6 +8,13 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# Hypothesis's too_slow health check is a wall-clock threshold: on a loaded 2-core machine (AMD
+# EPYC, 5 users) test_geometry's index strategy took 1.02 s for its first inputs and failed it.
+# The properties themselves do not depend on speed; their @settings keep their own limits.
+settings.register_profile("cam4docc", suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("cam4docc")
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 

@@ -138,7 +138,9 @@ def test_ray_box_intersection_matches_ray_marching():
                 )[0]
                 continue
             first = steps[np.argmax(inside)]
-            assert t[i] == pytest.approx(first, abs=1e-3)
+            # the marching step is 1e-3: measured |t - first| up to 0.997e-3 (numpy float64, seed 0); two
+            # steps absorb a sample on a face that another CPU's rounding puts on the other side
+            assert t[i] == pytest.approx(first, abs=2e-3)
             w, l, h = size
             half = np.array([l, w, h]) / 2
             axis, positive = divmod(face[i], 2)

@@ -11,7 +11,14 @@ from cam4docc.builder.classes import gmo_class
 from cam4docc.builder.config import BuildConfig
 from cam4docc.builder.reference_mode import reference_category
 from cam4docc.builder.runner import run_build
+from cam4docc.config import ConfigError
+from cam4docc.data.config import DataConfig, DataError
+from cam4docc.data.dataset import InputSpec, OccupancyDataset
+from cam4docc.data.targets import block_counts, downsample_labels
+from cam4docc.engine.config import load_experiment
+from cam4docc.geometry import VoxelGrid
 from cam4docc.io.fine import frame_path, write_frame
+from cam4docc.io.sparse import SparseFrames
 from cam4docc.sources import open_source
 from cam4docc.sources.nuscenes import NuScenesSource
 from cam4docc.tasks import EIGHT_GSO, GMO_CATEGORIES, LABEL_CLASSES, TASKS, category_id, get_task, gmo_classes_of
@@ -199,3 +206,50 @@ def test_reference_preset_eight_classes_on_the_synthetic_world(mini_world, tmp_p
         of_instance = {i.id: category_id(reference_category(i.category)) for i in meta.instances}
         assert all(i.gmo_class == reference_category(i.category) for i in meta.instances)
         np.testing.assert_array_equal(eight.values["label"], [of_instance[i] for i in labels.gmo.values["instance"]])
+
+
+# --------------------------------------------------------------------------- training targets and classes
+WEIGHTS_10 = "model.loss.class_weights=[1, 5, 5, 5, 5, 5, 5, 5, 5, 1]"
+
+
+def test_the_model_predicts_nine_or_ten_classes_with_eight_gmo_classes():
+    assert [load_experiment(None, [f"task={t}", "data.gmo_classes=eight", WEIGHTS_10]).model.num_classes
+            for t in TASKS] == [9, 9, 10, 10]
+    assert load_experiment("ocfnet-v1.2").model.num_classes == 9  # (its preset reads the eight categories)
+    assert load_experiment("ocfnet-v1.1").model.num_classes == 2
+    with pytest.raises(ConfigError, match="follows the task and data.gmo_classes"):
+        load_experiment(None, ["data.gmo_classes=eight", "model.num_classes=2"])
+
+
+def test_block_labels_count_every_category():
+    grid = VoxelGrid((0.0, 0.0, 0.0), (0.8, 0.4, 0.4), 0.2)  # 4 x 2 x 2 voxels: blocks x 0..1 and x 2..3
+    dense = np.zeros(grid.shape, np.uint8)
+    dense[0], dense[1] = [[3, 3], [3, 2]], [[3, 9], [255, 0]]  # car 4, bus, GSO, ignore, free
+    dense[2], dense[3] = [[8, 8], [1, 1]], [[9, 9], [9, 255]]  # GSO 3, pedestrian 2, bicycle 2, ignore
+    flat = np.flatnonzero(dense)
+    label = dense.reshape(-1)[flat]
+    classes = tuple(LABEL_CLASSES["eight"])
+    counts = block_counts(grid, flat, label, 2, classes)
+    assert counts.shape == (2, 11) and counts[0].tolist() == [1, 0, 1, 4, 0, 0, 0, 0, 0, 1, 1]
+    frames = SparseFrames.from_frames(grid.shape, [(flat, {"label": label})])
+    assert downsample_labels(frames, grid, 2, "occupied", classes).reshape(-1).tolist() == [3, 9]
+    # majority: car leads by 3 > 1 ignored voxel; GSO leads the pedestrians by 1, not more than 1 ignored
+    assert downsample_labels(frames, grid, 2, "majority", classes).reshape(-1).tolist() == [3, 255]
+    with pytest.raises(ValueError, match="unknown class ids"):
+        block_counts(grid, flat, label, 2)  # (one-class codes)
+
+
+def test_training_targets_of_an_eight_class_root(mini_roots):
+    spec = InputSpec(image_size=(16, 32), cameras=("CAM_FRONT",), num_past=2, num_future=4, voxel_factor=4)
+    config = DataConfig(augment=False, depth_targets=False, gmo_classes="eight")
+    root, one_root = mini_roots["eight"][0], mini_roots["one"][0]
+    for task in (1, 3):
+        eight = OccupancyDataset(root, "train", task, spec, config)[0]
+        one = OccupancyDataset(root, "train", task, spec, DataConfig(augment=False, depth_targets=False))[0]
+        labels = eight["labels"].numpy()
+        assert set(np.unique(labels).tolist()) <= set(range(10)) | {255} and len(np.unique(labels)) > 3
+        np.testing.assert_array_equal(eight["flow_mask"].numpy(), (labels >= 1) & (labels <= 8))
+        np.testing.assert_array_equal(eight["flow"].numpy(), one["flow"].numpy())
+        assert ((one["labels"].numpy() == io.GMO) <= (labels >= 1)).all()  # (blocks may change hands, not vanish)
+    with pytest.raises(DataError, match="build.gmo_classes=eight"):
+        OccupancyDataset(one_root, "train", 1, spec, config)

@@ -56,6 +56,9 @@ class DataConfig:
     # so later epochs cost only augmentation + the model step. For small data sets (the demo):
     # about 10 MB per sequence per worker at the tiny size.
     cache: bool = False
+    # GMO as one class (V1.1) or as its eight categories (V1.2: a root built with
+    # build.gmo_classes=eight); the model then predicts 9 classes (10 with GSO, tasks 3 and 4).
+    gmo_classes: Literal["one", "eight"] = "one"
 
     def __post_init__(self) -> None:
         from cam4docc.config import ConfigError

@@ -20,7 +20,7 @@ from cam4docc.data.images import apply_transform, choose_transform, load_image
 from cam4docc.data.targets import depth_image, downsample_flow, downsample_labels, read_lidar_points
 from cam4docc.geometry import invert_transform, transform_to_pose_vector
 from cam4docc.io.paths import safe_child
-from cam4docc.tasks import TASKS
+from cam4docc.tasks import LABEL_CLASSES, TASKS, get_task, gmo_classes_of
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +75,9 @@ class OccupancyDataset(torch.utils.data.Dataset):
             raise DataError(f"task must be one of {tuple(TASKS)}, got {task}")
         if TASKS[task].fine and not self.index.has_fine:
             raise DataError(f"{self.root}: task {task} needs fine-grained labels, but the root was built without them")
+        if self.config.gmo_classes == "eight" and gmo_classes_of(self.index.options) != "eight":
+            raise DataError(f"{self.root}: data.gmo_classes=eight needs a root built with build.gmo_classes=eight; "
+                            "this one has one GMO class")
         if (self.index.num_past, self.index.num_future) != (spec.num_past, spec.num_future):
             raise DataError(
                 f"{self.root}: built with Np={self.index.num_past}, Nf={self.index.num_future}, but the model "
@@ -190,14 +193,15 @@ class OccupancyDataset(torch.utils.data.Dataset):
 
     def _targets(self, sequence_id: str) -> dict[str, torch.Tensor]:
         labels = io.SequenceLabels(self.root, sequence_id)
-        sparse = labels.sparse_labels(self.task)
+        gmo_classes = self.config.gmo_classes
+        sparse = labels.sparse_labels(self.task, gmo_classes)
         factor = self.spec.voxel_factor
-        coarse = downsample_labels(sparse, self.grid, factor, self.config.block_rule)
+        coarse = downsample_labels(sparse, self.grid, factor, self.config.block_rule, tuple(LABEL_CLASSES[gmo_classes]))
         flow = downsample_flow(labels.flow(self.task), self.grid, factor)
         targets = {
             "labels": torch.from_numpy(coarse.astype(np.int64)),
             "flow": torch.from_numpy(flow),
-            "flow_mask": torch.from_numpy(coarse == io.GMO),
+            "flow_mask": torch.from_numpy(np.isin(coarse, get_task(self.task, gmo_classes).gmo_class_ids)),
         }
         if self.config.full_resolution_labels:
             targets["labels_full"] = torch.from_numpy(sparse.to_dense("label", np.uint8, io.FREE))
@@ -214,7 +218,7 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
         present_from_lidar B x T_in x 4 x 4            present LIDAR_TOP <- frame-t LIDAR_TOP
         relative_pose      B x T_in x 6                frame t in frame t-1 (m, rad); 0 at t=-Np
         depth              B x N x H x W               t = 0 LiDAR depth, metres, 0 = no point
-        labels             B x (Nf+1) x X' x Y' x Z'   int64 class ids, 255 ignore
+        labels             B x (Nf+1) x X' x Y' x Z'   int64 class ids (data.gmo_classes), 255 ignore
         flow               B x (Nf+1) x 3 x X' x Y' x Z'  model-voxel units
         flow_mask          B x (Nf+1) x X' x Y' x Z'   bool
         labels_full        B x (Nf+1) x X x Y x Z      uint8 (only when asked)

@@ -1,12 +1,13 @@
 """Training targets at the model's resolution: block labels, block-mean flow, LiDAR depth.
 
 Block downsampling (``voxel_factor`` = f): each model voxel covers an f x f x f block of built
-voxels. Count the block's voxels per class (free, GMO, GSO) and the ignored ones; then one of
-two rules (``DataConfig.block_rule``) labels the block:
+voxels. Count the block's voxels per class (free, GMO, GSO; with eight GMO classes free, the
+categories 1..8, GSO 9) and the ignored ones; then one of two rules (``DataConfig.block_rule``)
+labels the block:
 
 - ``occupied`` (default; OpenOccupancy's rule, which the public reference implementation
   trains with): a block holding any non-free voxel takes its most frequent non-free value
-  (GMO, GSO or IGNORE; ties go to GMO, then GSO), except that a block whose most frequent
+  (GMO, GSO or IGNORE; ties go to the smaller class id: GMO, then GSO), except that a block whose most frequent
   non-free value has a single voxel beside free ones is IGNORE (one voxel in f^3 says little);
   an all-free block is free. Thin surfaces (road, walls: GSO) and small objects survive
   coarse grids.
@@ -17,7 +18,8 @@ two rules (``DataConfig.block_rule``) labels the block:
 
 Flow at model resolution: the mean of the 3D backward centripetal flow of the block's GMO
 voxels, divided by the model voxel size (model-voxel units); ``flow_mask`` is true where the
-block's label is GMO (so blocks with a few GMO voxels but another label carry no flow loss).
+block's label is GMO (one of the eight categories with eight classes; so blocks with a few GMO
+voxels but another label carry no flow loss).
 """
 
 from __future__ import annotations
@@ -30,8 +32,13 @@ from cam4docc.io.labels import FREE, GMO, GSO, IGNORE
 from cam4docc.io.sparse import SparseFrames
 from cam4docc.sources.records import LIDAR_POINT_BYTES, LIDAR_POINT_FLOATS
 
-#: Class codes used for counting; position in this tuple = count column.
-_CODES = (FREE, GMO, GSO, IGNORE)
+#: The scored classes of one-class labels, in count-column order (after free, before ignore).
+_CLASSES = (GMO, GSO)
+
+
+def _codes(classes: tuple[int, ...]) -> tuple[int, ...]:
+    """Class codes used for counting: position in this tuple = count column (free, ``classes``, ignore)."""
+    return (FREE, *classes, IGNORE)
 
 
 def block_index(grid: VoxelGrid, flat: np.ndarray, factor: int) -> np.ndarray:
@@ -40,18 +47,22 @@ def block_index(grid: VoxelGrid, flat: np.ndarray, factor: int) -> np.ndarray:
     return coarse.flatten(grid.unflatten(flat) // factor)
 
 
-def block_counts(grid: VoxelGrid, flat: np.ndarray, label: np.ndarray, factor: int) -> np.ndarray:
-    """Per-block class counts ``X' * Y' * Z' x 4`` (int64; columns free, GMO, GSO, ignore)
-    of one frame given by its non-free voxels (flat indices ``M`` and labels ``M``)."""
+def block_counts(grid: VoxelGrid, flat: np.ndarray, label: np.ndarray, factor: int,
+                 classes: tuple[int, ...] = _CLASSES) -> np.ndarray:
+    """Per-block class counts ``X' * Y' * Z' x C`` (int64; columns free, ``classes`` (GMO, GSO, or
+    the eight categories and GSO), ignore: C = len(classes) + 2) of one frame given by its non-free
+    voxels (flat indices ``M`` and labels ``M``)."""
     coarse = grid.coarsen(factor)
+    codes = _codes(classes)
     code = np.full(len(label), -1, np.int64)
-    for column, value in enumerate(_CODES):
+    for column, value in enumerate(codes):
         code[label == value] = column
     if np.any(code < 0):
-        bad = sorted(set(np.unique(label).tolist()) - set(_CODES))
-        raise ValueError(f"labels contain unknown class ids {bad} (expected {_CODES})")
-    counts = np.bincount(block_index(grid, flat, factor) * 4 + code, minlength=coarse.num_voxels * 4)
-    counts = counts.reshape(coarse.num_voxels, 4)
+        bad = sorted(set(np.unique(label).tolist()) - set(codes))
+        raise ValueError(f"labels contain unknown class ids {bad} (expected {codes})")
+    columns = len(codes)
+    counts = np.bincount(block_index(grid, flat, factor) * columns + code, minlength=coarse.num_voxels * columns)
+    counts = counts.reshape(coarse.num_voxels, columns)
     counts[:, 0] += factor**3 - counts.sum(axis=1)  # unlisted voxels are free
     return counts
 
@@ -60,31 +71,33 @@ def block_counts(grid: VoxelGrid, flat: np.ndarray, label: np.ndarray, factor: i
 BLOCK_RULES = ("occupied", "majority")
 
 
-def occupied_from_counts(counts: np.ndarray) -> np.ndarray:
-    """Block labels ``B`` (uint8) from counts ``B x 4`` (free, GMO, GSO, ignore) by the
-    ``occupied`` rule in the module docstring."""
+def occupied_from_counts(counts: np.ndarray, classes: tuple[int, ...] = _CLASSES) -> np.ndarray:
+    """Block labels ``B`` (uint8) from counts ``B x C`` (free, ``classes``, ignore: ``block_counts``)
+    by the ``occupied`` rule in the module docstring."""
     non_free = counts[:, 1:]
     best = np.argmax(non_free, axis=1)  # first maximum: GMO before GSO before ignore
     count = non_free[np.arange(len(counts)), best]
-    label = np.asarray(_CODES[1:], np.uint8)[best]
+    label = np.asarray(_codes(classes)[1:], np.uint8)[best]
     label = np.where(count == 0, np.uint8(FREE), label)
     return np.where((count == 1) & (counts[:, 0] > 0), np.uint8(IGNORE), label).astype(np.uint8)
 
 
-def mode_from_counts(counts: np.ndarray) -> np.ndarray:
-    """Block labels ``B`` (uint8) from counts ``B x 4`` (free, GMO, GSO, ignore) by the
-    ``majority`` rule in the module docstring."""
-    classes = counts[:, :3]
-    order = np.argsort(-classes, axis=1, kind="stable")
-    best = np.take_along_axis(classes, order[:, :1], axis=1)[:, 0]
-    second = np.take_along_axis(classes, order[:, 1:2], axis=1)[:, 0]
-    label = np.asarray(_CODES[:3], np.uint8)[order[:, 0]]
-    return np.where(best - second > counts[:, 3], label, np.uint8(IGNORE)).astype(np.uint8)
+def mode_from_counts(counts: np.ndarray, classes: tuple[int, ...] = _CLASSES) -> np.ndarray:
+    """Block labels ``B`` (uint8) from counts ``B x C`` (free, ``classes``, ignore: ``block_counts``)
+    by the ``majority`` rule in the module docstring."""
+    scored = counts[:, :-1]
+    order = np.argsort(-scored, axis=1, kind="stable")
+    best = np.take_along_axis(scored, order[:, :1], axis=1)[:, 0]
+    second = np.take_along_axis(scored, order[:, 1:2], axis=1)[:, 0]
+    label = np.asarray(_codes(classes)[:-1], np.uint8)[order[:, 0]]
+    return np.where(best - second > counts[:, -1], label, np.uint8(IGNORE)).astype(np.uint8)
 
 
-def downsample_labels(labels: SparseFrames, grid: VoxelGrid, factor: int, rule: str = "occupied") -> np.ndarray:
+def downsample_labels(labels: SparseFrames, grid: VoxelGrid, factor: int, rule: str = "occupied",
+                      classes: tuple[int, ...] = _CLASSES) -> np.ndarray:
     """Sparse labels (payload ``label``) -> dense uint8 ``T x X' x Y' x Z'`` at ``factor``
-    times coarser voxels, by ``rule`` (``BLOCK_RULES``, module docstring)."""
+    times coarser voxels, by ``rule`` (``BLOCK_RULES``, module docstring). ``classes``: the
+    label ids besides free and ignore (``(GMO, GSO)``, or ``Task.classes`` of eight-class labels)."""
     rules = {"occupied": occupied_from_counts, "majority": mode_from_counts}
     if rule not in rules:
         raise ValueError(f"block rule must be one of {BLOCK_RULES}, got {rule!r}")
@@ -92,7 +105,7 @@ def downsample_labels(labels: SparseFrames, grid: VoxelGrid, factor: int, rule: 
     frames = []
     for t in range(labels.num_frames):
         flat, values = labels.frame(t)
-        frames.append(rules[rule](block_counts(grid, flat, values["label"], factor)))
+        frames.append(rules[rule](block_counts(grid, flat, values["label"], factor, classes), classes))
     if not frames:
         return np.zeros((0,) + coarse.shape, np.uint8)
     return np.stack(frames).reshape((len(frames),) + coarse.shape)

@@ -2,7 +2,8 @@
 
 A preset ``base:``-s a model preset (``cam4docc/configs/models/*.yaml``, top-level ``model:``) and adds
 ``task``, ``data:``, ``optim:`` and ``trainer:``. ``model.num_classes`` is derived from the
-task (2 for tasks 1/2, 3 for tasks 3/4); writing another value is an error.
+task and ``data.gmo_classes`` (2 for tasks 1/2, 3 for tasks 3/4; 9 and 10 with eight GMO
+classes); writing another value is an error.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from cam4docc.config import ConfigError
 from cam4docc.data.config import DataConfig
 from cam4docc.data.dataset import InputSpec
 from cam4docc.models.config import ModelConfig
-from cam4docc.tasks import TASKS
+from cam4docc.tasks import TASKS, get_task
 
 
 @dataclasses.dataclass
@@ -123,15 +124,26 @@ def load_experiment(path: str | os.PathLike | None, overrides: list[str] | None 
     _check_sections(data, str(path))
     _check_sections(override, "override")
     task = override.get("task", data.get("task", 1))
+    gmo_classes = (override.get("data") or {}).get("gmo_classes", (data.get("data") or {}).get("gmo_classes", "one"))
     asked = (override.get("model") or {}).get("num_classes")
-    if asked is not None and task in TASKS and asked != TASKS[task].num_classes:
+    expected = _num_classes(task, gmo_classes)
+    if asked is not None and expected is not None and asked != expected:
         raise ConfigError(
-            f"model.num_classes: task {task} has {TASKS[task].num_classes} classes, got {asked} "
-            "(leave it out: it follows the task)"
+            f"model.num_classes: task {task} has {expected} classes, got {asked} "
+            "(leave it out: it follows the task and data.gmo_classes)"
         )
     data = merge_dicts(data, override)
     (data.setdefault("model", {}) or {}).pop("num_classes", None)  # presets' value is a default
     return from_mapping(data)
+
+
+def _num_classes(task, gmo_classes) -> int | None:
+    """Classes a model of ``task`` predicts with ``gmo_classes`` (``cam4docc.tasks``), None for
+    a task or mode that is not one (reported where it is read)."""
+    try:
+        return get_task(task, gmo_classes).num_classes
+    except ValueError:
+        return None
 
 
 def _check_sections(data: dict, origin: str) -> None:
@@ -153,11 +165,14 @@ def from_mapping(data: dict) -> ExperimentConfig:
     if task not in TASKS:
         raise ConfigError(f"task: must be one of {tuple(TASKS)}, got {task!r}")
     model = dict(data.get("model") or {})
-    expected = TASKS[task].num_classes
+    gmo_classes = (data.get("data") or {}).get("gmo_classes", "one")
+    expected = _num_classes(task, gmo_classes)
+    if expected is None:
+        raise ConfigError(f"data.gmo_classes: must be 'one' or 'eight', got {gmo_classes!r}")
     if model.get("num_classes", expected) != expected:
         raise ConfigError(
             f"model.num_classes: task {task} has {expected} classes, got {model['num_classes']} "
-            "(leave it out: it follows the task)"
+            "(leave it out: it follows the task and data.gmo_classes)"
         )
     model["num_classes"] = expected
     data["model"] = model

@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="device of the training step (cpu, cuda, cuda:1, ...)")
     parser.add_argument("--threads", type=int, help="torch CPU threads for the training step (default: torch's)")
     parser.add_argument("--steps", type=int, default=1, help="timed training steps after one warm-up (default 1)")
+    parser.add_argument("--memory", action="store_true",
+                        help="estimate the peak training memory per GPU (fp32 and bf16-mixed, traced on fake tensors: "
+                             "about a minute each at the paper's size; model.checkpointing=true to compare)")
     add_overrides(parser, ("model",), "model.voxel_channels_per_frame=[4,8,16,32]")
 
 
@@ -220,6 +223,12 @@ def format_report(name: str, report: dict[str, Any]) -> str:
         lines.append(f"  {part:28s}  {values['parameters'] / 1e6:9.2f} M  {values['gflops_torch']:10.2f} GFLOPs")
     uncounted = ", ".join(f"{k} {v:.3g}" for k, v in report["uncounted_gflops_analytic"].items())
     lines.append(f"not seen by the counter (analytic GFLOPs, not in the totals): {uncounted or 'none'}")
+    for precision, memory in report.get("training_memory", {}).items():
+        from cam4docc.engine.memory import GPU_SIZES_GIB, GiB, fits
+
+        sizes = ", ".join(f"{size} GB {'yes' if fits(memory['peak'], size) else 'no'}" for size in GPU_SIZES_GIB)
+        lines.append(f"training memory per GPU, {precision:10s} {memory['peak'] / GiB:7.1f} GiB estimated peak "
+                     f"(activations {memory['peak_parts'].get('Activation', 0) / GiB:.1f}); fits {sizes}")
     step = report.get("train_step")
     if step:
         memory = f"peak RSS {step['peak_rss_mib']:.0f} MiB (RSS before the step {step['rss_before_mib']:.0f} MiB)"
@@ -248,6 +257,11 @@ def run(args: argparse.Namespace) -> int:
     options = {"device": args.device, "threads": args.threads, "steps": args.steps}
     try:
         report = profile(cfg, args.batch_size, args.train_step, **options)
+        if args.memory:
+            from cam4docc.engine.memory import PRECISIONS, estimate_training_memory
+
+            report["training_memory"] = {precision: estimate_training_memory(cfg, args.batch_size, precision)
+                                         for precision in PRECISIONS}
     except (RuntimeError, ValueError) as error:  # e.g. an unknown part name, or no such device
         raise UserError(str(error)) from error
     name = path.stem

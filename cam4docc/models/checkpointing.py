@@ -4,7 +4,10 @@ and recompute their insides in the backward, trading about a third more compute 
 activation memory of everything inside a block (docs/training.md, "Training memory").
 
 torch's own wrapper does the work (``apply_activation_checkpointing``): its state-dict hooks keep
-the parameter names unchanged, so checkpoints load with checkpointing on or off."""
+the parameter names of the state dict unchanged, so checkpoints load with checkpointing on or off
+(``named_parameters`` shows the wrapper, ``..._checkpoint_wrapped_module...``, inside a name).
+BatchNorm inside a recomputed block updates its running statistics in both forwards, as the
+reference's ``with_cp`` (torch's checkpoint) does."""
 
 from __future__ import annotations
 
@@ -16,14 +19,17 @@ from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import (
     apply_activation_checkpointing,
     checkpoint_wrapper,
 )
+from torchvision.models.mobilenetv3 import InvertedResidual
 from torchvision.models.resnet import BasicBlock, Bottleneck
 
 from cam4docc.models.prediction import ResidualUnit3d
 from cam4docc.models.voxel_encoder import BasicBlock3d
 
-#: The blocks recomputed in the backward: torchvision's ResNet blocks (image trunk, depth net) and
-#: the 3D residual blocks (voxel encoder, prediction module).
-CHECKPOINTED_BLOCKS: tuple[type[nn.Module], ...] = (Bottleneck, BasicBlock, BasicBlock3d, ResidualUnit3d)
+#: The blocks recomputed in the backward: torchvision's ResNet and MobileNetV3 blocks (image trunks,
+#: depth net) and the 3D residual blocks (voxel encoder, prediction module).
+CHECKPOINTED_BLOCKS: tuple[type[nn.Module], ...] = (
+    Bottleneck, BasicBlock, InvertedResidual, BasicBlock3d, ResidualUnit3d
+)
 
 
 def checkpoint_blocks(model: nn.Module) -> nn.Module:

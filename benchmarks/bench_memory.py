@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=list(FULL_SIZE_PRESETS), help="full-size presets to estimate")
     args = parser.parse_args()
 
-    from cam4docc.engine.memory import GPU_SIZES_GIB, PRECISIONS, estimate_training_memory, fits, measure_training_memory
+    from cam4docc.engine import memory
     from cam4docc.models import load_model_config
 
     figures: dict = {}
@@ -42,27 +42,27 @@ def main() -> None:
         for preset, overrides in CHECKS:
             for checkpointing in (False, True):
                 cfg = dataclasses.replace(load_model_config(preset), checkpointing=checkpointing, **overrides)
-                estimate = estimate_training_memory(cfg)["step_rise"]
-                measured = measure_training_memory(cfg, threads=args.threads)["step_rise"]
+                estimate = memory.estimate_training_memory(cfg)["step_rise"]
+                measured = memory.measure_training_memory(cfg, threads=args.threads)["step_rise"]
                 key = f"check_{preset}{'_reduced' if overrides else ''}{'_checkpointed' if checkpointing else ''}"
                 figures[f"{key}_estimate_mib"] = round(estimate / 2**20, 1)
                 figures[f"{key}_measured_mib"] = round(measured / 2**20, 1)
                 figures[f"{key}_estimate_vs_measured"] = round(estimate / measured, 3)
 
     print(f"{'preset':12s} {'precision':11s} {'checkpointing':13s} {'peak GiB':>9s}  "
-          + "  ".join(f"{size} GB" for size in GPU_SIZES_GIB))
+          + "  ".join(f"{size} GB" for size in memory.GPU_SIZES_GIB))
     headline = None
     for preset in args.presets:
-        for precision in PRECISIONS:
+        for precision in memory.PRECISIONS:
             for checkpointing in (False, True):
                 cfg = dataclasses.replace(load_model_config(preset), checkpointing=checkpointing)
-                estimate = estimate_training_memory(cfg, precision=precision)
+                estimate = memory.estimate_training_memory(cfg, precision=precision)
                 peak = estimate["peak"] / GiB
                 key = f"{preset}_{precision}{'_checkpointed' if checkpointing else ''}"
                 figures[f"{key}_peak_gib"] = round(peak, 2)
                 figures[f"{key}_activations_gib"] = round(estimate["peak_parts"].get("Activation", 0) / GiB, 2)
                 print(f"{preset:12s} {precision:11s} {'on' if checkpointing else 'off':13s} {peak:9.1f}  "
-                      + "  ".join(f"{'yes' if fits(estimate['peak'], size) else 'no':>5s}" for size in GPU_SIZES_GIB))
+                      + "  ".join(f"{'yes' if memory.fits(estimate['peak'], size) else 'no':>5s}" for size in memory.GPU_SIZES_GIB))
                 if (preset, precision, checkpointing) == ("paper", "bf16-mixed", True):
                     headline = round(peak, 2)
     if headline is None:

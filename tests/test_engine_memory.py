@@ -49,7 +49,8 @@ def test_checkpointing_gives_the_same_loss_gradients_and_parameter_names():
 
 def test_estimate_parts_add_up_and_match_a_real_cpu_step(estimate):
     parts = estimate["peak_parts"]
-    assert estimate["peak"] == sum(parts.values()) and estimate["step_rise"] == estimate["peak"] - estimate["before_step"]
+    assert estimate["peak"] == sum(parts.values())
+    assert estimate["step_rise"] == estimate["peak"] - estimate["before_step"]
     tensors = list(build_model(small_config()).parameters())
     parameters = sum(p.numel() for p in tensors) * 4
     assert parts["Parameter"] == parameters and parts["Gradient"] == parameters  # fp32, every parameter trained

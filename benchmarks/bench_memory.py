@@ -61,8 +61,9 @@ def main() -> None:
                 key = f"{preset}_{precision}{'_checkpointed' if checkpointing else ''}"
                 figures[f"{key}_peak_gib"] = round(peak, 2)
                 figures[f"{key}_activations_gib"] = round(estimate["peak_parts"].get("Activation", 0) / GiB, 2)
+                fitting = ("yes" if memory.fits(estimate["peak"], size) else "no" for size in memory.GPU_SIZES_GIB)
                 print(f"{preset:12s} {precision:11s} {'on' if checkpointing else 'off':13s} {peak:9.1f}  "
-                      + "  ".join(f"{'yes' if memory.fits(estimate['peak'], size) else 'no':>5s}" for size in memory.GPU_SIZES_GIB))
+                      + "  ".join(f"{answer:>5s}" for answer in fitting))
                 if (preset, precision, checkpointing) == ("paper", "bf16-mixed", True):
                     headline = round(peak, 2)
     if headline is None:

@@ -6,7 +6,8 @@ variant of its V1.1 config (a 3.2 m world, two cameras, 32 x 64 images, 8 depth 
 every module as V1.1) is built by its registry; ours is the preset with the same sizes, loaded with
 the reference's weights through the key map. Both see one batch of our data loader (a hand-made
 built root, ``tests/test_data.py``) and must agree: logits and flow to 1e-4 relative, each loss term
-(the reference's own loss code on its own targets), and the weights after one AdamW step to 1e-5.
+(the reference's own loss code on its own targets), and the weights after one AdamW step to 1e-5
+(in float64: ``one_step`` says why).
 
     CAM4DOCC_MIRRORS=/work/.mirror python -m pytest -q tests/test_reference_model.py
 """
@@ -118,11 +119,21 @@ def test_outputs_match_the_reference(world, models):
 def one_step(world, models):
     """Both models in training mode, the same dropout masks: each one's loss terms and one AdamW
     step (lr 3e-4, weight decay 0.01). Returns (the reference's loss dict, ours weighted alike,
-    max relative difference of the updated weights and its tensor)."""
+    max relative difference of the updated weights and its tensor).
+
+    Run in float64 (copies of both models; the images in float64, the geometry float32 as in the
+    float32 run: ``harness.run_in_double``): AdamW's first step is lr x g / (|g| + eps), about
+    lr x sign(g), so a gradient near zero whose sign float32's rounding flips (|g| ~ 1e-7 beside
+    a tensor maximum of 40) moves its weight by 2 lr, 0.04 of the tensor's largest weight, in two
+    float32 runs whose gradients agree to 1e-6. In float64 they agree to ~1e-9."""
+    import copy
+
     from cam4docc.models import build_loss
     from cam4docc.models.reference_keys import to_reference_state
 
-    reference, ours = models
+    reference, ours = (copy.deepcopy(model) for model in models)
+    reference, ours = harness.run_in_double(reference), ours.double()
+    world = dict(world, images=world["images"].double())
     reference.train()
     ours.train()
     loss_fn = build_loss(ours.cfg)
@@ -159,9 +170,46 @@ def test_each_loss_term_matches_the_reference(one_step):
     assert max(errors.values()) < 1e-4, errors
 
 
-@pytest.mark.xfail(strict=True, reason="open: the same loss gives the image side (trunk, neck, depth net) other "
-                                       "gradients than the reference's (up to x40 on the depth branch)")
 def test_one_adamw_step_gives_the_reference_weights(one_step):
     _, _, difference, worst = one_step
     print("weights after one step: max relative difference", difference, "in", worst)
     assert difference < 1e-5, (difference, worst)
+
+
+@pytest.mark.parametrize("chunk_gradient", [True, False])
+def test_the_nearest_warp_and_its_gradient_are_the_references(chunk_gradient):
+    """``nearest_warp`` against the reference's own ``OCFNet.warp_features`` on one sample (a 16 x 16
+    x 8 volume, a rotation and a translation): the same forward; the same gradient with
+    ``chunk_gradient`` (its N x 1 batch index broadcasts each chunk's write n x n, so its backward
+    gives each written voxel n times its gradient), 1 / n of it without."""
+    import math
+    import types
+
+    from cam4docc import geometry
+    from cam4docc.models.reference_voxel import grid_scale_and_shift, nearest_warp, to_voxel_units
+
+    grid = geometry.VoxelGrid(lower=TINY["point_cloud_range"][:3], upper=TINY["point_cloud_range"][3:],
+                              voxel_size=TINY["voxel_step"])
+    scale, shift = grid_scale_and_shift(grid)
+    extent = [high - low for low, high in zip(grid.lower, grid.upper)]
+    fake = types.SimpleNamespace(spatial_extent3d=extent, **{f"ego_center_shift_proportion_{axis}": s / n for axis, s, n
+                                                             in zip("xyz", shift, grid.shape)})
+    angle = 0.3
+    transform = torch.eye(4)[None].clone()
+    transform[0, :2, :2] = torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    transform[0, :3, 3] = torch.tensor([0.5, -0.3, 0.1])
+    volume = torch.randn(1, 3, *grid.shape, generator=torch.Generator().manual_seed(0))
+    weights = torch.randn(volume.shape, generator=torch.Generator().manual_seed(1))
+    theirs_in, ours_in = volume.clone().requires_grad_(), volume.clone().requires_grad_()
+    theirs = harness.load_reference().OCFNet.warp_features(fake, theirs_in, transform.clone(), 0)
+    ours = nearest_warp(ours_in, to_voxel_units(transform, scale), shift, chunk_gradient=chunk_gradient)
+    assert torch.equal(ours, theirs) and ours.abs().sum() > 0
+    (theirs * weights).sum().backward()
+    (ours * weights).sum().backward()
+    if chunk_gradient:
+        assert torch.allclose(ours_in.grad, theirs_in.grad, rtol=1e-6, atol=0)
+    else:  # theirs: n x ours wherever a gradient arrives, n = the kept voxels // 32 (each chunk's size)
+        written = ours_in.grad != 0
+        assert torch.equal(written, theirs_in.grad != 0) and written.any()
+        ratio = theirs_in.grad[written] / ours_in.grad[written]
+        assert ratio.min() > 1 and torch.allclose(ratio, ratio.round()) and ratio.round().unique().numel() == 1

@@ -216,6 +216,10 @@ class ModelConfig:
     #: With ``warp: nearest``: also write the last of the reference's 32 chunks (it does not: the
     #: highest-x slab of each past volume stays zero).
     warp_last_chunk: bool = False
+    #: With ``warp: nearest``: the gradient of each warped past voxel multiplied by the size of the
+    #: chunk that writes it (~ kept voxels / 32), as the reference's backward gives it (its batch
+    #: index broadcasts each chunk's write n x n); the forward is unchanged.
+    warp_chunk_gradient: bool = False
     #: The 6 pose channels per frame: "relative_pose" (the batch's, frame t in frame t-1, metres,
     #: z-y-x angles) or "reference" (computed from present_from_lidar as the reference does: frame
     #: t-1 in frame t, its x-y-z angles, the present's translation in voxels).

@@ -27,6 +27,12 @@ def full_precision(device: torch.device):
     return contextlib.nullcontext()
 
 
+def full_dtype(x: torch.Tensor) -> torch.dtype:
+    """float32, or float64 for a float64 ``x`` (a model run in double, as the side-by-side
+    one-step check does): the precision geometry, pooling and losses compute in."""
+    return torch.promote_types(x.dtype, torch.float32)
+
+
 def camera_parameters(
     intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor, image_size: tuple[int, int]
 ) -> torch.Tensor:
@@ -165,8 +171,9 @@ class ImageOutputs(nn.Module):
                       ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """(depth logits, context, {"depth_logits"[, "semantic_logits"]})."""
         encode_cameras = getattr(self.depth_net, "encode_cameras", camera_parameters)  # a depth net may have its own
+        dtype = full_dtype(features)
         depth_logits, context = self.depth_net(
-            features, encode_cameras(intrinsics.float(), lidar_from_camera.float(), self.image_size)
+            features, encode_cameras(intrinsics.to(dtype), lidar_from_camera.to(dtype), self.image_size)
         )
         outputs = {"depth_logits": depth_logits}
         if self.semantic_head is not None:

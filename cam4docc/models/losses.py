@@ -17,7 +17,7 @@ from torch import nn
 from cam4docc import geometry
 from cam4docc.io import IGNORE
 from cam4docc.models.config import LossConfig, ModelConfig
-from cam4docc.models.lifting import cell_centres
+from cam4docc.models.lifting import cell_centres, full_dtype
 
 #: Metres a LiDAR point is moved further along its camera's z axis before its voxel is looked up
 #: (``semantic_targets``): a point lies on an object's surface, so about half of such points fall
@@ -129,9 +129,10 @@ class OCFNetLoss(nn.Module):
         labels = labels.long()
         if bool(((labels != ignore) & ((labels < 0) | (labels >= classes))).any()):
             raise LossInputError(f"loss: labels hold values outside 0..{classes - 1} that are not {ignore}")
-        weights = self.class_weights[:classes].to(logits.device)
+        dtype = full_dtype(logits)
+        weights = self.class_weights[:classes].to(logits.device, dtype)
         per_voxel = F.cross_entropy(
-            logits.flatten(0, 1).float(), labels.flatten(0, 1), weight=weights, ignore_index=ignore, reduction="none"
+            logits.flatten(0, 1).to(dtype), labels.flatten(0, 1), weight=weights, ignore_index=ignore, reduction="none"
         ).view(labels.shape)
         valid = labels != ignore
         voxel_weight = torch.where(valid, weights[labels.clamp(0, classes - 1)], torch.zeros((), device=logits.device))
@@ -144,7 +145,8 @@ class OCFNetLoss(nn.Module):
         mask = mask.bool()[:, :, None].expand_as(flow)
         if bool((mask & ~torch.isfinite(target)).any()):
             raise LossInputError("loss: batch['flow'] is not finite on flow_mask voxels")
-        difference = torch.where(mask, flow.float() - target.float(), torch.zeros((), device=flow.device))
+        dtype = full_dtype(flow)
+        difference = torch.where(mask, flow.to(dtype) - target.to(dtype), torch.zeros((), device=flow.device))
         per_value = F.smooth_l1_loss(
             difference, torch.zeros_like(difference), reduction="none", beta=self.cfg.flow_beta
         )

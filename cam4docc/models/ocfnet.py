@@ -17,7 +17,7 @@ from cam4docc.models import (  # noqa: F401  (register their parts)
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.decoder import FrameHead
 from cam4docc.models.image_encoder import build_image_encoder
-from cam4docc.models.lifting import full_precision
+from cam4docc.models.lifting import full_dtype, full_precision
 from cam4docc.models.reference_voxel import reference_poses, reference_warp
 from cam4docc.models.registry import DECODERS, HEADS, LIFTINGS, MODELS, PREDICTORS, VOXEL_ENCODERS
 from cam4docc.models.warp import grid_sample_flops, warp_to_present
@@ -102,8 +102,8 @@ class MultiFrameLifting:
         volumes = volumes.view(batch_size, t_in, *volumes.shape[1:])
         with full_precision(images.device):
             if cfg.warp == "nearest" and cfg.warp_past and t_in > 1:
-                volumes = reference_warp(volumes.float(), batch["present_from_lidar"].float(), self.grid,
-                                         cfg.warp_last_chunk)
+                volumes = reference_warp(volumes.to(full_dtype(volumes)), batch["present_from_lidar"].float(),
+                                         self.grid, cfg.warp_last_chunk, cfg.warp_chunk_gradient)
             if cfg.warp == "resample" and cfg.warp_past and t_in > 1:
                 past = warp_to_present(
                     volumes[:, :-1].flatten(0, 1), batch["present_from_lidar"][:, :-1].flatten(0, 1).float(), self.grid

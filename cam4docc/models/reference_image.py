@@ -16,7 +16,7 @@ from torchvision.ops import deform_conv2d
 
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.image_encoder import load_trunk_state, load_trunk_weights
-from cam4docc.models.lifting import LiftSplat, full_precision
+from cam4docc.models.lifting import LiftSplat, full_dtype, full_precision
 from cam4docc.models.registry import DEPTH_NETS, IMAGE_ENCODERS, LIFTINGS
 
 #: The reference's camera vector: fx, fy, cx, cy (pixels), the image-augmentation rotation and
@@ -231,20 +231,22 @@ class ReferenceLiftSplat(LiftSplat):
         self.register_buffer("voxel_size", size, persistent=False)
 
     def points(self, intrinsics: torch.Tensor, lidar_from_camera: torch.Tensor) -> torch.Tensor:
-        """Frustum points ``I x P x 3`` in each image's LIDAR_TOP frame (metres)."""
-        d = self.frustum_depths[:, None]
-        camera = torch.cat([self.frustum_pixels * d, d], dim=-1)  # P x 3: (u d, v d, d)
+        """Frustum points ``I x P x 3`` in each image's LIDAR_TOP frame (metres), in float32 as the
+        reference (also in a model run in double: the voxel each point falls in is float32's)."""
+        d = self.frustum_depths.float()[:, None]
+        camera = torch.cat([self.frustum_pixels.float() * d, d], dim=-1)  # P x 3: (u d, v d, d)
         combine = lidar_from_camera[:, :3, :3] @ torch.inverse(intrinsics)
         return (combine[:, None] @ camera[None, :, :, None]).squeeze(-1) + lidar_from_camera[:, None, :3, 3]
 
     def forward(self, features, intrinsics, lidar_from_camera, num_volumes):
         images = features.shape[0]
         depth_logits, context, outputs = self.image_outputs(features, intrinsics, lidar_from_camera)
+        dtype = full_dtype(features)  # float32 (float64 in a model run in double: the features only)
         with full_precision(features.device):
-            probabilities, context = depth_logits.float().softmax(dim=1), context.float()
+            probabilities, context = depth_logits.to(dtype).softmax(dim=1), context.to(dtype)
             lifted = probabilities.unsqueeze(-1) * context.permute(0, 2, 3, 1).unsqueeze(1)
             points = self.points(intrinsics.float(), lidar_from_camera.float())
-            index = ((points - self.voxel_lower) / self.voxel_size).long()  # truncation toward zero
+            index = ((points - self.voxel_lower.float()) / self.voxel_size.float()).long()  # truncation toward zero
             volumes = self.pool(lifted.flatten(1, 3), index, num_volumes,
                                 torch.arange(images, device=features.device) // (images // num_volumes))
         return volumes, outputs

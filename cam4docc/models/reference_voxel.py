@@ -55,13 +55,23 @@ def to_voxel_units(transform: torch.Tensor, scale: tuple[float, ...]) -> torch.T
     return transform
 
 
+def scale_gradient(x: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """``x`` unchanged (bit for bit); its gradient multiplied by ``factor`` (broadcast to ``x``)."""
+    return x.detach() + (x - x.detach()) * factor
+
+
 def nearest_warp(volume: torch.Tensor, transform: torch.Tensor, shift: tuple[float, ...],
-                 warp_last_chunk: bool = False) -> torch.Tensor:
+                 warp_last_chunk: bool = False, chunk_gradient: bool = False) -> torch.Tensor:
     """The reference's ``warp_features``: ``B x C x X x Y x Z`` -> the same, each voxel's features
     written to the voxel nearest to ``transform`` (``B x 4 x 4``, translation in voxels) applied to
     its index minus ``shift`` (voxel corners, not centres), zeros where nothing lands. The writes go
     in ``WARP_CHUNKS`` chunks of the kept voxels; the reference skips the last (``warp_last_chunk``
-    False), leaving the highest-x slab of the last sample unwarped."""
+    False), leaving the highest-x slab of the last sample unwarped. ``chunk_gradient``: the
+    gradient of each written voxel multiplied by the number of its chunk's voxels of the same
+    sample, as the reference's backward gives it: its batch index is ``N x 1`` against the voxel
+    indices' ``N``, so each chunk's write broadcasts to ``n x n`` (the same values, ``n`` times)
+    and the backward sums the ``n`` copies (at its one sample per GPU: x the chunk size, about
+    kept voxels / 32; the present frame is not warped and keeps its gradient)."""
     if volume.is_meta:  # which voxels land where depends on the values: no shapes without them (a
         return torch.zeros_like(volume)  # scatter, which the FLOP count of the meta device does not see)
     b, _, nx, ny, nz = volume.shape
@@ -81,30 +91,31 @@ def nearest_warp(volume: torch.Tensor, transform: torch.Tensor, shift: tuple[flo
     moved, source, batch = moved[kept], source[kept], batch[kept]
     warped = torch.zeros_like(volume)
     gap = len(moved) // WARP_CHUNKS
-    for chunk in range(WARP_CHUNKS - 1):
-        s = slice(chunk * gap, (chunk + 1) * gap)
-        warped[batch[s], :, moved[s, 0], moved[s, 1], moved[s, 2]] = volume[batch[s], :, source[s, 0], source[s, 1],
-                                                                            source[s, 2]]
+    chunks = [slice(chunk * gap, (chunk + 1) * gap) for chunk in range(WARP_CHUNKS - 1)]
     if warp_last_chunk:
-        s = slice((WARP_CHUNKS - 1) * gap, None)
-        warped[batch[s], :, moved[s, 0], moved[s, 1], moved[s, 2]] = volume[batch[s], :, source[s, 0], source[s, 1],
-                                                                            source[s, 2]]
+        chunks.append(slice((WARP_CHUNKS - 1) * gap, None))
+    for s in chunks:
+        values = volume[batch[s], :, source[s, 0], source[s, 1], source[s, 2]]
+        if chunk_gradient:
+            counts = torch.bincount(batch[s], minlength=b)[batch[s]]
+            values = scale_gradient(values, counts[:, None].to(values.dtype))
+        warped[batch[s], :, moved[s, 0], moved[s, 1], moved[s, 2]] = values
     return warped
 
 
 def reference_warp(volumes: torch.Tensor, present_from_lidar: torch.Tensor, grid: geometry.VoxelGrid,
-                   warp_last_chunk: bool = False) -> torch.Tensor:
+                   warp_last_chunk: bool = False, chunk_gradient: bool = False) -> torch.Tensor:
     """The reference's ``cumulative_warp_occ``: ``volumes`` ``B x T_in x C x X x Y x Z`` (each in its
     frame's LiDAR frame), ``present_from_lidar`` ``B x T_in x 4 x 4`` -> volumes in the present
     frame by ``nearest_warp``. As the reference composes them, the t = -2 transform is made from the
     t = -1 one already in voxels and converted again (its t = -1 part scaled twice: x 1.25^2 at
-    0.8 m voxels)."""
+    0.8 m voxels). ``warp_last_chunk``, ``chunk_gradient``: ``nearest_warp``'s."""
     scale, shift = grid_scale_and_shift(grid)
     egomotion = reference_egomotion(present_from_lidar)
     warped = [volumes[:, -1]]
     cumulative = to_voxel_units(egomotion[:, -1], scale)
     for t in reversed(range(volumes.shape[1] - 1)):
-        warped.append(nearest_warp(volumes[:, t], cumulative, shift, warp_last_chunk))
+        warped.append(nearest_warp(volumes[:, t], cumulative, shift, warp_last_chunk, chunk_gradient))
         if t > 0:
             cumulative = to_voxel_units(cumulative @ egomotion[:, t - 1], scale)
     return torch.stack(warped[::-1], dim=1)

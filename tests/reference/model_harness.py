@@ -373,6 +373,21 @@ def build_reference_model(model_config: dict) -> nn.Module:
     return load_reference().DETECTORS.build(copy.deepcopy(model_config))
 
 
+def run_in_double(model: nn.Module) -> nn.Module:
+    """The reference model (in place) with float64 weights and features for a check of its
+    gradients that float32's rounding does not blur (the first AdamW step is about lr x the sign of
+    each gradient: a near-zero one that rounding flips moves its weight by 2 lr). Its geometry stays
+    float32, as in its float32 run: the view transformer's frustum and grid bounds, and the camera
+    inputs (given float32); only the camera vector its depth net reads is cast to float64."""
+    model.double()
+    transformer = model.img_view_transformer
+    for name in ("frustum", "dx", "bx", "nx"):
+        getattr(transformer, name).data = getattr(transformer, name).data.float()
+    mlp_input = transformer.get_mlp_input
+    transformer.get_mlp_input = lambda *args, **kwargs: mlp_input(*args, **kwargs).double()
+    return model
+
+
 def count_parameters(model: nn.Module) -> dict[str, int]:
     """``trainable``: parameters with ``requires_grad`` (what an optimiser updates);
     ``all``: every ``nn.Parameter``, including the view transformer's constant frustum and grid

@@ -24,6 +24,7 @@ model:
   context_channels: 64
   warp: nearest
   warp_last_chunk: false
+  warp_chunk_gradient: true          # its backward: past voxels' gradient x chunk size (~ voxels / 32)
   pose_encoding: reference
   voxel_encoder: resnet18_3d          # CustomResNet3D: a 1 x 1 x 1 stem, 2 basic blocks per stage
   voxel_stem_kernel: 1

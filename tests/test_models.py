@@ -103,7 +103,8 @@ def test_instance_norm_trains_as_batch_norm_at_one_sample_and_predicts_as_it_tra
     instance_layer.eval()
     x = volumes[1]
     assert torch.allclose(instance_layer(x), instance_layer.train()(x), atol=1e-6)  # test = train
-    assert not torch.allclose(batch_layer(x), instance_layer(x), atol=1e-2)  # running averages differ
+    # running averages differ: measured 133-241 x the 1e-2 tolerance apart (seeds 0-2, 1/2 threads, mkldnn on/off)
+    assert not torch.allclose(batch_layer(x), instance_layer(x), atol=1e-2)
 
 
 def test_norm_3d_names_and_unknown_norm():
@@ -245,7 +246,9 @@ def test_warp_by_integer_voxel_translation_shifts_each_axis():
     warped = warp_to_present(volume, _transform(0.0, [s * 0.2 for s in shift]), grid)
     expected = torch.zeros_like(volume)
     expected[:, :, 2:, :-3, 1:] = volume[:, :, :-2, 3:, :-1]  # out[i] = volume[i - shift]
-    torch.testing.assert_close(warped, expected, atol=1e-5, rtol=0)
+    # grid_sample's rounding of the sample coordinates: measured max |error| 4.8-6.2e-6 (seeds 0-2, 1/2 threads,
+    # mkldnn on/off, AMD EPYC), 0.62 of the old 1e-5; 5e-5 is a margin of 8, and a voxel off by one errs by ~1
+    torch.testing.assert_close(warped, expected, atol=5e-5, rtol=0)
 
 
 def test_warp_by_quarter_turn_and_translation_permutes_voxels():
@@ -255,7 +258,8 @@ def test_warp_by_quarter_turn_and_translation_permutes_voxels():
     rotated = volume.flip(3).transpose(2, 3)  # out[i, j] = volume[j, n - 1 - i] for +90 deg about z
     expected = torch.zeros_like(volume)
     expected[:, :, 2:] = rotated[:, :, :-2]  # then +2 voxels along x
-    torch.testing.assert_close(warped, expected, atol=1e-5, rtol=0)
+    # measured max |error| 4.8-5.7e-6 (seeds 0-2, 1/2 threads, mkldnn on/off, AMD EPYC): margin 9 at 5e-5
+    torch.testing.assert_close(warped, expected, atol=5e-5, rtol=0)
 
 
 def test_warp_of_a_linear_field_matches_the_closed_form_transform():
@@ -287,7 +291,7 @@ def test_warp_identity_is_exact_and_differentiable():
     grid = geo.VoxelGrid((-0.8, -0.8, -0.4), (0.8, 0.8, 0.4), 0.2)
     volume = torch.randn(2, 2, *grid.shape, requires_grad=True)
     warped = warp_to_present(volume, torch.eye(4).expand(2, 4, 4), grid)
-    torch.testing.assert_close(warped, volume, atol=1e-5, rtol=0)
+    torch.testing.assert_close(warped, volume, atol=1e-5, rtol=0)  # measured 2.2-3.5e-6 (same settings): margin 2.9
     warped.sum().backward()
     assert torch.isfinite(volume.grad).all() and volume.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="do not fit grid"):

@@ -38,7 +38,7 @@ def test_matches_torch_trilinear_interpolation():
     result = upsample_to_grid(logits, FULL, chunk_size=5, flow=flow)
     top2 = reference.topk(2, dim=2).values
     clear = (top2[:, :, 0] - top2[:, :, 1]) > 1e-4  # argmax is decided (no near-tie)
-    assert clear.float().mean() > 0.99
+    assert clear.float().mean() > 0.99  # measured 0.9998-0.9999 (seeds 0-2, 1/2 threads, mkldnn on/off)
     assert torch.equal(result.classes[clear], reference.argmax(dim=2).to(torch.uint8)[clear])
     flow_reference = F.interpolate(flow.flatten(0, 1), size=FULL, mode="trilinear", align_corners=False).view(
         2, 5, 3, *FULL

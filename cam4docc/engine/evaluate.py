@@ -23,8 +23,9 @@ from cam4docc.io.predictions import prediction_path
 from cam4docc.metrics import NORMALISATIONS, MetricInputError, sequence_panoptic_counts, summarise
 from cam4docc.metrics.counts import IOU_F_MODES, check_pair, occupancy_and_held_counts
 from cam4docc.metrics.motion import summarise_motion
+from cam4docc.metrics.occupancy import one_class_view, summarise_eight
 from cam4docc.metrics.vpq import CONSISTENCY, summarise_vpq
-from cam4docc.tasks import CLASS_NAMES, IGNORE, TASKS
+from cam4docc.tasks import CLASS_NAMES, IGNORE, TASKS, get_task, gmo_classes_of
 
 
 class EvaluationError(ValueError):
@@ -98,16 +99,20 @@ def ignored_voxels(labels: io.SparseFrames) -> io.SparseFrames:
 @dataclasses.dataclass(frozen=True)
 class SequenceCounts:
     """What one sequence adds: occupancy counts ``3 x C x T`` (intersection, predicted, gt), the
-    same for its forecast's t = 0 frame held still (``metrics.motion``), VPQ counts ``4 x T``."""
+    same for its forecast's t = 0 frame held still (``metrics.motion``), VPQ counts ``4 x T``;
+    for forecasts of eight GMO classes, ``union`` / ``union_held``: the same two of the
+    categories joined (one-class GMO, ``metrics.occupancy.one_class_view``)."""
 
     sequence_id: str
     iou: np.ndarray
     held: np.ndarray
     vpq: np.ndarray | None
     missing: bool
+    union: np.ndarray | None = None
+    union_held: np.ndarray | None = None
 
 
-def _read_forecast(pred_dir: str, sequence_id: str, like, config: EvalConfig):
+def _read_forecast(pred_dir: str, sequence_id: str, like, config: EvalConfig, gmo_classes: str = "one"):
     """(forecast SparseFrames, whether it was missing and taken as empty)."""
     path = prediction_path(pred_dir, sequence_id)
     if path.is_file():
@@ -116,7 +121,8 @@ def _read_forecast(pred_dir: str, sequence_id: str, like, config: EvalConfig):
             return io.read_sparse_prediction(pred_dir, sequence_id, ("instance",) if config.vpq else (),
                                              np.int32 if unordered and np.prod(like.shape) < 1 << 31 else np.int64,
                                              writable=False,  # (only counted: read-only is enough)
-                                             grid_shape=like.shape, num_frames=like.num_frames), False
+                                             grid_shape=like.shape, num_frames=like.num_frames,
+                                             gmo_classes=gmo_classes), False
         except io.LabelFormatError as error:
             raise EvaluationError(f"sequence {sequence_id!r}: {error}") from error
     if not config.allow_missing:
@@ -135,28 +141,41 @@ def score_sequence(data_root: str, pred_dir: str, sequence_id: str, config: Eval
 
 
 def score_sequence_methods(data_root: str, pred_dirs: list[str], sequence_id: str, config: EvalConfig,
-                           index: io.DatasetIndex | None = None) -> list[SequenceCounts]:
+                           index: io.DatasetIndex | None = None,
+                           modes: list[str] | None = None) -> list[SequenceCounts]:
     """``score_sequence`` of the forecasts in each of ``pred_dirs``, the ground truth read and
     decoded once for all of them (for a fine task, most of a sequence's cost). Tasks 2 and 4
     without VPQ read only the fine labels, in no voxel order (``io.labels.read_fine_task_labels``:
-    no GMO boxes, instance ids or sort), and count them as they come; the counts are the same."""
+    no GMO boxes, instance ids or sort), and count them as they come; the counts are the same.
+    ``modes``: each folder's ``gmo_classes`` (``forecast_gmo_classes``; None: read here); the
+    ground truth is read with eight classes when one folder has them, and joined for the others."""
     index = index or io.read_index(data_root)
+    modes = modes or [forecast_gmo_classes(pred_dir, index) for pred_dir in pred_dirs]
+    mode = "eight" if "eight" in modes else "one"
     if config.task in io.labels.UNORDERED_TASKS and not config.vpq:
-        shared = {"gt": io.labels.read_fine_task_labels(data_root, sequence_id, config.task, index)}
+        shared = {"gt": io.labels.read_fine_task_labels(data_root, sequence_id, config.task, index, gmo_classes=mode)}
     else:
         labels = io.SequenceLabels(data_root, sequence_id, index)
-        shared = {"gt": labels.sparse_labels(config.task)}
+        shared = {"gt": labels.sparse_labels(config.task, mode)}
         if config.vpq:
             shared["instances"], shared["ignored"] = labels.sparse_instances(config.task), ignored_voxels(shared["gt"])
     shared["num_frames"] = index.num_future + 1
-    return [_score_forecast(shared, str(pred_dir), sequence_id, config) for pred_dir in pred_dirs]
+    shared["mode"] = mode
+    return [_score_forecast(shared, str(pred_dir), sequence_id, config, folder_mode)
+            for pred_dir, folder_mode in zip(pred_dirs, modes)]
 
 
-def _score_forecast(shared: dict[str, Any], pred_dir: str, sequence_id: str, config: EvalConfig) -> SequenceCounts:
-    """The counts of one forecast against ``shared`` ground truth (``score_sequence_methods``)."""
+def _score_forecast(shared: dict[str, Any], pred_dir: str, sequence_id: str, config: EvalConfig,
+                    gmo_classes: str = "one") -> SequenceCounts:
+    """The counts of one forecast against ``shared`` ground truth (``score_sequence_methods``),
+    its labels of ``gmo_classes``."""
     gt = shared["gt"]
-    pred, missing = _read_forecast(pred_dir, sequence_id, gt, config)
-    classes = TASKS[config.task].classes
+    if shared.get("mode", "one") != gmo_classes:  # a one-class forecast on eight-class labels: their union
+        if "gt_one" not in shared:
+            shared["gt_one"] = one_class_view(gt)
+        gt = shared["gt_one"]
+    pred, missing = _read_forecast(pred_dir, sequence_id, gt, config, gmo_classes)
+    classes = get_task(config.task, gmo_classes).classes
     try:
         check_pair(gt, pred, shared["num_frames"])
         vpq_counts = None
@@ -168,7 +187,11 @@ def _score_forecast(shared: dict[str, Any], pred_dir: str, sequence_id: str, con
                 config.vpq_consistency,
             )  # fmt: skip
         iou, held = occupancy_and_held_counts(gt, pred, classes)  # (the held present: metrics.motion)
-        counts = SequenceCounts(sequence_id, iou, held, vpq_counts, missing)
+        union = union_held = None
+        if gmo_classes == "eight":  # the categories joined: the one-class figures too
+            union, union_held = occupancy_and_held_counts(one_class_view(gt), one_class_view(pred),
+                                                          TASKS[config.task].classes)
+        counts = SequenceCounts(sequence_id, iou, held, vpq_counts, missing, union, union_held)
     except MetricInputError as error:
         path = prediction_path(pred_dir, sequence_id)
         raise EvaluationError(f"sequence {sequence_id!r} ({path}): {error}") from error
@@ -185,7 +208,7 @@ def warm_up_kernels() -> None:
     metric_kernels.warm_up()
 
 
-def _score_job(job: tuple[str, list[str], str, EvalConfig, io.DatasetIndex]) -> list[SequenceCounts]:
+def _score_job(job: tuple[str, list[str], str, EvalConfig, io.DatasetIndex, list[str]]) -> list[SequenceCounts]:
     return score_sequence_methods(*job)
 
 
@@ -201,8 +224,22 @@ def _check_inputs(data_root, pred_dir, config: EvalConfig) -> tuple[io.DatasetIn
     if not sequences:
         raise EvaluationError(f"{data_root}: no sequences{f' in split {config.split!r}' if config.split else ''}")
     io.predictions.check_one_writer(pred_dir, sequences)  # a folder mixed from two methods is not one forecast
-    check_writer_fits(pred_dir, config.task, index.grid)
+    check_writer_fits(pred_dir, config.task, index.grid, forecast_gmo_classes(pred_dir, index))
     return index, sequences
+
+
+def forecast_gmo_classes(pred_dir, index: io.DatasetIndex) -> str:
+    """How the forecasts of ``pred_dir`` are scored: ``eight`` GMO classes when its
+    ``writer.json`` says they are of the eight categories (``io.predictions.forecast_fields``)
+    and the root was built with them; ``one`` otherwise (on an eight-class root, against its
+    labels' union: the V1.1 figures). EvaluationError for eight-class forecasts on a one-class root."""
+    writer = io.predictions.read_writer(pred_dir)
+    if io.predictions.writer_gmo_classes(writer) == "one":
+        return "one"
+    if gmo_classes_of(index.options) != "eight":
+        raise EvaluationError(f"{Path(pred_dir) / io.predictions.WRITER_FILE}: forecasts of the eight GMO classes; "
+                              "the built root has one-class GMO labels (build it with build.gmo_classes=eight)")
+    return "eight"
 
 
 #: Which GMO labels each task scores: a forecast serves another task of the same GMO labels
@@ -210,14 +247,14 @@ def _check_inputs(data_root, pred_dir, config: EvalConfig) -> tuple[io.DatasetIn
 GMO_LABELS = {1: "inflated", 2: "fine-grained", 3: "inflated", 4: "fine-grained"}
 
 
-def check_writer_fits(pred_dir, task: int, grid) -> None:
+def check_writer_fits(pred_dir, task: int, grid, gmo_classes: str = "one") -> None:
     """EvaluationError naming both when ``PRED/writer.json`` says its forecasts are of a task, of
     classes or on a grid that cannot be scored as ``task`` on ``grid`` (a VoxelGrid). A
     ``writer.json`` without those fields (written before them, or by other code) is not checked
     here: the files' own grid and frame count are still checked (``metrics.counts.check_pair``)."""
     writer = io.predictions.read_writer(pred_dir) or {}
     path = Path(pred_dir) / io.predictions.WRITER_FILE
-    asked = io.predictions.forecast_fields(task, grid)
+    asked = io.predictions.forecast_fields(task, grid, gmo_classes)
     stated = writer.get("task")
     if stated is not None and not serves(stated, task):
         served = [str(other) for other in TASKS if serves(stated, other)]
@@ -256,7 +293,9 @@ def _scored(data_root, pred_dirs: list[str], sequences: list[str], config: EvalC
             index: io.DatasetIndex) -> Iterator[Iterator[list[SequenceCounts]]]:
     """Each sequence's counts (one per folder of ``pred_dirs``), in order: in this process or in
     ``config.workers`` processes."""
-    jobs = [(str(data_root), [str(d) for d in pred_dirs], sequence_id, config, index) for sequence_id in sequences]
+    modes = [forecast_gmo_classes(d, index) for d in pred_dirs]
+    jobs = [(str(data_root), [str(d) for d in pred_dirs], sequence_id, config, index, modes)
+            for sequence_id in sequences]
     if config.workers == 1:
         yield map(_score_job, jobs)
         return
@@ -265,11 +304,17 @@ def _scored(data_root, pred_dirs: list[str], sequences: list[str], config: EvalC
 
 
 def _result(index: io.DatasetIndex, totals: dict[str, np.ndarray], missing: list[str], config: EvalConfig,
-            paths: dict[str, str]) -> dict[str, Any]:
-    """The result dictionary (percent) from the summed counts."""
-    classes = TASKS[config.task].classes
-    result = {"task": config.task, **summarise(classes, *totals["iou"], iou_f=config.iou_f)}
-    result.update(summarise_motion(classes, totals["iou"], totals["held"]))  # held_IoU_f, motion_gain
+            paths: dict[str, str], gmo_classes: str = "one") -> dict[str, Any]:
+    """The result dictionary (percent) from the summed counts (``gmo_classes="eight"``: per
+    category, with the union as ``GMO`` and ``one_class``: ``metrics.occupancy.summarise_eight``)."""
+    classes = get_task(config.task, gmo_classes).classes
+    if gmo_classes == "eight":
+        result = {"task": config.task, **summarise_eight(classes, totals["iou"], totals["union"], iou_f=config.iou_f)}
+        result.update(summarise_motion(classes, totals["iou"], totals["held"], "eight",
+                                       (totals["union"], totals["union_held"])))
+    else:
+        result = {"task": config.task, **summarise(classes, *totals["iou"], iou_f=config.iou_f)}
+        result.update(summarise_motion(classes, totals["iou"], totals["held"]))  # held_IoU_f, motion_gain
     result["sequences"] = int(totals["sequences"])
     result["horizons_s"] = [round(index.frame_interval * t, 6) for t in range(1, index.num_future + 1)]
     result["missing"] = len(missing)
@@ -310,24 +355,31 @@ def _evaluate_folders(data_root: str | os.PathLike, pred_dirs: list, config: Eva
     """``evaluate`` of each folder of ``pred_dirs``, in one pass over the sequences."""
     for pred_dir in pred_dirs:
         index, sequences = _check_inputs(data_root, pred_dir, config)
+    modes = [forecast_gmo_classes(pred_dir, index) for pred_dir in pred_dirs]
     warm_up_kernels()
-    steps, num_classes = index.num_future + 1, len(TASKS[config.task].classes)
-    totals = [{"iou": np.zeros((3, num_classes, steps), np.int64), "held": np.zeros((3, num_classes, steps), np.int64),
-               "vpq": np.zeros((4, steps)), "sequences": 0, "missing": []} for _ in pred_dirs]
+    steps, num_union = index.num_future + 1, len(TASKS[config.task].classes)
+    totals = [{"iou": np.zeros((3, len(get_task(config.task, mode).classes), steps), np.int64),
+               "held": np.zeros((3, len(get_task(config.task, mode).classes), steps), np.int64),
+               "union": np.zeros((3, num_union, steps), np.int64),
+               "union_held": np.zeros((3, num_union, steps), np.int64),
+               "vpq": np.zeros((4, steps)), "sequences": 0, "missing": []} for mode in modes]
     with tqdm(total=len(sequences), desc=f"eval task {config.task}", unit="seq", disable=not config.progress) as bar, \
             _scored(data_root, pred_dirs, sequences, config, index) as scored:
         for per_folder in scored:
             for total, counts in zip(totals, per_folder):
                 total["iou"] += counts.iou
                 total["held"] += counts.held
+                if counts.union is not None:
+                    total["union"] += counts.union
+                    total["union_held"] += counts.union_held
                 if counts.vpq is not None:
                     total["vpq"] += counts.vpq
                 if counts.missing:
                     total["missing"].append(counts.sequence_id)
                 total["sequences"] += 1
             bar.update()
-    return [_result(index, total, total.pop("missing"), config, {"data": str(data_root), "pred": str(pred_dir)})
-            for total, pred_dir in zip(totals, pred_dirs)]
+    return [_result(index, total, total.pop("missing"), config, {"data": str(data_root), "pred": str(pred_dir)}, mode)
+            for total, pred_dir, mode in zip(totals, pred_dirs, modes)]
 
 
 def evaluate_methods(data_root: str | os.PathLike, predictions: dict[str, str | os.PathLike],

@@ -63,7 +63,9 @@ class OCFNetModule(L.LightningModule):
         self.skipped_batches = 0
         from cam4docc.metrics import OccupancyIoU
 
-        self.val_iou = OccupancyIoU(config.task, config.model.num_future)
+        # eight-class outputs (data.gmo_classes=eight) are scored per category, with their union as GMO
+        self.val_iou = OccupancyIoU(config.task, config.model.num_future,
+                                    gmo_classes=getattr(config.data, "gmo_classes", "one"))
 
     def forward(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         return self.model(batch)

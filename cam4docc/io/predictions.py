@@ -33,10 +33,14 @@ from cam4docc.io.labels import FREE, GMO, GSO, IGNORE, LabelFormatError
 from cam4docc.io.npz import read_npz
 from cam4docc.io.paths import safe_name
 from cam4docc.io.sparse import MemberLimit, SparseFrames
-from cam4docc.tasks import CLASS_NAMES, TASKS
+from cam4docc.tasks import EIGHT_GSO, check_gmo_classes, get_task
 
 WRITER_FILE = "writer.json"
-_FORECAST_CLASS = np.isin(np.arange(256), (GMO, GSO))  # uint8 label -> a class a forecast may list?
+#: The class ids a forecast may list, per ``gmo_classes`` of its writer (``writer.json``): GMO 1 and
+#: GSO 2, or the eight GMO categories 1..8 and GSO 9 (``tasks.LABEL_CLASSES``).
+FORECAST_CLASSES = {"one": (GMO, GSO), "eight": tuple(range(1, EIGHT_GSO + 1))}
+#: uint8 label -> a class a forecast may list?, per ``gmo_classes``
+_FORECAST_CLASS = {mode: np.isin(np.arange(256), ids) for mode, ids in FORECAST_CLASSES.items()}
 
 
 def write_prediction(
@@ -48,7 +52,8 @@ def write_prediction(
 ) -> Path:
     """Store one sequence's forecast.
 
-    occupancy: uint8 (Nf + 1) x X x Y x Z of the task's class ids (0 free/other, 1 GMO, 2 GSO).
+    occupancy: uint8 (Nf + 1) x X x Y x Z of the task's class ids (0 free/other, 1 GMO, 2 GSO; or,
+    for a writer of eight GMO classes (``forecast_fields``), 1..8 the categories and 9 GSO).
     instances: optional int (Nf + 1) x X x Y x Z instance ids (0 = none).
     flow: optional float (Nf + 1) x 3 x X x Y x Z, 3D backward centripetal flow in metres.
     """
@@ -84,6 +89,9 @@ def write_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str, predi
     label = prediction.values["label"]
     if np.any(label == IGNORE) or np.any(label == FREE):
         raise ValueError(f"{sequence_id}: list only occupied voxels (no {FREE} or ignore label {IGNORE})")
+    writer = read_writer(pred_dir)
+    mode = writer_gmo_classes(writer)
+    _check_labels(prediction_path(pred_dir, sequence_id), label, mode, ValueError)
     values = {"label": label.astype(np.uint8)}
     if "instance" in prediction.values:
         ids = prediction.values["instance"].astype(np.int32)
@@ -96,7 +104,6 @@ def write_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str, predi
                              "non-finite flow")
     sparse = SparseFrames(prediction.shape, prediction.offsets, prediction.index, values)
     path = prediction_path(pred_dir, sequence_id)
-    writer = read_writer(pred_dir)
     stamp = {"writer": np.asarray(writer_id(writer))} if writer else {}
     with atomic_path(path) as tmp:
         arrays = {"shape": np.asarray(prediction.shape, np.int64), **stamp, **sparse.encode("pred")}
@@ -118,14 +125,16 @@ def prediction_path(pred_dir: str | os.PathLike, sequence_id: str) -> Path:
 def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
                            payloads: tuple[str, ...] | None = None, index_dtype=np.int64,
                            writable: bool = True, grid_shape: tuple[int, int, int] | None = None,
-                           num_frames: int | None = None) -> SparseFrames:
+                           num_frames: int | None = None, gmo_classes: str | None = None) -> SparseFrames:
     """A stored forecast as SparseFrames (payloads ``label``, maybe ``instance``, ``flow``);
     ``payloads``: only these are read (``label`` always), None = all; ``index_dtype``: int64,
     or int32 for a reader that takes them (``metrics.counts``: half the bytes to pass over);
     ``writable`` False: the payloads are read-only views of the inflated bytes (one copy less).
     ``grid_shape`` (X, Y, Z) / ``num_frames``: what the caller expects, checked before any voxel
-    is read. Every member is bounded by the grid and the voxel count before it is inflated
-    (``_ForecastLimit``); LabelFormatError naming the file and the member otherwise."""
+    is read. ``gmo_classes``: the class ids the labels may be (``FORECAST_CLASSES``); None: as the
+    folder's ``writer.json`` says (``writer_gmo_classes``). Every member is bounded by the grid
+    and the voxel count before it is inflated (``_ForecastLimit``); LabelFormatError naming
+    the file and the member otherwise."""
     path = prediction_path(pred_dir, sequence_id)
     if not path.is_file():
         raise LabelFormatError(f"sequence {sequence_id!r}: no prediction file {path}")
@@ -142,11 +151,8 @@ def read_sparse_prediction(pred_dir: str | os.PathLike, sequence_id: str,
     if "label" not in sparse.values:
         raise LabelFormatError(f"{path}: cannot read prediction: no array 'pred/label'")
     _check_payload_types(path, sparse)
-    label = sparse.values["label"]
-    bad = [] if _all_forecast_classes(label) else \
-        np.setdiff1d(np.flatnonzero(np.bincount(label, minlength=1)), (GMO, GSO))
-    if len(bad):  # FREE is never listed, IGNORE (255) is the ground truth's alone (docs/format.md)
-        raise LabelFormatError(f"{path}: labels {bad.tolist()} are not forecast classes ({GMO} GMO, {GSO} GSO)")
+    mode = writer_gmo_classes(read_writer(pred_dir)) if gmo_classes is None else check_gmo_classes(gmo_classes)
+    _check_labels(path, sparse.values["label"], mode, LabelFormatError)
     if "flow" in sparse.values and not np.all(np.isfinite(sparse.values["flow"])):
         count = int(np.sum(~np.isfinite(sparse.values["flow"]).all(axis=-1)))
         raise LabelFormatError(f"{path}: {count} voxels with a non-finite flow")
@@ -219,10 +225,36 @@ def _check_payload_types(path: Path, sparse: SparseFrames) -> None:
                                    f"(M = {count} voxels)")
 
 
-def _all_forecast_classes(label: np.ndarray) -> bool:
+def _all_forecast_classes(label: np.ndarray, gmo_classes: str = "one") -> bool:
     """True when every uint8 label is a forecast class because every id from the smallest label
     to the largest is one (two vectorised passes; False sends the caller to the exact count)."""
-    return not len(label) or bool(_FORECAST_CLASS[int(label.min()):int(label.max()) + 1].all())
+    return not len(label) or bool(_FORECAST_CLASS[gmo_classes][int(label.min()):int(label.max()) + 1].all())
+
+
+def _check_labels(path, label: np.ndarray, gmo_classes: str, error: type[Exception]) -> None:
+    """``error`` naming ``path`` unless every label is a forecast class of ``gmo_classes``."""
+    label = np.asarray(label)
+    if label.dtype != np.uint8:
+        if label.dtype.kind not in "iub" or (len(label) and (label.min() < 0 or label.max() > 255)):
+            raise error(f"{path}: labels must be uint8 class ids, got {label.dtype}")
+        label = label.astype(np.uint8)
+    bad = [] if _all_forecast_classes(label, gmo_classes) else \
+        np.setdiff1d(np.flatnonzero(np.bincount(label, minlength=1)), FORECAST_CLASSES[gmo_classes])
+    if len(bad):  # FREE is never listed, IGNORE (255) is the ground truth's alone (docs/format.md)
+        named = ", ".join(f"{c} {n}" for c, n in _class_names(gmo_classes).items())
+        raise error(f"{path}: labels {bad.tolist()} are not forecast classes ({named})")
+
+
+def _class_names(gmo_classes: str) -> dict[int, str]:
+    from cam4docc.tasks import LABEL_CLASSES
+
+    return LABEL_CLASSES[gmo_classes]
+
+
+def writer_gmo_classes(writer: dict[str, Any] | None) -> str:
+    """How a writer's forecasts name GMO: ``eight`` when its ``writer.json`` says so
+    (``forecast_fields(..., gmo_classes="eight")``), ``one`` otherwise (and without a writer)."""
+    return "eight" if isinstance(writer, dict) and writer.get("gmo_classes") == "eight" else "one"
 
 
 def read_prediction(pred_dir: str | os.PathLike, sequence_id: str) -> dict[str, np.ndarray]:
@@ -250,11 +282,14 @@ def file_sha256(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
-def forecast_fields(task: int, grid: VoxelGrid) -> dict[str, Any]:
+def forecast_fields(task: int, grid: VoxelGrid, gmo_classes: str = "one") -> dict[str, Any]:
     """What a writer's forecasts are, for its ``writer.json``: ``task`` (1-4), ``classes`` (the
     names of the class ids it forecasts, e.g. ["GMO", "GSO"]) and ``grid`` (lower, upper metres,
-    voxel size); ``cam4docc eval`` refuses to score them as another task or on another grid."""
-    return {"task": int(task), "classes": [CLASS_NAMES[c] for c in TASKS[task].classes], "grid": grid_fields(grid)}
+    voxel size); ``cam4docc eval`` refuses to score them as another task or on another grid.
+    ``gmo_classes="eight"``: forecasts of the eight GMO categories (ids 1..8, GSO 9), recorded as
+    ``gmo_classes: "eight"`` and the categories' names (a one-class record is as before)."""
+    fields = {"task": int(task), "classes": list(get_task(task, gmo_classes).class_names), "grid": grid_fields(grid)}
+    return fields | ({"gmo_classes": "eight"} if check_gmo_classes(gmo_classes) == "eight" else {})
 
 
 def grid_fields(grid: VoxelGrid) -> dict[str, Any]:

@@ -60,9 +60,33 @@ def task_table(results: Results, task: int) -> str:
         columns = [(key, c) for key in ("IoU_c", "IoU_f") for c in ("GMO", "GSO", "mean")] + [("wIoU_f", "GMO")]
     header.append("motion gain GMO")
     columns.append(("motion_gain", "GMO"))
-    rows = [[method] + [cell(per_task[task].get(key, {}).get(c)) for key, c in columns]
+    rows = [[method] + [cell(_v11(per_task[task], key).get(c)) for key, c in columns]
             for method, per_task in results.items() if task in per_task]
     return f"{TASKS[task].heading}\n\n" + markdown(header, rows)
+
+
+def category_table(results: Results, task: int) -> str:
+    """Per GMO category (eight-class results, ``gmo_classes`` "eight"): IoU_c, IoU_f (at the last
+    horizon) and IoU~_f of each category, their mean over the defined categories, GSO (tasks 3, 4)
+    and the union of the eight (one-class GMO, comparable with V1.1 results); a row per method and class."""
+    horizon = _horizon(results, task)
+    header = ["approach", "class", "IoU_c", f"IoU_f ({horizon})", "IoU~_f"]
+    rows = []
+    for method, per_task in results.items():
+        result = per_task.get(task)
+        if not result or result.get("gmo_classes") != "eight":
+            continue
+        names = [n for n in result.get("classes", []) if n != "GSO"]
+        names += ["mean"] + [n for n in result.get("classes", []) if n == "GSO"] + ["GMO"]
+        for name in names:
+            label = {"mean": "mean (categories)", "GMO": "GMO (union)"}.get(name, name)
+            rows.append([method, label] + [cell(result.get(key, {}).get(name)) for key in ("IoU_c", "IoU_f", "wIoU_f")])
+    return f"{TASKS[task].heading}: per GMO category\n\n" + markdown(header, rows)
+
+
+def _v11(result: Mapping[str, Any], key: str) -> Mapping[str, Any]:
+    """``result[key]``, or for an eight-class result its one-class (V1.1) figures where it has them."""
+    return result.get("one_class", {}).get(key) or result.get(key, {})
 
 
 def horizon_table(results: Results, tasks: tuple[int, ...] = GMO_ONLY_TASKS) -> str:
@@ -100,6 +124,8 @@ def all_tables(results: Results) -> str:
     """Every table that has at least one result, separated by blank lines."""
     tasks = sorted({task for per_task in results.values() for task in per_task})
     parts = [task_table(results, task) for task in tasks]
+    parts += [category_table(results, task) for task in tasks
+              if any(per_task.get(task, {}).get("gmo_classes") == "eight" for per_task in results.values())]
     parts.append(horizon_table(results, tuple(tasks)))
     vpq_tasks = [t for t in tasks if any("VPQ" in per_task.get(t, {}) for per_task in results.values())]
     parts += [vpq_table(results, t) for t in vpq_tasks]

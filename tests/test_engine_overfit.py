@@ -4,9 +4,10 @@ task-1 IoU on that sequence > 70 % at the full grid, within a fixed number of CP
 
 The thresholds hold on any x86 CPU, thread count and kernel choice: 50 steps at lr 0.03 end at a
 point that tiny float differences move by several IoU points (AMD EPYC, 2 cores, torch 2.14.1,
-trainer.seed 0-2, one thread as the autouse fixture forces and two, torch.backends.mkldnn on and
-off: IoU_c 77.9-83.0, IoU_f 79.3-85.5). Where the test was written it scored just above 80; a fresh
-clone here scored IoU_c 79.61 against the old > 80. A model that has not overfit fails by far: the
+trainer.seed 0-2 x torch.backends.mkldnn on/off at one thread, as the autouse fixture forces; seeds
+0-1 at two threads, mkldnn on: IoU_c 77.9-84.7, IoU_f 79.3-85.6). Where the test was written it
+scored just above 80; a fresh clone here scored IoU_c 79.61 against the old > 80. A model that has
+not overfit fails by far: the
 untrained one predicts no GMO (IoU 0), 15 steps reach IoU_c 59.1 / IoU_f 58.3 (seed 0), and
 copying the present into the future (no motion learned) would give IoU_f about 47."""
 
@@ -48,7 +49,7 @@ def test_tiny_ocfnet_overfits_one_sequence(tmp_path):
     everything = predict(str(checkpoint), str(root), str(tmp_path / "all"), split=None, workers=0)  # (every split)
     assert everything["sequences"] == len(io.list_sequences(root)) > 1
     scores = evaluate(root, tmp_path / "pred", 1, split="train", progress=False)
-    # measured IoU_c 77.9-83.0, IoU_f 79.3-85.5 (trainer.seed 0-2, 1/2 threads, mkldnn on/off, AMD EPYC):
+    # measured IoU_c 77.9-84.7, IoU_f 79.3-85.6 (trainer.seed 0-2, 1/2 threads, mkldnn on/off, AMD EPYC):
     # margin 7.9; untrained 0, 15 steps 59.1
     assert scores["IoU_c"]["GMO"] > 70 and scores["IoU_f"]["GMO"] > 70, scores
 

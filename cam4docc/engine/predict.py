@@ -62,12 +62,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_override_renames(parser, ("--instances",), "instances.min_mass=5")
 
 
-def checkpoint_writer(ckpt: str | Path, task: int, grid) -> dict[str, Any]:
+def checkpoint_writer(ckpt: str | Path, task: int, grid, gmo_classes: str = "one") -> dict[str, Any]:
     """The writer record of a checkpoint's prediction folder (``io.predictions.claim_folder``):
     its path, its content's SHA-256 (the same path retrained is another writer: ~1.3 s of CPU a GB,
-    docs/format.md) and what it forecasts (task, classes, ``grid``: the root's VoxelGrid)."""
+    docs/format.md) and what it forecasts (task, classes, ``grid``: the root's VoxelGrid; a model
+    trained with ``data.gmo_classes=eight`` forecasts the eight categories: ``gmo_classes``)."""
     return {"method": "checkpoint", "checkpoint": str(Path(ckpt).resolve()),
-            "checkpoint_sha256": io.predictions.file_sha256(ckpt), **io.predictions.forecast_fields(task, grid)}
+            "checkpoint_sha256": io.predictions.file_sha256(ckpt),
+            **io.predictions.forecast_fields(task, grid, gmo_classes)}
+
+
+def _gmo_mask(label, config: ExperimentConfig):
+    """Which forecast class ids are GMO (numpy or torch): 1, or 1..8 for a model of eight classes."""
+    if getattr(config.data, "gmo_classes", "one") == "eight":
+        return (label >= 1) & (label <= 8)
+    return label == io.GMO
 
 
 def check_inputs(args: argparse.Namespace) -> None:
@@ -157,7 +166,7 @@ def forecast_to_grid(
     if upsampled.flow is None:
         return occupancy, None
     metres = upsampled.flow.cpu().numpy() * np.float32(config.model.voxel_grid().voxel_size)
-    metres *= (occupancy == io.GMO)[:, None]
+    metres *= _gmo_mask(occupancy, config)[:, None]
     return occupancy, metres
 
 
@@ -186,7 +195,7 @@ def forecast_to_sparse(
         flats.append(flat)
         labels.append(label)
         if flow is not None:
-            gmo = flat[labels[-1] == io.GMO]
+            gmo = flat[_gmo_mask(labels[-1], config)]
             coords = torch.from_numpy(grid.unflatten(gmo)).to(flow.device)
             vectors = sample_upsampled(flow[t].float(), coords, shape).T.cpu().numpy() * model_voxel
             gmo_flats.append(gmo)
@@ -196,7 +205,7 @@ def forecast_to_sparse(
     tracked = track_flat(gmo_flats, gmo_flows, grid, config=instance_config, device=device)
     frames = []
     for t, (flat, label) in enumerate(zip(flats, labels)):
-        is_gmo = label == io.GMO
+        is_gmo = _gmo_mask(label, config)
         tracked_index, tracked_values = tracked.frame(t)
         instance = np.zeros(len(flat), np.int32)
         instance[is_gmo] = tracked_values["instance"]  # both sorted by flat index
@@ -237,7 +246,8 @@ def predict(
             f"{data_root}: grid {index.grid} differs from the checkpoint's model grid {config.model.grid}"
         )
     # refused when another writer's files are there (the same checkpoint path retrained included)
-    out_path = io.predictions.claim_folder(out, checkpoint_writer(ckpt, config.task, index.grid), overwrite)
+    out_path = io.predictions.claim_folder(
+        out, checkpoint_writer(ckpt, config.task, index.grid, getattr(config.data, "gmo_classes", "one")), overwrite)
     save_config(config, out_path / "config.yaml")
     started = time.time()
     count = 0

@@ -40,7 +40,7 @@ from cam4docc import io
 from cam4docc.builder.voxelise import voxelise_boxes
 from cam4docc.geometry import VoxelGrid, quaternion_to_matrix
 from cam4docc.io.atomic import atomic_write_json
-from cam4docc.tasks import GMO, GSO, IGNORE, TASKS
+from cam4docc.tasks import GMO, IGNORE, TASKS, category_id, get_task, gmo_classes_of
 
 #: The forecasters that move the ground-truth present (``reference_forecast``), and all kinds.
 PRESENT_KINDS = ("static-oracle", "constant-velocity")
@@ -51,28 +51,37 @@ class ReferenceError(ValueError):
     """A reference forecast cannot be made (unknown kind or task, labels it needs are missing)."""
 
 
-def _present(labels: io.SequenceLabels, task: int):
-    """Present-frame (t = 0) ground truth: non-ignored labels, and GMO instances with flow."""
-    index, values = labels.sparse_labels(task).frame(0)
+def _present(labels: io.SequenceLabels, task: int, gmo_classes: str = "one"):
+    """Present-frame (t = 0) ground truth: non-ignored labels, and GMO instances with flow and
+    the labels of their voxels (GMO, or with eight classes each voxel's category)."""
+    index, values = labels.sparse_labels(task, gmo_classes).frame(0)
     keep = values["label"] != IGNORE
     gmo_index, gmo_values = labels.sparse_instances(task).frame(0)
     flow_index, flow = labels.flow(task)[0]
     if not np.array_equal(flow_index, gmo_index):  # both come from sparse_instances(task)
         raise ReferenceError(f"sequence {labels.sequence_id!r}: flow and instances of t = 0 disagree")
-    return index[keep], values["label"][keep], gmo_index, gmo_values["instance"].astype(np.int64), flow
+    if gmo_classes == "eight":  # each instance voxel's category (a fine voxel's own class)
+        from cam4docc.metrics.counts import values_at
+
+        gmo_label = values_at(index, values["label"], gmo_index, 0).astype(np.uint8)
+    else:
+        gmo_label = np.full(len(gmo_index), GMO, np.uint8)
+    return index[keep], values["label"][keep], gmo_index, gmo_values["instance"].astype(np.int64), flow, gmo_label
 
 
-def _merge(grid: VoxelGrid, gmo: list[tuple[np.ndarray, np.ndarray, np.ndarray]], gso: np.ndarray):
-    """One frame from GMO parts (flat index, ids, flow M x 3) and GSO flat indices: GMO voxels
+def _merge(grid: VoxelGrid, gmo: list[tuple[np.ndarray, ...]], gso: np.ndarray, gso_label: int = 2):
+    """One frame from GMO parts (flat index, ids, flow M x 3, labels M) and GSO flat indices: GMO voxels
     win over GSO, and the first part wins where GMO parts overlap. Returns (flat, payloads)."""
     flat = np.concatenate([p[0] for p in gmo] + [np.zeros(0, np.int64)])
     ids = np.concatenate([p[1] for p in gmo] + [np.zeros(0, np.int64)])
     flow = np.concatenate([p[2] for p in gmo] + [np.zeros((0, 3), np.float32)])
+    labels = np.concatenate([p[3] if len(p) > 3 else np.full(len(p[0]), GMO, np.uint8) for p in gmo]
+                            + [np.zeros(0, np.uint8)])
     flat, first = np.unique(flat, return_index=True)  # first occurrence per voxel
-    ids, flow = ids[first], flow[first]
+    ids, flow, labels = ids[first], flow[first], labels[first]
     gso = np.setdiff1d(gso, flat, assume_unique=True)
     index = np.concatenate([flat, gso])
-    label = np.concatenate([np.full(len(flat), GMO, np.uint8), np.full(len(gso), GSO, np.uint8)])
+    label = np.concatenate([labels.astype(np.uint8), np.full(len(gso), gso_label, np.uint8)])
     instance = np.concatenate([ids, np.zeros(len(gso), np.int64)]).astype(np.int32)
     flow = np.concatenate([flow, np.zeros((len(gso), 3), np.float32)]).astype(np.float32)
     return index, {"label": label, "instance": instance, "flow": flow}
@@ -80,8 +89,16 @@ def _merge(grid: VoxelGrid, gmo: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 def _shift(grid: VoxelGrid, flat: np.ndarray, metres: np.ndarray) -> np.ndarray:
     """Flat indices moved by ``metres`` (3,) rounded to whole voxels; out-of-range ones dropped."""
+    return _shift_with(grid, flat, np.zeros(len(flat), np.uint8), metres)[0]
+
+
+def _shift_with(grid: VoxelGrid, flat: np.ndarray, payload: np.ndarray, metres: np.ndarray):
+    """``_shift``, and ``payload`` (one value per voxel of ``flat``) carried along: (flat, payload)."""
     index = grid.unflatten(flat) + np.round(np.asarray(metres) / grid.voxel_size).astype(np.int64)
-    return np.sort(grid.flatten(index[grid.in_range(index)]))
+    inside = grid.in_range(index)
+    moved = grid.flatten(index[inside])
+    order = np.argsort(moved, kind="stable")
+    return moved[order], np.asarray(payload)[inside][order]
 
 
 def _box_of(instance: io.InstanceMeta, t: int) -> dict[str, Any] | None:
@@ -95,8 +112,10 @@ def reference_forecast(labels: io.SequenceLabels, meta: io.SequenceMeta, kind: s
     if kind not in PRESENT_KINDS:
         raise ReferenceError(f"unknown reference forecaster {kind!r} (one of {', '.join(PRESENT_KINDS)})")
     grid, num_past, num_future = labels.index.grid, labels.index.num_past, labels.index.num_future
-    index, label, gmo_index, gmo_ids, gmo_flow = _present(labels, task)
-    gso = index[label == GSO] if GSO in TASKS[task].classes else np.zeros(0, np.int64)
+    gmo_classes = gmo_classes_of(labels.index.options)  # an eight-class root: each voxel keeps its category
+    row = get_task(task, gmo_classes)
+    index, label, gmo_index, gmo_ids, gmo_flow, gmo_label = _present(labels, task, gmo_classes)
+    gso = index[label == row.gso] if not row.gmo_only else np.zeros(0, np.int64)
     centres = labels.centres.astype(np.float64)  # (Np + Nf + 1) x (K + 1) x 3, what flow points to
     centre_now = centres[num_past]
     velocity = centres[num_past] - centres[num_past - 1] if num_past >= 1 else np.zeros_like(centre_now)
@@ -106,11 +125,12 @@ def reference_forecast(labels: io.SequenceLabels, meta: io.SequenceMeta, kind: s
 
     by_id = {i.id: i for i in meta.instances}
     box_mode = labels.index.options.get("box_mode", "oriented")
-    frames = [_merge(grid, [(gmo_index, gmo_ids, gmo_flow)], gso)]
+    frames = [_merge(grid, [(gmo_index, gmo_ids, gmo_flow, gmo_label)], gso, row.gso)]
     for t in range(1, num_future + 1):
         parts = []
         for k in np.unique(gmo_ids).tolist():
             box_now = _box_of(by_id[k], 0) if k in by_id else None
+            voxel_label = gmo_label[gmo_ids == k]
             if kind == "constant-velocity" and task in (1, 3) and box_now is not None:
                 box_before = _box_of(by_id[k], -1)
                 box_velocity = (
@@ -119,13 +139,25 @@ def reference_forecast(labels: io.SequenceLabels, meta: io.SequenceMeta, kind: s
                 centre = np.asarray(box_now["centre"], np.float64) + t * box_velocity
                 rotation = quaternion_to_matrix(box_now["rotation"])
                 flat, _ = voxelise_boxes(grid, [(k, centre, np.asarray(box_now["size"]), rotation)], box_mode)
+                part_label = np.full(len(flat), _category_of(by_id[k], voxel_label, gmo_classes), np.uint8)
             else:
-                flat = _shift(grid, gmo_index[gmo_ids == k], t * velocity[k])
+                flat, part_label = _shift_with(grid, gmo_index[gmo_ids == k], voxel_label, t * velocity[k])
             previous_centre = centre_now[k] + (t - 1) * velocity[k]
             flow = (previous_centre - grid.flat_to_centre(flat)).astype(np.float32)
-            parts.append((flat, np.full(len(flat), k, np.int64), flow))
-        frames.append(_merge(grid, parts, gso))
+            parts.append((flat, np.full(len(flat), k, np.int64), flow, part_label))
+        frames.append(_merge(grid, parts, gso, row.gso))
     return io.SparseFrames.from_frames(grid.shape, frames)
+
+
+def _category_of(instance: io.InstanceMeta, voxel_label: np.ndarray, gmo_classes: str) -> int:
+    """The label of a moved box's voxels: GMO, or with eight classes the instance's category
+    (the most common of its present voxels', else its metadata's ``gmo_class``)."""
+    if gmo_classes != "eight":
+        return GMO
+    categories = voxel_label[(voxel_label >= 1) & (voxel_label <= 8)]
+    if len(categories):
+        return int(np.bincount(categories).argmax())
+    return category_id(instance.gmo_class)
 
 
 def coarse_targets(labels: io.SequenceLabels, task: int, config) -> tuple[np.ndarray, np.ndarray]:
@@ -135,10 +167,13 @@ def coarse_targets(labels: io.SequenceLabels, task: int, config) -> tuple[np.nda
     ``(Nf+1) x 3 x X' x Y' x Z'`` (model-voxel units), on the grid of ``config``
     (an ExperimentConfig: ``model.voxel_factor``, ``data.block_rule``)."""
     from cam4docc.data.targets import downsample_flow, downsample_labels
+    from cam4docc.tasks import LABEL_CLASSES
 
     grid, factor = labels.index.grid, config.model.voxel_factor
-    blocks = downsample_labels(labels.sparse_labels(task), grid, factor, config.data.block_rule)
-    scores = np.stack([blocks == c for c in range(TASKS[task].num_classes)], axis=1)
+    gmo_classes = getattr(config.data, "gmo_classes", "one")  # (eight: the categories, as a model of them)
+    blocks = downsample_labels(labels.sparse_labels(task, gmo_classes), grid, factor, config.data.block_rule,
+                               tuple(LABEL_CLASSES[gmo_classes]))
+    scores = np.stack([blocks == c for c in range(get_task(task, gmo_classes).num_classes)], axis=1)
     scores[:, 0] = ~scores[:, 1:].any(axis=1)
     return scores.astype(np.float32), downsample_flow(labels.flow(task), grid, factor)
 
@@ -188,7 +223,15 @@ def reference_writer(kind: str, task: int, index: io.DatasetIndex, gt_root: str 
         options.update(voxel_factor=config.model.voxel_factor, block_rule=config.data.block_rule,
                        instances=dataclasses.asdict(instance_config or InstanceConfig()))
     return {"method": "reference", "reference": kind, "options": options,
-            **io.predictions.forecast_fields(task, index.grid)}
+            **io.predictions.forecast_fields(task, index.grid, _forecast_classes(kind, index, config))}
+
+
+def _forecast_classes(kind: str, index: io.DatasetIndex, config=None) -> str:
+    """The ``gmo_classes`` of a reference's forecasts: a root's own for the ones that move its
+    present (``PRESENT_KINDS``); the coarse oracle's are its preset's ``data.gmo_classes``."""
+    if kind in PRESENT_KINDS:
+        return gmo_classes_of(index.options)
+    return getattr(getattr(config, "data", None), "gmo_classes", "one")
 
 
 def predict_reference(

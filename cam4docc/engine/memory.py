@@ -92,12 +92,19 @@ def fits(peak_bytes: int, gpu_gib: float) -> bool:
 def _device_peak_tracker():
     """torch's ``MemTracker``, keeping only the device-wide peak: its per-module peaks walk every
     module at every operation (two thirds of the time of a traced step of the tiny preset), and
-    the totals are all this estimate reports."""
+    the totals are all this estimate reports. (Both overrides are of MemTracker's private hooks.)"""
     from copy import deepcopy
 
     from torch.distributed._tools.mem_tracker import _TOTAL_KEY, MemTracker
 
     class DevicePeakTracker(MemTracker):
+        def _track_module_params_and_buffers(self, module, install_grad_hooks: bool = True):
+            # MemTracker hooks the gradient of every parameter of a module, which a frozen one
+            # (requires_grad False: the reference's stem) refuses: such a module's trainable
+            # parameters are hooked from their own sub-modules instead
+            trainable = all(parameter.requires_grad for parameter in module.parameters())
+            return super()._track_module_params_and_buffers(module, install_grad_hooks and trainable)
+
         def _update_peak_stats(self, peak_state) -> None:  # (a private hook of MemTracker)
             for device, snapshot in self._curr_mem_snap.items():
                 if self._peak_mem.get(device, 0) < snapshot[_TOTAL_KEY]:

@@ -90,7 +90,9 @@ def assert_union_is_the_one_class_labels(eight, one):
     np.testing.assert_array_equal(eight == io.FREE, one == io.FREE)
 
 
-def test_each_box_carries_its_category_and_fine_voxels_their_class(tmp_path):
+def build_one_and_eight_class_roots(tmp_path):
+    """A static box of each category (and its fine voxels) built with one and with eight GMO
+    classes: {"one" | "eight": (root, sequence_id)}."""
     frames = [[box(f"b{n}", GRID.flat_to_centre(GRID.flatten(np.array([c])))[0], category=category)
                for n, (c, (category, _)) in enumerate(zip(CENTRES, BOXES))] for _ in range(7)]
     record = scene(frames, occupancy=_occupancy_files(tmp_path))
@@ -98,6 +100,11 @@ def test_each_box_carries_its_category_and_fine_voxels_their_class(tmp_path):
     for mode in ("one", "eight"):
         cfg = config(gmo_classes=mode)
         roots[mode] = (tmp_path / mode, _write_root(tmp_path / mode, build(record, 2, cfg, with_fine=True), cfg))
+    return roots
+
+
+def test_each_box_carries_its_category_and_fine_voxels_their_class(tmp_path):
+    roots = build_one_and_eight_class_roots(tmp_path)
     (root, sequence_id), (one_root, _) = roots["eight"], roots["one"]
     meta = io.read_meta(root, sequence_id)
     assert [i.gmo_class for i in sorted(meta.instances, key=lambda i: i.instance_token)] == [

@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-from test_build_eight_classes import BOXES, CENTRES, _occupancy_files, _write_root
-from test_build_labels import GRID, box, build, config, scene
+from test_build_eight_classes import build_one_and_eight_class_roots
+from test_build_labels import GRID
 
 from cam4docc import io
 from cam4docc.cli import main
@@ -24,15 +24,7 @@ CATEGORIES = set(GMO_CATEGORIES)
 def roots(tmp_path_factory):
     """The tiny world of test_build_eight_classes (a box of each category, static) built as one and
     as eight GMO classes: {mode: (root, sequence_id)}."""
-    tmp_path = tmp_path_factory.mktemp("eight_eval")
-    frames = [[box(f"b{n}", GRID.flat_to_centre(GRID.flatten(np.array([c])))[0], category=category)
-               for n, (c, (category, _)) in enumerate(zip(CENTRES, BOXES))] for _ in range(7)]
-    record = scene(frames, occupancy=_occupancy_files(tmp_path))
-    out = {}
-    for mode in ("one", "eight"):
-        cfg = config(gmo_classes=mode)
-        out[mode] = (tmp_path / mode, _write_root(tmp_path / mode, build(record, 2, cfg, with_fine=True), cfg))
-    return out
+    return build_one_and_eight_class_roots(tmp_path_factory.mktemp("eight_eval"))
 
 
 def _present_categories(root, sequence_id, task):

@@ -39,6 +39,7 @@ model:
   num_past_outputs: 1                 # n_future_frames_plus = 6: t = -1..4
   separate_flow_stream: true
   norm_3d: batch                      # SyncBN
+  checkpointing: false                # with_cp=False (BatchNorm statistics as the reference's; true fits 40 GB)
   loss:
     occupancy_weight: 0.5
     flow_weight: 0.05                 # 0.5 x 0.1 in its FlowHead

@@ -65,14 +65,22 @@ def world(tmp_path_factory):
 @pytest.fixture(scope="module")
 def models():
     """(the reference's tiny V1.1 model, ours with its weights) on the CPU."""
+
+    return tiny_pair("ocfnet-v1.1", harness.CONFIG_V11)
+
+
+def tiny_pair(preset: str, reference_config_path: str):
+    """The reference's tiny model of ``reference_config_path`` (non-trivial norm weights, biases
+    and running statistics; a non-zero DCN offset) and ours of ``preset`` with its weights."""
     from cam4docc.config import resolve_config_path
     from cam4docc.engine.config import load_experiment
     from cam4docc.models import build_model
     from cam4docc.models.reference_keys import from_reference_state
 
     torch.manual_seed(0)
-    reference = harness.build_reference_model(harness.tiny_model_config(harness.reference_config(), TINY))
-    with torch.no_grad():  # non-trivial norm weights, biases and running statistics; a non-zero DCN offset
+    config = harness.reference_config(path=reference_config_path)
+    reference = harness.build_reference_model(harness.tiny_model_config(config, TINY))
+    with torch.no_grad():
         for name, value in reference.state_dict().items():
             if not value.is_floating_point() or not (name.endswith(("running_var", "bias", "conv_offset.weight"))
                                                      or ".bn" in name):
@@ -83,7 +91,7 @@ def models():
                 value.copy_(torch.rand_like(value) * 0.5 + 0.75)
             else:
                 value.copy_(torch.rand_like(value) * 0.5 - 0.25)
-    cfg = load_experiment(resolve_config_path("ocfnet-v1.1"), OVERRIDES).model
+    cfg = load_experiment(resolve_config_path(preset), OVERRIDES).model
     ours = build_model(cfg)
     ours.load_state_dict(from_reference_state(reference.state_dict(), ours.state_dict()))
     return reference, ours
@@ -99,14 +107,27 @@ def test_the_full_preset_has_the_reference_models_parameters():
     print(f"reference {reference}, ours {ours['parameters']}, paper x{reference['trainable'] / PAPER_PARAMETERS:.3f}")
 
 
-def test_outputs_match_the_reference(world, models):
-    reference, ours = models
+def test_the_v12_preset_has_the_reference_v12_models_parameters_and_nine_classes():
+    from cam4docc.config import resolve_config_path
+    from cam4docc.engine.config import load_experiment
+    from cam4docc.engine.profile import count_model
+
+    cfg = load_experiment(resolve_config_path("ocfnet-v1.2")).model
+    assert cfg.num_classes == 9  # free + the eight GMO categories (use_separate_classes)
+    reference = harness.full_model_parameters(harness.CONFIG_V12)
+    assert count_model(cfg)["trainable_parameters"] == reference["trainable"]
+
+
+@pytest.mark.parametrize("version", ["v1.1", "v1.2"])
+def test_outputs_match_the_reference(world, models, version):
+    reference, ours = models if version == "v1.1" else tiny_pair("ocfnet-v1.2", harness.CONFIG_V12)
     reference.eval()
     ours.eval()
     with torch.no_grad():
         theirs = harness.reference_outputs(reference, harness.reference_inputs(world, 4))
         mine = ours(world)
     assert theirs["occupancy_logits"].shape[1] == 6  # t = -1..4
+    assert theirs["occupancy_logits"].shape[2] == {"v1.1": 2, "v1.2": 9}[version]
     logits = torch.cat([mine["occupancy_logits_past"], mine["occupancy_logits"]], 1)
     flow = torch.cat([mine["flow_past"], mine["flow"]], 1)
     errors = {"logits": relative(logits, theirs["occupancy_logits"]), "flow": relative(flow, theirs["flow"])}

@@ -49,6 +49,7 @@ MMCV, MMCV_TAG = "open-mmlab+mmcv", "v1.4.0"
 MMDET3D, MMDET3D_TAG = "open-mmlab+mmdetection3d", "v0.17.1"
 MMDET_WHEEL = "mmdet-2.14.0-py3-none-any.whl"
 CONFIG_V11 = "projects/configs/baselines/OCFNet_in_Cam4DOcc_V1.1.py"
+CONFIG_V12 = "projects/configs/baselines/OCFNet_in_Cam4DOcc_V1.2.py"  # use_separate_classes: 9 classes
 
 
 # --------------------------------------------------------------------------- where the sources are
@@ -317,7 +318,7 @@ def load_reference() -> types.SimpleNamespace:
     return types.SimpleNamespace(
         OCFNet=occupancy.detectors.OCFNet, DETECTORS=mmdet.models.DETECTORS,
         commits={top: tree.commit for top, tree in trees.items()},
-        config_source=trees["projects"].read(CONFIG_V11))
+        config_source=trees["projects"].read(CONFIG_V11), read=trees["projects"].read)
 
 
 # --------------------------------------------------------------------------- configs and models
@@ -330,11 +331,14 @@ TINY = {
 }
 
 
-def reference_config(source: str | None = None) -> dict:
-    """The V1.1 config file's variables (``model``, ``data_config``, ``grid_config``, ...), by
-    executing it (it is plain Python; ``_base_`` is only a list of names there)."""
+def reference_config(source: str | None = None, path: str = CONFIG_V11) -> dict:
+    """The variables of the config file ``path`` (V1.1 by default; ``model``, ``data_config``,
+    ``grid_config``, ...), by executing it (it is plain Python; ``_base_`` is only a list of names
+    there); ``source``: its text, if already read."""
     namespace: dict = {}
-    exec(compile(source or load_reference().config_source, f"mirror:{CONFIG_V11}", "exec"), namespace)
+    if source is None:
+        source = load_reference().config_source if path == CONFIG_V11 else load_reference().read(path)
+    exec(compile(source, f"mirror:{path}", "exec"), namespace)
     return namespace
 
 
@@ -397,10 +401,11 @@ def count_parameters(model: nn.Module) -> dict[str, int]:
 
 
 @functools.lru_cache(maxsize=None)
-def full_model_parameters() -> dict[str, int]:
-    """``count_parameters`` of the full V1.1 model, built on the meta device (no memory)."""
+def full_model_parameters(path: str = CONFIG_V11) -> dict[str, int]:
+    """``count_parameters`` of the full model of the config ``path`` (V1.1 by default), built on
+    the meta device (no memory)."""
     with torch.device("meta"):
-        model = build_reference_model(reference_config()["model"])
+        model = build_reference_model(reference_config(path=path)["model"])
     return count_parameters(model)
 
 

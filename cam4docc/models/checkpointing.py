@@ -1,7 +1,7 @@
 """Activation checkpointing (``model.checkpointing``, the reference's ``with_cp``): the residual
 blocks of the image trunk, the depth net and the 3D parts keep only their inputs in the forward
-and recompute their insides in the backward, trading about a third more compute for the
-activation memory of everything inside a block (docs/training.md, "Training memory").
+and recompute their insides in the backward, trading more compute (x1.06-1.25 the CPU time of a
+step) for the activation memory of everything inside a block (docs/training.md, "Training memory").
 
 torch's own wrapper does the work (``apply_activation_checkpointing``): its state-dict hooks keep
 the parameter names of the state dict unchanged, so checkpoints load with checkpointing on or off

@@ -236,7 +236,7 @@ class ModelConfig:
     #: learning that most voxels are free. None: torch's default init (the paper says nothing).
     occupancy_prior: tuple[float, ...] | None = None
     #: Recompute the residual blocks' activations in the backward (the reference's ``with_cp``):
-    #: less training memory for about a third more compute (cam4docc.models.checkpointing).
+    #: less training memory for x1.06-1.25 the CPU time of a step (docs/training.md) (cam4docc.models.checkpointing).
     checkpointing: bool = False
     bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # PowerBEV-3D's height band
     spc: SPCConfig = dataclasses.field(default_factory=SPCConfig)  # the SPC baseline's stages

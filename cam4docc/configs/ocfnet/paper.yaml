@@ -11,7 +11,7 @@ model:
   # the torch cache on first use; model.pretrained_path=FILE reads a local copy instead)
   pretrained: imagenet
   # the residual blocks recomputed in the backward: one step's peak 37 -> 23 GiB in bf16, so a
-  # 40 GB GPU trains it (docs/training.md, "Training memory"), for about a third more compute
+  # 40 GB GPU trains it (docs/training.md, "Training memory"), for x1.25 the step's compute (measured on CPU)
   checkpointing: true
 data:
   batch_size: 1          # per GPU: 8 GPUs give the paper's batch of 8

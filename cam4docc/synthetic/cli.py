@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="processes rendering scenes in parallel (default: up to 2)")
     parser.add_argument("--overwrite", action="store_true", help="replace a synthetic world already in --out")
+    parser.add_argument("--occ3d", action="store_true",
+                        help="also write Occ3D-nuScenes labels: gts/<scene>/<sample token>/labels.npz (docs/occ3d.md)")
     add_overrides(parser, ("world",), "world.num_pedestrians=5 world.constant_velocity=true")
     add_override_renames(parser, ("--option",), "world.num_pedestrians=5")
 
@@ -43,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
         options["image_size"] = tuple(args.image_size)
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
+    if args.occ3d and args.format == "lyft":
+        raise UserError("--occ3d: Occ3D-nuScenes labels are written for the nuScenes format only")
     try:
         if args.format == "lyft":
             from cam4docc.synthetic.lyft import generate_lyft
@@ -60,6 +64,11 @@ def run(args: argparse.Namespace) -> int:
     except OSError as error:  # unwritable folder, disk full, ...: one line, not a traceback
         raise UserError(str(error)) from error
     result = json.loads((info.dataroot / "synth_result.json").read_text())
+    if args.occ3d:
+        from cam4docc.synthetic.occ3d_format import write_occ3d_tree
+
+        occ = write_occ3d_tree(info.dataroot, info.version)
+        print(f"wrote Occ3D labels of {occ['key_frames']} key frames to {info.dataroot / 'gts'}")
     where = (f"Lyft layout, tables in {info.version}/ (cam4docc build --source lyft --version {info.version})"
              if args.format == "lyft" else f"splits: {info.version}/splits.json")
     print(f"wrote {result['scenes']} scenes, {result['key_frames']} key frames ({info.version}) to {info.dataroot} "

@@ -25,7 +25,7 @@ PRESETS: dict[str, tuple[int, str, WorldOptions]] = {
     "full": (10, "v1.0-trainval", WorldOptions()),
 }
 #: Paths a generated dataset consists of (``overwrite`` removes exactly these).
-OUTPUTS = ("samples", "maps", OCCUPANCY_DIR, "README", "synth_config.json", "synth_result.json")
+OUTPUTS = ("samples", "maps", OCCUPANCY_DIR, "gts", "README", "synth_config.json", "synth_result.json")
 
 
 @dataclasses.dataclass

@@ -86,6 +86,12 @@ class Task:
         return tuple(c for c in self.classes if c != self.gso)
 
     @property
+    def kinds(self) -> tuple[int, ...]:
+        """For each class a model predicts (index 0..num_classes-1), its one-class id: FREE, GMO
+        for GMO or any of its categories, GSO: ``(0, 1)``, ``(0, 1, ..., 1, 2)``."""
+        return (FREE,) + tuple(GMO if c in self.gmo_class_ids else GSO for c in self.classes)
+
+    @property
     def class_names(self) -> tuple[str, ...]:
         """Names of ``classes`` (``LABEL_CLASSES``): ``("GMO", "GSO")``, ``("bicycle", ..., "GSO")``."""
         return tuple(LABEL_CLASSES[self.gmo_classes][c] for c in self.classes)
@@ -109,6 +115,15 @@ EIGHT_CLASS_TASKS: dict[int, Task] = {
         (EIGHT_GSO,) if GSO in task.classes else ()))
     for t, task in TASKS.items()
 }
+
+
+def class_kinds(num_classes: int) -> tuple[int, ...]:
+    """``Task.kinds`` of a model that predicts ``num_classes`` classes (2, 3, 9 or 10): every task
+    with that many classes has the same. ValueError for any other count."""
+    for task in (*TASKS.values(), *EIGHT_CLASS_TASKS.values()):
+        if task.num_classes == num_classes:
+            return task.kinds
+    raise ValueError(f"no task has {num_classes} classes (2 or 3; 9 or 10 with eight GMO classes)")
 
 
 def get_task(task: int, gmo_classes: str = "one") -> Task:

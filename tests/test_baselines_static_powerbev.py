@@ -117,20 +117,25 @@ def test_static_world_loss_uses_t0_labels_only():
 
 
 # --------------------------------------------------------------------------- PowerBEV-3D
-def test_bev_targets_match_column_loops():
+@pytest.mark.parametrize("gmo_classes", [1, 8])
+def test_bev_targets_match_column_loops(gmo_classes):
+    """A column's BEV label is its highest GMO class id (GSO, id gmo_classes + 1, is background)."""
     generator = torch.Generator().manual_seed(3)
-    labels = torch.randint(0, 3, (2, 3, 4, 5, 6), generator=generator)
-    labels[labels == 2] = 0
+    labels = torch.randint(0, gmo_classes + 2, (2, 3, 4, 5, 6), generator=generator)
     labels[0, 0, 1, 1] = 255  # an all-ignored column
     labels[0, 0, 1, 2, :3] = 255  # partly ignored, no GMO -> background
-    labels[1, 2, 3, 4, :] = 0  # no GMO
-    mask = (labels == 1) & (torch.rand(labels.shape, generator=generator) > 0.3)
+    labels[0, 0, 1, 2, 3:] = 0
+    labels[1, 2, 3, 4, :] = gmo_classes + 1  # GSO only
+    is_gmo = (labels >= 1) & (labels <= gmo_classes)
+    mask = is_gmo & (torch.rand(labels.shape, generator=generator) > 0.3)
     flow = torch.randn(2, 3, 3, 4, 5, 6, generator=generator)
     flow[~mask[:, :, None].expand_as(flow)] = float("nan")
-    bev, bev_flow, bev_mask = bev_targets(labels, flow, mask)
+    bev, bev_flow, bev_mask = bev_targets(labels, flow, mask, gmo_classes)
+    assert set(bev.unique().tolist()) <= set(range(gmo_classes + 1)) | {255} and int(bev[1, 2, 3, 4]) == 0
     for b, t, x, y in np.ndindex(2, 3, 4, 5):
         column = labels[b, t, x, y]
-        expected = 1 if (column == 1).any() else (255 if (column == 255).all() else 0)
+        gmo = [int(c) for c in column if 1 <= c <= gmo_classes]
+        expected = max(gmo) if gmo else (255 if (column == 255).all() else 0)
         assert int(bev[b, t, x, y]) == expected
         m = mask[b, t, x, y]
         assert bool(bev_mask[b, t, x, y]) == bool(m.any())
@@ -170,9 +175,10 @@ def test_lifted_bev_is_gmo_exactly_over_the_band_at_full_resolution(classes):
     assert flow[0, 0, 2, 0, 0].tolist() == pytest.approx([1.5, 0.5, -0.5, -1.5, -2.5])
 
 
-@pytest.mark.parametrize("task", [1, 3])
-def test_powerbev_contract_and_bev_loss(task):
-    cfg = tiny("powerbev3d", f"task={task}").model
+@pytest.mark.parametrize("task, gmo_classes", [(1, "one"), (3, "one"), (1, "eight"), (3, "eight")])
+def test_powerbev_contract_and_bev_loss(task, gmo_classes):
+    cfg = tiny("powerbev3d", f"task={task}", f"data.gmo_classes={gmo_classes}").model
+    categories = 8 if gmo_classes == "eight" else 1
     torch.manual_seed(0)
     model = build_model(cfg)
     batch = random_batch(cfg)
@@ -180,12 +186,13 @@ def test_powerbev_contract_and_bev_loss(task):
     grid = cfg.voxel_grid().shape
     assert out["occupancy_logits"].shape == (2, cfg.num_output_frames, cfg.num_classes, *grid)
     assert out["flow"].shape == (2, cfg.num_output_frames, 3, *grid)
-    assert out["bev_logits"].shape == (2, cfg.num_output_frames, 2, *grid[:2])
+    assert out["bev_logits"].shape == (2, cfg.num_output_frames, 1 + categories, *grid[:2])
     predicted = out["occupancy_logits"].argmax(2)
-    assert not (predicted == io.GSO).any()
-    assert not ((predicted == io.GMO) & ~torch.as_tensor(height_band(cfg))).any()
+    assert not (predicted == categories + 1).any()  # GSO
+    assert not ((predicted >= 1) & ~torch.as_tensor(height_band(cfg))).any()
+    assert torch.equal(predicted.amax(-1), out["bev_logits"].argmax(2)[..., None].amax(-1))  # band columns: BEV's class
     losses = build_loss(cfg)(out, batch)
-    labels, flow, mask = bev_targets(batch["labels"], batch["flow"], batch["flow_mask"])
+    labels, flow, mask = bev_targets(batch["labels"], batch["flow"], batch["flow_mask"], categories)
     reference = OCFNetLoss(cfg.loss, cfg.depth_bins)
     occupancy = reference.occupancy_loss(out["bev_logits"][..., None], labels[..., None])
     flow_term = reference.flow_loss(out["bev_flow"][..., None], flow[..., None], mask[..., None])

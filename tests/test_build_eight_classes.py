@@ -228,6 +228,25 @@ def test_the_model_predicts_nine_or_ten_classes_with_eight_gmo_classes():
         load_experiment(None, ["data.gmo_classes=eight", "model.num_classes=2"])
 
 
+@pytest.mark.parametrize("task", TASKS)
+def test_one_class_weights_and_prior_spread_over_the_eight_categories(task):
+    """Every preset writes class weights and prior per kind (free, GMO, GSO); with eight GMO
+    classes each category takes GMO's weight and an eighth of its frequency."""
+    for preset in ("tiny", "baselines/static_world", "baselines/powerbev3d", "baselines/spc"):
+        one = load_experiment(preset, [f"task={task}"]).model
+        eight = load_experiment(preset, [f"task={task}", "data.gmo_classes=eight"]).model
+        kinds = get_task(task, "eight").kinds
+        assert eight.num_classes == len(kinds) and list(eight.loss.class_weights) == [
+            one.loss.class_weights[k] for k in kinds]
+        if one.occupancy_prior is not None:
+            prior = [one.occupancy_prior[k] / (8 if k == io.GMO else 1) for k in kinds]
+            assert list(eight.occupancy_prior) == pytest.approx(prior)
+            assert sum(eight.occupancy_prior) == pytest.approx(sum(one.occupancy_prior[:one.num_classes]))
+    # a list with an entry per class is the user's: kept as given
+    given = load_experiment(None, [f"task={task}", "data.gmo_classes=eight", WEIGHTS_10]).model.loss.class_weights
+    assert list(given) == [1, 5, 5, 5, 5, 5, 5, 5, 5, 1]
+
+
 def test_block_labels_count_every_category():
     grid = VoxelGrid((0.0, 0.0, 0.0), (0.8, 0.4, 0.4), 0.2)  # 4 x 2 x 2 voxels: blocks x 0..1 and x 2..3
     dense = np.zeros(grid.shape, np.uint8)

@@ -15,8 +15,8 @@ from typing import Literal
 from cam4docc.config import ConfigError
 from cam4docc.data.config import DataConfig
 from cam4docc.data.dataset import InputSpec
-from cam4docc.models.config import ModelConfig
-from cam4docc.tasks import TASKS, get_task
+from cam4docc.models.config import LossConfig, ModelConfig
+from cam4docc.tasks import GMO, TASKS, Task, get_task
 
 
 @dataclasses.dataclass
@@ -146,6 +146,25 @@ def _num_classes(task, gmo_classes) -> int | None:
         return None
 
 
+def _spread_over_categories(model: dict, task: Task) -> dict:
+    """``model.loss.class_weights`` and ``model.occupancy_prior`` given per kind (free, GMO, GSO:
+    the defaults' and every one-class preset's layout) for a model of the eight GMO categories:
+    each category takes GMO's weight and an equal share of GMO's prior frequency, so that an
+    eight-class run starts from the one-class recipe. Lists with an entry per class stay as they are."""
+    kinds = task.kinds
+    model = dict(model)
+    loss = dict(model.get("loss") or {})
+    weights = list(loss.get("class_weights", LossConfig().class_weights))
+    if max(kinds) < len(weights) < len(kinds):
+        loss["class_weights"] = [weights[kind] for kind in kinds]
+        model["loss"] = loss
+    prior = model.get("occupancy_prior")
+    if prior is not None and max(kinds) < len(prior) < len(kinds):
+        categories = len(task.gmo_class_ids)
+        model["occupancy_prior"] = [prior[kind] / (categories if kind == GMO else 1) for kind in kinds]
+    return model
+
+
 def _check_sections(data: dict, origin: str) -> None:
     """ConfigError when a section (``trainer``, ``model``, ...) is given a value, not options."""
     for field in dataclasses.fields(ExperimentConfig):
@@ -175,6 +194,8 @@ def from_mapping(data: dict) -> ExperimentConfig:
             "(leave it out: it follows the task and data.gmo_classes)"
         )
     model["num_classes"] = expected
+    if gmo_classes == "eight":
+        model = _spread_over_categories(model, get_task(task, "eight"))
     data["model"] = model
     trainer = dict(data.get("trainer") or {})
     if isinstance(trainer.get("precision"), int):  # YAML reads `precision: 32` as a number

@@ -5,12 +5,13 @@ BEV forecast: image encoder -> LSS lifting (OCFNet's parts) -> past volumes warp
 present frame -> summed over z to BEV features (LSS's BEV pooling) -> 6-DoF pose channels ->
 per stream (segmentation, flow) a temporal 2D model: a ResNet-18-style encoder, PowerBEV's
 multi-scale residual predictor (time Np + 1 -> Nf + 1), an FPN decoder -> per-frame heads: BEV
-segmentation (2 classes: background, GMO) and 2D backward centripetal flow (x, y). The 2D convs
-are OCFNet's 3D parts with kernels (3, 3, 1) on a one-voxel-high volume, i.e. exactly 2D convs.
+segmentation (background + GMO, or background + the eight GMO categories with
+``data.gmo_classes=eight``) and 2D backward centripetal flow (x, y). The 2D convs are OCFNet's
+3D parts with kernels (3, 3, 1) on a one-voxel-high volume, i.e. exactly 2D convs.
 
 Lifting to 3D (``cfg.bev``): a model voxel is in the height band when its centre lies within
-[z_low, z_high]; in the band the GMO-vs-background margin is the BEV cell's, outside it the
-negated absolute margin: after trilinear upsampling to the full grid no voxel outside the
+[z_low, z_high]; in the band each GMO class's margin over background is the BEV cell's, outside it
+the negated absolute margin: after trilinear upsampling to the full grid no voxel outside the
 band's model voxels is GMO, and a column inside a predicted GMO region fills them exactly (at
 the region's x, y edges it is shorter, as interpolation mixes in background). GSO is never predicted
 (PowerBEV-3D is scored on GMO only, as the paper does). The 3D flow is the BEV flow in x, y, and
@@ -39,10 +40,15 @@ from cam4docc.models.ocfnet import POSE_CHANNELS, MultiFrameLifting
 from cam4docc.models.prediction import ResidualPredictor
 from cam4docc.models.registry import LOSSES, MODELS
 from cam4docc.models.voxel_encoder import ResNet18Encoder3d
+from cam4docc.tasks import GMO, class_kinds
 
 #: Kernel of every spatial conv of the BEV model: 3 x 3 in x, y; 1 in the singleton z.
 BEV_KERNEL = (3, 3, 1)
-BEV_CLASSES = 2  # background, GMO
+
+
+def gmo_classes_of_model(cfg: ModelConfig) -> int:
+    """GMO classes among the model's ``cfg.num_classes`` (1, or 8 categories; ids 1..n)."""
+    return class_kinds(cfg.num_classes).count(GMO)
 
 
 def height_band(cfg: ModelConfig) -> np.ndarray:
@@ -94,19 +100,22 @@ class BEVStream(nn.Module):
 
 def lift_bev(bev_logits: torch.Tensor, bev_flow: torch.Tensor, band: torch.Tensor, num_classes: int,
              band_centre_offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """BEV logits ``B x T x 2 x X x Y`` and flow ``B x T x 2 x X x Y`` (model-voxel units) ->
-    3D ``occupancy_logits`` ``B x T x C x X x Y x Z`` and ``flow`` ``B x T x 3 x X x Y x Z``.
+    """BEV logits ``B x T x (1 + n) x X x Y`` (background, n GMO classes) and flow
+    ``B x T x 2 x X x Y`` (model-voxel units) -> 3D ``occupancy_logits`` ``B x T x C x X x Y x Z``
+    and ``flow`` ``B x T x 3 x X x Y x Z``.
 
     ``band`` bool ``Z`` (the height band), ``band_centre_offset`` float ``Z``: band centre minus
-    voxel centre, model voxels (the z flow). Free logits are 0, GMO logits the BEV margin m in
-    the band and -|m| outside it, GSO logits (C = 3) -|m| - 1 (never the largest)."""
-    margin = (bev_logits[:, :, 1] - bev_logits[:, :, 0])[..., None]  # B x T x X x Y x 1
+    voxel centre, model voxels (the z flow). Free logits are 0, each GMO class's logit its BEV
+    margin m over background in the band and -|m| outside it, GSO logits (C = n + 2) -max |m| - 1
+    (never the largest)."""
+    margins = (bev_logits[:, :, 1:] - bev_logits[:, :, :1])[..., None]  # B x T x n x X x Y x 1
     nz = band.shape[0]
-    gmo = torch.where(band, margin, -margin.abs())  # broadcast over z: B x T x X x Y x Z
-    logits = [torch.zeros_like(gmo), gmo]
-    if num_classes > 2:
-        logits += [-margin.abs().expand_as(gmo) - 1.0] * (num_classes - 2)
-    occupancy = torch.stack(logits, dim=2)
+    gmo = torch.where(band, margins, -margins.abs())  # broadcast over z: B x T x n x X x Y x Z
+    logits = [torch.zeros_like(gmo[:, :, :1]), gmo]
+    gso = num_classes - 1 - gmo.shape[2]
+    if gso > 0:
+        logits += [(-margins.abs().amax(dim=2, keepdim=True) - 1.0).expand_as(gmo[:, :, :1])] * gso
+    occupancy = torch.cat(logits, dim=2)
     z = band_centre_offset.to(bev_flow.dtype).expand(*bev_flow.shape[:2], 1, *bev_flow.shape[3:], nz)
     flow = torch.cat([bev_flow[..., None].expand(-1, -1, -1, -1, -1, nz), z], dim=2)
     return occupancy, flow
@@ -114,7 +123,7 @@ def lift_bev(bev_logits: torch.Tensor, bev_flow: torch.Tensor, band: torch.Tenso
 
 class PowerBEV3D(MultiFrameLifting, nn.Module):
     """``forward(batch) -> outputs`` (the ``cam4docc.models`` contract, plus ``bev_logits``
-    ``B x (Nf+1) x 2 x X' x Y'`` and ``bev_flow`` ``B x (Nf+1) x 2 x X' x Y'`` for the loss)."""
+    ``B x (Nf+1) x (1 + n GMO classes) x X' x Y'`` and ``bev_flow`` ``B x (Nf+1) x 2 x X' x Y'`` for the loss)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -128,10 +137,11 @@ class PowerBEV3D(MultiFrameLifting, nn.Module):
         self.segmentation_stream = BEVStream(cfg, in_channels)
         self.flow_stream = BEVStream(cfg, in_channels) if cfg.separate_flow_stream else None
         frames, channels = cfg.num_output_frames, cfg.decoder_channels_per_frame
-        self.segmentation_head = FrameHead(frames, channels, BEV_CLASSES, cfg.norm_3d)
+        bev_classes = 1 + gmo_classes_of_model(cfg)
+        self.segmentation_head = FrameHead(frames, channels, bev_classes, cfg.norm_3d)
         self.flow_head = FrameHead(frames, channels, 2, cfg.norm_3d)
         if cfg.occupancy_prior is not None:
-            prior = torch.tensor(cfg.occupancy_prior[:BEV_CLASSES], dtype=torch.float32)
+            prior = torch.tensor(cfg.occupancy_prior[:bev_classes], dtype=torch.float32)
             with torch.no_grad():
                 self.segmentation_head.out.bias.copy_((prior / prior.sum()).log())
 
@@ -150,26 +160,26 @@ class PowerBEV3D(MultiFrameLifting, nn.Module):
         x, image_outputs = self.bev_features(batch)
         segmentation = self.segmentation_stream(x)
         flow = self.flow_stream(x) if self.flow_stream is not None else segmentation
-        bev_logits = self.segmentation_head(segmentation)[..., 0]  # B x T x 2 x X' x Y'
+        bev_logits = self.segmentation_head(segmentation)[..., 0]  # B x T x (1 + n) x X' x Y'
         bev_flow = self.flow_head(flow)[..., 0]
         occupancy, flow_3d = lift_bev(bev_logits, bev_flow, self.band, self.cfg.num_classes, self.band_centre_offset)
         return {"occupancy_logits": occupancy, "flow": flow_3d, "bev_logits": bev_logits, "bev_flow": bev_flow,
                 **image_outputs}
 
-def bev_targets(labels: torch.Tensor, flow: torch.Tensor, flow_mask: torch.Tensor,
+def bev_targets(labels: torch.Tensor, flow: torch.Tensor, flow_mask: torch.Tensor, gmo_classes: int = 1,
                 ignore_index: int = io.IGNORE) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """3D targets at model resolution -> BEV targets.
 
-    labels ``B x T x X x Y x Z`` (int, ``ignore_index`` ignored), flow ``B x T x 3 x X x Y x Z``
-    (model-voxel units), flow_mask ``B x T x X x Y x Z`` -> BEV labels ``B x T x X x Y`` (1 if
-    any voxel of the column is GMO, ``ignore_index`` if all are ignored, else 0), BEV flow
-    ``B x T x 2 x X x Y`` (mean x, y flow over the column's masked voxels; 0 elsewhere) and BEV
-    flow mask ``B x T x X x Y``. Flow off the mask is never read."""
-    gmo = (labels == io.GMO).any(dim=-1)
+    labels ``B x T x X x Y x Z`` (int: GMO classes 1..``gmo_classes``, ``ignore_index``
+    ignored), flow ``B x T x 3 x X x Y x Z`` (model-voxel units), flow_mask ``B x T x X x Y x Z``
+    -> BEV labels ``B x T x X x Y`` (the highest GMO class id in the column, ``ignore_index`` if
+    every voxel is ignored, else 0), BEV flow ``B x T x 2 x X x Y`` (mean x, y flow over the
+    column's masked voxels; 0 elsewhere) and BEV flow mask ``B x T x X x Y``. Flow off the mask
+    is never read."""
+    is_gmo = (labels >= 1) & (labels <= gmo_classes)
+    gmo = torch.where(is_gmo, labels, torch.zeros_like(labels)).amax(dim=-1)
     ignored = (labels == ignore_index).all(dim=-1)
-    bev_labels = torch.where(gmo, torch.ones_like(labels[..., 0]),
-                             torch.where(ignored, torch.full_like(labels[..., 0], ignore_index),
-                                         torch.zeros_like(labels[..., 0])))
+    bev_labels = torch.where((gmo == 0) & ignored, torch.full_like(gmo, ignore_index), gmo)
     mask = flow_mask.bool()
     count = mask.sum(dim=-1)
     planar = torch.where(mask[:, :, None], flow[:, :, :2].float(), torch.zeros((), device=flow.device))
@@ -184,13 +194,15 @@ class PowerBEVLoss(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.terms = OCFNetLoss(cfg.loss, cfg.depth_bins, cfg.voxel_grid())
+        self.gmo_classes = gmo_classes_of_model(cfg)
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         cfg = self.terms.cfg
         for key in ("labels", "flow", "flow_mask"):
             if key not in batch:
                 raise ValueError(f"loss: batch has no {key!r}")
-        labels, flow, mask = bev_targets(batch["labels"], batch["flow"], batch["flow_mask"], cfg.ignore_index)
+        labels, flow, mask = bev_targets(batch["labels"], batch["flow"], batch["flow_mask"], self.gmo_classes,
+                                           cfg.ignore_index)
         occupancy = self.terms.occupancy_loss(outputs["bev_logits"][..., None], labels[..., None])
         flow_term = self.terms.flow_loss(outputs["bev_flow"][..., None], flow[..., None], mask[..., None])
         image, terms = self.terms.image_loss(outputs, batch)

@@ -138,3 +138,36 @@ def test_metric_object_scores_eight_class_outputs_per_category():
     assert result["IoU_c"]["car"] == 50.0 and result["IoU_c"]["pedestrian"] == 0.0 and result["IoU_c"]["GSO"] == 100
     assert result["IoU_c"]["GMO"] == 100.0 and result["IoU_c"]["mean"] == 25.0 and result["IoU_c"]["bus"] is None
     assert result["one_class"]["IoU_c"] == {"GMO": 100.0, "GSO": 100.0, "mean": 100.0}
+
+
+def test_vpq_per_category(roots, tmp_path, capsys):
+    """The static oracle's instances are their ground truth's: VPQ 100 per present category and on
+    the union; with car and bus swapped (ids kept) those two score 0, the union still 100."""
+    root, sequence_id = roots["eight"]
+    predict_reference(root, tmp_path / "oracle", "static-oracle", 1, progress=False)
+    result = evaluate(root, tmp_path / "oracle", 1, progress=False, vpq=True)
+    present = _present_categories(root, sequence_id, 1)
+    assert result["VPQ"] == pytest.approx(100.0) and set(result["VPQ_per_category"]) == CATEGORIES | {"mean"}
+    for name in GMO_CATEGORIES:
+        assert result["VPQ_per_category"][name] == (pytest.approx(100.0) if name in present else None), name
+    forecast = io.read_sparse_prediction(tmp_path / "oracle", sequence_id, ("instance",))
+    label = forecast.values["label"].copy()
+    car, bus = category_id("car"), category_id("bus")
+    label[forecast.values["label"] == car], label[forecast.values["label"] == bus] = bus, car
+    swapped = io.SparseFrames(forecast.shape, forecast.offsets, forecast.index, {**forecast.values, "label": label})
+    io.predictions.claim_folder(tmp_path / "swapped", {"method": "test", **io.predictions.forecast_fields(
+        1, GRID, "eight")})
+    io.write_sparse_prediction(tmp_path / "swapped", sequence_id, swapped)
+    result = evaluate(root, tmp_path / "swapped", 1, progress=False, vpq=True)
+    assert {"car", "bus"} <= present and result["VPQ"] == pytest.approx(100.0)
+    per_category = result["VPQ_per_category"]
+    assert per_category["car"] == 0.0 and per_category["bus"] == 0.0
+    assert all(per_category[name] == pytest.approx(100.0) for name in present - {"car", "bus"})
+    assert per_category["mean"] == pytest.approx(100.0 * (len(present) - 2) / len(present))
+    assert main(["eval", "--data", str(root), "--pred", str(tmp_path / "swapped"), "--task", "1", "--split", "all",
+                 "--vpq", "--no-progress", "--allow-partial"]) == 0
+    lines = [line.split("|") for line in capsys.readouterr().out.splitlines() if line.startswith("| forecast |")]
+    rows = {cells[2].strip(): cells[6].strip() for cells in lines if len(cells) == 8}  # approach, class, 3 IoUs, VPQ
+    assert rows["car"] == "0.00" and rows["bus"] == "0.00" and rows["GMO (union)"] == "100.00"
+    assert all(rows[name] == ("100.00" if name in present - {"car", "bus"} else "n/a")
+               for name in CATEGORIES - {"car", "bus"})

@@ -25,7 +25,8 @@ from cam4docc.metrics.counts import IOU_F_MODES, check_pair, occupancy_and_held_
 from cam4docc.metrics.motion import summarise_motion
 from cam4docc.metrics.occupancy import one_class_view, summarise_eight
 from cam4docc.metrics.vpq import CONSISTENCY, summarise_vpq
-from cam4docc.tasks import CLASS_NAMES, IGNORE, TASKS, get_task, gmo_classes_of
+from cam4docc.metrics.vpq_categories import panoptic_counts_per_category, summarise_vpq_categories
+from cam4docc.tasks import CLASS_NAMES, GMO_CATEGORIES, IGNORE, TASKS, get_task, gmo_classes_of
 
 
 class EvaluationError(ValueError):
@@ -101,7 +102,8 @@ class SequenceCounts:
     """What one sequence adds: occupancy counts ``3 x C x T`` (intersection, predicted, gt), the
     same for its forecast's t = 0 frame held still (``metrics.motion``), VPQ counts ``4 x T``;
     for forecasts of eight GMO classes, ``union`` / ``union_held``: the same two of the
-    categories joined (one-class GMO, ``metrics.occupancy.one_class_view``)."""
+    categories joined (one-class GMO, ``metrics.occupancy.one_class_view``), and
+    ``vpq_categories``: VPQ counts ``8 x 4 x T`` per category (``metrics.vpq_categories``)."""
 
     sequence_id: str
     iou: np.ndarray
@@ -110,6 +112,7 @@ class SequenceCounts:
     missing: bool
     union: np.ndarray | None = None
     union_held: np.ndarray | None = None
+    vpq_categories: np.ndarray | None = None
 
 
 def _read_forecast(pred_dir: str, sequence_id: str, like, config: EvalConfig, gmo_classes: str = "one"):
@@ -178,7 +181,7 @@ def _score_forecast(shared: dict[str, Any], pred_dir: str, sequence_id: str, con
     classes = get_task(config.task, gmo_classes).classes
     try:
         check_pair(gt, pred, shared["num_frames"])
-        vpq_counts = None
+        vpq_counts = vpq_categories = None
         if config.vpq:
             if "instance" not in pred.values:
                 raise MetricInputError("the prediction has no instance ids (write_prediction(instances=...))")
@@ -186,12 +189,16 @@ def _score_forecast(shared: dict[str, Any], pred_dir: str, sequence_id: str, con
                 shared["instances"], instances_of(pred), shared["ignored"], config.iou_threshold,
                 config.vpq_consistency,
             )  # fmt: skip
+            if gmo_classes == "eight":  # each instance in its category (gt: the eight-class labels)
+                vpq_categories = panoptic_counts_per_category(
+                    shared["instances"], gt, pred.select(pred.values["instance"] > 0, ("instance", "label")),
+                    len(GMO_CATEGORIES), shared["ignored"], config.iou_threshold, config.vpq_consistency)
         iou, held = occupancy_and_held_counts(gt, pred, classes)  # (the held present: metrics.motion)
         union = union_held = None
         if gmo_classes == "eight":  # the categories joined: the one-class figures too
             union, union_held = occupancy_and_held_counts(one_class_view(gt), one_class_view(pred),
                                                           TASKS[config.task].classes)
-        counts = SequenceCounts(sequence_id, iou, held, vpq_counts, missing, union, union_held)
+        counts = SequenceCounts(sequence_id, iou, held, vpq_counts, missing, union, union_held, vpq_categories)
     except MetricInputError as error:
         path = prediction_path(pred_dir, sequence_id)
         raise EvaluationError(f"sequence {sequence_id!r} ({path}): {error}") from error
@@ -325,6 +332,9 @@ def _result(index: io.DatasetIndex, totals: dict[str, np.ndarray], missing: list
     if config.vpq:
         result.update(summarise_vpq(totals["vpq"], config.iou_threshold, config.vpq_normalisation,
                                     config.vpq_consistency))
+        if gmo_classes == "eight":
+            result.update(summarise_vpq_categories(totals["vpq_categories"], list(GMO_CATEGORIES),
+                                                   config.vpq_normalisation))
     return result
 
 
@@ -346,7 +356,8 @@ def evaluate(data_root: str | os.PathLike, pred_dir: str | os.PathLike, config: 
     ``horizons_s`` (seconds of the per-step entries), ``held_IoU_f`` and ``motion_gain``
     (``cam4docc.metrics.motion``), ``sequences``, ``missing``, ``undefined``, ``counts``,
     ``dataset``, ``config``; and ``VPQ``, ``VPQ_per_step``, ``VPQ_counts``, ``VPQ_options`` when
-    ``config.vpq``.
+    ``config.vpq``, with ``VPQ_per_category`` and ``VPQ_per_category_step`` for forecasts of the
+    eight GMO classes (``metrics.vpq_categories``; ``VPQ`` is then the categories' union's).
     """
     return _evaluate_folders(data_root, [pred_dir], _as_config(config, options))[0]
 
@@ -362,7 +373,8 @@ def _evaluate_folders(data_root: str | os.PathLike, pred_dirs: list, config: Eva
                "held": np.zeros((3, len(get_task(config.task, mode).classes), steps), np.int64),
                "union": np.zeros((3, num_union, steps), np.int64),
                "union_held": np.zeros((3, num_union, steps), np.int64),
-               "vpq": np.zeros((4, steps)), "sequences": 0, "missing": []} for mode in modes]
+               "vpq": np.zeros((4, steps)), "vpq_categories": np.zeros((len(GMO_CATEGORIES), 4, steps)),
+               "sequences": 0, "missing": []} for mode in modes]
     with tqdm(total=len(sequences), desc=f"eval task {config.task}", unit="seq", disable=not config.progress) as bar, \
             _scored(data_root, pred_dirs, sequences, config, index) as scored:
         for per_folder in scored:
@@ -374,6 +386,8 @@ def _evaluate_folders(data_root: str | os.PathLike, pred_dirs: list, config: Eva
                     total["union_held"] += counts.union_held
                 if counts.vpq is not None:
                     total["vpq"] += counts.vpq
+                if counts.vpq_categories is not None:
+                    total["vpq_categories"] += counts.vpq_categories
                 if counts.missing:
                     total["missing"].append(counts.sequence_id)
                 total["sequences"] += 1

@@ -58,6 +58,12 @@ class SparseFrames(_Frames):
         lo, hi = self.offsets[t], self.offsets[t + 1]
         return self.index[lo:hi], {name: value[lo:hi] for name, value in self.values.items()}
 
+    def select(self, keep: np.ndarray, names: tuple[str, ...] | None = None) -> "SparseFrames":
+        """The voxels where ``keep`` (bool M), with the payloads ``names`` (None: all)."""
+        kept = np.cumsum(np.concatenate([[0], keep]), dtype=np.int64)[self.offsets]  # kept voxels before each offset
+        names = tuple(self.values) if names is None else names
+        return SparseFrames(self.shape, kept, self.index[keep], {name: self.values[name][keep] for name in names})
+
     def to_dense(self, name: str, dtype=None, fill=0) -> np.ndarray:
         """Dense ``T x X x Y x Z`` array of payload ``name`` (``fill`` elsewhere)."""
         value = self.values[name]

@@ -68,19 +68,22 @@ def task_table(results: Results, task: int) -> str:
 def category_table(results: Results, task: int) -> str:
     """Per GMO category (eight-class results, ``gmo_classes`` "eight"): IoU_c, IoU_f (at the last
     horizon) and IoU~_f of each category, their mean over the defined categories, GSO (tasks 3, 4)
-    and the union of the eight (one-class GMO, comparable with V1.1 results); a row per method and class."""
+    and the union of the eight (one-class GMO, comparable with V1.1 results); a row per method and
+    class. With VPQ, each category's VPQ (``metrics.vpq_categories``) and the union's."""
     horizon = _horizon(results, task)
-    header = ["approach", "class", "IoU_c", f"IoU_f ({horizon})", "IoU~_f"]
+    scored = {method: per_task[task] for method, per_task in results.items()
+              if task in per_task and per_task[task].get("gmo_classes") == "eight"}
+    with_vpq = any("VPQ_per_category" in result for result in scored.values())
+    header = ["approach", "class", "IoU_c", f"IoU_f ({horizon})", "IoU~_f"] + (["VPQ"] if with_vpq else [])
     rows = []
-    for method, per_task in results.items():
-        result = per_task.get(task)
-        if not result or result.get("gmo_classes") != "eight":
-            continue
+    for method, result in scored.items():
         names = [n for n in result.get("classes", []) if n != "GSO"]
         names += ["mean"] + [n for n in result.get("classes", []) if n == "GSO"] + ["GMO"]
+        vpq = {**result.get("VPQ_per_category", {}), "GMO": result.get("VPQ")}
         for name in names:
             label = {"mean": "mean (categories)", "GMO": "GMO (union)"}.get(name, name)
-            rows.append([method, label] + [cell(result.get(key, {}).get(name)) for key in ("IoU_c", "IoU_f", "wIoU_f")])
+            row = [method, label] + [cell(result.get(key, {}).get(name)) for key in ("IoU_c", "IoU_f", "wIoU_f")]
+            rows.append(row + ([cell(vpq.get(name))] if with_vpq else []))
     return f"{TASKS[task].heading}: per GMO category\n\n" + markdown(header, rows)
 
 

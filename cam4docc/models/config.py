@@ -92,6 +92,45 @@ class BEVConfig:
             raise ConfigError(f"model.bev: need z_low < z_high, got {self.z_low}, {self.z_high}")
 
 
+@dataclasses.dataclass
+class PowerBEVConfig:
+    """PowerBEV only (``name: powerbev``, ``cam4docc.models.baselines.powerbev_net``): its BEV grid in
+    the ego frame and its temporal model, PowerBEV's ``config.py`` names in brackets. The image size,
+    depth bins (``arange`` starts), context channels and stride are ``ModelConfig``'s."""
+
+    trunk: str = "efficientnet_b4"  # MODEL.ENCODER.NAME (efficientnet_b0 | efficientnet_b4)
+    x_bound: tuple[float, float, float] = (-50.0, 50.0, 0.5)  # LIFT.X_BOUND: forward, metres
+    y_bound: tuple[float, float, float] = (-50.0, 50.0, 0.5)  # LIFT.Y_BOUND: left
+    z_bound: tuple[float, float, float] = (-10.0, 10.0, 20.0)  # LIFT.Z_BOUND: one cell
+    features: tuple[int, ...] = (16, 24, 32, 48, 64)  # MODEL.STCONV.NUM_FEATURES
+    blocks: int = 3  # MODEL.STCONV.NUM_BLOCKS
+    latent: int = 16  # MODEL.STCONV.LATENT_DIM
+    bn_momentum: float = 0.05  # MODEL.BN_MOMENTUM (powerbev.yml)
+    class_weights: tuple[float, float] = (1.0, 2.0)  # SEMANTIC_SEG.WEIGHTS
+    top_k_ratio: float = 0.25  # SEMANTIC_SEG.TOP_K_RATIO (USE_TOP_K; 1: every cell)
+    future_discount: float = 0.95  # FUTURE_DISCOUNT
+    #: LIDAR_TOP in the ego frame (x, y, z metres, yaw degrees): our batches are in the LiDAR
+    #: frame, PowerBEV's BEV in the ego frame. nuScenes' calibration (and the synthetic world's).
+    lidar_in_ego: tuple[float, float, float, float] = (0.943713, 0.0, 1.84023, -90.0)
+    #: PowerBEV-3D's lifting (the reference's eval_lifted_2d.py): the BEV instance maps resampled
+    #: to ``lift_voxel`` cells, stacked at the height indices [low, high) x lift_voxel metres
+    #: above the ego origin.
+    lift_voxel: float = 0.2
+    lift_heights: tuple[int, int] = (-1, 9)
+
+    def __post_init__(self) -> None:
+        for key in ("x_bound", "y_bound", "z_bound"):
+            low, high, step = getattr(self, key)
+            if not (low < high and step > 0):
+                raise ConfigError(f"model.powerbev.{key}: need min < max and step > 0, got {list(getattr(self, key))}")
+        if round((self.z_bound[1] - self.z_bound[0]) / self.z_bound[2]) != 1:
+            raise ConfigError(f"model.powerbev.z_bound: PowerBEV's projection needs one z cell, got {list(self.z_bound)}")
+        if min(self.features) < 1 or self.blocks < 1 or self.latent < 4 or self.latent % 4:
+            raise ConfigError("model.powerbev: features and blocks must be >= 1, latent a multiple of 4")
+        if not 0 < self.top_k_ratio <= 1:
+            raise ConfigError(f"model.powerbev.top_k_ratio: must be in (0, 1], got {self.top_k_ratio}")
+
+
 SPC_STAGES = ("depth", "forecast_range", "forecast_chamfer", "segment")
 
 
@@ -240,6 +279,7 @@ class ModelConfig:
     checkpointing: bool = False
     bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # PowerBEV-3D's height band
     spc: SPCConfig = dataclasses.field(default_factory=SPCConfig)  # the SPC baseline's stages
+    powerbev: PowerBEVConfig = dataclasses.field(default_factory=PowerBEVConfig)  # PowerBEV's network
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:

@@ -1,0 +1,146 @@
+"""PowerBEV (Li et al., IJCAI 2023; github EdwardLeeLPZ/PowerBEV), the network of the paper's
+PowerBEV-3D baseline: ``name: powerbev`` (presets ``cam4docc/configs/baselines/powerbev*.yaml``).
+
+Cameras -> EfficientNet image encoder (``powerbev_encoder``) -> depth x context lifted on
+PowerBEV's frustum and summed into a BEV grid in the ego frame (long setting: 200 x 200 cells of
+0.5 m over +-50 m, height collapsed into one 20 m cell) -> past BEV features warped into the
+present frame by the ego motion, the 6-DoF ego motion appended per frame -> two spatio-temporal
+branches and heads (``powerbev_stconv``) -> per frame t = -1..Nf BEV segmentation logits
+(background, GMO) and the 2D backward centripetal flow (cells, x then y). Instances come from the
+flow-warping post-processing (``powerbev_instances``); PowerBEV-3D lifts them to the 3D grid
+(``powerbev_lifting``).
+
+Frames: our batches are in the LiDAR frame; PowerBEV's BEV is in the ego frame. The LiDAR's pose in
+the ego frame (``model.powerbev.lidar_in_ego``, nuScenes' calibration) turns ``lidar_from_camera``
+into ``ego_from_camera`` and ``present_from_lidar`` into the ego motion PowerBEV reads (entry k:
+frame k seen from frame k + 1; FIERY's ``future_egomotion``).
+
+Outputs (``forward(batch)``): ``bev_segmentation`` ``B x (Nf+2) x 2 x X x Y``, ``bev_flow``
+``B x (Nf+2) x 2 x X x Y`` (t = -1..Nf), ``uncertainty`` (2: PowerBEV's learned loss weights,
+held by the model as in its training module).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from cam4docc import geometry
+from cam4docc.models.baselines.powerbev_encoder import PowerBEVImageEncoder, bev_frustum, frustum_points, splat_to_bev
+from cam4docc.models.baselines.powerbev_losses import PowerBEVLoss
+from cam4docc.models.baselines.powerbev_stconv import BEVHead, SpatioTemporalBranch, warp_to_present_bev
+from cam4docc.models.config import ModelConfig
+from cam4docc.models.reference_voxel import pose_vector
+from cam4docc.models.registry import LOSSES, MODELS
+
+BEV_CLASSES = 2  # background, GMO (PowerBEV's SEMANTIC_SEG.WEIGHTS has two entries)
+EGOMOTION_CHANNELS = 6
+#: PowerBEV's initial head biases: background favoured (softmax GMO ~ 1 %), no flow.
+SEGMENTATION_BIAS = (4.6, 0.0)
+
+
+def bev_bounds(cfg: ModelConfig) -> torch.Tensor:
+    """``3 x 3`` float32 (lower edge, upper edge, step) for x, y, z, the lower edge computed as
+    PowerBEV does (first cell centre minus half a cell, in float32), so its cells are ours."""
+    rows = [cfg.powerbev.x_bound, cfg.powerbev.y_bound, cfg.powerbev.z_bound]
+    step = torch.tensor([r[2] for r in rows])
+    lower = torch.tensor([r[0] + r[2] / 2.0 for r in rows]) - step / 2.0
+    return torch.stack([lower, torch.tensor([r[1] for r in rows]), step], dim=1)
+
+
+def bev_shape(cfg: ModelConfig) -> tuple[int, int]:
+    """X x Y cells of the BEV grid."""
+    p = cfg.powerbev
+    return tuple(int(round((b[1] - b[0]) / b[2])) for b in (p.x_bound, p.y_bound))
+
+
+def ego_from_lidar(cfg: ModelConfig) -> np.ndarray:
+    """4 x 4: the LIDAR_TOP frame in the ego frame (``model.powerbev.lidar_in_ego``)."""
+    x, y, z, yaw = cfg.powerbev.lidar_in_ego
+    return geometry.make_transform(geometry.yaw_to_matrix(np.deg2rad(yaw)), (x, y, z))
+
+
+def ego_egomotion(present_from_lidar: torch.Tensor, ego_from_lidar: torch.Tensor) -> torch.Tensor:
+    """``B x T x 4 x 4`` (present LiDAR <- frame-t LiDAR) -> ``B x T x 6`` PowerBEV's ego motion:
+    entry k the pose vector of ego frame k seen from ego frame k + 1; the last entry (the present's
+    motion to the next frame, which PowerBEV never reads) is zero. Composed in float64."""
+    poses = present_from_lidar.double()
+    ego = ego_from_lidar.double()
+    motion = ego @ torch.linalg.inv(poses[:, 1:]) @ poses[:, :-1] @ torch.linalg.inv(ego)
+    vectors = pose_vector(motion).float()
+    return torch.cat([vectors, vectors.new_zeros(vectors.shape[0], 1, 6)], dim=1)
+
+
+class PowerBEVNet(nn.Module):
+    """PowerBEV's network (module docstring); ``forward_bev`` takes PowerBEV's own inputs."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        p = self.powerbev = cfg.powerbev
+        self.cfg = cfg
+        self.register_buffer("bounds", bev_bounds(cfg), persistent=False)
+        frustum = bev_frustum(cfg.image_size, cfg.feature_stride, cfg.depth_bins)
+        self.register_buffer("frustum", frustum, persistent=False)
+        self.register_buffer("ego_from_lidar", torch.as_tensor(ego_from_lidar(cfg), dtype=torch.float32),
+                             persistent=False)
+        self.extent = (p.x_bound[1], p.y_bound[1])  # PowerBEV's spatial_extent: the upper bounds
+        self.encoder = PowerBEVImageEncoder(p.trunk, cfg.context_channels, frustum.shape[0],
+                                            cfg.pretrained_path, cfg.pretrained)
+        frames_in, frames_out = cfg.num_input_frames, cfg.num_future + 2
+        in_channels = cfg.context_channels + EGOMOTION_CHANNELS
+        branch = (in_channels, p.features, p.blocks, frames_in, frames_out, p.latent)
+        self.segmentation_branch = SpatioTemporalBranch(*branch)
+        self.segmentation_head = BEVHead(p.latent, BEV_CLASSES)
+        self.flow_branch = SpatioTemporalBranch(*branch)
+        self.flow_head = BEVHead(p.latent, 2)
+        with torch.no_grad():
+            self.segmentation_head.out.bias.copy_(torch.tensor(SEGMENTATION_BIAS))
+            self.flow_head.out.bias.zero_()
+        # PowerBEV's uncertainty weights (its training module puts them on the model)
+        self.segmentation_uncertainty = nn.Parameter(torch.tensor(0.0))
+        self.flow_uncertainty = nn.Parameter(torch.tensor(0.0))
+        for module in self.modules():
+            if isinstance(module, (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)):
+                module.momentum = p.bn_momentum
+
+    def bev_features(self, images: torch.Tensor, intrinsics: torch.Tensor,
+                     ego_from_camera: torch.Tensor) -> torch.Tensor:
+        """``B x T x N x 3 x H x W`` images, ``B x T x N x 3 x 3`` intrinsics (pixels), ``B x T x N x
+        4 x 4`` ego_from_camera -> BEV features ``B x T x C x X x Y``, each frame in its own ego frame."""
+        b, t, n = images.shape[:3]
+        points = frustum_points(self.frustum, intrinsics.flatten(0, 1).float(), ego_from_camera.flatten(0, 1).float())
+        lifted = self.encoder(images.flatten(0, 2))
+        lifted = lifted.view(b * t, n, *lifted.shape[1:])
+        bev = splat_to_bev(lifted, points, self.bounds)
+        return bev.view(b, t, *bev.shape[1:])
+
+    def forward_bev(self, images: torch.Tensor, intrinsics: torch.Tensor, ego_from_camera: torch.Tensor,
+                    egomotion: torch.Tensor) -> dict[str, torch.Tensor]:
+        """PowerBEV's ``forward`` on its inputs (frames t = -Np..0; ``egomotion`` ``B x T x 6`` as
+        ``ego_egomotion``) -> ``bev_segmentation``, ``bev_flow`` ``B x (Nf+2) x 2 x X x Y``."""
+        x = warp_to_present_bev(self.bev_features(images, intrinsics, ego_from_camera), egomotion, self.extent)
+        b, t = x.shape[:2]
+        # frame k gets the motion from frame k - 1 to k; the oldest frame gets zeros
+        motion = torch.cat([torch.zeros_like(egomotion[:, :1]), egomotion[:, : t - 1]], dim=1)
+        x = torch.cat([x, motion[..., None, None].expand(-1, -1, -1, *x.shape[-2:])], dim=2)
+        return {"bev_segmentation": self.segmentation_head(self.segmentation_branch(x)),
+                "bev_flow": self.flow_head(self.flow_branch(x))}
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        ego = self.ego_from_lidar
+        ego_from_camera = ego @ batch["lidar_from_camera"].float()
+        egomotion = ego_egomotion(batch["present_from_lidar"], ego).to(ego.device)
+        outputs = self.forward_bev(batch["images"], batch["intrinsics"], ego_from_camera, egomotion)
+        outputs["uncertainty"] = torch.stack([self.segmentation_uncertainty, self.flow_uncertainty])
+        return outputs
+
+
+@MODELS.register("powerbev")
+def _powerbev(cfg: ModelConfig) -> nn.Module:
+    return PowerBEVNet(cfg)
+
+
+@LOSSES.register("powerbev")
+def _powerbev_loss(cfg: ModelConfig) -> nn.Module:
+    return PowerBEVLoss(cfg)

@@ -1,4 +1,4 @@
-"""The ``ocfnet-v1.1`` preset against the reference's own OCFNet, side by side.
+"""The ``ocfnet-v1.1`` and ``ocfnet-v1.2`` presets against the reference's own OCFNet, side by side.
 
 The reference's model code runs from the mirrors named by ``CAM4DOCC_MIRRORS``
 (``tests/reference/model_harness.py``); without them these tests skip with the reason. A tiny
@@ -7,7 +7,8 @@ every module as V1.1) is built by its registry; ours is the preset with the same
 the reference's weights through the key map. Both see one batch of our data loader (a hand-made
 built root, ``tests/test_data.py``) and must agree: logits and flow to 1e-4 relative, each loss term
 (the reference's own loss code on its own targets), and the weights after one AdamW step to 1e-5
-(in float64: ``one_step`` says why).
+(in float64: ``one_step`` says why). V1.2 (nine classes) the same, on that batch with its GMO
+voxels given the eight categories.
 
     CAM4DOCC_MIRRORS=/work/.mirror python -m pytest -q tests/test_reference_model.py
 """
@@ -136,11 +137,25 @@ def test_outputs_match_the_reference(world, models, version):
     assert max(errors.values()) < 1e-4, errors
 
 
-@pytest.fixture(scope="module")
-def one_step(world, models):
+def eight_class_world(world: dict) -> dict:
+    """``world`` with its GMO voxels (label 1) given the eight categories 1..8 by position (each
+    frame's GMO voxels in flat order cycle through them), for V1.2's nine classes."""
+    out = dict(world)
+    for key in ("labels", "labels_past"):
+        labels = world[key].clone()
+        gmo = labels == 1
+        labels[gmo] = (torch.arange(int(gmo.sum())) % 8 + 1).to(labels.dtype)
+        out[key] = labels
+    assert set(out["labels"].unique().tolist()) >= set(range(1, 9))
+    return out
+
+
+@pytest.fixture(scope="module", params=["v1.1", "v1.2"])
+def one_step(request, world, models):
     """Both models in training mode, the same dropout masks: each one's loss terms and one AdamW
-    step (lr 3e-4, weight decay 0.01). Returns (the reference's loss dict, ours weighted alike,
-    max relative difference of the updated weights and its tensor).
+    step (lr 3e-4, weight decay 0.01), for V1.1 and for V1.2 (nine classes, ``eight_class_world``).
+    Returns (the reference's loss dict, ours weighted alike, max relative difference of the
+    updated weights and its tensor).
 
     Run in float64 (copies of both models; the images in float64, the geometry float32 as in the
     float32 run: ``harness.run_in_double``): AdamW's first step is lr x g / (|g| + eps), about
@@ -152,7 +167,11 @@ def one_step(world, models):
     from cam4docc.models import build_loss
     from cam4docc.models.reference_keys import to_reference_state
 
-    reference, ours = (copy.deepcopy(model) for model in models)
+    if request.param == "v1.1":
+        reference, ours = (copy.deepcopy(model) for model in models)
+    else:
+        reference, ours = tiny_pair("ocfnet-v1.2", harness.CONFIG_V12)
+        world = eight_class_world(world)
     reference, ours = harness.run_in_double(reference), ours.double()
     world = dict(world, images=world["images"].double())
     reference.train()

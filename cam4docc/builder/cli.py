@@ -20,6 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "without it only inflated-GMO labels (task 1) are built")
     parser.add_argument("--out", required=True, help="output folder of the built labels")
     parser.add_argument("--source", default="nuscenes", choices=tuple(SOURCES), help="dataset source")
+    parser.add_argument("--protocol", default="cam4docc", choices=("cam4docc", "occ3d"),
+                        help="cam4docc: the paper's labels; occ3d: Occ3D-nuScenes windows for OccWorld's "
+                        "protocol (labels from --occ3d-root; options occ3d.KEY=VALUE; docs/occ3d.md)")
+    parser.add_argument("--occ3d-root", default=None, help="Occ3D-nuScenes gts/ folder (default DATAROOT/gts)")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (over scenes)")
     parser.add_argument("--shard", default="0/1", help="build only part i of n (i/n, 0-based) of the scenes")
     parser.add_argument("--skip-bad", action="store_true",
@@ -28,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "--source lyft, a `lyft:` section (LyftOptions, docs/lyft.md)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     # a source's named options are the section of its name (sources.base.SOURCES)
-    add_overrides(parser, ("build", *SOURCES), "build.range_rule=frame lyft.visibility=lidar_points")
+    add_overrides(parser, ("build", "occ3d", *SOURCES), "build.range_rule=frame lyft.visibility=lidar_points")
     add_override_renames(parser, ("--set",), "build.box_mode=hull")
 
 
@@ -41,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
+    if args.protocol == "occ3d":
+        from cam4docc.builder.occ3d_build import run_from_arguments
+
+        return run_from_arguments(args)
     try:
         shard = parse_shard(args.shard)
         config = load_section(BuildConfig, args.config, "build", args.overrides)

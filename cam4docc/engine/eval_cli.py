@@ -20,11 +20,15 @@ EXAMPLE = "cam4docc eval --data built --pred pred --task 1 --split val --vpq --j
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data(parser, help="built label root (cam4docc build output, with index.json)")
     parser.add_argument(
-        "--pred", required=True, action="append", metavar="[NAME=]DIR",
+        "--pred", action="append", metavar="[NAME=]DIR",
         help="folder of <sequence_id>.npz forecasts (cam4docc.io.write_prediction); repeat as NAME=DIR "
         "to print one row per method (e.g. --pred PowerBEV-3D=p1 --pred OCFNet*=p2 --vpq)",
     )
-    parser.add_argument("--task", type=int, required=True, choices=TASK_IDS, help="evaluation task (paper: 1-4)")
+    parser.add_argument("--task", type=int, choices=TASK_IDS, help="evaluation task (paper: 1-4; required but with "
+                        "--protocol occ3d)")
+    parser.add_argument("--protocol", default="cam4docc", choices=("cam4docc", "occ3d"),
+                        help="cam4docc: the paper's tasks (default); occ3d: Occ3D-nuScenes forecasting with "
+                        "OccWorld's metric on a root of cam4docc build --protocol occ3d (docs/occ3d.md)")
     parser.add_argument("--split", default="val",
                         help="split of the built root to score, or 'all' (default: val, as cam4docc predict)")
     parser.add_argument("--iou-f", default="mean", choices=IOU_F_MODES,
@@ -53,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-partial", action="store_true",
                         help="accept a built root whose build did not finish or skipped sequences")
     add_overrides(parser, ("eval",), "eval.iou_threshold=0.5")
+    from cam4docc.engine import eval_occ3d
+
+    eval_occ3d.add_arguments(parser)
 
 
 def named_predictions(values: list[str]) -> dict[str, str] | None:
@@ -92,6 +99,12 @@ def run(args: argparse.Namespace) -> int:
     from cam4docc.io.build_check import check_complete_build
     from cam4docc.io.paths import check_writable
 
+    if args.protocol == "occ3d":
+        from cam4docc.engine import eval_occ3d
+
+        return eval_occ3d.run(args)
+    if args.task is None or not args.pred:
+        raise UserError("--task and --pred are required (but with --protocol occ3d)")
     check_complete_build(args.data, allow_partial=args.allow_partial)
     if args.json:
         check_writable(args.json, "--json")

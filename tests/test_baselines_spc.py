@@ -119,8 +119,10 @@ def test_voxelise_takes_the_majority_of_occupied_points_and_label_points_ignores
 
 
 # ---------------------------------------------------------------------------- model
-def test_outputs_follow_the_contract_and_voxelise_the_segmented_points():
-    cfg = small_config()
+@pytest.mark.parametrize("classes", [3, 10])  # task 3: one GMO class, or the eight categories
+def test_outputs_follow_the_contract_and_voxelise_the_segmented_points(classes):
+    cfg = small_config(f"model.loss.class_weights={[1.0] * classes}", "model.occupancy_prior=null",
+                       task_classes=classes)
     model = build_model(cfg).eval()
     batch = random_batch(cfg)
     with torch.no_grad():

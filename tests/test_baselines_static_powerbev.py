@@ -79,9 +79,9 @@ def test_height_band_is_the_voxels_whose_centre_is_inside():
 
 
 # --------------------------------------------------------------------------- static world
-@pytest.mark.parametrize("task", [1, 3])
-def test_static_world_repeats_the_present_and_reads_only_t0(task):
-    cfg = tiny("static_world", f"task={task}", "model.occupancy_prior=null").model
+@pytest.mark.parametrize("task, gmo_classes", [(1, "one"), (3, "one"), (3, "eight")])
+def test_static_world_repeats_the_present_and_reads_only_t0(task, gmo_classes):
+    cfg = tiny("static_world", f"task={task}", "model.occupancy_prior=null", f"data.gmo_classes={gmo_classes}").model
     torch.manual_seed(0)
     model = build_model(cfg).eval()
     batch = random_batch(cfg)

@@ -62,7 +62,7 @@ class SequenceConfig:
 
 # --------------------------------------------------------------------------- loading
 #: Folders of the experiment presets, searched in this order for a bare name.
-EXPERIMENT_PRESET_DIRS = ("ocfnet", "baselines")
+EXPERIMENT_PRESET_DIRS = ("ocfnet", "baselines", "occprophet")
 
 
 def preset_names() -> list[str]:

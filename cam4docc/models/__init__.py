@@ -49,7 +49,7 @@ Prediction: ``upsample_to_grid(logits, full_shape, chunk_size, flow=None)`` -> u
 full grid (and the flow), memory bounded by the chunk size.
 """
 
-from cam4docc.models import baselines  # noqa: E402,F401  (registers the baseline models and their losses)
+from cam4docc.models import baselines, occprophet  # noqa: E402,F401  (register the baselines and their losses, OccProphet)
 from cam4docc.models.config import LossConfig, ModelConfig, load_model_config, model_preset_path
 from cam4docc.models.losses import OCFNetLoss, build_loss
 from cam4docc.models.ocfnet import OCFNet, build_model, expected_input_shapes

@@ -27,9 +27,10 @@ NUSCENES_CAMERAS: tuple[str, ...] = (
 
 #: ``LossConfig.reduction`` choices.
 LOSS_REDUCTIONS = ("per_frame", "pooled")
-#: ``ModelConfig.warp`` choices: one trilinear resampling of the whole volume (ours), or the
-#: reference's nearest-voxel scatter (``cam4docc.models.reference_voxel.nearest_warp``).
-WARPS = ("resample", "nearest")
+#: ``ModelConfig.warp`` choices: one trilinear resampling of the whole volume (ours), the
+#: reference's nearest-voxel scatter (``cam4docc.models.reference_voxel.nearest_warp``), or
+#: OccProphet's (``cam4docc.models.occprophet_voxel.occprophet_warp``; ``name: occprophet`` only).
+WARPS = ("resample", "nearest", "occprophet")
 #: ``ModelConfig.pose_encoding`` choices.
 POSE_ENCODINGS = ("relative_pose", "reference")
 
@@ -90,6 +91,36 @@ class BEVConfig:
     def __post_init__(self) -> None:
         if not self.z_low < self.z_high:
             raise ConfigError(f"model.bev: need z_low < z_high, got {self.z_low}, {self.z_high}")
+
+
+@dataclasses.dataclass
+class OccProphetConfig:
+    """OccProphet only (``name: occprophet``, ``cam4docc.models.occprophet``): its Observer /
+    Forecaster / Refiner per stream. Defaults are its released configs' (``trans_embed_dims`` 32,
+    32 channels per attention head, 7 x 7 windows, three UNet levels)."""
+
+    embed_channels: int = 32  # the UNets' channels at full resolution (x 2 per level)
+    channels_per_head: int = 32  # attention heads = channels / channels_per_head (at least 1)
+    window_size: int = 7  # the BEV window attention's windows, cells
+    levels: int = 3  # UNet downsamplings (the grid is zero-padded to a multiple of 2^levels)
+    observer_kernel: int = 3  # the Observer's input projection (a conv3d of this kernel)
+    height_kernel: int = 3  # HybridFusion's conv1d along z
+    #: HybridFusion's output plus its input (its configs: false, the fused BEV + height only).
+    fusion_residual: bool = False
+    #: The Forecaster's scene-conditioned kernel size (its configs: 1 x 1 x 1).
+    generator_kernel: int = 1
+    #: Build the Forecaster's temporal attention that its forward never runs (``leave_attn_unused``,
+    #: true in its configs, so its checkpoints hold those weights).
+    unused_generator_attention: bool = True
+
+    def __post_init__(self) -> None:
+        for key in ("embed_channels", "channels_per_head", "window_size", "levels", "observer_kernel",
+                    "height_kernel", "generator_kernel"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"model.occprophet.{key}: must be >= 1, got {getattr(self, key)}")
+        for key in ("observer_kernel", "height_kernel", "generator_kernel"):
+            if getattr(self, key) % 2 == 0:
+                raise ConfigError(f"model.occprophet.{key}: must be odd, got {getattr(self, key)}")
 
 
 @dataclasses.dataclass
@@ -280,6 +311,7 @@ class ModelConfig:
     bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # PowerBEV-3D's height band
     spc: SPCConfig = dataclasses.field(default_factory=SPCConfig)  # the SPC baseline's stages
     powerbev: PowerBEVConfig = dataclasses.field(default_factory=PowerBEVConfig)  # PowerBEV's network
+    occprophet: OccProphetConfig = dataclasses.field(default_factory=OccProphetConfig)  # its predictor
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -345,6 +377,8 @@ class ModelConfig:
     def _check_reference_options(self, fail) -> None:
         if self.warp not in WARPS:
             fail("warp", f"unknown {self.warp!r}; choose one of {list(WARPS)}")
+        if self.warp == "occprophet" and self.name != "occprophet":
+            fail("warp", f"occprophet is OccProphet's own warp (name occprophet), got name {self.name!r}")
         if self.pose_encoding not in POSE_ENCODINGS:
             fail("pose_encoding", f"unknown {self.pose_encoding!r}; choose one of {list(POSE_ENCODINGS)}")
         if not 0 <= self.num_past_outputs <= self.num_past:

@@ -15,16 +15,20 @@ import io as _bytes
 from typing import Any
 
 EXAMPLE = "cam4docc convert-checkpoint --from reference epoch_24.pth --out ocfnet-v1.1.ckpt"
-SOURCES = ("reference",)
+SOURCES = ("reference", "powerbev", "occprophet")  # powerbev, occprophet: convert_powerbev, convert_occprophet
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--from", dest="source", required=True, choices=SOURCES,
-                        help="whose checkpoint IN is: reference (haomo-ai/Cam4DOcc, mmcv state_dict + meta)")
+                        help="whose checkpoint IN is: reference (haomo-ai/Cam4DOcc, mmcv state_dict + meta) or "
+                             "powerbev (EdwardLeeLPZ/PowerBEV, its Lightning checkpoint) or "
+                             "occprophet (JLChen-C/OccProphet, mmcv state_dict + meta)")
     parser.add_argument("input", metavar="IN", help="the checkpoint to convert (.pth)")
     parser.add_argument("--out", required=True, help="the cam4docc checkpoint to write (.ckpt)")
-    parser.add_argument("--config", default="ocfnet-v1.1",
-                        help="the preset the weights belong to (ocfnet-v1.1 | ocfnet-v1.2 | their _lyft variants)")
+    parser.add_argument("--config", default=None,
+                        help="the preset the weights belong to (ocfnet-v1.1 (default) | ocfnet-v1.2 | their _lyft "
+                             "variants; --from powerbev: powerbev (default); --from occprophet: occprophet (default), "
+                             "occprophet-task2..4, occprophet_lyft)")
 
 
 def reference_state_dict(checkpoint: Any, source: str) -> dict:
@@ -38,9 +42,11 @@ def reference_state_dict(checkpoint: Any, source: str) -> dict:
     return {key.removeprefix("module."): value for key, value in state.items()}
 
 
-def convert(input_path: str, out: str, config_name: str = "ocfnet-v1.1") -> dict[str, Any]:
+def convert(input_path: str, out: str, config_name: str = "ocfnet-v1.1", from_state=None,
+            source: str = "reference") -> dict[str, Any]:
     """Convert ``input_path`` (a reference checkpoint) to ``out`` for the preset ``config_name``;
-    returns a summary (tensors, parameters, the reference's ``meta`` keys)."""
+    returns a summary (tensors, parameters, the reference's ``meta`` keys). ``from_state``: the
+    key map (``from_reference_state``'s signature; another mmcv-format ``source``'s, e.g. OccProphet's)."""
     import dataclasses
 
     import torch
@@ -58,11 +64,11 @@ def convert(input_path: str, out: str, config_name: str = "ocfnet-v1.1") -> dict
     config = load_experiment(resolve_config_path(config_name))
     with torch.device("meta"):
         model = build_model(dataclasses.replace(config.model, pretrained=None, pretrained_path=None))
-    state = from_reference_state(reference, model.state_dict(), f"{input_path} (for {config_name})")
+    state = (from_state or from_reference_state)(reference, model.state_dict(), f"{input_path} (for {config_name})")
     payload = {
         "state_dict": {f"model.{key}": value.detach().clone() for key, value in state.items()},
         CHECKPOINT_KEY: {"config": to_dict(config), "skipped_batches": 0,
-                         "converted_from": {"source": "reference", "file": str(input_path)}},
+                         "converted_from": {"source": source, "file": str(input_path)}},
     }
     buffer = _bytes.BytesIO()
     torch.save(payload, buffer)
@@ -76,6 +82,15 @@ def run(args: argparse.Namespace) -> int:
     from cam4docc.errors import UserError
     from cam4docc.models.reference_keys import KeyMapError
 
+    if args.source == "occprophet":
+        from cam4docc.engine import convert_occprophet
+
+        return convert_occprophet.run(args)
+    if args.source == "powerbev":
+        from cam4docc.engine import convert_powerbev
+
+        return convert_powerbev.run(args)
+    args.config = args.config or "ocfnet-v1.1"
     try:
         summary = convert(args.input, args.out, args.config)
     except KeyMapError as error:

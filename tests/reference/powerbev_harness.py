@@ -215,11 +215,23 @@ def powerbev_losses(model: nn.Module, cfg: AttributeConfig, output: dict, labels
 
 
 def save_lightning_checkpoint(model: nn.Module, path, cfg: AttributeConfig) -> None:
-    """A checkpoint as PowerBEV's Lightning training writes one: its module's ``state_dict`` (the
-    model under ``model.``) beside the epoch, step and hyper-parameters (a plain dict)."""
+    """A checkpoint as PowerBEV's Lightning (1.2.5) training writes one: its module's ``state_dict``
+    (the model under ``model.``) beside the epoch, step, hyper-parameters (``convert_to_dict``: plain
+    dicts, as its train.py passes them) and the callbacks' states keyed by the callback's class."""
     state = {f"model.{key}": value for key, value in model.state_dict().items()}
-    torch.save({"epoch": 19, "global_step": 1000, "pytorch-lightning_version": "1.2.5", "state_dict": state,
-                "hyper_parameters": copy.deepcopy(dict(cfg)), "optimizer_states": [], "lr_schedulers": []}, path)
+    # Lightning 1.2 keys each callback's state by the callback's class: pickled by its name
+    module_name, class_name = "pytorch_lightning.callbacks.model_checkpoint", "ModelCheckpoint"
+    module = types.ModuleType(module_name)
+    callback = type(class_name, (), {"__module__": module_name, "__qualname__": class_name})
+    setattr(module, class_name, callback)
+    callbacks = {callback: {"monitor": "vpq", "best_model_score": torch.tensor(0.338), "best_model_path": "x.ckpt"}}
+    sys.modules[module_name] = module
+    try:
+        torch.save({"epoch": 19, "global_step": 1000, "pytorch-lightning_version": "1.2.5", "state_dict": state,
+                    "callbacks": callbacks, "hyper_parameters": cfg.convert_to_dict(), "optimizer_states": [],
+                    "lr_schedulers": []}, path)
+    finally:
+        del sys.modules[module_name]
 
 
 # --------------------------------------------------------------------------- the reference's lifting

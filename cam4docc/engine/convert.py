@@ -15,18 +15,20 @@ import io as _bytes
 from typing import Any
 
 EXAMPLE = "cam4docc convert-checkpoint --from reference epoch_24.pth --out ocfnet-v1.1.ckpt"
-SOURCES = ("reference", "occprophet")  # occprophet: cam4docc.engine.convert_occprophet
+SOURCES = ("reference", "powerbev", "occprophet")  # powerbev, occprophet: convert_powerbev, convert_occprophet
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--from", dest="source", required=True, choices=SOURCES,
                         help="whose checkpoint IN is: reference (haomo-ai/Cam4DOcc, mmcv state_dict + meta) or "
+                             "powerbev (EdwardLeeLPZ/PowerBEV, its Lightning checkpoint) or "
                              "occprophet (JLChen-C/OccProphet, mmcv state_dict + meta)")
     parser.add_argument("input", metavar="IN", help="the checkpoint to convert (.pth)")
     parser.add_argument("--out", required=True, help="the cam4docc checkpoint to write (.ckpt)")
     parser.add_argument("--config", default=None,
                         help="the preset the weights belong to (ocfnet-v1.1 (default) | ocfnet-v1.2 | their _lyft "
-                             "variants; --from occprophet: occprophet (default), occprophet-task2..4, occprophet_lyft)")
+                             "variants; --from powerbev: powerbev (default); --from occprophet: occprophet (default), "
+                             "occprophet-task2..4, occprophet_lyft)")
 
 
 def reference_state_dict(checkpoint: Any, source: str) -> dict:
@@ -84,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
         from cam4docc.engine import convert_occprophet
 
         return convert_occprophet.run(args)
+    if args.source == "powerbev":
+        from cam4docc.engine import convert_powerbev
+
+        return convert_powerbev.run(args)
     args.config = args.config or "ocfnet-v1.1"
     try:
         summary = convert(args.input, args.out, args.config)

@@ -11,7 +11,8 @@ Targets from our batch (``bev_targets``): labels and flow are at model resolutio
 LiDAR frame; each BEV cell (ego frame) reads the model-grid column under its centre (nearest):
 GMO if any voxel of the column is GMO, ignored if all are ignored or the centre is off the model
 grid; its flow is the mean x, y flow of the column's flow voxels, turned into the ego frame and
-BEV cells. Frame t = -1 (PowerBEV's first output) has no labels in our batches: ignored.
+BEV cells, channel 0 along Y (the columns) and 1 along X (the rows), as PowerBEV's labels.
+Frame t = -1 (PowerBEV's first output) has no labels in our batches: ignored.
 """
 
 from __future__ import annotations
@@ -104,7 +105,7 @@ def bev_targets(batch: dict, cfg: ModelConfig, ego_from_lidar: torch.Tensor) -> 
     rotation = ego_from_lidar[:2, :2].to(planar)
     planar = torch.einsum("ij,btjn->btin", rotation, planar)
     step = torch.tensor([cfg.powerbev.x_bound[2], cfg.powerbev.y_bound[2]], dtype=planar.dtype, device=planar.device)
-    planar = planar / step.view(1, 1, 2, 1)
+    planar = (planar / step.view(1, 1, 2, 1)).flip(2)  # PowerBEV's channels: along Y (columns), then X (rows)
     has_flow = (count.flatten(2)[..., flat.flatten()] > 0) & inside.flatten()
     planar = torch.where(has_flow[:, :, None], planar, float(io.IGNORE))
     seg_all = torch.full((b, frames + 1, 1, nx * ny), io.IGNORE, dtype=torch.long, device=labels.device)

@@ -6,7 +6,8 @@ PowerBEV's frustum and summed into a BEV grid in the ego frame (long setting: 20
 0.5 m over +-50 m, height collapsed into one 20 m cell) -> past BEV features warped into the
 present frame by the ego motion, the 6-DoF ego motion appended per frame -> two spatio-temporal
 branches and heads (``powerbev_stconv``) -> per frame t = -1..Nf BEV segmentation logits
-(background, GMO) and the 2D backward centripetal flow (cells, x then y). Instances come from the
+(background, GMO) and the 2D backward centripetal flow (in cells; channel 0 along Y, the
+columns, channel 1 along X, the rows, as PowerBEV's labels). Instances come from the
 flow-warping post-processing (``powerbev_instances``); PowerBEV-3D lifts them to the 3D grid
 (``powerbev_lifting``).
 

@@ -121,3 +121,19 @@ def test_move_to_frame_shifts_by_whole_voxels():
     target_from_source[0, 3] = -2.0  # the target ego is 2 m ahead: things appear 5 voxels closer
     moved = move_to_frame(semantics, target_from_source)
     assert moved[115, 80, 3] == 4 and (moved != 17).sum() == 1
+
+
+def test_move_to_frame_equals_the_geometry_package_chain():
+    from cam4docc import geometry as geo
+
+    rng = np.random.default_rng(1)
+    semantics = rng.integers(0, 18, occ3d.SHAPE).astype(np.uint8)
+    target_from_source = geo.make_transform(geo.yaw_to_matrix(-0.37), [-7.3, 2.1, 0.05])
+    grid = occ3d.GRID
+    centres = geo.transform_points(geo.invert_transform(target_from_source),
+                                   grid.index_to_centre(np.indices(grid.shape).reshape(3, -1).T))
+    source = grid.point_to_index(centres)
+    inside = grid.in_range(source)
+    expected = np.full(grid.num_voxels, occ3d.FREE, np.uint8)
+    expected[inside] = semantics.reshape(-1)[grid.flatten(source[inside])]
+    assert np.array_equal(move_to_frame(semantics, target_from_source), expected.reshape(grid.shape))

@@ -17,6 +17,7 @@ Every reading error names the file (``Occ3DFormatError``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from pathlib import Path
 
@@ -232,15 +233,31 @@ def forecast_path(folder: str | os.PathLike, sequence_id: str) -> Path:
 
 
 # --------------------------------------------------------------------------- frames
+@functools.lru_cache(maxsize=2)
+def _voxel_centres(grid: geo.VoxelGrid) -> np.ndarray:
+    """Every voxel's centre in voxel units from the grid's lower corner, ``3 x N`` float64 in
+    flat order (read-only; kept: each move needs them)."""
+    centres = np.indices(grid.shape).reshape(3, -1) + 0.5
+    centres.flags.writeable = False
+    return centres
+
+
 def move_to_frame(semantics: np.ndarray, target_from_source: np.ndarray, grid: geo.VoxelGrid = occ3d.GRID,
                   fill: int = occ3d.FREE) -> np.ndarray:
     """``semantics`` X x Y x Z of a source ego frame seen in a target ego frame (4 x 4
     ``target_from_source``, metres): every target voxel takes the label of the source voxel
     under its centre (inverse mapping, so a rotated surface stays closed), ``fill`` outside."""
-    index = np.indices(grid.shape).reshape(3, -1).T
-    centres = geo.transform_points(geo.invert_transform(target_from_source), grid.index_to_centre(index))
-    source = grid.point_to_index(centres)
-    inside = grid.in_range(source)
+    source_from_target = geo.invert_transform(target_from_source)
+    lower, size = np.asarray(grid.lower), grid.voxel_size
+    # voxel units: p_source = R (lower + size u) + t  ->  u_source = R u + (R lower + t - lower) / size
+    offset = (source_from_target[:3, :3] @ lower + source_from_target[:3, 3] - lower) / size
+    coordinates = source_from_target[:3, :3] @ _voxel_centres(grid)
+    coordinates += offset[:, None]
+    index = np.floor(coordinates).astype(np.int32)
+    shape = grid.shape
+    inside = ((index[0] >= 0) & (index[0] < shape[0]) & (index[1] >= 0) & (index[1] < shape[1])
+              & (index[2] >= 0) & (index[2] < shape[2]))
+    flat = (index[0][inside] * shape[1] + index[1][inside]) * shape[2] + index[2][inside]
     out = np.full(grid.num_voxels, fill, np.uint8)
-    out[inside] = semantics.reshape(-1)[grid.flatten(source[inside])]
-    return out.reshape(grid.shape)
+    out[inside] = semantics.reshape(-1)[flat]
+    return out.reshape(shape)

@@ -1,0 +1,63 @@
+"""The Occ3D occupancy-input forecaster: its inputs, its start at the base forecast, a short
+training run and its forecasts scored by ``evaluate_occ3d``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cam4docc import occ3d
+from cam4docc.builder.occ3d_build import Occ3DBuildConfig, run_occ3d_build
+from cam4docc.data.occ3d import UNKNOWN, window_inputs
+from cam4docc.engine.eval_occ3d import evaluate_occ3d
+from cam4docc.engine.train_occ3d import forecast_window, train_forecaster, write_forecasts
+from cam4docc.io.occ3d import move_to_frame, read_forecast
+from cam4docc.io.occ3d_root import Occ3DRoot
+from cam4docc.models.occ3d_forecaster import Occ3DForecaster
+from cam4docc.sources.occ3d import open_occ3d
+from tests.occ3d_world import make_occ3d_world
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    world = make_occ3d_world(tmp_path_factory.mktemp("occ3d_forecaster_world"), frames=12)
+    out = tmp_path_factory.mktemp("occ3d_forecaster_built")
+    run_occ3d_build(open_occ3d(world.dataroot, world.version), out, Occ3DBuildConfig(windows="all"), progress=False)
+    return Occ3DRoot(out)
+
+
+def test_inputs_are_the_past_in_each_future_frame(root):
+    sid = root.sequences()[0]
+    items = window_inputs(root, sid)
+    tokens = root.frame_tokens(sid)
+    present = root.frame(tokens[4]).semantics
+    assert len(items) == 6 and items[0]["frames"].shape == (6, *occ3d.SHAPE)
+    assert [round(item["horizon"], 2) for item in items] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    last = items[-1]
+    moved = move_to_frame(present, root.target_from_frame(tokens[10], tokens[4]), fill=UNKNOWN)
+    assert np.array_equal(last["frames"][4], moved) and np.array_equal(last["frames"][5], present)
+    known = moved != UNKNOWN
+    assert 0 < known.mean() < 1  # the ego drove on: part of frame 10 lies outside the present grid
+    assert np.array_equal(last["base"][known], moved[known]) and np.array_equal(last["base"][~known], present[~known])
+    assert np.array_equal(last["target"], root.frame(tokens[10]).semantics)
+
+
+def test_an_untrained_forecaster_forecasts_its_base(root):
+    torch.manual_seed(0)
+    model = Occ3DForecaster()
+    sid = root.sequences()[0]
+    forecast = forecast_window(model, root, sid)
+    bases = np.stack([item["base"] for item in window_inputs(root, sid, with_target=False)])
+    assert forecast.dtype == np.uint8 and np.array_equal(forecast, bases)
+
+
+def test_training_runs_and_its_forecasts_are_scored(root, tmp_path):
+    model, log = train_forecaster(root, minutes=5, max_steps=4, crop=32, cache=2)
+    assert log["steps"] == 4 and all(np.isfinite(log["losses"]))
+    assert model.head.weight.abs().sum() > 0  # it moved off its zero start
+    assert write_forecasts(model, root, tmp_path / "pred", split=None) == len(root.sequences())
+    sid = root.sequences()[0]
+    assert read_forecast(tmp_path / "pred" / f"{sid}.npz", 6).shape == (6, *occ3d.SHAPE)
+    results = evaluate_occ3d(root, {"learned": str(tmp_path / "pred")}, None, progress=False)
+    assert results["learned"]["windows"] == len(root.sequences()) and results["learned"]["mIoU"]["mean"] > 0

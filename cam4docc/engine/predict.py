@@ -257,12 +257,16 @@ def predict(
         for b, sequence_id in enumerate(batch["sequence_id"]):
             if not all(bool(torch.isfinite(outputs[key][b]).all()) for key in ("occupancy_logits", "flow")):
                 raise ValueError(f"{ckpt}: non-finite occupancy logits or flow on sequence {sequence_id!r}")
-            # Sparse: classes on the full grid, flow and 3D instances (cam4docc.instances) only
-            # at the predicted GMO voxels; the same files as the dense forecast_to_grid path.
-            forecast = forecast_to_sparse(
-                outputs["occupancy_logits"][b].float(), outputs["flow"][b].float() if with_flow else None,
-                config, index.grid, chunk_size, device=device, instance_config=instance_config,
-            )
+            if hasattr(model, "sparse_forecast"):  # a model that writes its own full-grid forecast
+                # (PowerBEV-3D: its BEV instances lifted as the reference lifts them)
+                forecast = model.sparse_forecast(outputs, b, index.grid, with_flow)
+            else:
+                # Sparse: classes on the full grid, flow and 3D instances (cam4docc.instances) only
+                # at the predicted GMO voxels; the same files as the dense forecast_to_grid path.
+                forecast = forecast_to_sparse(
+                    outputs["occupancy_logits"][b].float(), outputs["flow"][b].float() if with_flow else None,
+                    config, index.grid, chunk_size, device=device, instance_config=instance_config,
+                )
             io.write_sparse_prediction(out_path, sequence_id, forecast)
             count += 1
     elapsed = time.time() - started

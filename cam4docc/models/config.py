@@ -155,7 +155,8 @@ class PowerBEVConfig:
             if not (low < high and step > 0):
                 raise ConfigError(f"model.powerbev.{key}: need min < max and step > 0, got {list(getattr(self, key))}")
         if round((self.z_bound[1] - self.z_bound[0]) / self.z_bound[2]) != 1:
-            raise ConfigError(f"model.powerbev.z_bound: PowerBEV's projection needs one z cell, got {list(self.z_bound)}")
+            raise ConfigError(
+                f"model.powerbev.z_bound: PowerBEV's projection needs one z cell, got {list(self.z_bound)}")
         if min(self.features) < 1 or self.blocks < 1 or self.latent < 4 or self.latent % 4:
             raise ConfigError("model.powerbev: features and blocks must be >= 1, latent a multiple of 4")
         if not 0 < self.top_k_ratio <= 1:

@@ -23,5 +23,9 @@ optim:
 trainer:
   max_epochs: 30
   precision: "32"
+  accelerator: auto   # the CPU here, a GPU where there is one (not the long setting's 4 GPUs)
+  devices: 1
+  strategy: auto
+  sync_batchnorm: false
   logger: csv
   log_every_n_steps: 5

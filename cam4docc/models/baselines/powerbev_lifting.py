@@ -10,8 +10,9 @@ toward zero). A voxel is GMO where any point lands. The baseline's +-50 m range 
 are its own: nothing beyond 50 m or outside that height band is ever predicted.
 
 The arithmetic follows the reference's dtypes (its points are stored in float32 between the
-float64 steps), so that points on a voxel boundary fall where its do. A negative index wraps
-around as numpy's indexing does in the reference (not reached with nuScenes' calibration).
+float64 steps), so that points on a voxel boundary fall where its do. Points off the full grid
+are dropped (on the standard +-51.2 m grid there are none with nuScenes' calibration; the
+reference's numpy indexing would wrap a negative index around, or fail).
 
 Beyond the reference (which scores occupancy only): each lifted voxel carries its BEV cell's
 instance id and backward flow (BEV cells -> metres, turned into the LiDAR frame, z = 0); where
@@ -53,22 +54,20 @@ def lift_frame(instances: torch.Tensor, lidar_from_ego: np.ndarray, grid: geomet
     index[:, :3] = (lidar[:, :3] - np.asarray(grid.lower)[None]) / grid.voxel_size
     index = index[:, :3].astype(int)
     shape = np.asarray(grid.shape)
-    index = np.where(index < 0, index + shape, index)  # numpy's wrap of negative indices
-    if (index >= shape).any():
-        raise ValueError(f"PowerBEV-3D lifting: points beyond the grid {tuple(grid.shape)} (a LiDAR calibration "
-                         "that moves the +-50 m BEV range out of +-51.2 m)")
+    kept = ((index >= 0) & (index < shape)).all(1)  # all of them on the +-51.2 m grid (module docstring)
+    index, ids = index[kept], np.tile(ids.numpy(), len(k))[kept]
     flat = (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2]
     # the last write of a voxel wins: unique over the reversed order keeps each voxel's last point
     order = len(flat) - 1 - np.unique(flat[::-1], return_index=True)[1]
     flat_unique = flat[order]
     result = {"flat": flat_unique.astype(np.int64),
-              "instance": np.tile(ids.numpy(), len(k))[order].astype(np.int32)}
+              "instance": ids[order].astype(np.int32)}
     if flow is not None:
         fine_flow = F.interpolate(flow[None].float(), size=list(size), mode="nearest")[0]
         planar = torch.stack([fine_flow[1, rows, cols] * cell[0], fine_flow[0, rows, cols] * cell[1]], -1)
         planar = np.asarray(planar, np.float64)  # ego x, y metres
         vectors = np.concatenate([planar, np.zeros((len(planar), 1))], 1) @ lidar_from_ego[:3, :3].T
-        result["flow"] = np.tile(vectors, (len(k), 1))[order].astype(np.float32)
+        result["flow"] = np.tile(vectors, (len(k), 1))[kept][order].astype(np.float32)
     return result
 
 
@@ -81,3 +80,38 @@ def lift_forecast(instances: torch.Tensor, flow: torch.Tensor, lidar_from_ego: n
     cell = (p.x_bound[2], p.y_bound[2])
     return [lift_frame(instances[s], lidar_from_ego, grid, p.lift_voxel, tuple(p.lift_heights), lower, flow[s], cell)
             for s in range(1, instances.shape[0])]
+
+
+def model_grid_lookup(cfg, ego_from_lidar: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """For each voxel of the model grid (``X' x Y' x Z'``, LiDAR frame): the flat BEV cell under its
+    centre and whether the centre lies in the BEV range and the lifting's height band
+    [low, high) x lift_voxel metres above the ego origin."""
+    p = cfg.powerbev
+    grid = cfg.voxel_grid()
+    index = np.stack(np.meshgrid(*[np.arange(n) for n in grid.shape], indexing="ij"), -1).reshape(-1, 3)
+    ego = geometry.transform_points(ego_from_lidar, grid.index_to_centre(index))
+    cells = [np.floor((ego[:, i] - b[0]) / b[2]).astype(np.int64) for i, b in enumerate((p.x_bound, p.y_bound))]
+    nx, ny = (int(round((b[1] - b[0]) / b[2])) for b in (p.x_bound, p.y_bound))
+    low, high = (h * p.lift_voxel for h in p.lift_heights)
+    inside = (cells[0] >= 0) & (cells[0] < nx) & (cells[1] >= 0) & (cells[1] < ny)
+    inside &= (ego[:, 2] >= low) & (ego[:, 2] < high)
+    flat = np.where(inside, cells[0] * ny + cells[1], 0)
+    return torch.from_numpy(flat.reshape(grid.shape)), torch.from_numpy(inside.reshape(grid.shape))
+
+
+def model_grid_forecast(segmentation: torch.Tensor, flow: torch.Tensor, flat: torch.Tensor, inside: torch.Tensor,
+                        lidar_from_ego: torch.Tensor, cfg) -> tuple[torch.Tensor, torch.Tensor]:
+    """BEV logits / flow ``B x S x 2 x X x Y`` (t = -1..Nf) -> the contract's ``occupancy_logits``
+    ``B x (Nf+1) x C x X' x Y' x Z'`` and ``flow`` ``B x (Nf+1) x 3 x X' x Y' x Z'`` (model voxels)
+    for the engine's validation: a voxel in ``inside`` takes its BEV cell's GMO-vs-background
+    margin (free logit 0), any other voxel a margin that never wins; flow in the LiDAR frame, z 0.
+    PowerBEV-3D's forecasts themselves are ``lift_forecast``'s (full grid, instances)."""
+    segmentation, flow = segmentation[:, 1:], flow[:, 1:]
+    margin = (segmentation[:, :, 1] - segmentation[:, :, 0]).flatten(2)[..., flat]  # B x T x X' x Y' x Z'
+    gmo = torch.where(inside, margin, -margin.abs() - 1.0)
+    logits = [torch.zeros_like(gmo), gmo] + [-margin.abs() - 1.0] * (cfg.num_classes - 2)
+    p = cfg.powerbev
+    planar = torch.stack([flow[:, :, 1] * p.x_bound[2], flow[:, :, 0] * p.y_bound[2]], 2)  # ego metres
+    planar = torch.cat([planar, torch.zeros_like(planar[:, :, :1])], 2).flatten(3)[..., flat]
+    vectors = torch.einsum("ij,btj...->bti...", lidar_from_ego[:3, :3].to(planar), planar) / cfg.voxel_grid().voxel_size
+    return torch.stack(logits, 2), vectors

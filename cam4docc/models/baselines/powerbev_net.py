@@ -18,7 +18,9 @@ frame k seen from frame k + 1; FIERY's ``future_egomotion``).
 
 Outputs (``forward(batch)``): ``bev_segmentation`` ``B x (Nf+2) x 2 x X x Y``, ``bev_flow``
 ``B x (Nf+2) x 2 x X x Y`` (t = -1..Nf), ``uncertainty`` (2: PowerBEV's learned loss weights,
-held by the model as in its training module).
+held by the model as in its training module), and for the engine's validation the contract's
+``occupancy_logits`` / ``flow`` at model resolution (``powerbev_lifting.model_grid_forecast``).
+``cam4docc predict`` writes ``sparse_forecast``: PowerBEV-3D, the reference's lifting.
 """
 
 from __future__ import annotations
@@ -27,8 +29,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from cam4docc import geometry
+from cam4docc import geometry, io
 from cam4docc.models.baselines.powerbev_encoder import PowerBEVImageEncoder, bev_frustum, frustum_points, splat_to_bev
+from cam4docc.models.baselines.powerbev_instances import predict_instances
+from cam4docc.models.baselines.powerbev_lifting import lift_forecast, model_grid_forecast, model_grid_lookup
 from cam4docc.models.baselines.powerbev_losses import PowerBEVLoss
 from cam4docc.models.baselines.powerbev_stconv import BEVHead, SpatioTemporalBranch, warp_to_present_bev
 from cam4docc.models.config import ModelConfig
@@ -85,6 +89,9 @@ class PowerBEVNet(nn.Module):
         self.register_buffer("frustum", frustum, persistent=False)
         self.register_buffer("ego_from_lidar", torch.as_tensor(ego_from_lidar(cfg), dtype=torch.float32),
                              persistent=False)
+        flat, inside = model_grid_lookup(cfg, ego_from_lidar(cfg))
+        self.register_buffer("model_grid_cell", flat, persistent=False)
+        self.register_buffer("model_grid_inside", inside, persistent=False)
         self.extent = (p.x_bound[1], p.y_bound[1])  # PowerBEV's spatial_extent: the upper bounds
         self.encoder = PowerBEVImageEncoder(p.trunk, cfg.context_channels, frustum.shape[0],
                                             cfg.pretrained_path, cfg.pretrained)
@@ -134,7 +141,27 @@ class PowerBEVNet(nn.Module):
         egomotion = ego_egomotion(batch["present_from_lidar"], ego).to(ego.device)
         outputs = self.forward_bev(batch["images"], batch["intrinsics"], ego_from_camera, egomotion)
         outputs["uncertainty"] = torch.stack([self.segmentation_uncertainty, self.flow_uncertainty])
+        outputs["occupancy_logits"], outputs["flow"] = model_grid_forecast(
+            outputs["bev_segmentation"], outputs["bev_flow"], self.model_grid_cell, self.model_grid_inside,
+            torch.linalg.inv(ego), self.cfg)
         return outputs
+
+    @torch.no_grad()
+    def sparse_forecast(self, outputs: dict, b: int, grid: geometry.VoxelGrid,
+                        with_flow: bool = True) -> io.SparseFrames:
+        """PowerBEV-3D's forecast of sample ``b`` of ``outputs`` on the full ``grid`` (frames t =
+        0..Nf): PowerBEV's instances (``powerbev_instances``) lifted as the reference lifts them
+        (``powerbev_lifting``): GMO voxels with their instance ids and backward flow (metres)."""
+        segmentation, flow = outputs["bev_segmentation"][b:b + 1].float(), outputs["bev_flow"][b:b + 1].float()
+        instances = predict_instances(segmentation, flow, self.extent[0])[0].cpu()
+        lidar_from_ego = np.linalg.inv(ego_from_lidar(self.cfg))
+        frames = []
+        for frame in lift_forecast(instances, flow[0].cpu(), lidar_from_ego, grid, self.cfg):
+            values = {"label": np.full(len(frame["flat"]), io.GMO, np.uint8)}
+            if with_flow:
+                values.update(instance=frame["instance"], flow=frame["flow"])
+            frames.append((frame["flat"], values))
+        return io.SparseFrames.from_frames(tuple(int(v) for v in grid.shape), frames)
 
 
 @MODELS.register("powerbev")

@@ -172,3 +172,35 @@ def test_one_adamw_step_gives_its_weights(one_step):
     _, _, _, (difference, worst) = one_step
     print("weights after one step: max relative difference", difference, "in", worst)
     assert difference < 1e-4, (difference, worst)  # measured 3.1e-5: see one_step
+
+
+@pytest.mark.parametrize("grid", [(16, 16, 10), (12, 20, 5)])
+def test_the_predictor_pads_and_crops_as_its_unet(grid):
+    """One stream's Observer -> Forecaster -> Refiner against its ``UNetPredictor`` on grids that are
+    not multiples of 2^3 (the full model's 128 x 128 x 10 pads z to 16; mmdet's ``make_divisible``
+    takes 12 -> 16, 5 -> 8), in training mode (batch statistics) and eval mode."""
+    from cam4docc.models.occprophet_keys import from_occprophet_state
+    from cam4docc.models.occprophet_voxel import OccProphetPredictor
+
+    torch.manual_seed(0)
+    config = harness.tiny_model_config(harness.occprophet_config(), TINY_OCCPROPHET)["occ_predictor"]
+    with harness.occprophet_modules():
+        from mmdet3d.models import builder
+
+        theirs = builder.build_neck(copy.deepcopy(config))
+    perturb(theirs)
+    ours = OccProphetPredictor(8 + 6, 3, 6, 8, 3, 7, 8, 3, 3, False, 1, True)
+    prefixed = {f"occupancy_predictor.{k}": v for k, v in ours.state_dict().items()}
+    state = from_occprophet_state({f"occ_predictor.{k}": v for k, v in theirs.state_dict().items()}, prefixed)
+    ours.load_state_dict({k.removeprefix("occupancy_predictor."): v for k, v in state.items()})
+    voxels = torch.randn(1, 3, 14, *grid)
+    for mode in (True, False):
+        theirs.train(mode)
+        ours.train(mode)
+        with torch.no_grad(), harness.occprophet_modules():
+            expected = theirs(voxels.clone())[1]
+        with torch.no_grad():
+            got = ours(voxels.clone())
+        assert got.shape == expected.shape == (1, 6, 8, *grid)
+        print(grid, "train" if mode else "eval", relative(got, expected))
+        assert relative(got, expected) < 1e-5, (mode, relative(got, expected))  # measured up to 7.9e-7

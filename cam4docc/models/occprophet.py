@@ -13,9 +13,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cam4docc.models import occprophet_image  # noqa: F401  (registers its image encoder)
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.lifting import full_precision
+from cam4docc.models.occprophet_image import DeformableConv2d
 from cam4docc.models.occprophet_voxel import OccProphetPredictor, occprophet_warp
 from cam4docc.models.ocfnet import POSE_CHANNELS, MultiFrameLifting
 from cam4docc.models.reference_voxel import MultiScaleHead, reference_poses
@@ -72,6 +72,26 @@ class OccProphet(MultiFrameLifting, nn.Module):
         if past:  # its n_future_frames_plus frames before the present (t = -past..-1)
             outputs.update(occupancy_logits_past=occupancy[:, :past], flow_past=flow[:, :past])
         return outputs
+
+
+    def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
+        """``MultiFrameLifting``'s, plus the trunk's deformable convs (torchvision's op, which torch's
+        FLOP counter does not see): 2 x out x in x 3 x 3 per output cell (the bilinear sampling
+        not counted)."""
+        flops = super().uncounted_flops(batch_size)
+        cfg = self.cfg
+        images = batch_size * cfg.num_input_frames * len(cfg.cameras)
+        height, width = cfg.image_size
+        deformable = 0
+        for stride, stage in zip((8, 16, 32), (self.image_encoder.trunk.layer2, self.image_encoder.trunk.layer3,
+                                               self.image_encoder.trunk.layer4)):
+            for block in stage:
+                weight = getattr(getattr(block, "conv2", None), "weight", None)
+                if isinstance(getattr(block, "conv2", None), DeformableConv2d):
+                    deformable += 2 * weight.numel() * (height // stride) * (width // stride)
+        if deformable:
+            flops["trunk_deformable_convs"] = images * deformable
+        return flops
 
 
 @MODELS.register("occprophet")

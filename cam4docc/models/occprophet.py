@@ -83,8 +83,8 @@ class OccProphet(MultiFrameLifting, nn.Module):
         images = batch_size * cfg.num_input_frames * len(cfg.cameras)
         height, width = cfg.image_size
         deformable = 0
-        for stride, stage in zip((8, 16, 32), (self.image_encoder.trunk.layer2, self.image_encoder.trunk.layer3,
-                                               self.image_encoder.trunk.layer4)):
+        trunk = self.image_encoder.trunk  # a ResNet's stages (a MobileNet trunk has no deformable convs)
+        for stride, stage in zip((8, 16, 32), (getattr(trunk, f"layer{i}", ()) for i in (2, 3, 4))):
             for block in stage:
                 weight = getattr(getattr(block, "conv2", None), "weight", None)
                 if isinstance(getattr(block, "conv2", None), DeformableConv2d):

@@ -147,20 +147,21 @@ def frustum_points(frustum: torch.Tensor, intrinsics: torch.Tensor, ego_from_cam
     return points + translation.view(b, n, 1, 1, 1, 3)
 
 
-def splat_to_bev(features: torch.Tensor, points: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+def splat_to_bev(features: torch.Tensor, points: torch.Tensor, bounds: torch.Tensor,
+                 cells: tuple[int, int]) -> torch.Tensor:
     """Lifted features ``B x N x C x D x h x w`` at ``points`` ``B x N x D x h x w x 3`` (ego
     frame, metres) -> BEV features ``B x C x X x Y``, summed per cell.
 
     ``bounds`` ``3 x 3``: rows (min, max, step) for x, y, z (PowerBEV's LIFT bounds; z is one
-    cell, as PowerBEV's projection requires). A point's cell is ``(p - min) / step`` truncated
+    cell, as PowerBEV's projection requires); ``cells``: (X, Y), as Python ints (shapes stay
+    known on the meta device, where ``profile`` counts FLOPs). A point's cell is ``(p - min) / step`` truncated
     toward zero, as PowerBEV's ``.long()`` (a point up to one cell below a lower bound lands in
     the first cell); points outside are dropped. One ``index_add`` per sample (PowerBEV sums by a
     cumulative sum over the points sorted by cell: the same sums up to float rounding)."""
     b, n, c = features.shape[:3]
-    dims = ((bounds[:, 1] - bounds[:, 0]) / bounds[:, 2]).round().long()
+    nx, ny = cells
     index = ((points - bounds[:, 0]) / bounds[:, 2]).long().view(b, -1, 3)  # .long() truncates toward zero
-    inside = ((index >= 0) & (index < dims)).all(-1)
-    nx, ny = int(dims[0]), int(dims[1])
+    inside = ((index >= 0) & (index < torch.tensor([nx, ny, 1], device=index.device))).all(-1)
     flat = torch.where(inside, index[..., 0] * ny + index[..., 1], torch.full_like(index[..., 0], nx * ny))
     values = features.permute(0, 1, 3, 4, 5, 2).reshape(b, -1, c)
     # one discarded extra cell for the points outside: shapes stay static

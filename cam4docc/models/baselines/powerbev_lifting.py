@@ -96,7 +96,8 @@ def model_grid_lookup(cfg, ego_from_lidar: np.ndarray) -> tuple[torch.Tensor, to
     inside = (cells[0] >= 0) & (cells[0] < nx) & (cells[1] >= 0) & (cells[1] < ny)
     inside &= (ego[:, 2] >= low) & (ego[:, 2] < high)
     flat = np.where(inside, cells[0] * ny + cells[1], 0)
-    return torch.from_numpy(flat.reshape(grid.shape)), torch.from_numpy(inside.reshape(grid.shape))
+    # as_tensor, not from_numpy: it follows a device context (the meta device of profile's count)
+    return torch.as_tensor(flat.reshape(grid.shape)), torch.as_tensor(inside.reshape(grid.shape))
 
 
 def model_grid_forecast(segmentation: torch.Tensor, flow: torch.Tensor, flat: torch.Tensor, inside: torch.Tensor,

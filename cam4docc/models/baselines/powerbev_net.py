@@ -120,7 +120,7 @@ class PowerBEVNet(nn.Module):
         points = frustum_points(self.frustum, intrinsics.flatten(0, 1).float(), ego_from_camera.flatten(0, 1).float())
         lifted = self.encoder(images.flatten(0, 2))
         lifted = lifted.view(b * t, n, *lifted.shape[1:])
-        bev = splat_to_bev(lifted, points, self.bounds)
+        bev = splat_to_bev(lifted, points, self.bounds, bev_shape(self.cfg))
         return bev.view(b, t, *bev.shape[1:])
 
     def forward_bev(self, images: torch.Tensor, intrinsics: torch.Tensor, ego_from_camera: torch.Tensor,

@@ -47,7 +47,8 @@ GRID_PRESET = "tiny"
 
 
 #: The benchmarked methods: the demo's rows of the same keys (zoo and demo share them).
-METHODS = tuple(m for key in ("ocfnet-dagger", "static-world", "powerbev3d") for m in BUILTIN_METHODS if m.key == key)
+METHODS = tuple(m for key in ("ocfnet-dagger", "occprophet", "static-world", "powerbev3d")
+                for m in BUILTIN_METHODS if m.key == key)
 
 
 def cpu_seconds() -> float:

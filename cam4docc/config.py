@@ -71,7 +71,7 @@ def preset_names() -> list[str]:
 
 
 def resolve_config_path(name_or_path: str | os.PathLike) -> Path:
-    """An experiment preset name (``tiny``, ``paper``, ``efficient``, ``powerbev3d``, ``spc``,
+    """An experiment preset name (``tiny``, ``paper``, ``efficient``, ``powerbev_tiny``, ``bev_ocfnet``, ``spc``,
     ...; also ``ocfnet/tiny``, ``models/tiny``) or a YAML path -> a path."""
     path = Path(name_or_path)
     if path.is_file():

@@ -232,7 +232,7 @@ def test_the_model_predicts_nine_or_ten_classes_with_eight_gmo_classes():
 def test_one_class_weights_and_prior_spread_over_the_eight_categories(task):
     """Every preset writes class weights and prior per kind (free, GMO, GSO); with eight GMO
     classes each category takes GMO's weight and an eighth of its frequency."""
-    for preset in ("tiny", "baselines/static_world", "baselines/powerbev3d", "baselines/spc"):
+    for preset in ("tiny", "baselines/static_world", "baselines/bev_ocfnet", "baselines/spc"):
         one = load_experiment(preset, [f"task={task}"]).model
         eight = load_experiment(preset, [f"task={task}", "data.gmo_classes=eight"]).model
         kinds = get_task(task, "eight").kinds

@@ -26,15 +26,15 @@ def test_the_paper_methods_are_built_in_and_the_costly_ones_are_left_out_with_a_
     assert [m.name for m in methods if m.vpq] == ["OCFNet-dagger", "PowerBEV-3D"]
     assert [m.key for m in methods if m.gmo_only] == ["powerbev3d"]
     assert [m.name for m in methods if not m.flow] == ["OpenOccupancy-C (static world)"]  # zero flow: no instances
-    for key in ("spc", "ocfnet"):
+    for key in ("spc", "ocfnet", "occprophet"):
         assert key not in DEFAULT_METHOD_KEYS and NOT_DEFAULT[key]
     everything = learned_methods(tuple(m.key for m in BUILTIN_METHODS))
-    assert [m.name for m in everything] == ["OCFNet-dagger", "PowerBEV-3D", "OCFNet (1/6 data)",
+    assert [m.name for m in everything] == ["OCFNet-dagger", "PowerBEV-3D", "OccProphet", "OCFNet (1/6 data)",
                                             "OpenOccupancy-C (static world)", "SPC"]
     for method in BUILTIN_METHODS:  # every preset and stage override resolves
         for stage in method.stages or ((),):
             experiment = load_experiment(method.preset, list(method.overrides) + list(stage))
-            assert experiment.model.name in ("ocfnet", "powerbev3d", "static_world", "spc")
+            assert experiment.model.name in ("ocfnet", "powerbev", "occprophet", "static_world", "spc")
     assert load_experiment("tiny", ["data.subset_fraction=0.1667"]).data.subset_fraction == pytest.approx(
         1 / 6, abs=1e-3
     )

@@ -76,7 +76,7 @@ def test_semantic_loss_is_the_class_weighted_mean_over_cells_with_a_target(monke
 
 
 @pytest.mark.parametrize("mode", ["aux", "lift"])
-@pytest.mark.parametrize("name", ["ocfnet", "static_world", "powerbev3d"])
+@pytest.mark.parametrize("name", ["ocfnet", "static_world", "bev_ocfnet"])
 def test_semantic_head_outputs_train_and_lift_its_probabilities(name, mode):
     cfg = small_config(name=name, semantic=mode)
     assert cfg.lifted_channels == cfg.context_channels + (cfg.num_classes if mode == "lift" else 0)

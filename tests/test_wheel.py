@@ -24,7 +24,7 @@ from cam4docc.models import ModelConfig
 here = pathlib.Path(cam4docc.__file__).resolve()
 assert pathlib.Path(sys.prefix).resolve() in here.parents, f"cam4docc from {here}, not the wheel"
 names = preset_names()
-assert {"tiny", "paper", "efficient", "powerbev3d", "spc", "static_world"} <= set(names), names
+assert {"tiny", "paper", "efficient", "powerbev_tiny", "bev_ocfnet", "spc", "static_world"} <= set(names), names
 for name in names:
     load_experiment(name)
 for path in sorted((PRESET_DIR / "models").glob("*.yaml")):

@@ -39,7 +39,9 @@ class Method:
 #: needs first, so a tight budget drops the others.
 BUILTIN_METHODS = (
     Method("ocfnet-dagger", "OCFNet-dagger", "tiny", vpq=True),
-    Method("powerbev3d", "PowerBEV-3D", "powerbev3d", gmo_only=True, vpq=True),
+    # PowerBEV's own network (CPU size), its BEV instances lifted the reference's way
+    Method("powerbev3d", "PowerBEV-3D", "powerbev_tiny", gmo_only=True, vpq=True),
+    Method("occprophet", "OccProphet", "occprophet-tiny", vpq=True),
     # repeat: epochs as long as OCFNet-dagger's, so per-epoch work (precise BN, checkpoint) costs the same
     Method("ocfnet", "OCFNet (1/6 data)", "tiny", ("data.subset_fraction=0.1667", "data.repeat=6"), vpq=True),
     # no flow (its flow is zero by definition), so no instances: it is not a row of the VPQ table
@@ -56,11 +58,15 @@ NOT_DEFAULT = {
     "ocfnet": "left out of the default methods: on the demo world a 1/6 subset is 2 training sequences, and its "
               "runs cost as much as OCFNet-dagger's, so every method would train a third fewer steps in the default "
               "budget; add it with --methods ... ocfnet",
+    "occprophet": "left out of the default methods: a fourth run would cut every method's share of the default "
+                  "budget by a quarter; its zoo row (2000 steps) is in the tables; add it with --methods ... "
+                  "occprophet",
     "spc": "left out of the default methods: it trains in 4 stages, i.e. 4 training runs per model, each "
            "paying the set-up, which a fair share of the default budget cannot pay; add it with --methods ... spc",
 }
 #: Row order of the tables (the paper's), then OCFNet*, then the reference forecasters.
-TABLE_ORDER = ("OpenOccupancy-C (static world)", "SPC", "PowerBEV-3D", "OCFNet (1/6 data)", "OCFNet-dagger")
+TABLE_ORDER = ("OpenOccupancy-C (static world)", "SPC", "PowerBEV-3D", "OCFNet (1/6 data)", "OCFNet-dagger",
+               "OccProphet")
 OCFNET_STAR = "OCFNet*"
 
 

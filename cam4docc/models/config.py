@@ -78,7 +78,7 @@ class LossConfig:
 
 @dataclasses.dataclass
 class BEVConfig:
-    """PowerBEV-3D only (``name: powerbev3d``, ``cam4docc.models.baselines.powerbev``): the BEV
+    """PowerBEV-3D only (``name: bev_ocfnet``, ``cam4docc.models.baselines.bev_ocfnet``): the BEV
     GMO cells are replicated along z over the height band [z_low, z_high] (metres, present
     LIDAR_TOP frame). The LiDAR is 1.84 m above the ground in nuScenes (and the synthetic world),
     so the ground is at z = -1.84; the default band reaches 2.2 m above it (cars, pedestrians
@@ -309,7 +309,7 @@ class ModelConfig:
     #: Recompute the residual blocks' activations in the backward (the reference's ``with_cp``):
     #: less training memory for x1.06-1.25 the CPU time of a step (docs/training.md) (cam4docc.models.checkpointing).
     checkpointing: bool = False
-    bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # PowerBEV-3D's height band
+    bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)  # BEV-OCFNet's height band
     spc: SPCConfig = dataclasses.field(default_factory=SPCConfig)  # the SPC baseline's stages
     powerbev: PowerBEVConfig = dataclasses.field(default_factory=PowerBEVConfig)  # PowerBEV's network
     occprophet: OccProphetConfig = dataclasses.field(default_factory=OccProphetConfig)  # its predictor

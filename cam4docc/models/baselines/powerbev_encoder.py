@@ -115,7 +115,9 @@ class PowerBEVImageEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         fine, coarse = self.trunk(images)
-        coarse = F.interpolate(coarse, scale_factor=2, mode="bilinear", align_corners=False)
+        # to the stride-8 size (2x when the image is a multiple of 32, as PowerBEV's 224 x 480; its
+        # scale_factor=2 then gives the same samples), so any image size works
+        coarse = F.interpolate(coarse, size=fine.shape[-2:], mode="bilinear", align_corners=False)
         x = self.depth_context(self.fuse(torch.cat([fine, coarse], dim=1)))
         depth = x[:, : self.depth_bins].softmax(dim=1)
         return depth.unsqueeze(1) * x[:, self.depth_bins: self.depth_bins + self.context_channels].unsqueeze(2)

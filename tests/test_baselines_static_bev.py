@@ -1,4 +1,4 @@
-"""The static-world and PowerBEV-3D baselines: the model contract, the BEV lifting and targets
+"""The static-world and BEV-OCFNet baselines: the model contract, the BEV lifting and targets
 against slow references, and train -> predict -> eval on the synthetic world."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from cam4docc import io
 from cam4docc.config import ConfigError
 from cam4docc.engine.config import load_experiment
 from cam4docc.models import build_loss, build_model, expected_input_shapes, upsample_to_grid
-from cam4docc.models.baselines import PowerBEVLoss, StaticWorldLoss, bev_targets, lift_bev
-from cam4docc.models.baselines.powerbev import height_band
+from cam4docc.models.baselines import BEVOCFNetLoss, StaticWorldLoss, bev_targets, lift_bev
+from cam4docc.models.baselines.bev_ocfnet import height_band
 from cam4docc.models.losses import OCFNetLoss
 
 HALF_WIDTH = 12.8  # label grid 128 x 128 x 40 at 0.2 m -> 16 x 16 x 5 model voxels (tiny, factor 8)
@@ -59,23 +59,23 @@ def random_batch(cfg, seed: int = 0) -> dict[str, torch.Tensor]:
 # --------------------------------------------------------------------------- registry and losses
 def test_models_and_losses_are_registered_by_name():
     static = tiny("static_world").model
-    power = tiny("powerbev3d").model
-    assert isinstance(build_loss(static), StaticWorldLoss) and isinstance(build_loss(power), PowerBEVLoss)
+    power = tiny("bev_ocfnet").model
+    assert isinstance(build_loss(static), StaticWorldLoss) and isinstance(build_loss(power), BEVOCFNetLoss)
     assert isinstance(build_loss(tiny("static_world", "model.name=ocfnet").model), OCFNetLoss)
     assert power.loss.depth_weight == 0.0  # PowerBEV has no depth supervision
-    with pytest.raises(ConfigError, match="powerbev3d"):
+    with pytest.raises(ConfigError, match="bev_ocfnet"):
         build_model(tiny("static_world", "model.name=nope").model)
     with pytest.raises(ConfigError, match="z_low < z_high"):
-        tiny("powerbev3d", "model.bev.z_low=1.0", "model.bev.z_high=0.0")
+        tiny("bev_ocfnet", "model.bev.z_low=1.0", "model.bev.z_high=0.0")
     with pytest.raises(ConfigError, match="height band"):  # between two 1.6 m voxel centres
-        build_model(tiny("powerbev3d", "model.bev.z_low=-0.9", "model.bev.z_high=0.5").model)
+        build_model(tiny("bev_ocfnet", "model.bev.z_low=-0.9", "model.bev.z_high=0.5").model)
 
 
 def test_height_band_is_the_voxels_whose_centre_is_inside():
     # paper resolution 0.8 m: centres -4.6 ... 2.6; the default band [-1.84, 0.36] keeps -1.4, -0.6, 0.2
-    paper = load_experiment("ocfnet/paper", ["model.name=powerbev3d"]).model
+    paper = load_experiment("ocfnet/paper", ["model.name=bev_ocfnet"]).model
     assert np.flatnonzero(height_band(paper)).tolist() == [4, 5, 6]
-    assert np.flatnonzero(height_band(tiny("powerbev3d").model)).tolist() == [2]  # 1.6 m: centre -1.0
+    assert np.flatnonzero(height_band(tiny("bev_ocfnet").model)).tolist() == [2]  # 1.6 m: centre -1.0
 
 
 # --------------------------------------------------------------------------- static world
@@ -116,7 +116,7 @@ def test_static_world_loss_uses_t0_labels_only():
     assert float(loss(outputs, batch)["occupancy"]) == pytest.approx(float(reference[0]))
 
 
-# --------------------------------------------------------------------------- PowerBEV-3D
+# ---------------------------------------------------------------- BEV-OCFNet (the former PowerBEV-3D stand-in)
 @pytest.mark.parametrize("gmo_classes", [1, 8])
 def test_bev_targets_match_column_loops(gmo_classes):
     """A column's BEV label is its highest GMO class id (GSO, id gmo_classes + 1, is background)."""
@@ -177,7 +177,7 @@ def test_lifted_bev_is_gmo_exactly_over_the_band_at_full_resolution(classes):
 
 @pytest.mark.parametrize("task, gmo_classes", [(1, "one"), (3, "one"), (1, "eight"), (3, "eight")])
 def test_powerbev_contract_and_bev_loss(task, gmo_classes):
-    cfg = tiny("powerbev3d", f"task={task}", f"data.gmo_classes={gmo_classes}").model
+    cfg = tiny("bev_ocfnet", f"task={task}", f"data.gmo_classes={gmo_classes}").model
     categories = 8 if gmo_classes == "eight" else 1
     torch.manual_seed(0)
     model = build_model(cfg)
@@ -221,7 +221,7 @@ def built_world(mini_world, tmp_path_factory):
 # The initial class frequencies make a barely trained model predict a little GMO (so the checks
 # bite) but not so much that instance extraction of a random forecast dominates the test's time.
 @pytest.mark.parametrize(
-    "name,task,prior", [("static_world", 3, "[0.75, 0.2, 0.05]"), ("powerbev3d", 1, "[0.6, 0.36, 0.04]")]
+    "name,task,prior", [("static_world", 3, "[0.75, 0.2, 0.05]"), ("bev_ocfnet", 1, "[0.6, 0.36, 0.04]")]
 )
 def test_train_predict_eval_on_the_synthetic_world(built_world, tmp_path, name, task, prior):
     from cam4docc.engine.evaluate import evaluate

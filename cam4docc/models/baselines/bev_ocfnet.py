@@ -1,5 +1,6 @@
-"""PowerBEV-3D (paper, "Baselines" c; "Baseline setups"): BEV instance prediction in the
-PowerBEV manner, lifted to 3D along z.
+"""BEV-OCFNet (``name: bev_ocfnet``): OCFNet's parts forecasting in BEV in the PowerBEV manner,
+lifted to 3D along z. It stood in for PowerBEV-3D before PowerBEV's own network was here
+(``powerbev_net``, name ``powerbev``); it stays as the OCFNet-side BEV ablation (docs/baselines.md).
 
 BEV forecast: image encoder -> LSS lifting (OCFNet's parts) -> past volumes warped into the
 present frame -> summed over z to BEV features (LSS's BEV pooling) -> 6-DoF pose channels ->
@@ -14,11 +15,11 @@ Lifting to 3D (``cfg.bev``): a model voxel is in the height band when its centre
 the negated absolute margin: after trilinear upsampling to the full grid no voxel outside the
 band's model voxels is GMO, and a column inside a predicted GMO region fills them exactly (at
 the region's x, y edges it is shorter, as interpolation mixes in background). GSO is never predicted
-(PowerBEV-3D is scored on GMO only, as the paper does). The 3D flow is the BEV flow in x, y, and
+(it is scored on GMO only, as the paper does for PowerBEV-3D). The 3D flow is the BEV flow in x, y, and
 in z points at the band's centre: the centre of the lifted object column, so it is the 3D
 backward centripetal flow of the lifted forecast.
 
-Loss (``PowerBEVLoss``): on BEV-projected targets (a BEV cell is GMO if any voxel of its column
+Loss (``BEVOCFNetLoss``): on BEV-projected targets (a BEV cell is GMO if any voxel of its column
 is GMO, ignored if every voxel is ignored; its 2D flow is the mean x, y flow of the column's
 GMO voxels), mean over t of (w_occ CE_t + w_flow smooth-L1_t), plus w_depth x OCFNet's depth
 loss (PowerBEV has none: the preset sets it to 0).
@@ -121,7 +122,7 @@ def lift_bev(bev_logits: torch.Tensor, bev_flow: torch.Tensor, band: torch.Tenso
     return occupancy, flow
 
 
-class PowerBEV3D(MultiFrameLifting, nn.Module):
+class BEVOCFNet(MultiFrameLifting, nn.Module):
     """``forward(batch) -> outputs`` (the ``cam4docc.models`` contract, plus ``bev_logits``
     ``B x (Nf+1) x (1 + n GMO classes) x X' x Y'`` and ``bev_flow`` ``B x (Nf+1) x 2 x X' x Y'`` for the loss)."""
 
@@ -187,7 +188,7 @@ def bev_targets(labels: torch.Tensor, flow: torch.Tensor, flow_mask: torch.Tenso
     return bev_labels.long(), bev_flow, count > 0
 
 
-class PowerBEVLoss(nn.Module):
+class BEVOCFNetLoss(nn.Module):
     """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` on BEV-projected
     targets (see the module docstring); occupancy is the BEV segmentation CE."""
 
@@ -210,11 +211,11 @@ class PowerBEVLoss(nn.Module):
         return {"total": total, "occupancy": occupancy.mean(), "flow": flow_term.mean(), **terms}
 
 
-@MODELS.register("powerbev3d")
-def _powerbev3d(cfg: ModelConfig) -> nn.Module:
-    return PowerBEV3D(cfg)
+@MODELS.register("bev_ocfnet")
+def _bev_ocfnet(cfg: ModelConfig) -> nn.Module:
+    return BEVOCFNet(cfg)
 
 
-@LOSSES.register("powerbev3d")
-def _powerbev3d_loss(cfg: ModelConfig) -> nn.Module:
-    return PowerBEVLoss(cfg)
+@LOSSES.register("bev_ocfnet")
+def _bev_ocfnet_loss(cfg: ModelConfig) -> nn.Module:
+    return BEVOCFNetLoss(cfg)

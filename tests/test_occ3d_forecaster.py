@@ -61,3 +61,20 @@ def test_training_runs_and_its_forecasts_are_scored(root, tmp_path):
     assert read_forecast(tmp_path / "pred" / f"{sid}.npz", 6).shape == (6, *occ3d.SHAPE)
     results = evaluate_occ3d(root, {"learned": str(tmp_path / "pred")}, None, progress=False)
     assert results["learned"]["windows"] == len(root.sequences()) and results["learned"]["mIoU"]["mean"] > 0
+
+
+def test_the_loss_weighs_rare_labels_up_and_crops_find_the_objects(root):
+    from cam4docc.engine.train_occ3d import _crop_corner, label_weights
+
+    weights = label_weights(root, root.sequences())
+    assert weights.shape == (occ3d.NUM_LABELS,) and weights.dtype == np.float32
+    assert weights.argmin() == occ3d.FREE and 1.3 < weights[occ3d.FREE] < 1.5  # f ~ 0.9: 1 / ln(2.1) = 1.35
+    assert weights.max() <= 1 / np.log(1.2) + 1e-5  # 5.48: a label never seen
+    item = window_inputs(root, root.sequences()[0])[0]
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x0, y0 = _crop_corner(item, 32, rng, object_share=1.0)
+        patch = item["target"][x0:x0 + 32, y0:y0 + 32]
+        near = np.isin(patch, occ3d.MOVABLE_CLASSES) | np.isin(item["base"][x0:x0 + 32, y0:y0 + 32],
+                                                              occ3d.MOVABLE_CLASSES)
+        assert 0 <= x0 <= 200 - 32 and 0 <= y0 <= 200 - 32 and near.any()

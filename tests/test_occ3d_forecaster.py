@@ -78,3 +78,35 @@ def test_the_loss_weighs_rare_labels_up_and_crops_find_the_objects(root):
         near = np.isin(patch, occ3d.MOVABLE_CLASSES) | np.isin(item["base"][x0:x0 + 32, y0:y0 + 32],
                                                               occ3d.MOVABLE_CLASSES)
         assert 0 <= x0 <= 200 - 32 and 0 <= y0 <= 200 - 32 and near.any()
+
+
+def test_a_zoo_entry_round_trips_and_stays_out_of_the_cam4docc_entries(root, tmp_path):
+    from cam4docc import zoo
+    from cam4docc.zoo.occ3d import ENTRY, load_forecaster, save_forecaster
+
+    model, log = train_forecaster(root, minutes=5, max_steps=2, crop=32, cache=1, width=8)
+    provenance = {"command": "test", "world": {"seed": 0}, "steps": log["steps"], "minutes": 0.0, "train": {}}
+    saved = save_forecaster(model, provenance, zoo_dir=tmp_path)
+    assert saved.provenance["protocol"] == "occ3d" and saved.provenance["config"]["width"] == 8
+    assert zoo.list_entries(tmp_path) == []  # the Cam4DOcc entries (demo rows, ExperimentConfig) do not see it
+    entry, loaded = load_forecaster(zoo_dir=tmp_path)
+    assert entry.name == ENTRY and not loaded.training
+    sid = root.sequences()[0]
+    half = Occ3DForecaster(**model.options)  # the saved weights are float16: compare with the rounded model
+    half.load_state_dict({k: v.half().float() if v.is_floating_point() else v for k, v in model.state_dict().items()})
+    assert np.array_equal(forecast_window(loaded, root, sid), forecast_window(half, root, sid))
+    with pytest.raises(zoo.ZooError, match="no zoo entry 'occ3d-forecaster'"):
+        load_forecaster(zoo_dir=tmp_path / "empty")
+
+
+def test_the_shipped_occ3d_entry_loads_and_is_small():
+    from cam4docc import zoo
+    from cam4docc.zoo.occ3d import ENTRY, PROTOCOL, load_forecaster
+
+    if ENTRY not in {e.name for e in zoo.list_entries(protocol=PROTOCOL)}:
+        pytest.skip("no Occ3D zoo entry shipped (benchmarks/bench_occ3d.py --save-zoo writes it)")
+    entry, model = load_forecaster()
+    for key in ("command", "commit", "world", "steps", "minutes", "machine", "train"):
+        assert key in entry.provenance, key
+    assert entry.provenance["world"]["seed"] != 0  # not the demo's default world: its zoo row is unseen data
+    assert entry.weights.stat().st_size < 2 * 1024 * 1024 and zoo.zoo_bytes() <= zoo.MAX_ZOO_BYTES

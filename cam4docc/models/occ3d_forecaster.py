@@ -34,6 +34,9 @@ class Occ3DForecaster(nn.Module):
     def __init__(self, num_frames: int = occ3d.NUM_PAST + 1, depth: int = occ3d.SHAPE[2], embed: int = 4,
                  width: int = 32, base_weight: float = 4.0):
         super().__init__()
+        #: The constructor's arguments (what rebuilds the model for a saved state dict, ``zoo.occ3d``).
+        self.options = {"num_frames": num_frames, "depth": depth, "embed": embed, "width": width,
+                        "base_weight": float(base_weight)}
         self.depth, self.labels = depth, occ3d.NUM_LABELS
         self.embed = nn.Embedding(NUM_INPUT_IDS, embed)
         self.stem = nn.Sequential(nn.Conv2d(num_frames * depth * embed + 1, width, 1, bias=False),

@@ -11,6 +11,9 @@ breaks a shipped entry fails loudly (and the test of every shipped entry fails C
 and ``engine.predict.predict`` forecast with it unchanged.
 
 The entries are trained by ``benchmarks/bench_forecast.py --save-zoo`` (docs/training.md).
+An entry of another protocol (the Occ3D occupancy-input forecaster, ``cam4docc.zoo.occ3d``) has
+its ``protocol`` named in its record and its model's options as ``config``; ``list_entries`` and
+``find`` give the entries of one protocol (default ``cam4docc``: the ExperimentConfig ones).
 """
 
 from __future__ import annotations
@@ -115,9 +118,13 @@ def save(model: nn.Module, config, method_key: str, method: str, provenance: dic
     return ZooEntry(name, weights, record)
 
 
-def list_entries(zoo_dir: str | os.PathLike | None = None) -> list[ZooEntry]:
-    """The entries of ``zoo_dir`` (sorted by name); a provenance file without weights, or one
-    that is not a zoo record, is an error naming it."""
+#: The protocol of a record that names none: Cam4DOcc's tasks, an ExperimentConfig as its config.
+CAM4DOCC_PROTOCOL = "cam4docc"
+
+
+def list_entries(zoo_dir: str | os.PathLike | None = None, protocol: str = CAM4DOCC_PROTOCOL) -> list[ZooEntry]:
+    """The entries of ``protocol`` in ``zoo_dir`` (sorted by name); a provenance file without
+    weights, or one that is not a zoo record, is an error naming it."""
     import json
 
     entries = []
@@ -128,6 +135,8 @@ def list_entries(zoo_dir: str | os.PathLike | None = None) -> list[ZooEntry]:
             raise ZooError(f"zoo entry {record_path}: cannot read it: {error}") from error
         if not isinstance(record, dict) or record.get("format") != FORMAT or "config" not in record:
             raise ZooError(f"zoo entry {record_path}: not a {FORMAT} provenance record")
+        if record.get("protocol", CAM4DOCC_PROTOCOL) != protocol:
+            continue
         weights = record_path.with_suffix(".pt")
         if not weights.is_file():
             raise ZooError(f"zoo entry {record_path}: its weights {weights.name} are missing")
@@ -135,9 +144,9 @@ def list_entries(zoo_dir: str | os.PathLike | None = None) -> list[ZooEntry]:
     return entries
 
 
-def find(name: str, zoo_dir: str | os.PathLike | None = None) -> ZooEntry:
-    """The entry called ``name``; a ZooError listing the entries there are otherwise."""
-    entries = {entry.name: entry for entry in list_entries(zoo_dir)}
+def find(name: str, zoo_dir: str | os.PathLike | None = None, protocol: str = CAM4DOCC_PROTOCOL) -> ZooEntry:
+    """The entry of ``protocol`` called ``name``; a ZooError listing the entries there are otherwise."""
+    entries = {entry.name: entry for entry in list_entries(zoo_dir, protocol)}
     if name not in entries:
         raise ZooError(f"no zoo entry {name!r} in {_folder(zoo_dir)} (entries: {', '.join(entries) or 'none'})")
     return entries[name]

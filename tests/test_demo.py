@@ -72,9 +72,10 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
     # The two methods OCFNet* is formed from (the other built-ins run the same code path).
     args = ["demo", "--out", str(out), "--minutes", "3", "--scenes", "2", "--frames", "7", "--tasks", "1",
             "--grid-half-width", "12.8", "--image-size", "36", "64", "--max-steps", "1", "--figures", "1",
-            "--workers", "1", "--methods", "ocfnet-dagger", "powerbev3d"]
+            "--workers", "1", "demo.occ3d_frames=12", "--methods", "ocfnet-dagger", "powerbev3d"]
     assert main(args) == 0
     printed = capsys.readouterr().out
+    check_occ3d_section(out, printed)
     assert "Task 1: inflated GMO" in printed and "| OCFNet-dagger" in printed and "3D instance prediction" in printed
     record = json.loads((out / "demo.json").read_text())
     assert [run["method"] for run in record["runs"]] == ["OCFNet-dagger", "PowerBEV-3D"]
@@ -110,6 +111,32 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
         assert Path(path).is_file()
     page = (out / "report.html").read_text()  # the same tables, then the viewer of the figured sequence
     assert "<table>" in page and "OCFNet-dagger" in page and 'id="cam4docc-data"' in page and figure["sequence"] in page
+
+
+def check_occ3d_section(out, printed):
+    """The demo's "Occ3D protocol" section: its world (2 scenes x 12 key frames: 2 windows each),
+    the table of the occupancy-input track, the camera-track line, the report section, the figure."""
+    from cam4docc.zoo import list_entries
+    from cam4docc.zoo.occ3d import ENTRY, PROTOCOL
+
+    table = printed[printed.index("Occ3D-nuScenes forecasting"):]
+    assert "2 windows of val" in table and "camera track" in table and "not yet trained" in table
+    zoo_shipped = ENTRY in {entry.name for entry in list_entries(protocol=PROTOCOL)}
+    rows = ["copy-present", "constant-velocity", "Occ3D forecaster"] + ["Occ3D forecaster (zoo)"] * zoo_shipped
+    for row in rows:
+        assert re.search(rf"^{re.escape(row)} +\|( +\d+\.\d\d){{4}} \|( +\d+\.\d\d){{4}}$", table, re.M), row
+    occ3d = json.loads((out / "demo.json").read_text())["occ3d"]
+    assert occ3d["world"]["windows"] == {"train": 2, "val": 2} and occ3d["train"]["steps"] == 1  # --max-steps 1
+    assert list(occ3d["results"]) == rows and all(r["windows"] == 2 for r in occ3d["results"].values())
+    copy, moved = occ3d["results"]["copy-present"], occ3d["results"]["constant-velocity"]
+    # the synthetic world of seed 0 (deterministic, any CPU): 72.89 against 44.89 (mean mIoU)
+    assert moved["mIoU"]["mean"] > copy["mIoU"]["mean"] + 10
+    if zoo_shipped:  # trained on a world of seed 7, it beats copying the present: 58.07 / 76.81 vs 44.89 / 58.51
+        zoo = occ3d["results"]["Occ3D forecaster (zoo)"]
+        assert zoo["mIoU"]["mean"] > copy["mIoU"]["mean"] and zoo["IoU"]["mean"] > copy["IoU"]["mean"]
+    assert (out / "results" / "occ3d.json").is_file() and Path(occ3d["figure"]).is_file()
+    report = (out / "report.md").read_text()
+    assert "## Occ3D protocol" in report and "Occ3D forecaster" in report and "camera track" in report
 
 
 def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_path):

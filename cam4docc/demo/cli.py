@@ -29,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", action="append", default=[], metavar="NAME=PRESET",
                         help="train this preset instead of the built-in methods (repeatable)")
     parser.add_argument("--no-reference", action="store_true", help="skip the static-oracle / constant-velocity rows")
+    parser.add_argument("--no-occ3d", action="store_true", help="skip the Occ3D protocol section (docs/occ3d.md)")
     parser.add_argument("--train-per-task", action="store_true", help="one model per task (default: per label kind)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap optimiser steps per training")
     parser.add_argument("--figures", type=int, default=d.figures, help=f"sequences to draw (default {d.figures})")
@@ -59,7 +60,8 @@ def demo_config(args: argparse.Namespace) -> DemoConfig:
         out=args.out, minutes=args.minutes, seed=args.seed, scenes=args.scenes, frames_per_scene=args.frames,
         image_size=tuple(args.image_size), tasks=tuple(sorted(set(args.tasks))), methods=tuple(methods),
         method_keys=tuple(dict.fromkeys(args.methods)),
-        references=not args.no_reference, train_per_task=args.train_per_task, max_steps=args.max_steps,
+        references=not args.no_reference, occ3d=not args.no_occ3d, train_per_task=args.train_per_task,
+        max_steps=args.max_steps,
         figures=args.figures, workers=args.workers, grid_half_width=args.grid_half_width, threads=args.threads,
     )
     try:  # the flags, then any DemoConfig field as demo.KEY=VALUE

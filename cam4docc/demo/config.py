@@ -10,7 +10,7 @@ from cam4docc.geometry import VoxelGrid
 from cam4docc.tasks import TASK_IDS
 
 #: Folders the demo writes inside DIR (``--overwrite`` removes exactly these).
-OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures")
+OUTPUT_DIRS = ("world", "built", "pred", "runs", "results", "figures", "occ3d")
 OUTPUT_FILES = ("report.md", "report.html", "demo.json", "demo_config.yaml")
 #: Seconds reserved per drawn figure sequence (task 1 with a GIF, task 3).
 FIGURE_SECONDS = 12.0
@@ -42,3 +42,6 @@ class DemoConfig:
     # torch intra-op threads of this process; 0: measured at the start (demo.threads: 1 or one per core)
     threads: int = 0
     predict_seconds_per_sequence: float = 3.0  # reserved per forecast val sequence
+    occ3d: bool = True  # the "Occ3D protocol" section (demo.occ3d)
+    occ3d_frames: int = 13  # key frames a scene of its world (a window needs 5 + 6)
+    occ3d_train_minutes: float = 1.0  # the most its forecaster trains (demo.occ3d.TRAIN_SHARE of the budget)

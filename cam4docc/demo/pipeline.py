@@ -19,6 +19,7 @@ from cam4docc.demo.methods import (
     planned_runs,
     training_tasks,
 )
+from cam4docc.demo.occ3d import run_occ3d
 from cam4docc.demo.record import DemoRecord
 from cam4docc.demo.report import demo_tables, report_markdown
 from cam4docc.demo.threads import choose_threads
@@ -193,6 +194,7 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
     has_fine, val = io.read_index(built).has_fine, io.list_sequences(built, "val")
     references = reference_forecasts(config, built, out, has_fine, clock, record)
     zoo = zoo_forecasts(config, built, out, has_fine, clock, record)
+    occ3d_table = run_occ3d(config, out, clock, record)  # before the plan: training gets the time left after it
 
     methods = chosen_methods(config, record)
     runs = planned_runs(training_tasks(tuple(config.tasks), has_fine, config.train_per_task), methods)
@@ -214,7 +216,7 @@ def run_demo(config: DemoConfig, overwrite: bool = False) -> DemoRecord:
     record.seconds["total_s"] = round(clock.elapsed(), 2)
 
     tables = demo_tables(record.results, instance_only=set(star))
-    print("\n" + tables + "\n", flush=True)
+    print("\n" + tables + "\n" + (occ3d_table + "\n" if occ3d_table else ""), flush=True)
     report = report_markdown(config, record, tables)
     atomic_write_text(out / "report.md", report)
     write_report_html(built, out, report, record.figures, rows)

@@ -57,6 +57,7 @@ class DemoRecord:
     figures: dict[str, dict[str, str]] = dataclasses.field(default_factory=dict)
     zoo: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)  # zoo row -> entry, provenance
     threads: dict[str, Any] = dataclasses.field(default_factory=dict)  # the torch threads chosen, and why
+    occ3d: dict[str, Any] = dataclasses.field(default_factory=dict)  # the Occ3D section (demo.occ3d.run_occ3d)
 
     def forecasts(self) -> dict[str, dict[int, Path]]:
         """row -> task -> forecast folder of the scored training runs."""

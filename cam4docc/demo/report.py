@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from cam4docc.demo.config import DemoConfig
+from cam4docc.demo.occ3d import occ3d_section
 from cam4docc.demo.record import DemoRecord
 from cam4docc.demo.zoo_rows import zoo_section
 from cam4docc.viz.tables import UNDEFINED, markdown
@@ -108,7 +109,7 @@ def _figures(config: DemoConfig, record: DemoRecord, tables: str) -> list[str]:
 
 #: The report's sections in order: (config, record, tables) -> Markdown lines ([] = left out).
 SECTIONS: list[Callable[[DemoConfig, DemoRecord, str], list[str]]] = [
-    _summary, _training_runs, zoo_section, _notes, _results, _figures,
+    _summary, _training_runs, zoo_section, _notes, _results, occ3d_section, _figures,
 ]
 
 

@@ -58,6 +58,7 @@ def test_a_powerbev_checkpoint_converts_and_forecasts_the_same(saved, tmp_path, 
                  "--config", str(preset)]) == 0
     assert "tensors of PowerBEV" in capsys.readouterr().out
     config, state, _ = load_checkpoint(out)
+    assert config.model.powerbev.centres_from_past  # its weights trained frame t = -1: its centres there
     model = build_model(config.model)
     model.load_state_dict(state)  # strict
     model.eval()

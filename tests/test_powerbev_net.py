@@ -143,3 +143,20 @@ def test_train_predict_eval_on_the_synthetic_world(built_world, tmp_path):
     assert predicted["sequences"] == len(val) > 0
     result = evaluate(built_world, tmp_path / "pred", 1, vpq=True, split="val", progress=False)
     assert result["sequences"] == len(val) and 0.0 <= result["IoU_c"]["GMO"] <= 100.0
+
+
+def test_centres_come_from_the_present_unless_the_past_frame_was_trained():
+    """A model trained on our labels (t = 0..Nf) leaves PowerBEV's frame t = -1 untrained: its
+    centres are found in the present (the default); PowerBEV's own weights find them at t = -1."""
+    from cam4docc.models.baselines.powerbev_instances import predict_instances
+
+    segmentation = torch.zeros(1, 6, 2, 64, 64)
+    segmentation[:, :, 0] = 3.0
+    segmentation[:, 1:, 1, 33:35, 30:33] = 8.0  # a car from t = 0 on; t = -1 (untrained) sees none
+    segmentation[:, 1:, 1, 34, 31] = 9.0  # its centre the most confident cell
+    flow = torch.zeros(1, 6, 2, 64, 64)
+    present = predict_instances(segmentation, flow, 51.2, centres_from_past=False)
+    past = predict_instances(segmentation, flow, 51.2, centres_from_past=True)
+    assert int(present[0, 1:].amax()) == 1 and bool((present[0, 1:, 33:35, 30:33] == 1).all())
+    assert int(past.abs().sum()) == 0  # no centre at t = -1: no instance, so nothing is lifted
+    assert not tiny().model.powerbev.centres_from_past

@@ -87,7 +87,8 @@ def convert(input_path: str, out: str, config_name: str = "powerbev") -> dict[st
 
     checkpoint = load_powerbev_checkpoint(input_path)
     powerbev = powerbev_network_state(checkpoint, input_path)
-    config = load_experiment(resolve_config_path(config_name))
+    # PowerBEV's weights were trained on frame t = -1 too: its centres are found there, as its code does
+    config = load_experiment(resolve_config_path(config_name), ["model.powerbev.centres_from_past=true"])
     if config.model.name != "powerbev":
         raise ConfigError(f"--config {config_name}: model.name is {config.model.name!r}, not powerbev")
     model = build_model(dataclasses.replace(config.model, pretrained=None, pretrained_path=None))

@@ -148,6 +148,11 @@ class PowerBEVConfig:
     #: above the ego origin.
     lift_voxel: float = 0.2
     lift_heights: tuple[int, int] = (-1, 9)
+    #: Where its instance post-processing finds the centres: PowerBEV's frame t = -1 (true, its
+    #: code; PowerBEV trains that frame) or the present (false: our labels start at t = 0, so a
+    #: model trained by cam4docc leaves t = -1 unsupervised and its centres there are noise).
+    #: ``convert-checkpoint --from powerbev`` sets it true for PowerBEV's own weights.
+    centres_from_past: bool = False
 
     def __post_init__(self) -> None:
         for key in ("x_bound", "y_bound", "z_bound"):

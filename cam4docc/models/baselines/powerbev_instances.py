@@ -3,9 +3,10 @@
 frames t = -1..Nf -> consistent instance ids per frame.
 
 At the present frame: centres are the local maxima (max-pooled over k x k cells, k =
-round(350 / x extent), 7 for +-50 m) of the GMO probability of frame t = -1 above 0.1, at most
-100 in row-major order; each GMO cell of the present joins the centre nearest to where its flow
-points, ids renumbered 1..n. Each later frame warps the previous frame's ids by its own backward
+round(350 / x extent), 7 for +-50 m) of the GMO probability of frame t = -1 (PowerBEV's choice;
+``centres_from_past=False``: of the present frame) above 0.1, at most 100 in row-major order;
+each GMO cell of the present joins the centre nearest to where its flow points, ids renumbered
+1..n. Each later frame warps the previous frame's ids by its own backward
 flow (nearest ``grid_sample``, corners aligned, zeros outside) and keeps them where that frame
 is GMO. Frame t = -1 has no instances (zeros). Flow channels: 0 along Y (columns), 1 along X (rows).
 """
@@ -56,12 +57,14 @@ def warp_ids(ids: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     return sampled[0, 0].int()
 
 
-def predict_instances(segmentation: torch.Tensor, flow: torch.Tensor, x_extent: float) -> torch.Tensor:
+def predict_instances(segmentation: torch.Tensor, flow: torch.Tensor, x_extent: float,
+                      centres_from_past: bool = True) -> torch.Tensor:
     """``segmentation`` logits ``B x S x 2 x H x W`` and ``flow`` ``B x S x 2 x H x W`` of frames
-    t = -1..Nf -> instance ids ``B x S x H x W`` (int64; frame t = -1 all zero)."""
+    t = -1..Nf -> instance ids ``B x S x H x W`` (int64; frame t = -1 all zero). The centres come
+    from frame t = -1 (PowerBEV's) or, with ``centres_from_past=False``, from the present."""
     segmentation, flow = segmentation.detach(), flow.detach()
     foreground = segmentation.argmax(dim=2) == GMO  # B x S x H x W
-    probability = torch.softmax(segmentation, dim=2)[:, 0, GMO]
+    probability = torch.softmax(segmentation, dim=2)[:, 0 if centres_from_past else 1, GMO]
     kernel = round(350 / x_extent)
     flow = torch.where(flow == io.IGNORE, torch.zeros_like(flow), flow)
     out = torch.zeros(foreground.shape, dtype=torch.long, device=segmentation.device)

@@ -153,7 +153,7 @@ class PowerBEVNet(nn.Module):
         0..Nf): PowerBEV's instances (``powerbev_instances``) lifted as the reference lifts them
         (``powerbev_lifting``): GMO voxels with their instance ids and backward flow (metres)."""
         segmentation, flow = outputs["bev_segmentation"][b:b + 1].float(), outputs["bev_flow"][b:b + 1].float()
-        instances = predict_instances(segmentation, flow, self.extent[0])[0].cpu()
+        instances = predict_instances(segmentation, flow, self.extent[0], self.cfg.powerbev.centres_from_past)[0].cpu()
         lidar_from_ego = np.linalg.inv(ego_from_lidar(self.cfg))
         frames = []
         for frame in lift_forecast(instances, flow[0].cpu(), lidar_from_ego, grid, self.cfg):

@@ -43,9 +43,10 @@ def test_inputs_are_the_past_in_each_future_frame(root):
     assert np.array_equal(last["target"], root.frame(tokens[10]).semantics)
 
 
-def test_an_untrained_forecaster_forecasts_its_base(root):
+@pytest.mark.parametrize("levels", [2, 3])
+def test_an_untrained_forecaster_forecasts_its_base(root, levels):
     torch.manual_seed(0)
-    model = Occ3DForecaster()
+    model = Occ3DForecaster(levels=levels)
     sid = root.sequences()[0]
     forecast = forecast_window(model, root, sid)
     bases = np.stack([item["base"] for item in window_inputs(root, sid, with_target=False)])

@@ -8,7 +8,7 @@ from cam4docc.cli import COMMANDS
 
 PACKAGE = Path(__file__).resolve().parent.parent / "cam4docc"
 LAYERS = [
-    ["errors", "tasks", "versions", "arguments", "geometry", "config", "io"],
+    ["errors", "tasks", "occ3d", "versions", "arguments", "geometry", "config", "io"],
     ["sources", "synthetic"], ["builder"], ["data"], ["models"], ["instances"], ["metrics"], ["engine"], ["viz"],
     ["zoo", "demo", "cli", "__init__"],
 ]

@@ -6,7 +6,8 @@ frames (``occ3d.windows=all``), trains the occupancy-input forecaster
 (``models.occ3d_forecaster``, ``engine.train_occ3d.train_forecaster``) on the train windows for
 ``--minutes`` of wall time, writes its forecasts of the val windows, and scores them with
 OccWorld's metric (no mask, unseen classes count 1) beside the references copy-present,
-static-ego and constant-velocity: mIoU and IoU (%) at 1 / 2 / 3 s and their mean.
+static-ego and constant-velocity and the forecaster's base alone (``occupancy extrapolation``:
+what it forecasts untrained): mIoU and IoU (%) at 1 / 2 / 3 s and their mean.
 
 ``--png`` (default OUT/forecast.png) draws one val window: the truth and every method at
 1 / 2 / 3 s, the top label of each voxel column. ``--save-zoo`` writes the trained model as the
@@ -27,6 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import make_parser, report  # noqa: E402
 
 REFERENCES = ("copy-present", "static-ego", "constant-velocity")
+#: The forecaster's base alone (what it forecasts untrained): the present's objects moved on at
+#: the velocity the occupancy showed since the frame before, no boxes.
+BASE = "occupancy extrapolation"
 LEARNED = "Occ3D forecaster"
 
 
@@ -58,7 +62,7 @@ def main() -> None:
     from cam4docc.demo.occ3d import draw_window, make_occ3d_root
     from cam4docc.engine.eval_occ3d import evaluate_occ3d
     from cam4docc.engine.eval_occ3d import report as occ3d_table
-    from cam4docc.engine.train_occ3d import train_forecaster, write_forecasts
+    from cam4docc.engine.train_occ3d import train_forecaster, write_base_forecasts, write_forecasts
 
     torch.set_num_threads(args.threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -74,7 +78,9 @@ def main() -> None:
     print(f"trained {log['steps']} steps in {log['seconds']:.0f} s; loss {sum(log['losses'][:20]) / 20:.3f} "
           f"(first 20) -> {sum(log['losses'][-50:]) / 50:.3f} (last 50)")
     write_forecasts(model, root, out / "pred" / "learned", "val", device)
-    methods = {name: f"@{name}" for name in REFERENCES} | {LEARNED: str(out / "pred" / "learned")}
+    write_base_forecasts(root, out / "pred" / "base", "val", model.options["base"])
+    methods = {name: f"@{name}" for name in REFERENCES} | {BASE: str(out / "pred" / "base"),
+                                                            LEARNED: str(out / "pred" / "learned")}
     results = evaluate_occ3d(root, methods, "val", progress=False)
     print("\n" + occ3d_table(results) + "\n")
     png = draw_window(root, methods, Path(args.png) if args.png else out / "forecast.png")

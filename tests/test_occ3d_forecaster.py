@@ -43,13 +43,47 @@ def test_inputs_are_the_past_in_each_future_frame(root):
     assert np.array_equal(last["target"], root.frame(tokens[10]).semantics)
 
 
+def test_objects_move_on_at_the_velocity_they_showed():
+    from cam4docc.data.occ3d import extrapolate, object_motions
+
+    previous = np.full(occ3d.SHAPE, occ3d.FREE, np.uint8)
+    previous[:, :, 0] = 11  # the road, static
+    present = previous.copy()
+    previous[50:55, 50:53, 1:4] = present[53:58, 50:53, 1:4] = 4  # a car: 3 cells (1.2 m) along x
+    previous[100:102, 100:102, 1:5] = present[100:102, 100:102, 1:5] = 7  # a pedestrian standing
+    present[150:153, 20:23, 1:3] = 2  # a bicycle that was not there: nothing to match
+    motions = object_motions(previous, present)
+    assert sorted((len(v[0]), *np.round(d, 3)) for v, d in motions) == [(16, 0.0, 0.0), (45, 3.0, 0.0)]
+    ahead = extrapolate(present, motions, 2.0)  # two intervals on: 6 cells from the present
+    car = np.argwhere(ahead == 4)
+    assert car[:, 0].min() == 59 and car[:, 0].max() == 63 and len(car) == 45 and (ahead[53:58, 50:53, 1:4] != 4).all()
+    assert (ahead == 7).sum() == 16 and (ahead == 2).sum() == 18 and (ahead[:, :, 0] == 11).all()
+    far = present.copy()
+    far[53:58, 50:53, 1:4], far[90:95, 50:53, 1:4] = occ3d.FREE, 4  # 40 cells = 16 m in 0.5 s: not matched
+    assert all(len(v[0]) != 45 for v, _ in object_motions(previous, far))
+
+
+def test_the_extrapolated_base_moves_what_moved(root):
+    sid = root.sequences()[0]
+    static = window_inputs(root, sid, with_target=False)
+    moving = window_inputs(root, sid, with_target=False, base="extrapolated")
+    for a, b in zip(static, moving):
+        assert np.array_equal(a["frames"], b["frames"])
+        changed = a["base"] != b["base"]
+        assert changed.any()  # the world's cars drive on
+        moved = np.isin(a["base"][changed], occ3d.MOVABLE_CLASSES) | np.isin(b["base"][changed], occ3d.MOVABLE_CLASSES)
+        assert moved.all()  # only movable objects (and what they uncover) change
+    with pytest.raises(ValueError, match="base 'boxes'"):
+        window_inputs(root, sid, base="boxes")
+
+
 @pytest.mark.parametrize("levels", [2, 3])
 def test_an_untrained_forecaster_forecasts_its_base(root, levels):
     torch.manual_seed(0)
     model = Occ3DForecaster(levels=levels)
     sid = root.sequences()[0]
     forecast = forecast_window(model, root, sid)
-    bases = np.stack([item["base"] for item in window_inputs(root, sid, with_target=False)])
+    bases = np.stack([item["base"] for item in window_inputs(root, sid, with_target=False, base="extrapolated")])
     assert forecast.dtype == np.uint8 and np.array_equal(forecast, bases)
 
 

@@ -7,6 +7,7 @@ frames a scene (the demo's seed and scenes) with its Occ3D tree, builds every sl
 (``windows=all``), and scores on its val windows, in each future frame's own ego frame:
 
 - ``copy-present`` and ``constant-velocity`` (references: ``models.baselines.occ3d_references``);
+- ``occupancy extrapolation``: the forecaster's base alone, what it forecasts untrained;
 - the learned occupancy-input forecaster (``models.occ3d_forecaster``) trained here on the train
   windows for ``train_minutes`` (a share of the budget; skipped, with the reason, when too small);
 - the zoo's entry of that forecaster (``zoo.occ3d``), trained before on a world of another seed.
@@ -33,6 +34,8 @@ MIN_TRAIN_MINUTES = 0.1
 CAMERA_TRACK = ("camera track (OCFNet forecasting the 18 labels from the cameras, as OccWorld-D / PreWorld): "
                 "not yet trained; its rows will join this table")
 REFERENCES = ("copy-present", "constant-velocity")
+#: The forecaster's base alone (untrained: the present's objects moved on, occupancy only).
+BASE_ROW = "occupancy extrapolation"
 LEARNED_ROW = "Occ3D forecaster"
 
 
@@ -72,7 +75,7 @@ def run_occ3d(config: DemoConfig, out: Path, clock: Clock, record: DemoRecord) -
     import torch
 
     from cam4docc.engine.eval_occ3d import evaluate_occ3d, report
-    from cam4docc.engine.train_occ3d import train_forecaster, write_forecasts
+    from cam4docc.engine.train_occ3d import train_forecaster, write_base_forecasts, write_forecasts
     from cam4docc.io.atomic import atomic_write_json
 
     if not config.occ3d:
@@ -90,6 +93,8 @@ def run_occ3d(config: DemoConfig, out: Path, clock: Clock, record: DemoRecord) -
         info["error"] = f"the world gave {world['windows']} windows: nothing to train or score"
         return f"Occ3D protocol: not run: {info['error']}"
     methods = {name: f"@{name}" for name in REFERENCES}
+    write_base_forecasts(root, folder / "pred" / "base", "val")
+    methods[BASE_ROW] = str(folder / "pred" / "base")
     minutes, why = train_minutes(config)
     info["not_run"] = {}
     if why:

@@ -7,7 +7,8 @@ random and minimises the cross-entropy of the 18 labels on random ``crop`` x ``c
 time is spent; it returns the model and a log (steps, losses, seconds). The inputs of a window
 are formed once and kept while the ``cache`` windows last drawn are (forming them moves 5 frames
 into each of 6 future frames). ``write_forecasts(model, root, out, split)`` writes one
-``io.occ3d.write_forecast`` file per window, for ``cam4docc eval --protocol occ3d --pred``.
+``io.occ3d.write_forecast`` file per window, for ``cam4docc eval --protocol occ3d --pred``;
+``write_base_forecasts`` the same of the base alone (the untrained forecaster's).
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ def train_forecaster(root, minutes: float = 3.0, split: str | None = None, crop:
     while (time.perf_counter() - started < 60 * minutes) and (max_steps is None or len(losses) < max_steps):
         sid = sequences[int(rng.integers(len(sequences)))]
         if sid not in kept:
-            kept[sid] = window_inputs(root, sid)
+            kept[sid] = window_inputs(root, sid, base=model.options["base"])
             if len(kept) > cache:
                 kept.popitem(last=False)
         item = kept[sid][int(rng.integers(len(kept[sid])))]
@@ -102,7 +103,7 @@ def forecast_window(model: Occ3DForecaster, root, sequence_id: str, device: str 
     """The model's forecast of one window: ``Nf x X x Y x Z`` uint8 labels, each step in its own frame."""
     model.eval()
     steps = []
-    for item in window_inputs(root, sequence_id, with_target=False):
+    for item in window_inputs(root, sequence_id, with_target=False, base=model.options["base"]):
         frames, base, horizon, _ = _tensors(item, device)
         steps.append(model(frames, base, horizon).argmax(1)[0].to(torch.uint8).cpu().numpy())
     return np.stack(steps)
@@ -115,4 +116,17 @@ def write_forecasts(model: Occ3DForecaster, root, out, split: str | None = "val"
     sequences = root.sequences(split)
     for sid in sequences:
         write_forecast(forecast_path(out, sid), forecast_window(model, root, sid, device))
+    return len(sequences)
+
+
+def write_base_forecasts(root, out, split: str | None = "val", base: str = "extrapolated") -> int:
+    """Write the base forecast of kind ``base`` (``data.occ3d.window_inputs``: what an untrained
+    forecaster forecasts; ``extrapolated`` uses the input occupancy alone) of every window of
+    ``split`` into ``out``; returns how many."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sequences = root.sequences(split)
+    for sid in sequences:
+        steps = [item["base"] for item in window_inputs(root, sid, with_target=False, base=base)]
+        write_forecast(forecast_path(out, sid), np.stack(steps))
     return len(sequences)

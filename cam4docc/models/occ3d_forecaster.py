@@ -8,7 +8,9 @@ OccWorld's tokenizer folds Z), a 2D U-Net of ``levels`` down / up stages with sk
 200 x 200, 100 x 100, 50 x 50 (, 25 x 25) cells (0.4, 0.8, 1.6 (, 3.2) m; its receptive field
 about 35 cells = 14 m with 2 levels, 75 cells = 30 m with 3), and a 1 x 1 head unfolds Z x 18
 logits. The head
-adds its output to ``base_weight`` x one-hot of the base forecast, and starts at zero: an
+adds its output to ``base_weight`` x one-hot of the base forecast (``base``: ``extrapolated``,
+the present's objects moved on at the velocity they showed since the frame before, or
+``static``, the present as it stands; ``data.occ3d.window_inputs``), and starts at zero: an
 untrained network forecasts the base, and training learns what to change (the motion of the
 things the input frames show moving, the voxels no frame covers).
 """
@@ -20,7 +22,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from cam4docc import occ3d
-from cam4docc.data.occ3d import NUM_INPUT_IDS
+from cam4docc.data.occ3d import BASES, NUM_INPUT_IDS
 
 
 def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -34,11 +36,14 @@ class Occ3DForecaster(nn.Module):
     B x 18 x X x Y x Z."""
 
     def __init__(self, num_frames: int = occ3d.NUM_PAST + 1, depth: int = occ3d.SHAPE[2], embed: int = 4,
-                 width: int = 32, base_weight: float = 4.0, levels: int = 2):
+                 width: int = 32, base_weight: float = 4.0, levels: int = 2, base: str = "extrapolated"):
         super().__init__()
-        #: The constructor's arguments (what rebuilds the model for a saved state dict, ``zoo.occ3d``).
+        if base not in BASES:
+            raise ValueError(f"base {base!r}: expected one of {', '.join(BASES)}")
+        #: The constructor's arguments (what rebuilds the model for a saved state dict, ``zoo.occ3d``);
+        #: ``base``: the kind of base forecast its inputs carry (``data.occ3d.window_inputs``).
         self.options = {"num_frames": num_frames, "depth": depth, "embed": embed, "width": width,
-                        "base_weight": float(base_weight), "levels": levels}
+                        "base_weight": float(base_weight), "levels": levels, "base": base}
         self.depth, self.labels, self.levels = depth, occ3d.NUM_LABELS, levels
         channels = [width * min(2 ** i, 4) for i in range(levels + 1)]  # level i: 0.4 * 2^i m cells
         self.embed = nn.Embedding(NUM_INPUT_IDS, embed)

@@ -2,16 +2,15 @@
 
 Synthesises a world of ``--scenes`` scenes of the demo's kind (``--frames`` key frames, 90 x 160
 images; the last 20 % of the scenes are the val split, so no val scene is seen in training;
-``--seed``), builds its labels, trains OCFNet-dagger, OccProphet, the static world and
-PowerBEV-3D (PowerBEV's network; the tiny presets) for the same ``--steps`` optimiser steps each,
-and scores each on the val split by the protocol at ``--evals`` evenly spaced points of its
-training (the last: its final weights): task 1 IoU_c, IoU_f, the IoU_f of its own t = 0 forecast held still and the motion gain
-(IoU_f / held IoU_f; ``cam4docc.metrics.motion``), beside the ceiling of the model grid
-(``cam4docc predict --reference coarse-oracle``). Prints the table, writes ``--json`` and a PNG
-of the learning curves (``--png``, default OUT/curves.png). ``--save-zoo`` writes the final
-models into the model zoo (``cam4docc.zoo``) with their provenance; the shipped zoo's command
-(2000 steps of a finer-feature recipe, given as overrides) is in docs/training.md, "The shipped
-zoo".
+``--seed``), builds its labels, trains OCFNet-dagger, OccProphet, the static world and PowerBEV-3D
+(PowerBEV's network; the tiny presets) for the same ``--steps`` optimiser steps each, and scores
+each on the val split by the protocol at ``--evals`` evenly spaced points of its training (the last:
+its final weights): task 1 IoU_c, IoU_f, the IoU_f of its own t = 0 forecast held still and the
+motion gain (IoU_f / held IoU_f; ``cam4docc.metrics.motion``), beside the ceiling of the model grid
+(``cam4docc predict --reference coarse-oracle``). Prints the table, writes ``--json`` and a PNG of
+the learning curves (``--png``, default OUT/curves.png). ``--save-zoo`` writes the final models into
+the model zoo (``cam4docc.zoo``) with their provenance; the shipped zoo's command (2000 steps of a
+finer-feature recipe, given as overrides) is in docs/training.md, "The shipped zoo".
 
 Overrides go to every method's training (``optim.lr=2e-3``), or to one (``ocfnet-dagger:optim.lr=2e-3``).
 A smoke run: ``--scenes 3 --frames 7 --steps 4 --evals 1 --methods static-world``.

@@ -122,7 +122,8 @@ def check_occ3d_section(out, printed):
     table = printed[printed.index("Occ3D-nuScenes forecasting"):]
     assert "2 windows of val" in table and "camera track" in table and "not yet trained" in table
     zoo_shipped = ENTRY in {entry.name for entry in list_entries(protocol=PROTOCOL)}
-    rows = ["copy-present", "constant-velocity", "Occ3D forecaster"] + ["Occ3D forecaster (zoo)"] * zoo_shipped
+    rows = ["copy-present", "constant-velocity", "occupancy extrapolation", "Occ3D forecaster"] + [
+        "Occ3D forecaster (zoo)"] * zoo_shipped
     for row in rows:
         assert re.search(rf"^{re.escape(row)} +\|( +\d+\.\d\d){{4}} \|( +\d+\.\d\d){{4}}$", table, re.M), row
     occ3d = json.loads((out / "demo.json").read_text())["occ3d"]
@@ -131,7 +132,7 @@ def check_occ3d_section(out, printed):
     copy, moved = occ3d["results"]["copy-present"], occ3d["results"]["constant-velocity"]
     # the synthetic world of seed 0 (deterministic, any CPU): 72.89 against 44.89 (mean mIoU)
     assert moved["mIoU"]["mean"] > copy["mIoU"]["mean"] + 10
-    if zoo_shipped:  # trained on a world of seed 7, it beats copying the present: 58.07 / 76.81 vs 44.89 / 58.51
+    if zoo_shipped:  # trained on a world of seed 7, it beats copying the present: 66.22 / 84.25 vs 44.89 / 58.51
         zoo = occ3d["results"]["Occ3D forecaster (zoo)"]
         assert zoo["mIoU"]["mean"] > copy["mIoU"]["mean"] and zoo["IoU"]["mean"] > copy["IoU"]["mean"]
     assert (out / "results" / "occ3d.json").is_file() and Path(occ3d["figure"]).is_file()

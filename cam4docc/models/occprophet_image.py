@@ -14,7 +14,7 @@ from torchvision.ops import deform_conv2d
 
 from cam4docc.models.config import ModelConfig
 from cam4docc.models.image_encoder import PretrainedWeightsError, imagenet_state_dict, load_trunk_state
-from cam4docc.models.reference_image import SecondFPNNeck
+from cam4docc.models.reference_image import ResNetTrunkSecondFPN, SecondFPNNeck
 from cam4docc.models.registry import IMAGE_ENCODERS
 from cam4docc.models.weights_file import load_weights_file
 
@@ -85,7 +85,7 @@ class DeformableContextBlock(nn.Module):
         return self.relu(out + identity)
 
 
-class DeformableResNetSecondFPN(nn.Module):
+class DeformableResNetSecondFPN(ResNetTrunkSecondFPN):
     """Images ``B x 3 x H x W`` (ImageNet-normalised) -> ``B x 4 fpn_channels x H/16 x W/16``: the
     trunk above (torchvision's ResNet-34, stages 2-4 rebuilt as ``DeformableContextBlock``s) ->
     ``SecondFPNNeck`` on its four levels (64, 128, 256, 512 channels). ImageNet weights
@@ -109,11 +109,7 @@ class DeformableResNetSecondFPN(nn.Module):
                 for i, block in enumerate(stage):
                     stage[i] = self._deformable(block)
         self.neck = SecondFPNNeck((64, 128, 256, 512), cfg.fpn_channels, cfg.feature_stride)
-        self.frozen_stem = cfg.frozen_stem
-        self.out_channels = 4 * cfg.fpn_channels
-        if self.frozen_stem:
-            for parameter in (*self.trunk.conv1.parameters(), *self.trunk.bn1.parameters()):
-                parameter.requires_grad_(False)
+        self._finish(cfg.fpn_channels, cfg.frozen_stem)
 
     @staticmethod
     def _deformable(block: nn.Module) -> DeformableContextBlock:
@@ -123,20 +119,6 @@ class DeformableResNetSecondFPN(nn.Module):
             rebuilt.conv2.weight.copy_(weight)
         return rebuilt
 
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if self.frozen_stem:
-            self.trunk.bn1.eval()
-        return self
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        t = self.trunk
-        x = t.maxpool(t.relu(t.bn1(t.conv1(images))))
-        levels = []
-        for layer in (t.layer1, t.layer2, t.layer3, t.layer4):
-            x = layer(x)
-            levels.append(x)
-        return self.neck(levels)
 
 
 @IMAGE_ENCODERS.register("resnet34_dcn_gc_secondfpn")

@@ -59,24 +59,13 @@ class SecondFPNNeck(nn.Module):
         return torch.cat([block(x) for block, x in zip(self.deblocks, levels)], dim=1)
 
 
-class ResNetSecondFPNEncoder(nn.Module):
-    """Images ``B x 3 x H x W`` (ImageNet-normalised) -> ``B x 4 fpn_channels x H/16 x W/16``:
-    torchvision's ResNet-50 (mmdet's ResNet-50 has the same layers and parameter names) ->
-    ``SecondFPNNeck``. ``frozen_stem`` (mmdet's ``frozen_stages=0``, the reference's): the stem's
-    conv and BatchNorm are not trained and the BatchNorm keeps its running statistics in training."""
+class ResNetTrunkSecondFPN(nn.Module):
+    """A torchvision ResNet ``trunk`` (its four stages' outputs) -> ``neck``, with mmdet's
+    ``frozen_stages=0`` as ``frozen_stem``: the stem's conv and BatchNorm are not trained and the
+    BatchNorm keeps its running statistics in training. Subclasses build ``trunk`` and ``neck``,
+    then call ``_finish``."""
 
-    def __init__(self, fpn_channels: int, feature_stride: int, frozen_stem: bool = True,
-                 pretrained_path: str | None = None, pretrained: str | None = None):
-        super().__init__()
-        self.trunk = torchvision.models.resnet50(weights=None)
-        if pretrained_path:
-            load_trunk_weights(self.trunk, pretrained_path)
-        elif pretrained == "imagenet":
-            from cam4docc.models.image_encoder import imagenet_state_dict
-
-            load_trunk_state(self.trunk, imagenet_state_dict("resnet50"), "model.pretrained=imagenet")
-        del self.trunk.fc, self.trunk.avgpool
-        self.neck = SecondFPNNeck((256, 512, 1024, 2048), fpn_channels, feature_stride)
+    def _finish(self, fpn_channels: int, frozen_stem: bool) -> None:
         self.frozen_stem = frozen_stem
         self.out_channels = 4 * fpn_channels
         if frozen_stem:
@@ -97,6 +86,27 @@ class ResNetSecondFPNEncoder(nn.Module):
             x = layer(x)
             levels.append(x)
         return self.neck(levels)
+
+
+class ResNetSecondFPNEncoder(ResNetTrunkSecondFPN):
+    """Images ``B x 3 x H x W`` (ImageNet-normalised) -> ``B x 4 fpn_channels x H/16 x W/16``:
+    torchvision's ResNet-50 (mmdet's ResNet-50 has the same layers and parameter names) ->
+    ``SecondFPNNeck``. ``frozen_stem`` (mmdet's ``frozen_stages=0``, the reference's): the stem's
+    conv and BatchNorm are not trained and the BatchNorm keeps its running statistics in training."""
+
+    def __init__(self, fpn_channels: int, feature_stride: int, frozen_stem: bool = True,
+                 pretrained_path: str | None = None, pretrained: str | None = None):
+        super().__init__()
+        self.trunk = torchvision.models.resnet50(weights=None)
+        if pretrained_path:
+            load_trunk_weights(self.trunk, pretrained_path)
+        elif pretrained == "imagenet":
+            from cam4docc.models.image_encoder import imagenet_state_dict
+
+            load_trunk_state(self.trunk, imagenet_state_dict("resnet50"), "model.pretrained=imagenet")
+        del self.trunk.fc, self.trunk.avgpool
+        self.neck = SecondFPNNeck((256, 512, 1024, 2048), fpn_channels, feature_stride)
+        self._finish(fpn_channels, frozen_stem)
 
 
 @IMAGE_ENCODERS.register("resnet50_secondfpn")

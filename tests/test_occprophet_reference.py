@@ -120,16 +120,6 @@ def one_step(world, models):  # noqa: F811
     ours.train()
     loss_fn = build_loss(ours.cfg)
 
-    def step(model, compute):
-        optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-4, weight_decay=0.01)
-        torch.manual_seed(1)  # the ASPP's dropout draws the same masks in both
-        losses = compute()
-        optimizer.zero_grad()
-        sum(losses.values()).backward()
-        gradients[model] = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
-        optimizer.step()
-        return {k: float(v) for k, v in losses.items()}
-
     gradients = {}
 
     def ours_losses():
@@ -138,8 +128,9 @@ def one_step(world, models):  # noqa: F811
         cfg = ours.cfg.loss
         return {"occupancy": cfg.occupancy_weight * terms["occupancy"], "flow": cfg.flow_weight * terms["flow"]}
 
-    theirs_losses = step(theirs, lambda: harness.occprophet_losses(theirs, base.reference_inputs(batch, 4)))
-    mine = step(ours, ours_losses)
+    theirs_losses = base.adamw_step(theirs, lambda: harness.occprophet_losses(theirs, base.reference_inputs(batch, 4)),
+                                    gradients)
+    mine = base.adamw_step(ours, ours_losses, gradients)
     updated = theirs.state_dict()
     differences = {name: relative(value, updated[name])
                    for name, value in to_occprophet_state(ours.state_dict()).items() if value.is_floating_point()}

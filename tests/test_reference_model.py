@@ -178,23 +178,15 @@ def one_step(request, world, models):
     ours.train()
     loss_fn = build_loss(ours.cfg)
 
-    def step(model, compute):
-        optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-4, weight_decay=0.01)
-        torch.manual_seed(1)  # the ASPP's dropout draws the same masks in both
-        losses = compute()
-        optimizer.zero_grad()
-        sum(losses.values()).backward()
-        optimizer.step()
-        return {k: float(v) for k, v in losses.items()}
-
     def ours_losses():
         terms = loss_fn(ours(world), world)
         assert float(terms["depth"]) == 0.0  # the reference's depth loss is disabled
         cfg = ours.cfg.loss
         return {"occupancy": cfg.occupancy_weight * terms["occupancy"], "flow": cfg.flow_weight * terms["flow"]}
 
-    theirs = step(reference, lambda: harness.reference_losses(reference, harness.reference_inputs(world, 4)))
-    mine = step(ours, ours_losses)
+    inputs = harness.reference_inputs(world, 4)
+    theirs = harness.adamw_step(reference, lambda: harness.reference_losses(reference, inputs))
+    mine = harness.adamw_step(ours, ours_losses)
     updated = reference.state_dict()
     differences = {name: relative(value, updated[name]) for name, value in to_reference_state(ours.state_dict()).items()
                    if value.is_floating_point()}

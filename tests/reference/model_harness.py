@@ -473,3 +473,18 @@ def reference_losses(model: nn.Module, inputs: dict) -> dict[str, torch.Tensor]:
     ``loss_flow_l1_c_0``; the depth loss is disabled in its config)."""
     return model.forward_train(img_inputs_seq=inputs["img_inputs_seq"], segmentation=inputs["segmentation"],
                                flow=inputs["flow"], future_egomotion=inputs["future_egomotion"].clone())
+
+
+def adamw_step(model: nn.Module, compute, gradients: dict | None = None) -> dict[str, float]:
+    """One AdamW step (lr 3e-4, weight decay 0.01) of ``model`` on the sum of the loss terms
+    ``compute()`` returns (dropout seeded alike for every model: the ASPP's draws the same masks);
+    returns the terms as floats and, with ``gradients``, keeps ``gradients[model]`` {name: grad}."""
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-4, weight_decay=0.01)
+    torch.manual_seed(1)
+    losses = compute()
+    optimizer.zero_grad()
+    sum(losses.values()).backward()
+    if gradients is not None:
+        gradients[model] = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
+    optimizer.step()
+    return {k: float(v) for k, v in losses.items()}

@@ -47,6 +47,22 @@ def mini_world(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def small_built_world(mini_world, tmp_path_factory):
+    """``mini_world`` built on a 25.6 m label grid (128 x 128 x 40 voxels of 0.2 m, z -5..3 m: 16 x
+    16 x 5 tiny-model voxels), for fast end-to-end training, prediction and evaluation."""
+    from cam4docc.builder.config import BuildConfig
+    from cam4docc.builder.runner import run_build
+    from cam4docc.config import GridConfig
+    from cam4docc.sources.nuscenes import NuScenesSource
+
+    out = tmp_path_factory.mktemp("small_built_world")
+    grid = GridConfig((-12.8, -12.8, -5.0), (12.8, 12.8, 3.0), 0.2)
+    run_build(NuScenesSource(mini_world.dataroot, mini_world.version, mini_world.occupancy_root), out,
+              BuildConfig(grid=grid), workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
 def constant_velocity_world(tmp_path_factory):
     """``SynthInfo`` of one scene (listed in train and val) x 8 key frames on a straight road:
     the ego and every agent move at constant velocity, and every agent stays within 45 m of

@@ -204,39 +204,25 @@ def test_powerbev_contract_and_bev_loss(task, gmo_classes):
 
 
 # --------------------------------------------------------------------------- end to end
-@pytest.fixture(scope="module")
-def built_world(mini_world, tmp_path_factory):
-    from cam4docc.builder.config import BuildConfig
-    from cam4docc.builder.runner import run_build
-    from cam4docc.config import GridConfig
-    from cam4docc.sources.nuscenes import NuScenesSource
-
-    out = tmp_path_factory.mktemp("baselines_built")
-    grid = GridConfig((-HALF_WIDTH, -HALF_WIDTH, -5.0), (HALF_WIDTH, HALF_WIDTH, 3.0), 0.2)
-    run_build(NuScenesSource(mini_world.dataroot, mini_world.version, mini_world.occupancy_root), out,
-              BuildConfig(grid=grid), workers=1, progress=False)
-    return out
-
-
 # The initial class frequencies make a barely trained model predict a little GMO (so the checks
 # bite) but not so much that instance extraction of a random forecast dominates the test's time.
 @pytest.mark.parametrize(
     "name,task,prior", [("static_world", 3, "[0.75, 0.2, 0.05]"), ("bev_ocfnet", 1, "[0.6, 0.36, 0.04]")]
 )
-def test_train_predict_eval_on_the_synthetic_world(built_world, tmp_path, name, task, prior):
+def test_train_predict_eval_on_the_synthetic_world(small_built_world, tmp_path, name, task, prior):
     from cam4docc.engine.evaluate import evaluate
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import train
 
     config = tiny(name, f"task={task}", f"model.occupancy_prior={prior}", "trainer.max_steps=2", "data.workers=0",
                   "trainer.accelerator=cpu", "trainer.progress_bar=false", "trainer.limit_val_batches=0")
-    trained = train(config, built_world, tmp_path / "run")
+    trained = train(config, small_built_world, tmp_path / "run")
     assert trained["status"] == "finished" and trained["global_step"] == 2
     assert np.isfinite(trained["metrics"]["train/total"])
-    predicted = predict(trained["checkpoint"], str(built_world), str(tmp_path / "pred"), workers=0)
-    val = io.list_sequences(built_world, "val")
+    predicted = predict(trained["checkpoint"], str(small_built_world), str(tmp_path / "pred"), workers=0)
+    val = io.list_sequences(small_built_world, "val")
     assert predicted["sequences"] == len(val) > 0
-    index = io.read_index(built_world)
+    index = io.read_index(small_built_world)
     gmo_seen = 0
     for sequence_id in val:
         forecast = io.read_prediction(tmp_path / "pred", sequence_id)
@@ -254,6 +240,6 @@ def test_train_predict_eval_on_the_synthetic_world(built_world, tmp_path, name, 
             assert ((z > -1.8) & (z < -0.2)).all()  # the tiny band: the model voxel [-1.8, -0.2) m
             assert not (occupancy == io.GSO).any()
     assert gmo_seen > 0
-    result = evaluate(built_world, tmp_path / "pred", task, vpq=True, split="val", progress=False)
+    result = evaluate(small_built_world, tmp_path / "pred", task, vpq=True, split="val", progress=False)
     assert result["sequences"] == len(val) and 0.0 <= result["VPQ"] <= 100.0
     assert 0.0 <= result["IoU_c"]["GMO"] <= 100.0

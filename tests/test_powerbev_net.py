@@ -114,34 +114,20 @@ def test_powerbev3d_forecast_is_the_lifted_instances():
         assert np.abs(values["flow"]).max() <= 2 * 1.6 and np.allclose(values["flow"][:, 2], 0.0)
 
 
-@pytest.fixture(scope="module")
-def built_world(mini_world, tmp_path_factory):
-    from cam4docc.builder.config import BuildConfig
-    from cam4docc.builder.runner import run_build
-    from cam4docc.config import GridConfig
-    from cam4docc.sources.nuscenes import NuScenesSource
-
-    out = tmp_path_factory.mktemp("powerbev_built")
-    grid = GridConfig((-HALF_WIDTH, -HALF_WIDTH, -5.0), (HALF_WIDTH, HALF_WIDTH, 3.0), 0.2)
-    run_build(NuScenesSource(mini_world.dataroot, mini_world.version, mini_world.occupancy_root), out,
-              BuildConfig(grid=grid), workers=1, progress=False)
-    return out
-
-
-def test_train_predict_eval_on_the_synthetic_world(built_world, tmp_path):
+def test_train_predict_eval_on_the_synthetic_world(small_built_world, tmp_path):
     from cam4docc.engine.evaluate import evaluate
     from cam4docc.engine.predict import predict
     from cam4docc.engine.train import train
 
     config = tiny("trainer.max_steps=2", "data.workers=0", "trainer.accelerator=cpu", "trainer.progress_bar=false",
                   "trainer.limit_val_batches=0", small_grid=True)
-    trained = train(config, built_world, tmp_path / "run")
+    trained = train(config, small_built_world, tmp_path / "run")
     assert trained["status"] == "finished" and trained["global_step"] == 2
     assert np.isfinite(trained["metrics"]["train/total"])
-    predicted = predict(trained["checkpoint"], str(built_world), str(tmp_path / "pred"), workers=0)
-    val = io.list_sequences(built_world, "val")
+    predicted = predict(trained["checkpoint"], str(small_built_world), str(tmp_path / "pred"), workers=0)
+    val = io.list_sequences(small_built_world, "val")
     assert predicted["sequences"] == len(val) > 0
-    result = evaluate(built_world, tmp_path / "pred", 1, vpq=True, split="val", progress=False)
+    result = evaluate(small_built_world, tmp_path / "pred", 1, vpq=True, split="val", progress=False)
     assert result["sequences"] == len(val) and 0.0 <= result["IoU_c"]["GMO"] <= 100.0
 
 

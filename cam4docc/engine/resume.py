@@ -118,7 +118,7 @@ class LastCheckpoint(L.pytorch.callbacks.Checkpoint):
         return stepped or batch_idx + 1 == trainer.num_training_batches
 
     def save(self, trainer: L.Trainer) -> None:
-        trainer.save_checkpoint(self.path)
+        trainer.save_checkpoint(self.path, weights_only=False)  # the full state: it resumes a run
         self.saved_step = trainer.global_step
 
     def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Any,

@@ -145,3 +145,33 @@ def test_the_shipped_occ3d_entry_loads_and_is_small():
         assert key in entry.provenance, key
     assert entry.provenance["world"]["seed"] != 0  # not the demo's default world: its zoo row is unseen data
     assert entry.weights.stat().st_size < 2 * 1024 * 1024 and zoo.zoo_bytes() <= zoo.MAX_ZOO_BYTES
+
+
+@pytest.mark.parametrize("mask", ["none", "camera"])
+def test_occworld_metric_agrees_on_the_learned_forecast(root, mask):
+    """OccWorld's own ``multi_step_MeanIou`` (from its mirror) on the zoo forecaster's forecast of
+    one window: every line it logs and both averages equal ours (one window: their per-class
+    torch loop takes ~10 s a window on the CPU)."""
+    from cam4docc.metrics.occ3d import Occ3DForecastIoU
+    from cam4docc.zoo import ZooError
+    from cam4docc.zoo.occ3d import load_forecaster
+    from tests.reference import occworld_harness
+    from tests.test_occ3d_metric import our_lines
+
+    reason = occworld_harness.missing_mirror()
+    if reason:
+        pytest.skip(reason)
+    try:
+        _, model = load_forecaster()
+    except ZooError as error:
+        pytest.skip(f"no Occ3D zoo entry: {error}")
+    sid = root.sequences()[0]
+    truth, forecast = root.future(sid), forecast_window(model, root, sid)
+    scored = truth.mask_camera if mask == "camera" else None
+    theirs = occworld_harness.occworld_scores([(truth.semantics, forecast, scored)])
+    metric = Occ3DForecastIoU(mask=mask)
+    metric.update(truth.semantics, forecast, scored)
+    ours = metric.compute()
+    assert our_lines(ours) == theirs["lines"]
+    assert f"{ours['mIoU']['mean']:.2f}" == f"{theirs['mIoU_avg']:.2f}"
+    assert f"{ours['IoU']['mean']:.2f}" == f"{theirs['IoU_avg']:.2f}"

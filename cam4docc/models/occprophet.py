@@ -73,7 +73,6 @@ class OccProphet(MultiFrameLifting, nn.Module):
             outputs.update(occupancy_logits_past=occupancy[:, :past], flow_past=flow[:, :past])
         return outputs
 
-
     def uncounted_flops(self, batch_size: int = 1) -> dict[str, int]:
         """``MultiFrameLifting``'s, plus the trunk's deformable convs (torchvision's op, which torch's
         FLOP counter does not see): 2 x out x in x 3 x 3 per output cell (the bilinear sampling
@@ -86,9 +85,8 @@ class OccProphet(MultiFrameLifting, nn.Module):
         trunk = self.image_encoder.trunk  # a ResNet's stages (a MobileNet trunk has no deformable convs)
         for stride, stage in zip((8, 16, 32), (getattr(trunk, f"layer{i}", ()) for i in (2, 3, 4))):
             for block in stage:
-                weight = getattr(getattr(block, "conv2", None), "weight", None)
                 if isinstance(getattr(block, "conv2", None), DeformableConv2d):
-                    deformable += 2 * weight.numel() * (height // stride) * (width // stride)
+                    deformable += 2 * block.conv2.weight.numel() * (height // stride) * (width // stride)
         if deformable:
             flops["trunk_deformable_convs"] = images * deformable
         return flops

@@ -7,6 +7,8 @@ import json
 
 import numpy as np
 import pytest
+from occ3d_world import FRAMES, make_occ3d_world
+from reference import occworld_harness
 
 from cam4docc import occ3d
 from cam4docc.builder.occ3d_build import Occ3DBuildConfig, run_occ3d_build, window_starts
@@ -16,8 +18,6 @@ from cam4docc.io.occ3d import Occ3DFormatError, frame_path
 from cam4docc.io.occ3d_root import Occ3DRoot
 from cam4docc.models.baselines.occ3d_references import reference_forecast
 from cam4docc.sources.occ3d import open_occ3d
-from tests.occ3d_world import FRAMES, make_occ3d_world
-from tests.reference import occworld_harness
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +104,9 @@ def test_occworld_metric_agrees_on_the_reference_forecasts(built, method, mask):
     forecast = reference_forecast(built, sid, method)
     theirs = occworld_harness.occworld_scores([(truth.semantics, forecast, truth.mask_camera if mask == "camera"
                                                 else None)])
+    from test_occ3d_metric import our_lines
+
     from cam4docc.metrics.occ3d import Occ3DForecastIoU
-    from tests.test_occ3d_metric import our_lines
 
     metric = Occ3DForecastIoU(mask=mask)
     metric.update(truth.semantics, forecast, truth.mask_camera if mask == "camera" else None)

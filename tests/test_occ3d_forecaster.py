@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from occ3d_world import make_occ3d_world
 
 from cam4docc import occ3d
 from cam4docc.builder.occ3d_build import Occ3DBuildConfig, run_occ3d_build
@@ -16,7 +17,6 @@ from cam4docc.io.occ3d import move_to_frame, read_forecast
 from cam4docc.io.occ3d_root import Occ3DRoot
 from cam4docc.models.occ3d_forecaster import Occ3DForecaster
 from cam4docc.sources.occ3d import open_occ3d
-from tests.occ3d_world import make_occ3d_world
 
 
 @pytest.fixture(scope="module")
@@ -152,11 +152,12 @@ def test_occworld_metric_agrees_on_the_learned_forecast(root, mask):
     """OccWorld's own ``multi_step_MeanIou`` (from its mirror) on the zoo forecaster's forecast of
     one window: every line it logs and both averages equal ours (one window: their per-class
     torch loop takes ~10 s a window on the CPU)."""
+    from reference import occworld_harness
+    from test_occ3d_metric import our_lines
+
     from cam4docc.metrics.occ3d import Occ3DForecastIoU
     from cam4docc.zoo import ZooError
     from cam4docc.zoo.occ3d import load_forecaster
-    from tests.reference import occworld_harness
-    from tests.test_occ3d_metric import our_lines
 
     reason = occworld_harness.missing_mirror()
     if reason:

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference import occworld_harness
 
 from cam4docc import occ3d
 from cam4docc.metrics.occ3d import Occ3DForecastIoU
-from tests.reference import occworld_harness
 
 NUM_FUTURE = 6
 #: Both metrics take any grid; a smaller one than Occ3D's keeps their per-class torch loop quick.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from occ3d_world import FRAMES, make_occ3d_world
 
 from cam4docc import occ3d
 from cam4docc.io.occ3d import (
@@ -21,7 +22,6 @@ from cam4docc.io.occ3d import (
 from cam4docc.sources.base import SourceError
 from cam4docc.sources.occ3d import open_occ3d
 from cam4docc.synthetic.occ3d_format import observed_voxels
-from tests.occ3d_world import FRAMES, make_occ3d_world
 
 
 @pytest.fixture(scope="module")

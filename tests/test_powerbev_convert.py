@@ -9,14 +9,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from reference import powerbev_harness as harness
+from test_powerbev_reference import THEIRS, make_batch, randomise, relative
 
 from cam4docc.cli import main
 from cam4docc.engine.convert_powerbev import load_powerbev_checkpoint
 from cam4docc.engine.module import load_checkpoint
 from cam4docc.models import build_model
 from cam4docc.models.baselines.powerbev_net import ego_egomotion
-from tests.reference import powerbev_harness as harness
-from tests.test_powerbev_reference import THEIRS, make_batch, randomise, relative
 
 pytestmark = pytest.mark.skipif(harness.missing_mirrors() is not None, reason=str(harness.missing_mirrors()))
 

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 from pyquaternion import Quaternion
+from reference import powerbev_harness as harness
 
 from cam4docc import geometry
 from cam4docc.config import GridConfig
 from cam4docc.models.baselines.powerbev_instances import predict_instances
 from cam4docc.models.baselines.powerbev_lifting import lift_frame
-from tests.reference import powerbev_harness as harness
 
 pytestmark = pytest.mark.skipif(harness.missing_mirrors() is not None, reason=str(harness.missing_mirrors()))
 

@@ -10,6 +10,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from reference import powerbev_harness as harness
 
 from cam4docc import geometry as geo
 from cam4docc.models.baselines.powerbev_keys import PowerBEVKeyError, from_powerbev_state
@@ -17,7 +18,6 @@ from cam4docc.models.baselines.powerbev_losses import powerbev_loss_terms
 from cam4docc.models.baselines.powerbev_net import PowerBEVNet, ego_egomotion
 from cam4docc.models.config import ModelConfig, PowerBEVConfig
 from cam4docc.synthetic import sensors
-from tests.reference import powerbev_harness as harness
 
 pytestmark = pytest.mark.skipif(harness.missing_mirrors() is not None, reason=str(harness.missing_mirrors()))
 

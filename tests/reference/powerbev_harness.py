@@ -34,7 +34,7 @@ import types
 import torch
 from torch import nn
 
-from tests.reference.model_harness import REFERENCE, GitTree, mirrors_root
+from reference.model_harness import REFERENCE, GitTree, mirrors_root
 
 POWERBEV = "EdwardLeeLPZ+PowerBEV"
 LIFTING_SCRIPT = "other_baselines/lifted_2d/eval_lifted_2d.py"

@@ -80,24 +80,35 @@ def _listed(keys: list[str], limit: int = 5) -> str:
     return ", ".join(keys[:limit]) + more
 
 
-def from_reference_state(reference: dict[str, torch.Tensor], ours: dict[str, torch.Tensor],
-                         source: str = "reference state dict") -> dict[str, torch.Tensor]:
-    """A reference state dict -> ours, keyed and shaped as ``ours`` (a state dict of our model,
-    e.g. on the meta device). Every one of our keys must be found with its shape and every
-    reference key used (or be one of ``REFERENCE_CONSTANTS``); otherwise ``KeyMapError`` names
-    the missing and unexpected keys in one line."""
-    names = {key: reference_key(key) for key in ours}
-    missing = [f"{name} (ours {key})" for key, name in names.items() if name not in reference]
+def map_state(theirs: dict[str, torch.Tensor], ours: dict[str, torch.Tensor], key_name,
+              source: str) -> dict[str, torch.Tensor]:
+    """``theirs`` (a state dict under another code base's names) -> ours, keyed and shaped as
+    ``ours`` (a state dict of our model, e.g. on the meta device); ``key_name(our key)`` gives
+    their name. Every one of our keys must be found with its shape and every one of theirs used
+    (or be one of ``REFERENCE_CONSTANTS``); otherwise ``KeyMapError`` names the missing,
+    unexpected or misshapen tensors in one line. Floating tensors come back in ``ours``' dtype."""
+    names = {key: key_name(key) for key in ours}
+    missing = [f"{name} (ours {key})" for key, name in names.items() if name not in theirs]
     used = set(names.values())
-    unexpected = [key for key in reference if key not in used and not REFERENCE_CONSTANTS.match(key)]
+    unexpected = [key for key in theirs if key not in used and not REFERENCE_CONSTANTS.match(key)]
     if missing or unexpected:
         raise KeyMapError(f"{source}: does not fit the model: missing {len(missing)} key(s) [{_listed(missing)}], "
                           f"unexpected {len(unexpected)} [{_listed(unexpected)}]")
-    wrong = [f"{names[key]} {tuple(reference[names[key]].shape)} vs {tuple(value.shape)}" for key, value in ours.items()
-             if tuple(reference[names[key]].shape) != tuple(value.shape)]
+    wrong = [f"{names[key]} {tuple(theirs[names[key]].shape)} vs {tuple(value.shape)}" for key, value in ours.items()
+             if tuple(theirs[names[key]].shape) != tuple(value.shape)]
     if wrong:
         raise KeyMapError(f"{source}: {len(wrong)} tensor(s) of another shape than the model's: {_listed(wrong)}")
-    return {key: reference[name] for key, name in names.items()}
+    state = {}
+    for key, name in names.items():
+        value = theirs[name]
+        state[key] = value.to(ours[key].dtype) if value.is_floating_point() and ours[key].is_floating_point() else value
+    return state
+
+
+def from_reference_state(reference: dict[str, torch.Tensor], ours: dict[str, torch.Tensor],
+                         source: str = "reference state dict") -> dict[str, torch.Tensor]:
+    """A reference state dict -> ours (``map_state`` with ``reference_key``)."""
+    return map_state(reference, ours, reference_key, source)
 
 
 def to_reference_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

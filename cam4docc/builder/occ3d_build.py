@@ -93,9 +93,9 @@ def _frame_meta(scene, frame) -> dict:
 _SOURCE = None  # the source, set in the parent before forking workers
 
 
-def _build_scene(job: tuple[str, str, bool]) -> dict[str, Any]:
+def _build_scene(job: tuple[str, str]) -> dict[str, Any]:
     """One scene: its frames written (those not on disk yet), its frame records and windows."""
-    token, out, with_windows = job
+    token, out = job
     scene = _SOURCE.scene(token)
     _SOURCE.check_scene(scene)
     written, existing, size = 0, 0, 0
@@ -120,7 +120,7 @@ def run_occ3d_build(source, out, config: Occ3DBuildConfig, workers: int = 1, pro
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, out / "build_config.yaml")
     infos = sorted((info for info in source.scenes() if info.split is not None), key=lambda info: info.name)
-    jobs = [(info.token, str(out), True) for info in infos]
+    jobs = [(info.token, str(out)) for info in infos]
     _SOURCE = source
     results = []
     try:

@@ -105,11 +105,12 @@ def window_inputs(root, sequence_id: str, with_target: bool = True,
     for future in tokens[root.num_past:]:
         moved = [move_to_frame(labels, root.target_from_frame(future, token), fill=UNKNOWN)
                  for labels, token in zip(past_labels, past)]
-        start = moved[-1].copy()
         if motions:
             ahead = (root.timestamp(future) - root.timestamp(past[-1])) / interval
             start = move_to_frame(extrapolate(present, motions, ahead), root.target_from_frame(future, past[-1]),
                                   fill=UNKNOWN)
+        else:
+            start = moved[-1].copy()
         unknown = start == UNKNOWN
         start[unknown] = present[unknown]
         item: dict[str, np.ndarray | float] = {

@@ -74,8 +74,8 @@ def train_forecaster(root, minutes: float = 3.0, split: str | None = None, crop:
     model = Occ3DForecaster(num_frames=root.num_past + 1, **model_options).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     sequences = root.sequences(split)
-    weights = None if balance_offset is None else torch.from_numpy(label_weights(root, sequences, balance_offset))
-    weights = None if weights is None else weights.to(device)
+    weights = None if balance_offset is None else torch.from_numpy(label_weights(root, sequences, balance_offset)).to(
+        device)
     kept: OrderedDict[str, list] = OrderedDict()
     losses, started = [], time.perf_counter()
     model.train()
@@ -111,22 +111,22 @@ def forecast_window(model: Occ3DForecaster, root, sequence_id: str, device: str 
 
 def write_forecasts(model: Occ3DForecaster, root, out, split: str | None = "val", device: str = "cpu") -> int:
     """Write the forecasts of every window of ``split`` into ``out``; returns how many."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    sequences = root.sequences(split)
-    for sid in sequences:
-        write_forecast(forecast_path(out, sid), forecast_window(model, root, sid, device))
-    return len(sequences)
+    return _write_each(root, out, split, lambda sid: forecast_window(model, root, sid, device))
 
 
 def write_base_forecasts(root, out, split: str | None = "val", base: str = "extrapolated") -> int:
     """Write the base forecast of kind ``base`` (``data.occ3d.window_inputs``: what an untrained
     forecaster forecasts; ``extrapolated`` uses the input occupancy alone) of every window of
     ``split`` into ``out``; returns how many."""
+    return _write_each(root, out, split, lambda sid: np.stack(
+        [item["base"] for item in window_inputs(root, sid, with_target=False, base=base)]))
+
+
+def _write_each(root, out, split: str | None, forecast) -> int:
+    """``forecast(sequence_id)`` (``Nf x X x Y x Z``) of every window of ``split``, written into ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sequences = root.sequences(split)
     for sid in sequences:
-        steps = [item["base"] for item in window_inputs(root, sid, with_target=False, base=base)]
-        write_forecast(forecast_path(out, sid), np.stack(steps))
+        write_forecast(forecast_path(out, sid), forecast(sid))
     return len(sequences)

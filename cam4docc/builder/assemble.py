@@ -244,4 +244,5 @@ def _frame_meta(frame: KeyFrameRecord, t: int, present_from_global: np.ndarray) 
         global_from_lidar=_rounded(global_from_lidar),
         present_from_lidar=_rounded(present_from_global @ global_from_lidar),
         cameras=cameras,
+        ego_from_lidar=_rounded(frame.ego_from_lidar),
     )

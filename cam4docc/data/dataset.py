@@ -140,6 +140,7 @@ class OccupancyDataset(torch.utils.data.Dataset):
         geometry = (np.stack(intrinsics), np.stack(lidar_from_camera), present_from_lidar)
         if not all(np.all(np.isfinite(values)) for values in geometry):  # NaN would reach every voxel feature
             raise DataError(f"sequence {sequence_id!r}: non-finite poses or camera calibration in its metadata")
+        ego_from_lidar = self._ego_from_lidar(frames, sequence_id)
         relative = np.zeros((len(frames), 6))
         for t in range(1, len(frames)):
             previous_from_current = invert_transform(present_from_lidar[t - 1]) @ present_from_lidar[t]
@@ -152,6 +153,8 @@ class OccupancyDataset(torch.utils.data.Dataset):
             "present_from_lidar": torch.from_numpy(present_from_lidar).float(),
             "relative_pose": torch.from_numpy(relative).float(),
         }
+        if ego_from_lidar is not None:
+            sample["ego_from_lidar"] = torch.from_numpy(ego_from_lidar).float()
         if self.config.depth_targets:
             sample["depth"] = self._depth(frames[-1], intrinsics[-1], lidar_from_camera[-1])
         sample.update(self._cached(("targets", sequence_id), lambda: self._targets(sequence_id)))
@@ -172,6 +175,22 @@ class OccupancyDataset(torch.utils.data.Dataset):
         if missing:
             raise DataError(f"sequence {meta.sequence_id!r}: metadata has no input frame(s) t = {missing}")
         return [by_t[t] for t in wanted]
+
+    def _ego_from_lidar(self, frames: list[io.FrameMeta], sequence_id: str) -> np.ndarray | None:
+        """``T_in x 4 x 4`` float64 the input frames' LiDAR calibrations (ego <- LIDAR_TOP), or None
+        for a root built before they were stored (the model then uses its configured one)."""
+        stored = [frame.ego_from_lidar for frame in frames]
+        if all(value is None for value in stored):
+            return None
+        try:
+            matrices = np.stack([np.asarray(value, np.float64) for value in stored])
+        except (TypeError, ValueError) as error:
+            raise DataError(f"sequence {sequence_id!r}: ego_from_lidar missing in some frames or malformed "
+                            f"({error})") from error
+        if matrices.shape[1:] != (4, 4) or not np.all(np.isfinite(matrices)):
+            raise DataError(f"sequence {sequence_id!r}: ego_from_lidar must be finite 4 x 4 matrices, got "
+                            f"shape {matrices.shape[1:]}")
+        return matrices
 
     def _cameras(self, frame: io.FrameMeta, sequence_id: str) -> list[io.CameraMeta]:
         by_channel = {camera.channel: camera for camera in frame.cameras}
@@ -217,6 +236,9 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
         lidar_from_camera  B x T_in x N x 4 x 4        that frame's LIDAR_TOP <- camera, metres
         present_from_lidar B x T_in x 4 x 4            present LIDAR_TOP <- frame-t LIDAR_TOP
         relative_pose      B x T_in x 6                frame t in frame t-1 (m, rad); 0 at t=-Np
+        ego_from_lidar     B x T_in x 4 x 4            that frame's ego <- LIDAR_TOP (the LiDAR
+                                                       calibration, metres); absent for a root
+                                                       built without it (docs/format.md)
         depth              B x N x H x W               t = 0 LiDAR depth, metres, 0 = no point
         labels             B x (Nf+1) x X' x Y' x Z'   int64 class ids (data.gmo_classes), 255 ignore
         flow               B x (Nf+1) x 3 x X' x Y' x Z'  model-voxel units

@@ -48,7 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def synthetic_batch(cfg, batch_size: int, device: Any = "cpu", seed: int = 0) -> dict:
     """Random inputs and targets of the model's contract shapes: six cameras around the car at
-    1.5 m height looking outwards, small ego motion, random labels / flow / LiDAR depth."""
+    1.5 m height looking outwards, small ego motion, a nuScenes-like LiDAR calibration
+    (``ego_from_lidar``: LIDAR_TOP 0.94 m ahead of and 1.84 m above the ego origin, yawed -90 deg),
+    random labels / flow / LiDAR depth."""
     import numpy as np
     import torch
 
@@ -80,6 +82,8 @@ def synthetic_batch(cfg, batch_size: int, device: Any = "cpu", seed: int = 0) ->
         .expand(shapes["present_from_lidar"])
         .clone(),
         "relative_pose": torch.tensor(np.stack(relative), dtype=torch.float32).expand(shapes["relative_pose"]).clone(),
+        "ego_from_lidar": torch.tensor(geo.make_transform(geo.yaw_to_matrix(-np.pi / 2), [0.94, 0.0, 1.84]),
+                                       dtype=torch.float32).expand(shapes["present_from_lidar"]).clone(),
         "depth": torch.rand(batch_size, n, height, width, generator=generator) * 60,  # metres
         "labels": labels,
         "flow": torch.randn(batch_size, frames, 3, *grid, generator=generator),

@@ -122,6 +122,9 @@ class FrameMeta:
     global_from_lidar: list[list[float]]  # 4 x 4
     present_from_lidar: list[list[float]]  # 4 x 4: present LIDAR_TOP <- this frame's LIDAR_TOP
     cameras: list[CameraMeta]
+    #: 4 x 4: this frame's ego (its LIDAR_TOP timestamp) <- LIDAR_TOP, the LiDAR calibration (metres);
+    #: None in roots built before it was stored (readers fall back to a configured calibration).
+    ego_from_lidar: list[list[float]] | None = None
 
 
 @dataclasses.dataclass

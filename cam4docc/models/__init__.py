@@ -28,12 +28,16 @@ unless noted, T_in = num_past + 1 frames ordered t = -Np..0, N cameras:
     present_from_lidar B x T_in x 4 x 4           present LIDAR_TOP <- frame-t LIDAR_TOP
     relative_pose      B x T_in x 6               frame t relative to t-1 via
                                                   geometry.transform_to_pose_vector; zeros at t=-Np
+    ego_from_lidar     B x T_in x 4 x 4           that frame's ego <- LIDAR_TOP (LiDAR calibration,
+                                                  metres); optional: absent for roots built before it
+                                                  was stored (a model needing it falls back to its config)
     depth              B x N x H x W              t = 0 LiDAR depth, metres, 0 = no point
     labels             B x (Nf+1) x X' x Y' x Z'  int64 at model resolution (0..C-1, 255 ignore)
     flow               B x (Nf+1) x 3 x X' x Y' x Z'  model-voxel units (metres / model voxel)
     flow_mask          B x (Nf+1) x X' x Y' x Z'  bool, GMO voxels that have flow
 
-(the model reads the first five; the loss reads depth, labels, flow, flow_mask). ``outputs``:
+(the model reads the first five, PowerBEV also ego_from_lidar; the loss reads depth, labels, flow,
+flow_mask). ``outputs``:
 
     occupancy_logits   B x (Nf+1) x C x X' x Y' x Z'
     flow               B x (Nf+1) x 3 x X' x Y' x Z'  model-voxel units

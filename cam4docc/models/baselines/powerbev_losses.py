@@ -130,6 +130,12 @@ class PowerBEVLoss(nn.Module):
         for key in ("labels", "flow", "flow_mask"):
             if key not in batch:
                 raise ValueError(f"loss: batch has no {key!r}")
-        segmentation, flow = bev_targets(batch, self.cfg, self.ego_from_lidar)
+        if "ego_from_lidar" in batch:  # each sample's present calibration (Lyft's differs per log)
+            present = batch["ego_from_lidar"][:, -1].float()
+            targets = [bev_targets({key: batch[key][b:b + 1] for key in ("labels", "flow", "flow_mask")}, self.cfg,
+                                   present[b]) for b in range(len(present))]
+            segmentation, flow = torch.cat([t[0] for t in targets]), torch.cat([t[1] for t in targets])
+        else:
+            segmentation, flow = bev_targets(batch, self.cfg, self.ego_from_lidar)
         terms = powerbev_loss_terms(outputs, segmentation, flow, self.cfg)
         return {**terms, "occupancy": terms["segmentation"], "flow": terms["instance_flow"]}

@@ -69,10 +69,11 @@ def ego_from_lidar(cfg: ModelConfig) -> np.ndarray:
 def ego_egomotion(present_from_lidar: torch.Tensor, ego_from_lidar: torch.Tensor) -> torch.Tensor:
     """``B x T x 4 x 4`` (present LiDAR <- frame-t LiDAR) -> ``B x T x 6`` PowerBEV's ego motion:
     entry k the pose vector of ego frame k seen from ego frame k + 1; the last entry (the present's
-    motion to the next frame, which PowerBEV never reads) is zero. Composed in float64."""
+    motion to the next frame, which PowerBEV never reads) is zero. ``ego_from_lidar``: the LiDAR
+    calibration, ``4 x 4`` for all frames or ``B x T x 4 x 4`` per frame. Composed in float64."""
     poses = present_from_lidar.double()
-    ego = ego_from_lidar.double()
-    motion = ego @ torch.linalg.inv(poses[:, 1:]) @ poses[:, :-1] @ torch.linalg.inv(ego)
+    ego = ego_from_lidar.double().to(poses.device).expand(poses.shape)
+    motion = ego[:, 1:] @ torch.linalg.inv(poses[:, 1:]) @ poses[:, :-1] @ torch.linalg.inv(ego[:, :-1])
     vectors = pose_vector(motion).float()
     return torch.cat([vectors, vectors.new_zeros(vectors.shape[0], 1, 6)], dim=1)
 
@@ -92,6 +93,7 @@ class PowerBEVNet(nn.Module):
         flat, inside = model_grid_lookup(cfg, ego_from_lidar(cfg))
         self.register_buffer("model_grid_cell", flat, persistent=False)
         self.register_buffer("model_grid_inside", inside, persistent=False)
+        self._lookups: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}  # one calibration's (model_grid_lookup)
         self.extent = (p.x_bound[1], p.y_bound[1])  # PowerBEV's spatial_extent: the upper bounds
         self.encoder = PowerBEVImageEncoder(p.trunk, cfg.context_channels, frustum.shape[0],
                                             cfg.pretrained_path, cfg.pretrained)
@@ -135,26 +137,56 @@ class PowerBEVNet(nn.Module):
         return {"bev_segmentation": self.segmentation_head(self.segmentation_branch(x)),
                 "bev_flow": self.flow_head(self.flow_branch(x))}
 
+    def calibration(self, batch: dict) -> torch.Tensor:
+        """``B x T_in x 4 x 4`` ego <- LIDAR_TOP of each input frame: the batch's ``ego_from_lidar``
+        (stored by the builder per frame: Lyft's differs per log) or, for a root built before it
+        was stored, ``model.powerbev.lidar_in_ego`` for every frame."""
+        poses = batch["present_from_lidar"]
+        if "ego_from_lidar" in batch:
+            return batch["ego_from_lidar"].float().to(self.ego_from_lidar.device)
+        return self.ego_from_lidar.expand(*poses.shape[:2], 4, 4)
+
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        ego = self.ego_from_lidar
-        ego_from_camera = ego @ batch["lidar_from_camera"].float()
+        ego = self.calibration(batch)
+        ego_from_camera = ego[:, :, None] @ batch["lidar_from_camera"].float()
         egomotion = ego_egomotion(batch["present_from_lidar"], ego).to(ego.device)
         outputs = self.forward_bev(batch["images"], batch["intrinsics"], ego_from_camera, egomotion)
         outputs["uncertainty"] = torch.stack([self.segmentation_uncertainty, self.flow_uncertainty])
-        outputs["occupancy_logits"], outputs["flow"] = model_grid_forecast(
-            outputs["bev_segmentation"], outputs["bev_flow"], self.model_grid_cell, self.model_grid_inside,
-            torch.linalg.inv(ego), self.cfg)
+        outputs["ego_from_lidar"] = ego[:, -1]  # the present frame's: the lifting's (sparse_forecast)
+        logits, flow = [], []
+        for b, present in enumerate(outputs["ego_from_lidar"]):
+            cell, inside = self.model_grid_lookup(present)
+            sample = model_grid_forecast(outputs["bev_segmentation"][b:b + 1], outputs["bev_flow"][b:b + 1], cell,
+                                         inside, torch.linalg.inv(present), self.cfg)
+            logits.append(sample[0])
+            flow.append(sample[1])
+        outputs["occupancy_logits"], outputs["flow"] = torch.cat(logits), torch.cat(flow)
         return outputs
+
+    def model_grid_lookup(self, ego_from_lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``model_grid_lookup`` of the calibration ``4 x 4``: the buffers for the configured one,
+        else computed (and kept for the next sample of the same calibration: one per Lyft log)."""
+        if ego_from_lidar.device.type == "meta" or torch.equal(ego_from_lidar, self.ego_from_lidar):
+            return self.model_grid_cell, self.model_grid_inside
+        key = ego_from_lidar.detach().cpu().numpy().tobytes()
+        if key not in self._lookups:
+            flat, inside = model_grid_lookup(self.cfg, ego_from_lidar.detach().cpu().double().numpy())
+            self._lookups = {key: (flat.to(ego_from_lidar.device), inside.to(ego_from_lidar.device))}
+        return self._lookups[key]
 
     @torch.no_grad()
     def sparse_forecast(self, outputs: dict, b: int, grid: geometry.VoxelGrid,
                         with_flow: bool = True) -> io.SparseFrames:
         """PowerBEV-3D's forecast of sample ``b`` of ``outputs`` on the full ``grid`` (frames t =
         0..Nf): PowerBEV's instances (``powerbev_instances``) lifted as the reference lifts them
-        (``powerbev_lifting``): GMO voxels with their instance ids and backward flow (metres)."""
-        segmentation, flow = outputs["bev_segmentation"][b:b + 1].float(), outputs["bev_flow"][b:b + 1].float()
-        instances = predict_instances(segmentation, flow, self.extent[0], self.cfg.powerbev.centres_from_past)[0].cpu()
-        lidar_from_ego = np.linalg.inv(ego_from_lidar(self.cfg))
+        (``powerbev_lifting``): GMO voxels with their instance ids and backward flow (metres), through
+        the sample's present LiDAR calibration (``outputs["ego_from_lidar"]``, ``forward``'s; without
+        it ``model.powerbev.lidar_in_ego``)."""
+        flow = outputs["bev_flow"][b:b + 1].float()
+        instances = self.bev_instances(outputs, b)
+        present = outputs.get("ego_from_lidar")  # absent: outputs not of forward, the configured calibration
+        ego = ego_from_lidar(self.cfg) if present is None else present[b].detach().cpu().double().numpy()
+        lidar_from_ego = np.linalg.inv(ego)
         frames = []
         for frame in lift_forecast(instances, flow[0].cpu(), lidar_from_ego, grid, self.cfg):
             values = {"label": np.full(len(frame["flat"]), io.GMO, np.uint8)}
@@ -162,6 +194,22 @@ class PowerBEVNet(nn.Module):
                 values.update(instance=frame["instance"], flow=frame["flow"])
             frames.append((frame["flat"], values))
         return io.SparseFrames.from_frames(tuple(int(v) for v in grid.shape), frames)
+
+    @torch.no_grad()
+    def bev_instances(self, outputs: dict, b: int) -> torch.Tensor:
+        """PowerBEV's instance ids ``S x X x Y`` (int64, CPU; frames t = -1..Nf, t = -1 all zero) of
+        sample ``b`` of ``outputs`` (``powerbev_instances.predict_instances``)."""
+        segmentation, flow = outputs["bev_segmentation"][b:b + 1].float(), outputs["bev_flow"][b:b + 1].float()
+        return predict_instances(segmentation, flow, self.extent[0], self.cfg.powerbev.centres_from_past)[0].cpu()
+
+    @torch.no_grad()
+    def bev_forecast(self, outputs: dict, b: int) -> dict[str, np.ndarray]:
+        """PowerBEV's own BEV output of sample ``b``, frames t = 0..Nf (what PowerBEV scores):
+        ``segmentation`` uint8 ``(Nf+1) x X x Y`` (argmax: 0 background, 1 GMO) and ``instance``
+        int32 ``(Nf+1) x X x Y`` (0 none), in the present ego frame, rows along x
+        (``io.bev_forecast``, written by ``cam4docc predict``)."""
+        segmentation = outputs["bev_segmentation"][b, 1:].float().argmax(1).to(torch.uint8).cpu().numpy()
+        return {"segmentation": segmentation, "instance": self.bev_instances(outputs, b)[1:].numpy().astype(np.int32)}
 
 
 @MODELS.register("powerbev")

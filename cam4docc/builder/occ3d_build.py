@@ -5,7 +5,8 @@
 - ``frames/<scene>/<sample token>.npz`` (``io.occ3d.write_frame``): the key frame's Occ3D labels
   in its own ego frame, packed (about a tenth of Occ3D's ``labels.npz``), and its boxes;
 - ``occ3d_index.json``: the protocol (grid, classes, windows, frames), per key frame its scene,
-  index, timestamp, ego pose (``global_from_ego``) and cameras, and per window its key frames;
+  index, timestamp, ego pose (``global_from_ego``), LIDAR_TOP sweep (``lidar``: path under the
+  dataroot, ``ego_from_lidar``) and cameras, and per window its key frames;
 - ``build_config.yaml`` (the resolved ``Occ3DBuildConfig``) and ``build_summary.json``.
 
 Windows (``Occ3DBuildConfig.windows``): ``occworld`` (default) as OccWorld's loader forms them
@@ -84,6 +85,7 @@ def _scene_windows(scene, config: Occ3DBuildConfig) -> dict[str, dict]:
 def _frame_meta(scene, frame) -> dict:
     return {"scene": scene.name, "index": frame.index, "timestamp": frame.timestamp,
             "global_from_ego": np.asarray(frame.global_from_ego).tolist(),
+            "lidar": {"path": frame.lidar_path, "ego_from_lidar": np.asarray(frame.ego_from_lidar).tolist()},
             "cameras": [{"channel": c.channel, "path": c.path, "width": c.width, "height": c.height,
                          "intrinsic": np.asarray(c.intrinsic).tolist(),
                          "ego_from_camera": np.asarray(c.ego_from_camera).tolist(),

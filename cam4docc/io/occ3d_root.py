@@ -73,6 +73,19 @@ class Occ3DRoot:
         ego_from_camera and the image's own global_from_ego."""
         return list(self._frames[token]["cameras"])
 
+    def lidar(self, token: str) -> dict | None:
+        """The key frame's LIDAR_TOP sweep: ``path`` (under the dataroot) and ``ego_from_lidar``
+        (4 x 4, metres); None for a root built before the index recorded it."""
+        return self._frames[token].get("lidar")
+
+    def dataroot(self) -> Path:
+        """The dataset the root was built from (camera and LiDAR paths are relative to it): the
+        index's ``source.dataroot``, taken relative to the working folder, else to the root."""
+        stored = Path(str(self.index.get("source", {}).get("dataroot", "")))
+        if stored.is_absolute() or stored.is_dir() or not (self.root / stored).is_dir():
+            return stored
+        return self.root / stored
+
     def target_from_frame(self, target: str, source: str) -> np.ndarray:
         """4 x 4: the ego frame of key frame ``source`` -> that of ``target``."""
         return geo.invert_transform(self.global_from_ego(target)) @ self.global_from_ego(source)

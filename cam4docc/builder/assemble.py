@@ -154,7 +154,7 @@ def build_sequence(context: SceneContext, window: Window) -> BuiltSequence:
         frames=[_frame_meta(frame, t - window.num_past, lidar_from_global) for t, frame in enumerate(frames)],
         instances=[
             InstanceMeta(i.id, i.track.instance_token, i.track.category, category[i.id], i.first_t, i.last_t, boxes)
-            for i, boxes in zip(instances, _boxes_meta(instances))
+            for i, boxes in zip(instances, _boxes_meta(instances, window))
         ],
     )
     return BuiltSequence(meta, gmo, centres, fine, stats, used)
@@ -196,9 +196,10 @@ def _fine_links(context: SceneContext, window: Window, frames: list[KeyFrameReco
     return links, used
 
 
-def _boxes_meta(instances: list) -> list[list[dict]]:
+def _boxes_meta(instances: list, window: Window) -> list[list[dict]]:
     """Each instance's present-frame boxes as InstanceMeta stores them, one quaternion
-    conversion for all (0.1 mm / 1e-6 precision keeps the JSON small)."""
+    conversion for all (0.1 mm / 1e-6 precision keeps the JSON small); a box filled into a gap of
+    its track (no annotation at that key frame) says ``"interpolated": true``."""
     keys = [(n, t) for n, instance in enumerate(instances) for t in sorted(instance.boxes)]
     if not keys:
         return [[] for _ in instances]
@@ -208,7 +209,11 @@ def _boxes_meta(instances: list) -> list[list[dict]]:
     rotations = np.round(geometry.matrices_to_quaternions(np.stack([b.rotation for b in boxes])), 6).tolist()
     result: list[list[dict]] = [[] for _ in instances]
     for (n, t), centre, size, rotation in zip(keys, centres, sizes, rotations):
-        result[n].append({"t": t, "centre": centre, "size": size, "rotation": rotation})
+        box = {"t": t, "centre": centre, "size": size, "rotation": rotation}
+        track_box = instances[n].track.boxes.get(window.frame_indices[window.num_past + t])
+        if track_box is not None and track_box.interpolated:
+            box["interpolated"] = True
+        result[n].append(box)
     return result
 
 

@@ -25,10 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "to print one row per method (e.g. --pred PowerBEV-3D=p1 --pred OCFNet*=p2 --vpq)",
     )
     parser.add_argument("--task", type=int, choices=TASK_IDS, help="evaluation task (paper: 1-4; required but with "
-                        "--protocol occ3d)")
-    parser.add_argument("--protocol", default="cam4docc", choices=("cam4docc", "occ3d"),
+                        "--protocol occ3d or bev)")
+    parser.add_argument("--protocol", default="cam4docc", choices=("cam4docc", "occ3d", "bev"),
                         help="cam4docc: the paper's tasks (default); occ3d: Occ3D-nuScenes forecasting with "
-                        "OccWorld's metric on a root of cam4docc build --protocol occ3d (docs/occ3d.md)")
+                        "OccWorld's metric on a root of cam4docc build --protocol occ3d (docs/occ3d.md); bev: "
+                        "PowerBEV's own BEV task (its IoU and VPQ) on the BEV forecasts of PowerBEV checkpoints")
     parser.add_argument("--split", default="val",
                         help="split of the built root to score, or 'all' (default: val, as cam4docc predict)")
     parser.add_argument("--iou-f", default="mean", choices=IOU_F_MODES,
@@ -60,6 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from cam4docc.engine import eval_occ3d
 
     eval_occ3d.add_arguments(parser)
+    from cam4docc.engine import eval_bev
+
+    eval_bev.add_arguments(parser)
 
 
 def named_predictions(values: list[str]) -> dict[str, str] | None:
@@ -103,8 +107,12 @@ def run(args: argparse.Namespace) -> int:
         from cam4docc.engine import eval_occ3d
 
         return eval_occ3d.run(args)
+    if args.protocol == "bev":
+        from cam4docc.engine import eval_bev
+
+        return eval_bev.run(args)
     if args.task is None or not args.pred:
-        raise UserError("--task and --pred are required (but with --protocol occ3d)")
+        raise UserError("--task and --pred are required (but with --protocol occ3d or bev)")
     check_complete_build(args.data, allow_partial=args.allow_partial)
     if args.json:
         check_writable(args.json, "--json")

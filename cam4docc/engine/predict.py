@@ -4,7 +4,9 @@ Runs a trained checkpoint over a split and writes one prediction file per sequen
 ``cam4docc.io.write_prediction``: occupancy on the full grid (trilinear upsampling of the
 logits, then argmax, as the paper does) and 3D backward centripetal flow in metres (the
 trilinearly upsampled model-voxel flow x the model voxel size), kept only on voxels predicted
-GMO so the files stay small. Writes ``PRED/config.yaml`` and ``PRED/result.json``.
+GMO so the files stay small. Writes ``PRED/config.yaml`` and ``PRED/result.json``. A model with
+its own BEV output (PowerBEV: ``bev_forecast``) also writes it, ``PRED/bev/<sequence_id>.npz``
+(``io.bev``), scored by ``cam4docc eval --protocol bev``.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from cam4docc.data import OccupancyDataset, make_loader
 from cam4docc.engine.config import ExperimentConfig
 from cam4docc.engine.module import load_checkpoint
 from cam4docc.instances import InstanceConfig, track_flat
+from cam4docc.io import bev as bev_io
 from cam4docc.io.atomic import atomic_write_json
 
 EXAMPLE = (
@@ -249,6 +252,12 @@ def predict(
     out_path = io.predictions.claim_folder(
         out, checkpoint_writer(ckpt, config.task, index.grid, getattr(config.data, "gmo_classes", "one")), overwrite)
     save_config(config, out_path / "config.yaml")
+    writes_bev = hasattr(model, "bev_forecast")  # PowerBEV: its own BEV output too (io.bev, PRED/bev/)
+    if writes_bev:
+        for stale in sorted((out_path / bev_io.BEV_DIR).glob("*.npz")):
+            stale.unlink()  # claim_folder let us write here: BEV forecasts there are ours to replace
+        bev_bounds = (tuple(config.model.powerbev.x_bound), tuple(config.model.powerbev.y_bound))
+        bev_writer = io.predictions.writer_id(io.predictions.read_writer(out_path))
     started = time.time()
     count = 0
     for batch in tqdm(make_loader(dataset, config.data, shuffle=False), desc="predict", unit="batch"):
@@ -268,6 +277,10 @@ def predict(
                     config, index.grid, chunk_size, device=device, instance_config=instance_config,
                 )
             io.write_sparse_prediction(out_path, sequence_id, forecast)
+            if writes_bev:
+                bev = model.bev_forecast(outputs, b)
+                bev_io.write_bev_forecast(out_path, sequence_id, bev["segmentation"], bev["instance"], *bev_bounds,
+                                          writer=bev_writer)
             count += 1
     elapsed = time.time() - started
     result = {

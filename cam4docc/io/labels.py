@@ -138,8 +138,10 @@ class InstanceMeta:
     first_t: int
     last_t: int
     #: Optional: its boxes in the present frame, one per frame t where it exists, as
-    #: {"t": int, "centre": [x, y, z] m, "size": [w, l, h] m, "rotation": [w, x, y, z] box -> present}
-    #: (used by the constant-velocity reference forecaster; empty if the builder stored none).
+    #: {"t": int, "centre": [x, y, z] m, "size": [w, l, h] m, "rotation": [w, x, y, z] box -> present},
+    #: and ``"interpolated": true`` on a box filled into a gap of the track (no annotation there)
+    #: (used by the constant-velocity reference forecaster and the BEV labels, ``io.bev``; empty
+    #: if the builder stored none).
     boxes: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
 

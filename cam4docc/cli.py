@@ -21,8 +21,10 @@ from cam4docc.errors import Interrupted, UserError, one_line_message, write_erro
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cam4docc.synthetic.cli", "write a synthetic world in the exact nuScenes (or Lyft) format"),
     "build": ("cam4docc.builder.cli", "build Cam4DOcc labels (GMO/GSO voxels, instances, flow) from a dataset"),
-    "train": ("cam4docc.engine.train", "train OCFNet or a baseline (Lightning: DDP, mixed precision, --resume)"),
-    "predict": ("cam4docc.engine.predict", "forecast occupancy, flow and instances with a checkpoint"),
+    "train": ("cam4docc.engine.train", "train OCFNet or a baseline (Lightning: DDP, mixed precision, --resume); "
+              "--protocol occ3d: the Occ3D camera track"),
+    "predict": ("cam4docc.engine.predict", "forecast occupancy, flow and instances with a checkpoint; "
+                "--protocol occ3d: the Occ3D camera track's forecasts"),
     "eval": ("cam4docc.engine.eval_cli", "score forecasts: IoU_c, IoU_f, IoU~_f, per-horizon IoU, VPQ"),
     "ocfnet-star": ("cam4docc.instances.ocfnet_star", "OCFNet occupancy with PowerBEV-3D flow (OCFNet*), instances"),
     "viz": ("cam4docc.viz.cli", "draw BEV / 3D pictures and GIFs of labels and forecasts"),
@@ -30,6 +32,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "profile": ("cam4docc.engine.profile", "count a preset's parameters and FLOPs (vs the paper); time a step"),
     "convert-checkpoint": ("cam4docc.engine.convert", "a reference (haomo-ai/Cam4DOcc) checkpoint -> ours"),
 }
+#: (command, protocol) -> the module that runs the command for ``--protocol`` (its own arguments
+#: declare ``--protocol``); the other protocols' commands are the modules of ``COMMANDS``.
+PROTOCOL_COMMANDS: dict[tuple[str, str], str] = {
+    ("train", "occ3d"): "cam4docc.engine.train_occ3d_camera",
+    ("predict", "occ3d"): "cam4docc.engine.predict_occ3d_camera",
+}
+
+
+def _protocol(argv: list[str]) -> str | None:
+    """The value of ``--protocol`` in ``argv`` (``--protocol X`` or ``--protocol=X``), None without one."""
+    for index, item in enumerate(argv):
+        if item == "--protocol" and index + 1 < len(argv):
+            return argv[index + 1]
+        if item.startswith("--protocol="):
+            return item.partition("=")[2]
+    return None
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -53,6 +71,8 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     chosen = next((a for a in argv if a in COMMANDS), None)
     for name, (module_name, help_text) in COMMANDS.items():
+        if name == chosen:
+            module_name = PROTOCOL_COMMANDS.get((name, _protocol(argv)), module_name)
         sub = subparsers.add_parser(name, help=help_text, description=help_text,
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         sub.set_defaults(_module=module_name)

@@ -115,15 +115,20 @@ def test_demo_end_to_end_at_a_tiny_size(tmp_path, capsys):
 
 def check_occ3d_section(out, printed):
     """The demo's "Occ3D protocol" section: its world (2 scenes x 12 key frames: 2 windows each),
-    the table of the occupancy-input track, the camera-track line, the report section, the figure."""
+    the table of both tracks (occupancy input, camera input), the tracks line, the report section,
+    the figure."""
     from cam4docc.zoo import list_entries
     from cam4docc.zoo.occ3d import ENTRY, PROTOCOL
+    from cam4docc.zoo.occ3d_camera import ENTRY as CAMERA_ENTRY
 
     table = printed[printed.index("Occ3D-nuScenes forecasting"):]
-    assert "2 windows of val" in table and "camera track" in table and "not yet trained" in table
-    zoo_shipped = ENTRY in {entry.name for entry in list_entries(protocol=PROTOCOL)}
+    shipped = {entry.name for entry in list_entries(protocol=PROTOCOL)}
+    zoo_shipped, camera_shipped = ENTRY in shipped, CAMERA_ENTRY in shipped
+    assert "2 windows of val" in table and "tracks: occupancy input" in table
+    assert ("camera input (the six cameras of the input frames, as OccWorld-D / PreWorld): camera OCFNet (zoo)"
+            in table) == camera_shipped
     rows = ["copy-present", "constant-velocity", "occupancy extrapolation", "Occ3D forecaster"] + [
-        "Occ3D forecaster (zoo)"] * zoo_shipped
+        "Occ3D forecaster (zoo)"] * zoo_shipped + ["camera OCFNet (zoo)"] * camera_shipped
     for row in rows:
         assert re.search(rf"^{re.escape(row)} +\|( +\d+\.\d\d){{4}} \|( +\d+\.\d\d){{4}}$", table, re.M), row
     occ3d = json.loads((out / "demo.json").read_text())["occ3d"]
@@ -137,7 +142,7 @@ def check_occ3d_section(out, printed):
         assert zoo["mIoU"]["mean"] > copy["mIoU"]["mean"] and zoo["IoU"]["mean"] > copy["IoU"]["mean"]
     assert (out / "results" / "occ3d.json").is_file() and Path(occ3d["figure"]).is_file()
     report = (out / "report.md").read_text()
-    assert "## Occ3D protocol" in report and "Occ3D forecaster" in report and "camera track" in report
+    assert "## Occ3D protocol" in report and "Occ3D forecaster" in report and "Camera track" in report
 
 
 def test_a_task3_reference_forecast_scores_task1_exactly_like_a_task1_one(tmp_path):

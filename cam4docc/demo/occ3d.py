@@ -1,5 +1,5 @@
 """The demo's "Occ3D protocol" section (docs/occ3d.md): OccWorld's semantic forecasting protocol
-on a synthetic world of its own, the occupancy-input track.
+on a synthetic world of its own, both tracks: occupancy input and camera input.
 
 The Occ3D windows need 5 input + 6 future key frames, more than the demo's Cam4DOcc world has
 (``--frames``, default 10), so the section synthesises a second world of ``occ3d_frames`` key
@@ -10,10 +10,10 @@ frames a scene (the demo's seed and scenes) with its Occ3D tree, builds every sl
 - ``occupancy extrapolation``: the forecaster's base alone, what it forecasts untrained;
 - the learned occupancy-input forecaster (``models.occ3d_forecaster``) trained here on the train
   windows for ``train_minutes`` (a share of the budget; skipped, with the reason, when too small);
-- the zoo's entry of that forecaster (``zoo.occ3d``), trained before on a world of another seed.
-
-The camera track (OCFNet forecasting the 18 labels from the cameras) is not trained yet: the
-section says so in one line.
+- the zoo's entry of that forecaster (``zoo.occ3d``), trained before on a world of another seed;
+- the camera track: the zoo's camera OCFNet (``zoo.occ3d_camera``, trained on a world of another
+  seed: it forecasts the 18 labels from the six cameras of the input frames alone), forecasting
+  only (it is not trained here: a camera model needs more than the section's minute).
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ from cam4docc.demo.record import DemoRecord
 TRAIN_SHARE = 1.0 / 15.0
 #: Below this many minutes (and without ``--max-steps``) the forecaster is not trained here.
 MIN_TRAIN_MINUTES = 0.1
-#: The line the section prints for the camera track.
-CAMERA_TRACK = ("camera track (OCFNet forecasting the 18 labels from the cameras, as OccWorld-D / PreWorld): "
-                "not yet trained; its rows will join this table")
+#: The line under the table that says which rows are which track.
+TRACKS = ("tracks: occupancy input (the ground-truth labels of the input frames): every row but the camera "
+          "track's; camera input (the six cameras of the input frames, as OccWorld-D / PreWorld): {camera}")
 REFERENCES = ("copy-present", "constant-velocity")
 #: The forecaster's base alone (untrained: the present's objects moved on, occupancy only).
 BASE_ROW = "occupancy extrapolation"
@@ -108,6 +108,7 @@ def run_occ3d(config: DemoConfig, out: Path, clock: Clock, record: DemoRecord) -
         write_forecasts(model, root, folder / "pred" / "learned", "val", device)
         methods[LEARNED_ROW] = str(folder / "pred" / "learned")
     zoo_forecast(root, folder, config, methods, info, device)
+    camera_zoo_forecast(root, folder, config, methods, info, device)
     clock.say(f"  scoring {len(methods)} forecasts of {world['windows']['val']} val windows (OccWorld's metric)")
     results = evaluate_occ3d(root, methods, "val", progress=False)
     info["results"] = {name: {k: result[k] for k in ("mIoU", "IoU", "windows", "mask", "class_mean")}
@@ -117,7 +118,42 @@ def run_occ3d(config: DemoConfig, out: Path, clock: Clock, record: DemoRecord) -
     info["table"] = report(results)
     info["seconds"]["total_s"] = round(time.monotonic() - started, 1)
     notes = [f"{row}: not run: {reason}" for row, reason in info["not_run"].items()]
-    return "\n".join([info["table"], *notes, CAMERA_TRACK])
+    return "\n".join([info["table"], *notes, tracks_line(methods)])
+
+
+def tracks_line(methods: dict[str, str]) -> str:
+    """``TRACKS`` naming the camera-track rows of ``methods`` (or saying there is none)."""
+    from cam4docc.demo.zoo_rows import zoo_row
+    from cam4docc.zoo.occ3d_camera import METHOD
+
+    row = zoo_row(METHOD)
+    return TRACKS.format(camera=row if row in methods else f"none ({row}: not run)")
+
+
+def camera_zoo_forecast(root, folder: Path, config: DemoConfig, methods: dict[str, str], info: dict,
+                        device: str) -> None:
+    """The zoo's camera-track OCFNet forecasting the val windows as "camera OCFNet (zoo)", or why not."""
+    from cam4docc.data.config import DataError
+    from cam4docc.demo.zoo_rows import zoo_row
+    from cam4docc.engine.predict_occ3d_camera import write_camera_forecasts
+    from cam4docc.zoo import ZooError
+    from cam4docc.zoo.occ3d_camera import METHOD, load_camera_entry
+
+    row = zoo_row(METHOD)
+    started = time.monotonic()
+    try:
+        entry, camera_config, model, profile = load_camera_entry()
+        write_camera_forecasts(model, camera_config, profile, root, folder / "pred" / "camera_zoo", "val", device)
+    except (ZooError, DataError, ValueError, RuntimeError) as error:  # none shipped, stale, or another window
+        info["not_run"][row] = f"{type(error).__name__}: {error}"
+        return
+    methods[row] = str(folder / "pred" / "camera_zoo")
+    world = entry.provenance.get("world", {})
+    info["camera_zoo"] = {"entry": entry.name, "command": entry.provenance.get("command"),
+                          "steps": entry.provenance.get("steps"), "minutes": entry.provenance.get("minutes"),
+                          "world_seed": world.get("seed"), "commit": entry.provenance.get("commit"),
+                          "unseen_world": world.get("seed") != config.seed,
+                          "forecast_s": round(time.monotonic() - started, 1)}
 
 
 def zoo_forecast(root, folder: Path, config: DemoConfig, methods: dict[str, str], info: dict, device: str) -> None:
@@ -164,8 +200,9 @@ def occ3d_section(config: DemoConfig, record: DemoRecord, tables: str) -> list[s
              f"200 x 200 x 16 voxels of 0.4 m, 18 labels, mIoU and IoU (%) at 1 / 2 / 3 s, pooled over the val "
              f"windows; on a world of its own ({world['scenes']} scenes x {world['frames_per_scene']} key frames, "
              f"seed {world['seed']}: {world['windows']['train']} train / {world['windows']['val']} val windows). "
-             "Occupancy-input track: every row reads the ground-truth labels of the input frames (the references "
-             "also the known future ego poses; constant-velocity the boxes).", ""]
+             "Occupancy-input track: every row but the camera OCFNet reads the ground-truth labels of the input "
+             "frames (the references also the known future ego poses; constant-velocity the boxes). Camera track: "
+             "the camera OCFNet reads the six cameras of the input frames alone.", ""]
     if "error" in info:
         return lines + [f"Not run: {info['error']}."]
     lines += ["```", info["table"], "```", ""]
@@ -178,6 +215,13 @@ def occ3d_section(config: DemoConfig, record: DemoRecord, tables: str) -> list[s
         lines.append(f"- {LEARNED_ROW} (zoo): entry {zoo['entry']}, {zoo['steps']} steps / {zoo['minutes']} min on a "
                      f"world of seed {zoo['world_seed']}, by `{zoo['command']}`"
                      + ("" if zoo["unseen_world"] else f" (Warning: this run's seed {config.seed}: not unseen)") + ".")
+    if "camera_zoo" in info:
+        camera = info["camera_zoo"]
+        lines.append(f"- camera OCFNet (zoo), the camera track: entry {camera['entry']}, {camera['steps']} steps / "
+                     f"{camera['minutes']} min on a world of seed {camera['world_seed']}, by `{camera['command']}`; "
+                     "it reads the six cameras of the 5 input key frames (no labels)"
+                     + ("" if camera["unseen_world"] else f" (Warning: this run's seed {config.seed}: not unseen)")
+                     + ".")
     lines += [f"- {row}: not run: {reason}." for row, reason in info.get("not_run", {}).items()]
-    lines += [f"- {CAMERA_TRACK}.", "", f"![Occ3D forecasts]({Path(info['figure']).relative_to(Path(config.out))})"]
+    lines += ["", f"![Occ3D forecasts]({Path(info['figure']).relative_to(Path(config.out))})"]
     return lines

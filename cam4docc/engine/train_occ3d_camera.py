@@ -16,7 +16,8 @@ optimisation: AdamW, the image trunk at ``backbone_lr_multiplier`` x lr, linear 
 cosine decay (here over the run's progress, the larger of steps / ``max_steps`` and time /
 ``max_minutes``), gradient clipping, and precise BatchNorm statistics at the end. It writes
 ``OUT/config.yaml``, ``OUT/checkpoints/last.pt`` (every ``checkpoint_every_n_steps`` and at the
-end; ``resume=True`` continues from it) and ``OUT/result.json``.
+end; ``resume=True`` continues from it, with the checkpoint's model, data and optimiser settings and
+the ``train`` limits given now) and ``OUT/result.json``.
 """
 
 from __future__ import annotations
@@ -171,7 +172,9 @@ def train_camera(config: Occ3DCameraConfig, root, out: str | os.PathLike, resume
     checkpoint = None
     if resume and (out / CHECKPOINT).is_file():
         checkpoint = load_weights_file(out / CHECKPOINT, "camera-track checkpoint")
-        config = camera_config_from_mapping(checkpoint["config"], str(out / CHECKPOINT))
+        # the model, data and optimiser of the checkpoint's run; the limits (``train``) given now
+        config = dataclasses.replace(camera_config_from_mapping(checkpoint["config"], str(out / CHECKPOINT)),
+                                     train=config.train)
     elif tc.class_balance is not None:
         config.model.loss.class_weights = tuple(model_label_weights(dataset, tc.class_balance))
     if not dataset.has_depth() and config.model.loss.depth_weight > 0:
@@ -247,3 +250,36 @@ def train_camera(config: Occ3DCameraConfig, root, out: str | os.PathLike, resume
               "first_losses": losses[:5], "last_losses": losses[-5:]}
     atomic_write_json(out / "result.json", result)
     return model.eval(), profile, result
+
+
+# --------------------------------------------------------------------------- cam4docc train --protocol occ3d
+EXAMPLE = ("cam4docc train --protocol occ3d --data built_occ3d --out runs/camera train.max_minutes=30 "
+           "(then cam4docc predict --protocol occ3d --ckpt runs/camera/checkpoints/last.pt ...)")
+
+
+def add_arguments(parser) -> None:
+    from cam4docc.arguments import add_data, add_overrides
+
+    parser.add_argument("--protocol", choices=("occ3d",), required=True,
+                        help="occ3d: the Occ3D protocol's camera track (docs/occ3d.md, 'The camera track')")
+    parser.add_argument("--config", default=PRESET, help=f"camera-track preset or YAML (default {PRESET})")
+    add_data(parser, "built Occ3D root (cam4docc build --protocol occ3d)")
+    parser.add_argument("--out", required=True, help="run folder (config.yaml, checkpoints/last.pt, result.json)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
+    add_overrides(parser, [f.name for f in dataclasses.fields(Occ3DCameraConfig)], "train.max_minutes=30")
+
+
+def run(args) -> int:
+    from cam4docc.errors import UserError
+    from cam4docc.io.occ3d import Occ3DFormatError
+    from cam4docc.io.occ3d_root import Occ3DRoot
+
+    config = load_camera_config(args.config, args.overrides)
+    try:
+        _, _, result = train_camera(config, Occ3DRoot(args.data), args.out, resume=args.resume,
+                                    progress=lambda line: print(line, flush=True))
+    except (Occ3DFormatError, ValueError) as error:  # ValueError: DataError and the loss's input errors
+        raise UserError(str(error)) from error
+    print(f"{result['status']}: {result['steps']} steps in {result['seconds']:.0f} s on {result['windows']} windows; "
+          f"checkpoint {result['checkpoint']}")
+    return 0

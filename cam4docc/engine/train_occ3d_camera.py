@@ -152,6 +152,49 @@ def build_camera_model(config: Occ3DCameraConfig) -> tuple[torch.nn.Module, torc
     return build_model(config.model), build_loss(config.model)
 
 
+def make_optimiser(model: torch.nn.Module, optim: OptimConfig) -> torch.optim.AdamW:
+    """AdamW of ``optim``, the image trunk (``backbone_prefix``) at ``backbone_lr_multiplier`` x lr."""
+    backbone = [p for n, p in model.named_parameters() if n.startswith(optim.backbone_prefix)]
+    rest = [p for n, p in model.named_parameters() if not n.startswith(optim.backbone_prefix)]
+    groups = [{"params": rest, "lr": optim.lr}] + (
+        [{"params": backbone, "lr": optim.lr * optim.backbone_lr_multiplier}] if backbone else [])
+    return torch.optim.AdamW(groups, lr=optim.lr, weight_decay=optim.weight_decay, betas=optim.betas)
+
+
+def train_step(model, loss, optimiser, batch: dict, grad_clip: float | None, step: int) -> dict[str, float]:
+    """One optimiser step on ``batch``; returns the loss terms. A non-finite loss stops with the step and windows."""
+    terms = loss(model(batch), batch)
+    if not torch.isfinite(terms["total"]):
+        raise FloatingPointError(f"non-finite loss at step {step} on windows {batch['sequence_id']}: "
+                                 + ", ".join(f"{k}={float(v):.4g}" for k, v in terms.items()))
+    optimiser.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    if grad_clip:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimiser.step()
+    return {k: round(float(v.detach()), 5) for k, v in terms.items()}
+
+
+def _starting_point(config: Occ3DCameraConfig, dataset: Occ3DCameraDataset, out: Path,
+                    resume: bool) -> tuple[Occ3DCameraConfig, dict | None]:
+    """(the run's config, the checkpoint to continue or None): with ``resume`` and a checkpoint, its
+    model, data and optimiser settings and the ``train`` limits given now; otherwise ``config``
+    with the class weights of ``train.class_balance``."""
+    from cam4docc.models.weights_file import load_weights_file
+
+    checkpoint = None
+    if resume and (out / CHECKPOINT).is_file():
+        checkpoint = load_weights_file(out / CHECKPOINT, "camera-track checkpoint")
+        config = dataclasses.replace(camera_config_from_mapping(checkpoint["config"], str(out / CHECKPOINT)),
+                                     train=config.train)
+    elif config.train.class_balance is not None:
+        config.model.loss.class_weights = tuple(model_label_weights(dataset, config.train.class_balance))
+    if not dataset.has_depth() and config.model.loss.depth_weight > 0:
+        raise ValueError(f"{dataset.root.root}: its index records no LIDAR_TOP sweeps (built before they were); "
+                         "rebuild it, or train without depth: model.loss.depth_weight=0 model.semantic=none")
+    return config, checkpoint
+
+
 def train_camera(config: Occ3DCameraConfig, root, out: str | os.PathLike, resume: bool = False,
                  progress=None) -> tuple[torch.nn.Module, np.ndarray, dict[str, Any]]:
     """Train the camera-track OCFNet on ``config.train.split`` of ``root`` (a path or
@@ -160,7 +203,6 @@ def train_camera(config: Occ3DCameraConfig, root, out: str | os.PathLike, resume
     written to ``OUT/result.json``). ``progress(message)`` is called every ``log_every_n_steps``."""
     from cam4docc.engine.module import recompute_batch_norm_statistics
     from cam4docc.io.atomic import atomic_path, atomic_write_json
-    from cam4docc.models.weights_file import load_weights_file
 
     out = Path(out)
     tc, optim = config.train, config.optim
@@ -169,28 +211,14 @@ def train_camera(config: Occ3DCameraConfig, root, out: str | os.PathLike, resume
     dataset = Occ3DCameraDataset(root, tc.split, config.input_spec(), config.data, train=True)
     if not len(dataset):
         raise ValueError(f"{dataset.root.root}: no windows in split {tc.split!r}")
-    checkpoint = None
-    if resume and (out / CHECKPOINT).is_file():
-        checkpoint = load_weights_file(out / CHECKPOINT, "camera-track checkpoint")
-        # the model, data and optimiser of the checkpoint's run; the limits (``train``) given now
-        config = dataclasses.replace(camera_config_from_mapping(checkpoint["config"], str(out / CHECKPOINT)),
-                                     train=config.train)
-    elif tc.class_balance is not None:
-        config.model.loss.class_weights = tuple(model_label_weights(dataset, tc.class_balance))
-    if not dataset.has_depth() and config.model.loss.depth_weight > 0:
-        raise ValueError(f"{dataset.root.root}: its index records no LIDAR_TOP sweeps (built before they were); "
-                         "rebuild it, or train without depth: model.loss.depth_weight=0 model.semantic=none")
+    config, checkpoint = _starting_point(config, dataset, out, resume)
     model, loss = build_camera_model(config)
     model, loss = model.to(device), loss.to(device)
     windows = list(dict.fromkeys(dataset.sequence_ids))
     profile = (np.asarray(checkpoint["height_profile"], np.float32) if checkpoint is not None else
                height_profile(dataset.root, windows, config.model.voxel_factor, config.data.block_rule))
-    backbone = [p for n, p in model.named_parameters() if n.startswith(optim.backbone_prefix)]
-    rest = [p for n, p in model.named_parameters() if not n.startswith(optim.backbone_prefix)]
-    groups = [{"params": rest, "lr": optim.lr}] + (
-        [{"params": backbone, "lr": optim.lr * optim.backbone_lr_multiplier}] if backbone else [])
-    optimiser = torch.optim.AdamW(groups, lr=optim.lr, weight_decay=optim.weight_decay, betas=optim.betas)
-    base_lrs = [g["lr"] for g in groups]
+    optimiser = make_optimiser(model, optim)
+    base_lrs = [g["lr"] for g in optimiser.param_groups]
     step, elapsed, losses = 0, 0.0, []
     if checkpoint is not None:
         model.load_state_dict(checkpoint["model"], strict=True)
@@ -222,18 +250,9 @@ def train_camera(config: Occ3DCameraConfig, root, out: str | os.PathLike, resume
             factor = _learning_rate_factor(step, progress_share, optim)
             for group, base in zip(optimiser.param_groups, base_lrs):
                 group["lr"] = base * factor
-            terms = loss(model(_to(batch, device)), _to(batch, device))
-            if not torch.isfinite(terms["total"]):
-                raise FloatingPointError(f"non-finite loss at step {step} on windows {batch['sequence_id']}: "
-                                         + ", ".join(f"{k}={float(v):.4g}" for k, v in terms.items()))
-            optimiser.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            if optim.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), optim.grad_clip)
-            optimiser.step()
+            losses.append(train_step(model, loss, optimiser, _to(batch, device), optim.grad_clip, step))
             step += 1
             elapsed = time.perf_counter() - started
-            losses.append({k: round(float(v.detach()), 5) for k, v in terms.items()})
             if progress is not None and step % max(1, tc.log_every_n_steps) == 0:
                 progress(f"step {step} {elapsed:.0f} s: " + " ".join(f"{k} {v:.3f}" for k, v in losses[-1].items()))
             if tc.checkpoint_every_n_steps and step % tc.checkpoint_every_n_steps == 0:

@@ -18,7 +18,8 @@ What differs from nuScenes, and what this adapter does about it (``docs/lyft.md`
   ``none``: unknown (None), every box counts as visible.
   docs/lyft.md measures how well each rule agrees with rendered visibility on the synthetic world.
 - There is no official train/val split. ``split_scenes`` gives the paper's 130 / 50 scenes by a
-  seeded permutation of the sorted scene names (or any list of names from a file).
+  seeded permutation of the sorted scene names (or any list of names, or of indices into the
+  scene table as FIERY's and PowerBEV's split lists are, from a file).
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ class LyftOptions:
     """How to read a Lyft download (all named options of ``cam4docc build --source lyft``)."""
 
     json_dir: str | None = None  # folder of the JSON tables; default <data_path>/<version>
-    split_file: str | None = None  # JSON/YAML {split: [scene names]}; default: the seeded 130 / 50 split
+    split_file: str | None = None  # JSON/YAML {split: [scene names or table indices]}; default: seeded 130 / 50
     split_seed: int = 0  # permutation seed of the default split
     visibility: VisibilityRule = "lidar_points"
     visibility_points_per_axis: int = 5  # lattice of 5^3 = 125 points per box for image_fraction
@@ -93,14 +94,18 @@ class LyftOptions:
 def split_scenes(
     names: Sequence[str], split_file: str | os.PathLike | None = None, seed: int = 0
 ) -> dict[str, str]:
-    """Scene name -> split (``train`` / ``val`` / whatever the file names).
+    """Scene name -> split (``train`` / ``val`` / whatever the file names). ``names``: the
+    scene table's names in table order (the order of ``scene.json``).
 
     Without ``split_file``: the sorted names are permuted with ``numpy.random.default_rng(seed)``
     and the first ``round(n * 130 / 180)`` are ``train``, the rest ``val``: exactly 130 / 50 on
     the full 180-scene release, the same proportion on a subset. With ``split_file`` (JSON or
-    YAML ``{split: [scene names]}``): exactly those; a name that is not in the dataset is an error,
-    and scenes the file does not list are left out.
+    YAML ``{split: [scenes]}``): exactly those, each given by its name or by its integer index
+    into the scene table in table order (0-based: FIERY's and PowerBEV's ``lyft_splits.py``
+    index lists, ``[names[i] for i in TRAIN_LYFT_INDICES]``); a name that is not in the dataset or
+    an index out of range is an error, and scenes the file does not list are left out.
     """
+    table = list(names)
     names = sorted(names)
     if split_file is None:
         order = np.random.default_rng(seed).permutation(len(names))
@@ -112,16 +117,30 @@ def split_scenes(
     except (OSError, yaml.YAMLError) as error:
         raise LyftSourceError(f"lyft split file {path}: cannot read: {error}") from error
     if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
-        raise LyftSourceError(f"lyft split file {path}: expected a mapping {{split: [scene names]}}")
+        raise LyftSourceError(f"lyft split file {path}: expected a mapping {{split: [scene names or indices]}}")
     known, result = set(names), {}
     for split, members in data.items():
-        for name in members:
+        for member in members:
+            name = _scene_of_entry(member, table, path, split)
             if name not in known:
                 raise LyftSourceError(f"lyft split file {path}: scene {name!r} ({split}) is not in the dataset")
             if name in result:
                 raise LyftSourceError(f"lyft split file {path}: scene {name!r} is in both {result[name]} and {split}")
             result[name] = str(split)
     return result
+
+
+def _scene_of_entry(member, table: list[str], path: Path, split) -> str:
+    """A split file's entry -> the scene name: a name as it is, an int the table's ``member``-th."""
+    if isinstance(member, bool) or not isinstance(member, (str, int)):
+        raise LyftSourceError(f"lyft split file {path}: {split}: entry {member!r} is neither a scene name nor an "
+                              "integer index into the scene table")
+    if isinstance(member, str):
+        return member
+    if not 0 <= member < len(table):
+        raise LyftSourceError(f"lyft split file {path}: {split}: scene index {member} is out of range: the scene "
+                              f"table has {len(table)} scenes (indices 0..{len(table) - 1}, table order)")
+    return table[member]
 
 
 # --------------------------------------------------------------------------- visibility

@@ -166,7 +166,11 @@ class PowerBEVNet(nn.Module):
     def model_grid_lookup(self, ego_from_lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``model_grid_lookup`` of the calibration ``4 x 4``: the buffers for the configured one,
         else computed (and kept for the next sample of the same calibration: one per Lyft log)."""
-        if ego_from_lidar.device.type == "meta" or torch.equal(ego_from_lidar, self.ego_from_lidar):
+        from torch._subclasses.fake_tensor import is_fake
+
+        # no values to compute with (profile's meta count, memory's fake tensors): the buffers' shapes
+        if ego_from_lidar.device.type == "meta" or is_fake(ego_from_lidar) or torch.equal(
+                ego_from_lidar, self.ego_from_lidar):
             return self.model_grid_cell, self.model_grid_inside
         key = ego_from_lidar.detach().cpu().numpy().tobytes()
         if key not in self._lookups:

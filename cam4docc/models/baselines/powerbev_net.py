@@ -12,15 +12,18 @@ flow-warping post-processing (``powerbev_instances``); PowerBEV-3D lifts them to
 (``powerbev_lifting``).
 
 Frames: our batches are in the LiDAR frame; PowerBEV's BEV is in the ego frame. The LiDAR's pose in
-the ego frame (``model.powerbev.lidar_in_ego``, nuScenes' calibration) turns ``lidar_from_camera``
-into ``ego_from_camera`` and ``present_from_lidar`` into the ego motion PowerBEV reads (entry k:
-frame k seen from frame k + 1; FIERY's ``future_egomotion``).
+the ego frame, each input frame's own (the batch's ``ego_from_lidar``, stored by the builder: Lyft's
+differs per log; for a root built without it ``model.powerbev.lidar_in_ego``, nuScenes'
+calibration), turns ``lidar_from_camera`` into ``ego_from_camera`` and ``present_from_lidar`` into
+the ego motion PowerBEV reads (entry k: frame k seen from frame k + 1; FIERY's ``future_egomotion``).
 
 Outputs (``forward(batch)``): ``bev_segmentation`` ``B x (Nf+2) x 2 x X x Y``, ``bev_flow``
 ``B x (Nf+2) x 2 x X x Y`` (t = -1..Nf), ``uncertainty`` (2: PowerBEV's learned loss weights,
-held by the model as in its training module), and for the engine's validation the contract's
+held by the model as in its training module), ``ego_from_lidar`` ``B x 4 x 4`` (the present frame's
+calibration, which the lifting reads), and for the engine's validation the contract's
 ``occupancy_logits`` / ``flow`` at model resolution (``powerbev_lifting.model_grid_forecast``).
-``cam4docc predict`` writes ``sparse_forecast``: PowerBEV-3D, the reference's lifting.
+``cam4docc predict`` writes ``sparse_forecast``: PowerBEV-3D, the reference's lifting, and
+``bev_forecast``: PowerBEV's own BEV segmentation and instances (``io.bev``, ``PRED/bev/``).
 """
 
 from __future__ import annotations

@@ -15,8 +15,10 @@ and scores them with OccWorld's metric (no mask, unseen classes count 1) beside:
   (present frame, 1.6 m) and decoded as the camera model's forecasts are: the ceiling that the
   model's grid sets.
 
-Prints both tables (val windows of the training world; all windows of the unseen world). The
-last line is the headline: the camera model's mean mIoU on the unseen world.
+Prints both tables (val windows of the training world; all windows of the unseen world).
+``--save-zoo`` writes the trained model as the zoo entry ``occ3d-camera-ocfnet``
+(``cam4docc.zoo.occ3d_camera``) with its provenance; ship one trained on a world whose seed is not
+the demo's (0). The last line is the headline: the camera model's mean mIoU on the unseen world.
 """
 
 from __future__ import annotations
@@ -32,6 +34,12 @@ from common import make_parser, report  # noqa: E402
 CAMERA = "camera OCFNet"
 ORACLE = "coarse oracle"
 REFERENCES = ("copy-present", "constant-velocity")
+
+
+def portable_command(argv: list[str]) -> str:
+    """The command line as the provenance records it, absolute paths reduced to their last part."""
+    return " ".join(["python", "benchmarks/bench_occ3d_camera.py",
+                     *(Path(token).name if Path(token).is_absolute() else token for token in argv)])
 
 
 def coarse_oracle(root, out: Path, split, factor: int, rule: str, profile) -> str:
@@ -84,6 +92,8 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=30.0, help="wall-clock minutes of training")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--resume", action="store_true", help="keep the worlds and continue the checkpoint")
+    parser.add_argument("--save-zoo", action="store_true", help="write the trained model into the model zoo")
+    parser.add_argument("--zoo-dir", default=None, help="zoo folder for --save-zoo (default: the package's)")
     parser.add_argument("overrides", nargs="*", help="camera config overrides (model.*, data.*, optim.*, train.*)")
     args = parser.parse_args()
     import torch
@@ -119,6 +129,17 @@ def main() -> None:
     figures = {"train": {k: log[k] for k in ("steps", "seconds", "windows", "device", "depth_targets")},
                "seeds": {"train": args.seed, "unseen": args.unseen_seed}, "scores": scores,
                "minutes": round((time.monotonic() - started) / 60, 1), "threads": torch.get_num_threads()}
+    if args.save_zoo:
+        from cam4docc.zoo.occ3d_camera import save_camera_entry
+
+        provenance = {"command": portable_command(sys.argv[1:]),
+                      "world": {"seed": args.seed, "scenes": args.scenes, "frames_per_scene": args.frames,
+                                "windows": len(worlds["train"].sequences("train"))},
+                      "steps": log["steps"], "minutes": round(log["seconds"] / 60, 2), "train": figures["train"],
+                      "val_scores": scores["val"][CAMERA], "unseen_scores": scores["unseen"][CAMERA],
+                      "unseen_world": {"seed": args.unseen_seed, "scenes": args.unseen_scenes}}
+        entry = save_camera_entry(log["checkpoint"], provenance, **({"zoo_dir": args.zoo_dir} if args.zoo_dir else {}))
+        figures["zoo"] = {"weights": str(entry.weights), "bytes": entry.weights.stat().st_size}
     report("occ3d_camera_unseen_mIoU_mean", scores["unseen"][CAMERA]["mIoU"]["mean"], "%", figures, args.json)
 
 

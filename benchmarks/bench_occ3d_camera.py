@@ -5,7 +5,8 @@ scenes val) and an unseen world of another seed (``--unseen-seed``, every window
 each with its Occ3D tree and every sliding window of 5 + 6 key frames; trains the camera-track
 OCFNet (``engine.train_occ3d_camera``, preset ``occ3d/ocfnet_camera``: 18 classes from the six
 cameras at 1.6 m, decoded to 0.4 m) on the train windows for ``--minutes`` of wall time
-(checkpoint ``OUT/camera/checkpoints/last.pt``; ``--resume`` continues it), writes its forecasts
+(checkpoint ``OUT/camera/checkpoints/last.pt``; ``--resume`` continues it; ``--config
+occ3d/occprophet_camera``: OccProphet instead), writes its forecasts
 and scores them with OccWorld's metric (no mask, unseen classes count 1) beside:
 
 - copy-present and constant-velocity (references; constant-velocity knows the boxes and poses);
@@ -31,7 +32,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import make_parser, report  # noqa: E402
 
-CAMERA = "camera OCFNet"
 ORACLE = "coarse oracle"
 REFERENCES = ("copy-present", "constant-velocity")
 
@@ -57,6 +57,13 @@ def coarse_oracle(root, out: Path, split, factor: int, rule: str, profile) -> st
     return str(out)
 
 
+def camera_row(config) -> str:
+    """The table row of the camera model of ``config`` (``zoo.occ3d_camera.ENTRIES``' method)."""
+    from cam4docc.zoo.occ3d_camera import ENTRIES
+
+    return ENTRIES.get(config.model.name, (None, f"camera {config.model.name}"))[1]
+
+
 def score_world(root, split, folder: Path, model, config, profile, device: str) -> dict:
     """Every row's forecasts of ``split`` of ``root`` written under ``folder`` and scored."""
     from cam4docc.engine.eval_occ3d import evaluate_occ3d
@@ -75,7 +82,7 @@ def score_world(root, split, folder: Path, model, config, profile, device: str) 
     except ZooError as error:
         print(f"Occ3D forecaster (zoo): not run: {error}")
     write_camera_forecasts(model, config, profile, root, folder / "camera", split, device)
-    methods[CAMERA] = str(folder / "camera")
+    methods[camera_row(config)] = str(folder / "camera")
     methods[ORACLE] = coarse_oracle(root, folder / "oracle", split, config.model.voxel_factor, config.data.block_rule,
                                     profile)
     return evaluate_occ3d(root, methods, split, progress=False)
@@ -90,6 +97,8 @@ def main() -> None:
     parser.add_argument("--unseen-seed", type=int, default=5, help="the unseen world's seed")
     parser.add_argument("--unseen-scenes", type=int, default=4)
     parser.add_argument("--minutes", type=float, default=30.0, help="wall-clock minutes of training")
+    parser.add_argument("--config", default="occ3d/ocfnet_camera",
+                        help="camera-track preset: occ3d/ocfnet_camera (default) or occ3d/occprophet_camera")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--resume", action="store_true", help="keep the worlds and continue the checkpoint")
     parser.add_argument("--save-zoo", action="store_true", help="write the trained model into the model zoo")
@@ -115,7 +124,8 @@ def main() -> None:
         shutil.rmtree(out / name, ignore_errors=True)
         worlds[name], world = make_occ3d_root(out / name, seed, scenes, args.frames)
         print(f"{name} world (seed {seed}): {world['windows']} windows, {time.monotonic() - started:.0f} s", flush=True)
-    config = load_camera_config(overrides=[f"train.max_minutes={args.minutes}", *args.overrides])
+    config = load_camera_config(args.config, [f"train.max_minutes={args.minutes}", *args.overrides])
+    camera = camera_row(config)
     model, profile, log = train_camera(config, worlds["train"], out / "camera", resume=args.resume,
                                        progress=lambda line: print(line, flush=True))
     print(f"trained {log['steps']} steps in {log['seconds']:.0f} s on {log['windows']} windows", flush=True)
@@ -136,11 +146,12 @@ def main() -> None:
                       "world": {"seed": args.seed, "scenes": args.scenes, "frames_per_scene": args.frames,
                                 "windows": len(worlds["train"].sequences("train"))},
                       "steps": log["steps"], "minutes": round(log["seconds"] / 60, 2), "train": figures["train"],
-                      "val_scores": scores["val"][CAMERA], "unseen_scores": scores["unseen"][CAMERA],
+                      "val_scores": scores["val"][camera], "unseen_scores": scores["unseen"][camera],
                       "unseen_world": {"seed": args.unseen_seed, "scenes": args.unseen_scenes}}
         entry = save_camera_entry(log["checkpoint"], provenance, **({"zoo_dir": args.zoo_dir} if args.zoo_dir else {}))
         figures["zoo"] = {"weights": str(entry.weights), "bytes": entry.weights.stat().st_size}
-    report("occ3d_camera_unseen_mIoU_mean", scores["unseen"][CAMERA]["mIoU"]["mean"], "%", figures, args.json)
+    report(f"occ3d_{config.model.name}_camera_unseen_mIoU_mean", scores["unseen"][camera]["mIoU"]["mean"], "%", figures,
+           args.json)
 
 
 if __name__ == "__main__":

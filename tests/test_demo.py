@@ -119,16 +119,16 @@ def check_occ3d_section(out, printed):
     the figure."""
     from cam4docc.zoo import list_entries
     from cam4docc.zoo.occ3d import ENTRY, PROTOCOL
-    from cam4docc.zoo.occ3d_camera import ENTRY as CAMERA_ENTRY
+    from cam4docc.zoo.occ3d_camera import camera_entries
 
     table = printed[printed.index("Occ3D-nuScenes forecasting"):]
-    shipped = {entry.name for entry in list_entries(protocol=PROTOCOL)}
-    zoo_shipped, camera_shipped = ENTRY in shipped, CAMERA_ENTRY in shipped
+    zoo_shipped = ENTRY in {entry.name for entry in list_entries(protocol=PROTOCOL)}
+    camera_rows = [f"{entry.provenance['method']} (zoo)" for entry in camera_entries()]  # OCFNet, OccProphet
     assert "2 windows of val" in table and "tracks: occupancy input" in table
-    assert ("camera input (the six cameras of the input frames, as OccWorld-D / PreWorld): camera OCFNet (zoo)"
-            in table) == camera_shipped
+    assert ("camera input (the six cameras of the input frames, as OccWorld-D / PreWorld): "
+            + (", ".join(camera_rows) or "none")) in table
     rows = ["copy-present", "constant-velocity", "occupancy extrapolation", "Occ3D forecaster"] + [
-        "Occ3D forecaster (zoo)"] * zoo_shipped + ["camera OCFNet (zoo)"] * camera_shipped
+        "Occ3D forecaster (zoo)"] * zoo_shipped + camera_rows
     for row in rows:
         assert re.search(rf"^{re.escape(row)} +\|( +\d+\.\d\d){{4}} \|( +\d+\.\d\d){{4}}$", table, re.M), row
     occ3d = json.loads((out / "demo.json").read_text())["occ3d"]

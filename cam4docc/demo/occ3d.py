@@ -11,9 +11,9 @@ frames a scene (the demo's seed and scenes) with its Occ3D tree, builds every sl
 - the learned occupancy-input forecaster (``models.occ3d_forecaster``) trained here on the train
   windows for ``train_minutes`` (a share of the budget; skipped, with the reason, when too small);
 - the zoo's entry of that forecaster (``zoo.occ3d``), trained before on a world of another seed;
-- the camera track: the zoo's camera OCFNet (``zoo.occ3d_camera``, trained on a world of another
-  seed: it forecasts the 18 labels from the six cameras of the input frames alone), forecasting
-  only (it is not trained here: a camera model needs more than the section's minute).
+- the camera track: the zoo's camera-track networks (``zoo.occ3d_camera``: OCFNet, OccProphet),
+  trained on a world of another seed, forecasting the 18 labels from the six cameras of the input
+  frames alone; they only forecast here (a camera model needs more than the section's minute).
 """
 
 from __future__ import annotations
@@ -118,42 +118,48 @@ def run_occ3d(config: DemoConfig, out: Path, clock: Clock, record: DemoRecord) -
     info["table"] = report(results)
     info["seconds"]["total_s"] = round(time.monotonic() - started, 1)
     notes = [f"{row}: not run: {reason}" for row, reason in info["not_run"].items()]
-    return "\n".join([info["table"], *notes, tracks_line(methods)])
+    return "\n".join([info["table"], *notes, tracks_line(methods, info)])
 
 
-def tracks_line(methods: dict[str, str]) -> str:
+def tracks_line(methods: dict[str, str], info: dict) -> str:
     """``TRACKS`` naming the camera-track rows of ``methods`` (or saying there is none)."""
-    from cam4docc.demo.zoo_rows import zoo_row
-    from cam4docc.zoo.occ3d_camera import METHOD
-
-    row = zoo_row(METHOD)
-    return TRACKS.format(camera=row if row in methods else f"none ({row}: not run)")
+    rows = [row for row in info.get("camera_zoo", {}) if row in methods]
+    return TRACKS.format(camera=", ".join(rows) if rows else "none (no camera-track zoo entry ran)")
 
 
 def camera_zoo_forecast(root, folder: Path, config: DemoConfig, methods: dict[str, str], info: dict,
                         device: str) -> None:
-    """The zoo's camera-track OCFNet forecasting the val windows as "camera OCFNet (zoo)", or why not."""
+    """Each camera-track zoo entry forecasting the val windows as "<its method> (zoo)" (e.g.
+    "camera OCFNet (zoo)"), or why not; ``info["camera_zoo"]``: {row: its provenance}."""
     from cam4docc.data.config import DataError
     from cam4docc.demo.zoo_rows import zoo_row
     from cam4docc.engine.predict_occ3d_camera import write_camera_forecasts
     from cam4docc.zoo import ZooError
-    from cam4docc.zoo.occ3d_camera import METHOD, load_camera_entry
+    from cam4docc.zoo.occ3d_camera import camera_entries, load_camera_entry
 
-    row = zoo_row(METHOD)
-    started = time.monotonic()
+    info["camera_zoo"] = {}
     try:
-        entry, camera_config, model, profile = load_camera_entry()
-        write_camera_forecasts(model, camera_config, profile, root, folder / "pred" / "camera_zoo", "val", device)
-    except (ZooError, DataError, ValueError, RuntimeError) as error:  # none shipped, stale, or another window
-        info["not_run"][row] = f"{type(error).__name__}: {error}"
+        entries = camera_entries()
+    except ZooError as error:
+        info["not_run"]["camera track (zoo)"] = f"{type(error).__name__}: {error}"
         return
-    methods[row] = str(folder / "pred" / "camera_zoo")
-    world = entry.provenance.get("world", {})
-    info["camera_zoo"] = {"entry": entry.name, "command": entry.provenance.get("command"),
-                          "steps": entry.provenance.get("steps"), "minutes": entry.provenance.get("minutes"),
-                          "world_seed": world.get("seed"), "commit": entry.provenance.get("commit"),
-                          "unseen_world": world.get("seed") != config.seed,
-                          "forecast_s": round(time.monotonic() - started, 1)}
+    for listed in entries:
+        row = zoo_row(listed.provenance.get("method", listed.name))
+        started = time.monotonic()
+        where = folder / "pred" / listed.name
+        try:
+            entry, camera_config, model, profile = load_camera_entry(listed.name)
+            write_camera_forecasts(model, camera_config, profile, root, where, "val", device)
+        except (ZooError, DataError, ValueError, RuntimeError) as error:  # stale, or another window length
+            info["not_run"][row] = f"{type(error).__name__}: {error}"
+            continue
+        methods[row] = str(where)
+        world = entry.provenance.get("world", {})
+        info["camera_zoo"][row] = {
+            "entry": entry.name, "command": entry.provenance.get("command"), "steps": entry.provenance.get("steps"),
+            "minutes": entry.provenance.get("minutes"), "world_seed": world.get("seed"),
+            "commit": entry.provenance.get("commit"), "unseen_world": world.get("seed") != config.seed,
+            "forecast_s": round(time.monotonic() - started, 1)}
 
 
 def zoo_forecast(root, folder: Path, config: DemoConfig, methods: dict[str, str], info: dict, device: str) -> None:
@@ -200,9 +206,9 @@ def occ3d_section(config: DemoConfig, record: DemoRecord, tables: str) -> list[s
              f"200 x 200 x 16 voxels of 0.4 m, 18 labels, mIoU and IoU (%) at 1 / 2 / 3 s, pooled over the val "
              f"windows; on a world of its own ({world['scenes']} scenes x {world['frames_per_scene']} key frames, "
              f"seed {world['seed']}: {world['windows']['train']} train / {world['windows']['val']} val windows). "
-             "Occupancy-input track: every row but the camera OCFNet reads the ground-truth labels of the input "
+             "Occupancy-input track: every row but the camera rows reads the ground-truth labels of the input "
              "frames (the references also the known future ego poses; constant-velocity the boxes). Camera track: "
-             "the camera OCFNet reads the six cameras of the input frames alone.", ""]
+             "the camera rows read the six cameras of the input frames alone.", ""]
     if "error" in info:
         return lines + [f"Not run: {info['error']}."]
     lines += ["```", info["table"], "```", ""]
@@ -215,9 +221,8 @@ def occ3d_section(config: DemoConfig, record: DemoRecord, tables: str) -> list[s
         lines.append(f"- {LEARNED_ROW} (zoo): entry {zoo['entry']}, {zoo['steps']} steps / {zoo['minutes']} min on a "
                      f"world of seed {zoo['world_seed']}, by `{zoo['command']}`"
                      + ("" if zoo["unseen_world"] else f" (Warning: this run's seed {config.seed}: not unseen)") + ".")
-    if "camera_zoo" in info:
-        camera = info["camera_zoo"]
-        lines.append(f"- camera OCFNet (zoo), the camera track: entry {camera['entry']}, {camera['steps']} steps / "
+    for row, camera in info.get("camera_zoo", {}).items():
+        lines.append(f"- {row}, the camera track: entry {camera['entry']}, {camera['steps']} steps / "
                      f"{camera['minutes']} min on a world of seed {camera['world_seed']}, by `{camera['command']}`; "
                      "it reads the six cameras of the 5 input key frames (no labels)"
                      + ("" if camera["unseen_world"] else f" (Warning: this run's seed {config.seed}: not unseen)")

@@ -256,7 +256,6 @@ def predict(
     if writes_bev:
         for stale in sorted((out_path / bev_io.BEV_DIR).glob("*.npz")):
             stale.unlink()  # claim_folder let us write here: BEV forecasts there are ours to replace
-        bev_bounds = (tuple(config.model.powerbev.x_bound), tuple(config.model.powerbev.y_bound))
         bev_writer = io.predictions.writer_id(io.predictions.read_writer(out_path))
     started = time.time()
     count = 0
@@ -279,8 +278,8 @@ def predict(
             io.write_sparse_prediction(out_path, sequence_id, forecast)
             if writes_bev:
                 bev = model.bev_forecast(outputs, b)
-                bev_io.write_bev_forecast(out_path, sequence_id, bev["segmentation"], bev["instance"], *bev_bounds,
-                                          writer=bev_writer)
+                bev_io.write_bev_forecast(out_path, sequence_id, bev["segmentation"], bev["instance"], bev["x_bound"],
+                                          bev["y_bound"], writer=bev_writer)
             count += 1
     elapsed = time.time() - started
     result = {

@@ -213,10 +213,12 @@ class PowerBEVNet(nn.Module):
     def bev_forecast(self, outputs: dict, b: int) -> dict[str, np.ndarray]:
         """PowerBEV's own BEV output of sample ``b``, frames t = 0..Nf (what PowerBEV scores):
         ``segmentation`` uint8 ``(Nf+1) x X x Y`` (argmax: 0 background, 1 GMO) and ``instance``
-        int32 ``(Nf+1) x X x Y`` (0 none), in the present ego frame, rows along x
-        (``io.bev_forecast``, written by ``cam4docc predict``)."""
+        int32 ``(Nf+1) x X x Y`` (0 none), in the present ego frame, rows along x, and the grid's
+        ``x_bound`` / ``y_bound`` (lower, upper, step metres) (``io.bev``, written by ``cam4docc predict``)."""
         segmentation = outputs["bev_segmentation"][b, 1:].float().argmax(1).to(torch.uint8).cpu().numpy()
-        return {"segmentation": segmentation, "instance": self.bev_instances(outputs, b)[1:].numpy().astype(np.int32)}
+        p = self.powerbev
+        return {"segmentation": segmentation, "instance": self.bev_instances(outputs, b)[1:].numpy().astype(np.int32),
+                "x_bound": tuple(p.x_bound), "y_bound": tuple(p.y_bound)}
 
 
 @MODELS.register("powerbev")

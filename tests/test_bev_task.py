@@ -149,8 +149,23 @@ def test_predict_writes_bev_and_eval_scores_it(small_built_world, tmp_path, caps
     result = json.loads(out.read_text())["methods"]
     assert result["truth"]["IoU"]["GMO"] == pytest.approx(100.0) and result["truth"]["VPQ"] == pytest.approx(100.0)
     assert result["truth"]["counts"]["TP"] > 0 and 0.0 <= result["PowerBEV"]["VPQ"] <= 100.0
+    assert main(["eval", "--protocol", "bev", "--data", str(small_built_world), "--pred", str(perfect),
+                 "--bev-crop", "15", "--json", str(out), "--no-progress"]) == 0
+    cropped = json.loads(out.read_text())["methods"]["forecast"]
+    assert cropped["crop"] == 15.0 and cropped["IoU"]["GMO"] == pytest.approx(100.0)
+    assert "within +-15 m" in capsys.readouterr().out
     # a BEV file of another writer is refused
     (pred / "writer.json").write_text(json.dumps({"method": "someone else"}))
     assert main(["eval", "--protocol", "bev", "--data", str(small_built_world), "--pred", str(pred),
                  "--no-progress"]) == 2
     assert "another run" in capsys.readouterr().err
+
+
+def test_fierys_short_range_crop():
+    from cam4docc.engine.eval_bev import crop_cells
+
+    assert crop_cells(LONG, 15.0) == (slice(70, 130), slice(70, 130))  # FIERY's EVALUATION_RANGES['30x30']
+    assert crop_cells(LONG, None) == (slice(None), slice(None))
+    assert crop_cells(((-51.2, 51.2, 1.6), (-51.2, 51.2, 1.6)), 15.0) == (slice(23, 41), slice(23, 41))
+    with pytest.raises(ValueError, match="no cell"):
+        crop_cells(LONG, 0.2)

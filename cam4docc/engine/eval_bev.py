@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--bev-poses", default="built", choices=tuple(bev.POSE_RULES),
                        help="boxes of the BEV ground truth: " + "; ".join(
                            f"{k}: {v}" for k, v in bev.POSE_RULES.items()))
+    group.add_argument("--bev-crop", type=float, default=None, metavar="METRES",
+                       help="score only the cells within +-METRES of the ego in x and y (FIERY's evaluate.py "
+                       "'30x30': 15, the cells 70..129 of the 200 x 200 grid); default: the whole grid (PowerBEV's)")
 
 
 def default_ego_from_lidar() -> np.ndarray:
@@ -60,12 +63,30 @@ def _bounds(folder: str, sequences: list[str]) -> tuple:
                      "PowerBEV checkpoint writes them)")
 
 
+def crop_cells(grid: tuple, crop: float | None) -> tuple[slice, slice]:
+    """The row and column slices of the cells of ``grid`` ((x lower, upper, step), (y ...)) that
+    lie within +-``crop`` metres (all cells when None): FIERY's 30 x 30 m range is ``crop`` 15."""
+    if crop is None:
+        return slice(None), slice(None)
+    slices = []
+    for lower, upper, step in grid:
+        count = int(round((upper - lower) / step))
+        edges = lower + step * np.arange(count + 1)
+        inside = np.flatnonzero((edges[:-1] >= -crop - 1e-9) & (edges[1:] <= crop + 1e-9))
+        if not len(inside):
+            raise ValueError(f"--bev-crop {crop}: no cell of the BEV grid {grid} lies within +-{crop} m")
+        slices.append(slice(int(inside[0]), int(inside[-1]) + 1))
+    return slices[0], slices[1]
+
+
 def evaluate_bev(data_root, methods: dict[str, str], split: str | None = "val", categories: str = "powerbev",
-                 poses: str = "built", allow_missing: bool = False, progress: bool = True) -> dict[str, Any]:
+                 poses: str = "built", allow_missing: bool = False, progress: bool = True,
+                 crop: float | None = None) -> dict[str, Any]:
     """Score the BEV forecasts of ``methods`` ({name: prediction folder}) on the sequences of
-    ``split`` (None: all) of the built root ``data_root``. Returns {name: result} (``BEVIoU`` and
-    ``BEVPanoptic``'s ``compute``, percent, with the grid, options and ``missing``: sequences
-    without a forecast, scored as empty forecasts)."""
+    ``split`` (None: all) of the built root ``data_root``, on the cells within +-``crop`` metres
+    (``crop_cells``; None: every cell). Returns {name: result} (``BEVIoU`` and ``BEVPanoptic``'s
+    ``compute``, percent, with the grid, options and ``missing``: sequences without a forecast,
+    scored as empty forecasts). The ground truth is drawn on the whole grid, then cropped."""
     index = io.read_index(data_root)
     sequences = io.list_sequences(data_root, split)
     if not sequences:
@@ -101,6 +122,8 @@ def evaluate_bev(data_root, methods: dict[str, str], split: str | None = "val", 
                     raise ValueError(f"{path}: {forecast['segmentation'].shape[0]} frames, the root has "
                                      f"t = 0..{index.num_future}")
                 segmentation, instance = forecast["segmentation"], forecast["instance"]
+            rows, cols = crop_cells(grid, crop)
+            gt, segmentation, instance = (a[:, rows, cols] for a in (gt, segmentation, instance))
             metrics[name][0].update(segmentation, gt > 0)
             metrics[name][1].update(instance, gt)
     results = {}
@@ -108,7 +131,8 @@ def evaluate_bev(data_root, methods: dict[str, str], split: str | None = "val", 
         x_bound, y_bound = bounds[name]
         results[name] = {"protocol": "bev", **iou.compute(), **panoptic.compute(), "sequences": len(sequences),
                          "frames": f"t = 0..{index.num_future}", "x_bound": x_bound, "y_bound": y_bound,
-                         "categories": categories, "poses": poses, "split": split, "missing": missing[name],
+                         "categories": categories, "poses": poses, "crop": crop, "split": split,
+                         "missing": missing[name],
                          "forecast": methods[name]}
     return results
 
@@ -117,8 +141,9 @@ def report(results: dict[str, dict]) -> str:
     """The table of ``evaluate_bev``'s results: GMO IoU, VPQ, SQ, RQ (percent)."""
     first = next(iter(results.values()))
     width = max(12, *(len(name) for name in results))
-    heading = (f"PowerBEV's BEV task ({first['frames']}, categories {first['categories']}, poses {first['poses']}), "
-               f"{first['sequences']} sequences of {first['split'] or 'all splits'}")
+    crop = "" if first["crop"] is None else f", cells within +-{first['crop']:g} m"
+    heading = (f"PowerBEV's BEV task ({first['frames']}, categories {first['categories']}, poses {first['poses']}"
+               f"{crop}), {first['sequences']} sequences of {first['split'] or 'all splits'}")
     header = f"{'method':<{width}} | {'IoU':>7} {'VPQ':>7} {'SQ':>7} {'RQ':>7} | grid"
     lines = [heading, header, "-" * len(header)]
     for name, r in results.items():
@@ -144,13 +169,14 @@ def run(args: argparse.Namespace) -> int:
     methods = named if named is not None else {"forecast": args.pred[0]}
     try:
         results = evaluate_bev(args.data, methods, None if args.split == "all" else args.split, args.bev_categories,
-                               args.bev_poses, args.allow_missing, not args.no_progress)
+                               args.bev_poses, args.allow_missing, not args.no_progress, args.bev_crop)
     except ValueError as error:  # (LabelFormatError names the file)
         raise UserError(str(error)) from error
     print(report(results))
     if args.json:
         config = {"protocol": "bev", "data": str(args.data), "split": args.split, "methods": methods,
-                  "categories": args.bev_categories, "poses": args.bev_poses, "allow_missing": args.allow_missing}
+                  "categories": args.bev_categories, "poses": args.bev_poses, "crop": args.bev_crop,
+                  "allow_missing": args.allow_missing}
         atomic_write_json(args.json, {"config": config, "methods": results})
         print(f"wrote {args.json}")
     return 0

@@ -20,7 +20,11 @@ def test_profile_command_runs_for_tiny_and_counts_are_real(tmp_path, capsys):
     assert report["config_name"] == "tiny" and report["config"]["image_encoder"] == cfg.image_encoder
     assert 0 < report["gflops_vs_paper_preset"] < 0.01
     step = report["train_step"]
-    assert step["seconds_wall"] > 0 and step["seconds_cpu"] > 0 and step["peak_rss_mib"] >= step["rss_before_mib"] > 0
+    # peak (ru_maxrss) vs the RSS read from /proc/self/statm before the step: the kernel batches RSS
+    # counts per thread (up to 64 pages each), so the two can disagree by a few hundred KiB per thread;
+    # 4 MiB holds for 16 threads (it failed once at an exact >= under load)
+    assert step["seconds_wall"] > 0 and step["seconds_cpu"] > 0 and step["rss_before_mib"] > 0
+    assert step["peak_rss_mib"] >= step["rss_before_mib"] - 4
     assert step["threads"] == 1 and step["loss"] == step["loss"]  # not NaN
 
     assert report["parameters"] == sum(p.numel() for p in build_model(cfg).parameters())

@@ -41,7 +41,7 @@ SEMANTIC_MODES = ("none", "aux", "lift")
 @dataclasses.dataclass
 class LossConfig:
     """Eq. 4 of the paper: mean over t of (occupancy_weight CE + flow_weight smooth-L1) plus
-    depth_weight x the depth loss at t = 0."""
+    depth_weight x the depth loss at t = 0 (and, ours, lovasz_weight x Lovasz-softmax per frame)."""
 
     occupancy_weight: float = 0.5
     flow_weight: float = 0.05
@@ -61,11 +61,15 @@ class LossConfig:
     #: each frame's mean) or "pooled" (the reference's: one mean over the voxels of all frames, so a
     #: frame with more GMO voxels weighs more in the flow term).
     reduction: str = "per_frame"
+    #: Weight of the Lovasz-softmax term (Berman et al. 2018: a convex surrogate of 1 - IoU per
+    #: class, ``OCFNetLoss.lovasz_loss``), added per output frame beside the cross-entropy; 0: off
+    #: (the paper's Eq. 4). Always per frame, also with ``reduction: pooled``.
+    lovasz_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.reduction not in LOSS_REDUCTIONS:
             raise ConfigError(f"model.loss.reduction: {self.reduction!r} is not one of {list(LOSS_REDUCTIONS)}")
-        for name in ("occupancy_weight", "flow_weight", "depth_weight", "semantic_weight"):
+        for name in ("occupancy_weight", "flow_weight", "depth_weight", "semantic_weight", "lovasz_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
         if any(w < 0 for w in self.class_weights):

@@ -6,7 +6,9 @@ CE_t: class-weighted cross-entropy over the voxels of frame t (label 255 ignored
 the GMO voxels of frame t that have flow (``flow_mask``); L_depth: BEVDepth's depth loss on the
 t = 0 LiDAR depth, taken to the feature stride by the nearest point per patch. With
 ``model.semantic`` on, ``semantic_weight`` x an image-space class cross-entropy is added (ours, not
-the paper's: ``semantic_targets``). A frame with no valid voxel contributes 0 (never NaN)."""
+the paper's: ``semantic_targets``); with ``lovasz_weight`` > 0, lovasz_weight x the Lovasz-softmax
+of each frame is added beside its CE (ours: ``lovasz_softmax``). A frame with no valid voxel
+contributes 0 (never NaN)."""
 
 from __future__ import annotations
 
@@ -104,9 +106,53 @@ def semantic_targets(depth: torch.Tensor, intrinsics: torch.Tensor, lidar_from_c
     return target.view(batch, cameras, h, w)
 
 
+def lovasz_grad(foreground_sorted: torch.Tensor) -> torch.Tensor:
+    """The Lovasz extension's weights: ``... x P`` 0/1 foreground of elements sorted by descending
+    error -> ``... x P``: element i's weight is Delta(S_i) - Delta(S_{i-1}), Delta(S) = 1 - IoU
+    when the i first elements S_i are the mispredicted ones (Berman et al. 2018, Alg. 1)."""
+    total = foreground_sorted.sum(-1, keepdim=True)
+    intersection = total - foreground_sorted.cumsum(-1)
+    union = total + (1 - foreground_sorted).cumsum(-1)
+    jaccard = 1 - intersection / union  # union >= 1 from the first element on
+    return torch.cat([jaccard[..., :1], jaccard[..., 1:] - jaccard[..., :-1]], -1)
+
+
+def lovasz_softmax(logits: torch.Tensor, labels: torch.Tensor, ignore_index: int = IGNORE) -> torch.Tensor:
+    """Lovasz-softmax (Berman, Triki, Blaschko, CVPR 2018) of each output frame: logits
+    ``B x T x C x X x Y x Z``, labels ``B x T x X x Y x Z`` (int; ``ignore_index`` ignored) -> ``T``.
+
+    What it optimises: per frame t (the voxels of all B samples pooled, as the dataset-level IoU
+    pools them) and class c, the Jaccard loss 1 - IoU_c is a set function of the mispredicted
+    voxels; its Lovasz extension, evaluated at the errors e_v = |[y_v = c] - p_v(c)| of the softmax
+    p, is a tight convex surrogate of it (equal to 1 - IoU_c of the argmax prediction when the
+    probabilities are 0 / 1). The frame's value is its mean over the classes present in the frame's
+    labelled voxels (Berman's "present": a frame without GMO scores the other classes only); 0 for
+    a frame with no labelled voxel. Unlike the class-weighted voxel CE, its gradient weighs a
+    false-positive voxel against the union of predicted and true voxels of the class, so it
+    penalises the over-wide GMO blobs the IoU metric counts against. Computed in full precision
+    (float32, float64 for float64 logits); an ignored voxel's error is set to 0, which leaves the
+    value and every gradient as if it were absent (sorted last, it changes no other weight)."""
+    batch, frames, classes = logits.shape[:3]
+    labels = labels.long()
+    valid = (labels != ignore_index).transpose(0, 1).reshape(frames, 1, -1)  # T x 1 x P
+    probabilities = F.softmax(logits.to(full_dtype(logits)), dim=2).transpose(0, 1)  # T x B x C x ...
+    probabilities = probabilities.movedim(2, 1).reshape(frames, classes, -1)  # T x C x P
+    class_ids = torch.arange(classes, device=logits.device).view(1, classes, 1)
+    foreground = ((labels.transpose(0, 1).reshape(frames, 1, -1) == class_ids) & valid).to(probabilities.dtype)
+    errors = torch.where(valid, (foreground - probabilities).abs(), torch.zeros((), dtype=probabilities.dtype,
+                                                                                  device=logits.device))
+    errors_sorted, order = torch.sort(errors, dim=-1, descending=True)
+    per_class = (errors_sorted * lovasz_grad(foreground.gather(-1, order))).sum(-1)  # T x C
+    present = foreground.sum(-1) > 0
+    count = present.sum(-1)
+    total = torch.where(present, per_class, torch.zeros_like(per_class)).sum(-1)
+    return torch.where(count > 0, total / count.clamp_min(1), torch.zeros_like(total))
+
+
 class OCFNetLoss(nn.Module):
     """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` (scalar
-    tensors; the terms unweighted, total as Eq. 4 plus the semantic term). ``depth_bins`` (min,
+    tensors; the terms unweighted, total as Eq. 4 plus the semantic term; with ``lovasz_weight``
+    > 0 also "lovasz", the frames' mean Lovasz-softmax, added to total). ``depth_bins`` (min,
     max, step metres) must be the model's, and ``grid`` its voxel grid when it outputs
     ``semantic_logits`` (``build_loss(model_cfg)`` passes both)."""
 
@@ -230,8 +276,10 @@ class OCFNetLoss(nn.Module):
         outputs, batch = self.with_past_frames(outputs, batch)
         logits = outputs["occupancy_logits"]
         b, t, _, nx, ny, nz = logits.shape
-        occupancy = self.occupancy_loss(logits, _require(batch, "labels", (b, t, nx, ny, nz)))
+        labels = _require(batch, "labels", (b, t, nx, ny, nz))
+        occupancy = self.occupancy_loss(logits, labels)
         zero = logits.new_zeros(t, dtype=torch.float32)
+        lovasz = lovasz_softmax(logits, labels, cfg.ignore_index) if cfg.lovasz_weight > 0 else zero
         if cfg.flow_weight > 0 or "flow" in batch:
             flow = self.flow_loss(
                 outputs["flow"],
@@ -241,8 +289,9 @@ class OCFNetLoss(nn.Module):
         else:
             flow = zero
         image, terms = self.image_loss(outputs, batch)
-        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow).mean() + image
-        return {"total": total, "occupancy": occupancy.mean(), "flow": flow.mean(), **terms}
+        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow + cfg.lovasz_weight * lovasz).mean() + image
+        extra = {"lovasz": lovasz.mean()} if cfg.lovasz_weight > 0 else {}
+        return {"total": total, "occupancy": occupancy.mean(), "flow": flow.mean(), **terms, **extra}
 
 
 def build_loss(cfg: ModelConfig) -> nn.Module:

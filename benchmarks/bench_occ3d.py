@@ -14,7 +14,9 @@ what it forecasts untrained): mIoU and IoU (%) at 1 / 2 / 3 s and their mean.
 zoo entry ``occ3d-forecaster`` (``cam4docc.zoo.occ3d``) with its provenance; ship one trained on a
 world whose seed is not the demo's (0), so the demo's zoo row is scored on an unseen world.
 
-The last line is the headline: the learned forecaster's mean mIoU over 1 / 2 / 3 s.
+The last line is the headline: the learned forecaster's mean mIoU over 1 / 2 / 3 s. The camera
+track (OCFNet and OccProphet forecasting from the cameras) has its own benchmark,
+``benchmarks/bench_occ3d_camera.py``.
 """
 
 from __future__ import annotations

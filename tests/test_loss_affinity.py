@@ -136,3 +136,19 @@ def test_ocfnet_loss_adds_it_only_when_weighted():
     assert torch.allclose(on["total"], off["total"] + 0.5 * expected, atol=1e-6)
     with pytest.raises(ConfigError, match="lovasz_weight"):
         LossConfig(lovasz_weight=-1.0)
+
+
+def test_present_frames_score_t0_only():
+    logits, labels = random_case(8)
+    outputs, batch = {"occupancy_logits": logits}, {"labels": labels}
+    off = OCFNetLoss(LossConfig(depth_weight=0.0, flow_weight=0.0), DEPTH_BINS)(outputs, batch)
+    cfg = LossConfig(depth_weight=0.0, flow_weight=0.0, lovasz_weight=0.1, lovasz_frames="present")
+    on = OCFNetLoss(cfg, DEPTH_BINS)(outputs, batch)
+    expected = lovasz_softmax(logits[:, :1], labels[:, :1])[0]
+    assert torch.allclose(on["lovasz"], expected) and torch.allclose(on["total"], off["total"] + 0.1 * expected)
+    # the later frames' logits no longer reach the term
+    changed = logits.clone()
+    changed[:, 1:] = torch.randn_like(changed[:, 1:]) * 5
+    assert torch.allclose(OCFNetLoss(cfg, DEPTH_BINS)({"occupancy_logits": changed}, batch)["lovasz"], expected)
+    with pytest.raises(ConfigError, match="lovasz_frames"):
+        LossConfig(lovasz_frames="future")

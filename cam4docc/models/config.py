@@ -65,6 +65,9 @@ class LossConfig:
     #: class, ``OCFNetLoss.lovasz_loss``), added per output frame beside the cross-entropy; 0: off
     #: (the paper's Eq. 4). Always per frame, also with ``reduction: pooled``.
     lovasz_weight: float = 0.0
+    #: Which frames the Lovasz term scores: "all" (every output frame, within Eq. 4's mean over t)
+    #: or "present" (the t = 0 frame only: lovasz_weight x its Lovasz, added like the image terms).
+    lovasz_frames: str = "all"
 
     def __post_init__(self) -> None:
         if self.reduction not in LOSS_REDUCTIONS:
@@ -76,6 +79,8 @@ class LossConfig:
             raise ConfigError(f"model.loss.class_weights: must be >= 0, got {list(self.class_weights)}")
         if self.flow_beta <= 0:
             raise ConfigError(f"model.loss.flow_beta: must be > 0, got {self.flow_beta}")
+        if self.lovasz_frames not in ("all", "present"):
+            raise ConfigError(f"model.loss.lovasz_frames: {self.lovasz_frames!r} is not one of ['all', 'present']")
         if self.depth_loss not in ("bce", "ce"):
             raise ConfigError(f"model.loss.depth_loss: {self.depth_loss!r} is not one of ['bce', 'ce']")
 

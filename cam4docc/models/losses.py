@@ -7,7 +7,8 @@ the GMO voxels of frame t that have flow (``flow_mask``); L_depth: BEVDepth's de
 t = 0 LiDAR depth, taken to the feature stride by the nearest point per patch. With
 ``model.semantic`` on, ``semantic_weight`` x an image-space class cross-entropy is added (ours, not
 the paper's: ``semantic_targets``); with ``lovasz_weight`` > 0, lovasz_weight x the Lovasz-softmax
-of each frame is added beside its CE (ours: ``lovasz_softmax``). A frame with no valid voxel
+of each frame is added beside its CE (ours: ``lovasz_softmax``; ``lovasz_frames: present``: of
+t = 0 only, added once like the image terms). A frame with no valid voxel
 contributes 0 (never NaN)."""
 
 from __future__ import annotations
@@ -152,7 +153,8 @@ def lovasz_softmax(logits: torch.Tensor, labels: torch.Tensor, ignore_index: int
 class OCFNetLoss(nn.Module):
     """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` (scalar
     tensors; the terms unweighted, total as Eq. 4 plus the semantic term; with ``lovasz_weight``
-    > 0 also "lovasz", the frames' mean Lovasz-softmax, added to total). ``depth_bins`` (min,
+    > 0 also "lovasz", the frames' mean Lovasz-softmax (``lovasz_frames: present``: t = 0's), added
+    to total). ``depth_bins`` (min,
     max, step metres) must be the model's, and ``grid`` its voxel grid when it outputs
     ``semantic_logits`` (``build_loss(model_cfg)`` passes both)."""
 
@@ -273,13 +275,17 @@ class OCFNetLoss(nn.Module):
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         cfg = self.cfg
+        present = cfg.lovasz_weight > 0 and cfg.lovasz_frames == "present"
+        if present:  # t = 0 is the first frame before the past frames are put in front
+            lovasz_present = lovasz_softmax(outputs["occupancy_logits"][:, :1],
+                                            _require(batch, "labels")[:, :1], cfg.ignore_index)
         outputs, batch = self.with_past_frames(outputs, batch)
         logits = outputs["occupancy_logits"]
         b, t, _, nx, ny, nz = logits.shape
         labels = _require(batch, "labels", (b, t, nx, ny, nz))
         occupancy = self.occupancy_loss(logits, labels)
         zero = logits.new_zeros(t, dtype=torch.float32)
-        lovasz = lovasz_softmax(logits, labels, cfg.ignore_index) if cfg.lovasz_weight > 0 else zero
+        lovasz = lovasz_softmax(logits, labels, cfg.ignore_index) if cfg.lovasz_weight > 0 and not present else zero
         if cfg.flow_weight > 0 or "flow" in batch:
             flow = self.flow_loss(
                 outputs["flow"],
@@ -291,6 +297,9 @@ class OCFNetLoss(nn.Module):
         image, terms = self.image_loss(outputs, batch)
         total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow + cfg.lovasz_weight * lovasz).mean() + image
         extra = {"lovasz": lovasz.mean()} if cfg.lovasz_weight > 0 else {}
+        if present:
+            total = total + cfg.lovasz_weight * lovasz_present[0]
+            extra = {"lovasz": lovasz_present[0]}
         return {"total": total, "occupancy": occupancy.mean(), "flow": flow.mean(), **terms, **extra}
 
 

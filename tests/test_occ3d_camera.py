@@ -207,16 +207,17 @@ def test_zoo_entry_saves_and_loads_strictly(root, tmp_path):
         load_camera_entry(ENTRY, tmp_path / "zoo")
 
 
-def test_the_shipped_zoo_entry_forecasts(root):
-    from cam4docc import zoo
+def test_the_shipped_zoo_entries_forecast(root):
     from cam4docc.engine.predict_occ3d_camera import forecast_window
-    from cam4docc.zoo.occ3d import PROTOCOL
-    from cam4docc.zoo.occ3d_camera import ENTRY, load_camera_entry
+    from cam4docc.zoo.occ3d_camera import ENTRIES, camera_entries, load_camera_entry
 
-    if ENTRY not in {e.name for e in zoo.list_entries(protocol=PROTOCOL)}:
-        pytest.skip(f"no shipped zoo entry {ENTRY}")
-    entry, config, model, profile = load_camera_entry()
-    assert entry.provenance["world"]["seed"] != 0 and entry.weights.stat().st_size < 8e6
-    dataset = Occ3DCameraDataset(root, None, config.input_spec(), DataConfig(augment=False))
-    forecast = forecast_window(model, dataset, 0, profile)
-    assert forecast.shape == (6, *occ3d.SHAPE) and len(np.unique(forecast)) >= 3  # not all one class
+    entries = camera_entries()
+    if not entries:
+        pytest.skip("no shipped camera-track zoo entry")
+    assert {entry.name for entry in entries} <= {name for name, _ in ENTRIES.values()}
+    for listed in entries:
+        entry, config, model, profile = load_camera_entry(listed.name)
+        assert entry.provenance["world"]["seed"] != 0 and entry.weights.stat().st_size < 8e6  # the demo's is unseen
+        dataset = Occ3DCameraDataset(root, None, config.input_spec(), DataConfig(augment=False))
+        forecast = forecast_window(model, dataset, 0, profile)
+        assert forecast.shape == (6, *occ3d.SHAPE) and len(np.unique(forecast)) >= 3, entry.name  # not one class

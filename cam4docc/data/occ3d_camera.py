@@ -15,12 +15,13 @@ protocol gives 5: the present and 4 before it).
 Targets (``labels``, (Nf + 1) x X' x Y' x Z' int64): the labels of key frames t = 0..Nf moved
 into the present frame (``io.occ3d.move_to_frame``; ``UNKNOWN`` = 255 where the present grid
 leaves frame t's grid), as *model class ids* (``to_model_ids``: 0 free, Occ3D label c -> c + 1),
-then coarsened by ``voxel_factor`` with ``DataConfig.block_rule`` (``data.targets``; a block of
-mostly unknown voxels is 255). Free is model class 0 because the model and its loss take class 0
-as the free / background class (its occupancy prior, the binary IoU of the engine). Flow targets
-are zero with ``flow_mask`` false (no flow loss: Occ3D has no flow). ``depth`` (N x H x W, metres)
-is the present key frame's LIDAR_TOP sweep projected into the cameras, when the root records the
-sweep (``Occ3DRoot.lidar``) and ``DataConfig.depth_targets`` is on.
+then coarsened by ``voxel_factor`` with ``DataConfig.block_rule`` (``data.targets``; with the
+``occupied`` rule a block whose commonest non-free value is unknown is 255). Free is model
+class 0 because the model and its loss take class 0 as the free / background class (its
+occupancy prior, the binary IoU of the engine). Flow targets are zero with ``flow_mask`` false
+(no flow loss: Occ3D has no flow). ``depth`` (N x H x W, metres) is the present key frame's
+LIDAR_TOP sweep projected into the cameras, when the root records the sweep
+(``Occ3DRoot.lidar``) and ``DataConfig.depth_targets`` is on.
 """
 
 from __future__ import annotations

@@ -50,7 +50,23 @@ def select_subset(sequence_ids: Sequence[str], fraction: float, mode: str) -> li
     raise ValueError(f"subset mode must be 'uniform' or 'first', got {mode!r}")
 
 
-class OccupancyDataset(torch.utils.data.Dataset):
+class CachingDataset(torch.utils.data.Dataset):
+    """A dataset that keeps decoded data per key when ``self.config.cache`` (``DataConfig.cache``)
+    is on, in ``self._cache`` (set by the subclass's ``__init__``)."""
+
+    config: DataConfig
+    _cache: dict[Any, Any]
+
+    def _cached(self, key: Any, compute: Any) -> Any:
+        """``compute()``, kept for the next call with ``key`` when ``DataConfig.cache`` is on."""
+        if not self.config.cache:
+            return compute()
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
+
+
+class OccupancyDataset(CachingDataset):
     """Sequences of one split of a built root, as model inputs and targets.
 
     ``train=True`` applies the configured augmentation (``DataConfig.augment``) and the
@@ -159,14 +175,6 @@ class OccupancyDataset(torch.utils.data.Dataset):
             sample["depth"] = self._depth(frames[-1], intrinsics[-1], lidar_from_camera[-1])
         sample.update(self._cached(("targets", sequence_id), lambda: self._targets(sequence_id)))
         return sample
-
-    def _cached(self, key: Any, compute: Any) -> Any:
-        """``compute()``, kept for the next call with ``key`` when ``DataConfig.cache`` is on."""
-        if not self.config.cache:
-            return compute()
-        if key not in self._cache:
-            self._cache[key] = compute()
-        return self._cache[key]
 
     def _input_frames(self, meta: io.SequenceMeta) -> list[io.FrameMeta]:
         by_t = {frame.t: frame for frame in meta.frames}

@@ -36,7 +36,7 @@ import torch
 from cam4docc import geometry as geo
 from cam4docc import occ3d
 from cam4docc.data.config import DataConfig, DataError
-from cam4docc.data.dataset import InputSpec
+from cam4docc.data.dataset import CachingDataset, InputSpec
 from cam4docc.data.images import apply_transform, choose_transform, load_image
 from cam4docc.data.targets import block_counts, depth_image, mode_from_counts, occupied_from_counts, read_lidar_points
 from cam4docc.io.occ3d import move_to_frame
@@ -134,7 +134,7 @@ def present_targets(root: Occ3DRoot, sequence_id: str, num_future: int, factor: 
     return np.stack(frames)
 
 
-class Occ3DCameraDataset(torch.utils.data.Dataset):
+class Occ3DCameraDataset(CachingDataset):
     """The windows of ``split`` of a built Occ3D root as camera batches (``collate``'s keys;
     module docstring for the frames). ``train=True`` applies ``DataConfig.augment``."""
 
@@ -157,13 +157,6 @@ class Occ3DCameraDataset(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self.sequence_ids)
-
-    def _cached(self, key: Any, compute: Any) -> Any:
-        if not self.config.cache:
-            return compute()
-        if key not in self._cache:
-            self._cache[key] = compute()
-        return self._cache[key]
 
     def input_tokens(self, sequence_id: str) -> list[str]:
         """The key frames the model reads, t = -Np..0 (the present the window's ``num_past``-th)."""

@@ -17,3 +17,16 @@ def make_occ3d_world(folder: Path, seed: int = 0, frames: int = FRAMES, **option
                     progress=False, **options)
     write_occ3d_tree(info.dataroot, info.version)
     return info
+
+
+def build_occ3d_root(world_folder: Path, built_folder: Path, frames: int = FRAMES):
+    """``Occ3DRoot`` of ``make_occ3d_world(world_folder, frames=frames)`` built into
+    ``built_folder`` with every sliding window (``windows=all``)."""
+    from cam4docc.builder.occ3d_build import Occ3DBuildConfig, run_occ3d_build
+    from cam4docc.io.occ3d_root import Occ3DRoot
+    from cam4docc.sources.occ3d import open_occ3d
+
+    world = make_occ3d_world(world_folder, frames=frames)
+    run_occ3d_build(open_occ3d(world.dataroot, world.version), built_folder, Occ3DBuildConfig(windows="all"),
+                    progress=False)
+    return Occ3DRoot(built_folder)

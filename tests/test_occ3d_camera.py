@@ -9,11 +9,10 @@ import json
 import numpy as np
 import pytest
 import torch
-from occ3d_world import make_occ3d_world
+from occ3d_world import build_occ3d_root
 
 from cam4docc import geometry as geo
 from cam4docc import occ3d
-from cam4docc.builder.occ3d_build import Occ3DBuildConfig, run_occ3d_build
 from cam4docc.cli import main
 from cam4docc.data.config import DataConfig, DataError
 from cam4docc.data.occ3d_camera import (
@@ -29,8 +28,6 @@ from cam4docc.engine.eval_occ3d import evaluate_occ3d
 from cam4docc.engine.predict_occ3d_camera import load_camera_checkpoint, to_protocol_frames
 from cam4docc.engine.train_occ3d_camera import load_camera_config, train_camera
 from cam4docc.io.occ3d import forecast_path, read_forecast, write_forecast
-from cam4docc.io.occ3d_root import Occ3DRoot
-from cam4docc.sources.occ3d import open_occ3d
 
 #: A CPU-quick camera model: the preset at small images.
 #: (The test world's one scene is built into val.)
@@ -40,10 +37,8 @@ SMALL = ["model.image_size=[44,80]", "train.max_minutes=null", "train.max_steps=
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
-    world = make_occ3d_world(tmp_path_factory.mktemp("occ3d_camera_world"), frames=12)
-    out = tmp_path_factory.mktemp("occ3d_camera_built")
-    run_occ3d_build(open_occ3d(world.dataroot, world.version), out, Occ3DBuildConfig(windows="all"), progress=False)
-    return Occ3DRoot(out)
+    world, built = (tmp_path_factory.mktemp(f"occ3d_camera_{kind}") for kind in ("world", "built"))
+    return build_occ3d_root(world, built, frames=12)
 
 
 def spec_of(config):

@@ -6,25 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from occ3d_world import make_occ3d_world
+from occ3d_world import build_occ3d_root
 
 from cam4docc import occ3d
-from cam4docc.builder.occ3d_build import Occ3DBuildConfig, run_occ3d_build
 from cam4docc.data.occ3d import UNKNOWN, window_inputs
 from cam4docc.engine.eval_occ3d import evaluate_occ3d
 from cam4docc.engine.train_occ3d import forecast_window, train_forecaster, write_forecasts
 from cam4docc.io.occ3d import move_to_frame, read_forecast
-from cam4docc.io.occ3d_root import Occ3DRoot
 from cam4docc.models.occ3d_forecaster import Occ3DForecaster
-from cam4docc.sources.occ3d import open_occ3d
 
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
-    world = make_occ3d_world(tmp_path_factory.mktemp("occ3d_forecaster_world"), frames=12)
-    out = tmp_path_factory.mktemp("occ3d_forecaster_built")
-    run_occ3d_build(open_occ3d(world.dataroot, world.version), out, Occ3DBuildConfig(windows="all"), progress=False)
-    return Occ3DRoot(out)
+    world, built = (tmp_path_factory.mktemp(f"occ3d_forecaster_{kind}") for kind in ("world", "built"))
+    return build_occ3d_root(world, built, frames=12)
 
 
 def test_inputs_are_the_past_in_each_future_frame(root):

@@ -205,9 +205,14 @@ class PowerBEVNet(nn.Module):
     @torch.no_grad()
     def bev_instances(self, outputs: dict, b: int) -> torch.Tensor:
         """PowerBEV's instance ids ``S x X x Y`` (int64, CPU; frames t = -1..Nf, t = -1 all zero) of
-        sample ``b`` of ``outputs`` (``powerbev_instances.predict_instances``)."""
-        segmentation, flow = outputs["bev_segmentation"][b:b + 1].float(), outputs["bev_flow"][b:b + 1].float()
-        return predict_instances(segmentation, flow, self.extent[0], self.cfg.powerbev.centres_from_past)[0].cpu()
+        sample ``b`` of ``outputs`` (``powerbev_instances.predict_instances``), kept in
+        ``outputs["bev_instances"]`` so that ``sparse_forecast`` and ``bev_forecast`` find them once."""
+        kept = outputs.setdefault("bev_instances", {})
+        if b not in kept:
+            segmentation, flow = outputs["bev_segmentation"][b:b + 1].float(), outputs["bev_flow"][b:b + 1].float()
+            centres_from_past = self.cfg.powerbev.centres_from_past
+            kept[b] = predict_instances(segmentation, flow, self.extent[0], centres_from_past)[0].cpu()
+        return kept[b]
 
     @torch.no_grad()
     def bev_forecast(self, outputs: dict, b: int) -> dict[str, np.ndarray]:

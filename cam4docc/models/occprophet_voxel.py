@@ -67,11 +67,11 @@ def occprophet_warp(volumes: torch.Tensor, present_from_lidar: torch.Tensor, gri
     return torch.stack(warped[::-1], dim=1)
 
 
-def make_divisible(value: int, divisor: int, min_ratio: float = 0.9) -> int:
-    """mmdet's rounding: ``value`` to the nearest multiple of ``divisor`` (at least ``divisor``),
-    one more multiple if that falls below ``min_ratio`` x ``value``."""
-    rounded = max(divisor, int(value + divisor / 2) // divisor * divisor)
-    return rounded + divisor if rounded < min_ratio * value else rounded
+def padded_size(value: int, divisor: int) -> int:
+    """``value`` up to the next multiple of ``divisor``. OccProphet pads with mmdet's
+    ``make_divisible``, which rounds to the *nearest* multiple: the same wherever that is >= value,
+    while below it (50 -> 48) its UNet crops the volume and its output reshape fails."""
+    return -(-value // divisor) * divisor
 
 
 def heads_for(channels: int, channels_per_head: int) -> int:
@@ -81,7 +81,7 @@ def heads_for(channels: int, channels_per_head: int) -> int:
 class OccProphetUNet(nn.Module):
     """A 3D UNet over each frame, with ``HybridFusion`` (attention across the ``frames``) before each
     upsampling: ``B x T x C_in x X x Y x Z`` -> ``B x T x C x X x Y x Z``, C = ``channels``. The
-    volume is zero-padded to a multiple of 2^``levels`` (mmdet's ``make_divisible`` per axis), an
+    volume is zero-padded to a multiple of 2^``levels`` (``padded_size`` per axis), an
     optional input projection (conv + norm + ReLU, ``in_kernel``) brings it to C, ``levels`` strided
     convs double the channels and halve the grid; each way up: HybridFusion, trilinear x 2, a
     3 x 3 x 3 conv halving the channels, plus the skip; then the padding is cropped."""
@@ -109,7 +109,7 @@ class OccProphetUNet(nn.Module):
         sizes = x.shape[2:]
         if all(n % divisor == 0 for n in sizes):
             return x
-        nx, ny, nz = (make_divisible(n, divisor) - n for n in sizes)
+        nx, ny, nz = (padded_size(n, divisor) - n for n in sizes)
         return F.pad(x, (0, nz, 0, ny, 0, nx))
 
     def forward(self, voxels: torch.Tensor) -> torch.Tensor:

@@ -91,9 +91,15 @@ def forecast_window(model: torch.nn.Module, dataset: Occ3DCameraDataset, index: 
 
 def write_camera_forecasts(model: torch.nn.Module, config: Occ3DCameraConfig, profile: np.ndarray | None, root,
                            out: str | os.PathLike, split: str | None = "val", device: str = "cpu",
-                           dataroot: str | None = None) -> int:
-    """Write the forecast of every window of ``split`` (None: all) of ``root`` into ``out``; returns how many."""
+                           dataroot: str | None = None, checkpoint: str | None = None) -> int:
+    """Write the forecast of every window of ``split`` (None: all) of ``root`` into ``out``, with
+    the resolved config (``OUT/config.yaml``) and a summary (``OUT/result.json``: ``checkpoint``,
+    the root, split, windows, seconds); returns how many windows."""
     import dataclasses
+    import time
+
+    from cam4docc.engine.train_occ3d_camera import save_config
+    from cam4docc.io.atomic import atomic_write_json
 
     data = dataclasses.replace(config.data, augment=False, cache=False, depth_targets=False,
                                **({"dataroot": dataroot} if dataroot else {}))
@@ -101,8 +107,15 @@ def write_camera_forecasts(model: torch.nn.Module, config: Occ3DCameraConfig, pr
     model = model.to(device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.yaml")
+    started = time.time()
     for index, sid in enumerate(dataset.sequence_ids):
         write_forecast(forecast_path(out, sid), forecast_window(model, dataset, index, profile, device))
+    elapsed = time.time() - started
+    atomic_write_json(out / "result.json", {
+        "checkpoint": None if checkpoint is None else str(checkpoint), "data": str(root.root), "split": split,
+        "windows": len(dataset), "seconds": round(elapsed, 3),
+        "seconds_per_window": round(elapsed / max(len(dataset), 1), 3)})
     return len(dataset)
 
 
@@ -130,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         config, model, profile = load_camera_checkpoint(args.ckpt)
         split = None if args.split == "all" else args.split
         count = write_camera_forecasts(model, config, profile, root, args.out, split, resolve_device(args.device),
-                                       args.dataroot)
+                                       args.dataroot, checkpoint=args.ckpt)
     except (Occ3DFormatError, DataError) as error:
         raise UserError(str(error)) from error
     print(f"{count} forecasts in {args.out}; score them with cam4docc eval --protocol occ3d --data {args.data} "

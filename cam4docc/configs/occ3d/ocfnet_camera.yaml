@@ -1,8 +1,8 @@
 # The Occ3D protocol's camera track (docs/occ3d.md, "The camera track"): OCFNet forecasting the
 # 18 labels from the cameras, as OccWorld-D / PreWorld do. The shared-stream tiny recipe of the
-# zoo's OCFNet-dagger (docs/training.md, "The shipped zoo"; without its Lovasz term) on the Occ3D grid in the present ego
-# frame: 200 x 200 x 16 voxels of 0.4 m coarsened 4 x to 50 x 50 x 4 model voxels of 1.6 m;
-# 5 input key frames (num_past 4 + the present), 6 future. Model class 0 is free, Occ3D label c
+# zoo's OCFNet-dagger (docs/training.md, "The shipped zoo"; without its Lovasz term) on the
+# Occ3D grid in the present ego frame: 200 x 200 x 16 voxels of 0.4 m coarsened 4 x to
+# 50 x 50 x 4 model voxels of 1.6 m; 5 input key frames (num_past 4 + the present), 6 future. Model class 0 is free, Occ3D label c
 # is class c + 1 (cam4docc.data.occ3d_camera). CPU-sized: 1.8 M parameters.
 base: ../models/tiny.yaml
 model:

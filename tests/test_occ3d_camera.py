@@ -164,7 +164,7 @@ def test_train_predict_eval_end_to_end(root, tmp_path, capsys):
     assert forecast.shape == (6, *occ3d.SHAPE) and forecast.max() <= occ3d.FREE
     summary = json.loads((pred / "result.json").read_text())  # the run's record beside its forecasts
     assert summary["windows"] == len(sequences) and summary["checkpoint"] == str(checkpoint)
-    assert load_camera_config((pred / "config.yaml")).model == loaded_config.model
+    assert load_camera_config(pred / "config.yaml").model == loaded_config.model
     assert main(["eval", "--protocol", "occ3d", "--data", str(root.root), "--split", "all", "--pred",
                  f"camera={pred}", "--json", str(tmp_path / "scores.json")]) == 0
     scores = json.loads((tmp_path / "scores.json").read_text())

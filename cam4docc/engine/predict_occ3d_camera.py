@@ -16,7 +16,9 @@ window, ``Nf x 200 x 200 x 16`` uint8, is written with ``io.occ3d.write_forecast
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,7 @@ import torch
 
 from cam4docc import occ3d
 from cam4docc.arguments import add_data
+from cam4docc.config import save_config
 from cam4docc.data.dataset import collate
 from cam4docc.data.occ3d_camera import Occ3DCameraDataset, decode_classes, to_occ3d_labels
 from cam4docc.engine.train_occ3d_camera import (
@@ -32,6 +35,7 @@ from cam4docc.engine.train_occ3d_camera import (
     camera_config_from_mapping,
     resolve_device,
 )
+from cam4docc.io.atomic import atomic_write_json
 from cam4docc.io.occ3d import forecast_path, move_to_frame, write_forecast
 
 EXAMPLE = ("cam4docc predict --protocol occ3d --ckpt runs/camera/checkpoints/last.pt --data built_occ3d "
@@ -95,12 +99,6 @@ def write_camera_forecasts(model: torch.nn.Module, config: Occ3DCameraConfig, pr
     """Write the forecast of every window of ``split`` (None: all) of ``root`` into ``out``, with
     the resolved config (``OUT/config.yaml``) and a summary (``OUT/result.json``: ``checkpoint``,
     the root, split, windows, seconds); returns how many windows."""
-    import dataclasses
-    import time
-
-    from cam4docc.engine.train_occ3d_camera import save_config
-    from cam4docc.io.atomic import atomic_write_json
-
     data = dataclasses.replace(config.data, augment=False, cache=False, depth_targets=False,
                                **({"dataroot": dataroot} if dataroot else {}))
     dataset = Occ3DCameraDataset(root, split, config.input_spec(), data, train=False)

@@ -59,7 +59,7 @@ NOT_DEFAULT = {
               "runs cost as much as OCFNet-dagger's, so every method would train a third fewer steps in the default "
               "budget; add it with --methods ... ocfnet",
     "occprophet": "left out of the default methods: a fourth run would cut every method's share of the default "
-                  "budget by a quarter; its zoo row (2000 steps) is in the tables; add it with --methods ... "
+                  "budget by a quarter; its zoo row is in the tables; add it with --methods ... "
                   "occprophet",
     "spc": "left out of the default methods: it trains in 4 stages, i.e. 4 training runs per model, each "
            "paying the set-up, which a fair share of the default budget cannot pay; add it with --methods ... spc",

@@ -100,6 +100,23 @@ class StepCheckpoints(L.Callback):
         self.last = (int(trainer.global_step), round(time.monotonic() - self.started, 1))
 
 
+class StepProgress(L.Callback):
+    """Prints the optimiser step and the minutes so far at every tenth of a ``total``-step run, so
+    the log of an hour-long run shows that it goes on and how fast (the progress bar is off there)."""
+
+    def __init__(self, name: str, total: int):
+        self.name, self.total, self.every, self.started = name, total, max(total // 10, 1), time.monotonic()
+
+    def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        self.started = time.monotonic()
+
+    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, *args: Any) -> None:
+        step = int(trainer.global_step)
+        if step % self.every == 0 and step > 0:
+            print(f"{self.name}: step {step} / {self.total}, {(time.monotonic() - self.started) / 60:.1f} min",
+                  flush=True)
+
+
 def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int, reuse: bool = False,
                image_size: tuple[int, int] = (90, 160)) -> tuple[Path, dict[str, Any]]:
     """Synthesise and build the world (with ``reuse``, keep OUT's when made by the same flags;
@@ -163,7 +180,7 @@ def train_method(method: Method, task: int, steps: int, built: Path, out: Path, 
     print(f"{method.name}: training {steps} steps on task {task} ({method.preset} {' '.join(overrides)})", flush=True)
     checkpoints = StepCheckpoints(out / "curve", curve[:-1])  # the last point is the run's last checkpoint
     cpu_started = cpu_seconds()
-    result = train(config, built, out, callbacks=[checkpoints])
+    result = train(config, built, out, callbacks=[checkpoints, StepProgress(method.name, steps)])
     result.update(settings=settings, curve_seconds=checkpoints.seconds, last_seconds=checkpoints.last[1],
                   cpu_s=round(cpu_seconds() - cpu_started, 1))
     return result

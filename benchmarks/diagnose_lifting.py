@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_forecast import cpu_seconds, make_world, score  # noqa: E402
+from bench_forecast import StepProgress, cpu_seconds, make_world, score  # noqa: E402
 from common import make_parser, report  # noqa: E402
 
 PROBES = ("none", "lidar-depth", "labels-input", "lidar-input", "lidar-cells", "lidar-cells-semantic")
@@ -202,7 +202,7 @@ def main() -> None:
                                       f"data.workers={args.workers}", "data.cache=true", *args.overrides])
     started = cpu_seconds()
     with probe(args.probe):
-        result = train(config, built, run_dir / "run")
+        result = train(config, built, run_dir / "run", callbacks=[StepProgress(f"probe {args.probe}", args.steps)])
         shutil.rmtree(run_dir / "forecast", ignore_errors=True)
         predict(result["checkpoint"], str(built), str(run_dir / "forecast"), split="val", workers=0, with_flow=False)
         figures = {"probe": args.probe, "overrides": args.overrides, "steps": result["global_step"],

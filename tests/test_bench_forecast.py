@@ -57,6 +57,20 @@ def test_step_checkpoints_save_at_the_curve_steps_and_time_the_end(bench, tmp_pa
     assert callback.last[0] == 5 and callback.last[1] >= callback.seconds[4]
 
 
+def test_step_progress_prints_every_tenth_of_the_run(bench, capsys):
+    class Trainer:
+        global_step = 0
+
+    trainer, callback = Trainer(), bench.StepProgress("static world", 25)
+    callback.on_train_start(trainer, None)
+    for step in range(0, 26):  # Lightning's global step after each batch: 1..25 (0 never prints)
+        trainer.global_step = step
+        callback.on_train_batch_end(trainer, None, None, None, 0)
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(",")[0] for line in lines] == [f"static world: step {s} / 25" for s in range(2, 26, 2)]
+    assert all(line.endswith(" min") for line in lines)
+
+
 def test_the_provenance_command_ships_no_folder_of_this_machine(bench):
     command = bench.portable_command(["--save-zoo", "--out", "/tmp/x/bf", "--json", "/tmp/x/z.json", "--steps", "5",
                                       "data.dataroot=/data/sets/world", "ocfnet-dagger:optim.lr=2e-3"])

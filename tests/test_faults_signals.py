@@ -169,13 +169,14 @@ def test_signal_between_steps_stops_at_a_checkpoint_it_resumes_from(root, full_l
 def test_second_signal_stops_at_once_keeping_the_last_checkpoint(root, tmp_path):
     """S5: a second Ctrl-C does not wait for the step: the step under way is lost, the last
     checkpoint (step 3, the epoch's end) stays whole."""
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN where the suite runs as a background job (`&`)
     with pytest.raises(Interrupted, match=r"SIGINT at step 4: stopped; no checkpoint of step 4: .*last.ckpt is of "
                                           r"step 3") as stop:
         _train(_config(5), root, tmp_path, callbacks=[SignalAt("on_train_batch_start", 4, signal.SIGINT, count=2)])
     assert stop.value.exit_status == 130
     assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
     assert json.loads((tmp_path / "result.json").read_text())["checkpoint_step"] == 3
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are given back
+    assert signal.getsignal(signal.SIGINT) == before  # the handlers are given back
 
 
 # --------------------------------------------------------------------------- errors in loader workers

@@ -10,7 +10,7 @@ motion gain (IoU_f / held IoU_f; ``cam4docc.metrics.motion``), beside the ceilin
 (``cam4docc predict --reference coarse-oracle``). Prints the table, writes ``--json`` and a PNG of
 the learning curves (``--png``, default OUT/curves.png). ``--save-zoo`` writes the final models into
 the model zoo (``cam4docc.zoo``) with their provenance; the shipped zoo's commands (a finer-feature
-recipe, given as overrides, and their steps) is in docs/training.md, "The shipped zoo".
+recipe, given as overrides, and their steps) are in docs/training.md, "The shipped zoo".
 
 Overrides go to every method's training (``optim.lr=2e-3``), or to one (``ocfnet-dagger:optim.lr=2e-3``).
 A smoke run: ``--scenes 3 --frames 7 --steps 4 --evals 1 --methods static-world``.

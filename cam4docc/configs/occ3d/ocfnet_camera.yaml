@@ -4,7 +4,7 @@
 # Occ3D grid in the present ego frame: 200 x 200 x 16 voxels of 0.4 m coarsened 4 x to
 # 50 x 50 x 4 model voxels of 1.6 m; 5 input key frames (num_past 4 + the present), 6 future.
 # Model class 0 is free, Occ3D label c is class c + 1 (cam4docc.data.occ3d_camera). CPU-sized:
-# 1.8 M parameters.
+# 2.8 M parameters.
 base: ../models/tiny.yaml
 model:
   image_size: [88, 160]

@@ -19,11 +19,13 @@ from test_data import CAMERAS, SPEED, make_built_root
 from test_engine import ENGINE_GRID, single_thread  # noqa: F401  (autouse fixture)
 
 from cam4docc import io
+from cam4docc.config import load_section
 from cam4docc.engine.config import load_experiment
 from cam4docc.engine.evaluate import evaluate
 from cam4docc.engine.module import default_model_and_loss
 from cam4docc.engine.predict import predict
 from cam4docc.engine.train import adopt_built_grid, train
+from cam4docc.models import ModelConfig
 
 STEPS = 50
 
@@ -52,6 +54,14 @@ def test_tiny_ocfnet_overfits_one_sequence(tmp_path):
     # measured IoU_c 77.9-84.7, IoU_f 79.3-85.6 (trainer.seed 0-2, 1/2 threads, mkldnn on/off, AMD EPYC):
     # margin 7.9; untrained 0, 15 steps 59.1
     assert scores["IoU_c"]["GMO"] > 70 and scores["IoU_f"]["GMO"] > 70, scores
+
+    # the decision rule (model.logit_adjustment) replaced at prediction: a GMO logit lowered by a
+    # constant keeps a subset of the GMO voxels, and the folder's config records the rule
+    predict(str(checkpoint), str(root), str(tmp_path / "adjusted"), split="train", workers=0, logit_adjustment=1.0)
+    assert load_section(ModelConfig, tmp_path / "adjusted" / "config.yaml", "model").logit_adjustment == 1.0
+    adjusted = io.read_prediction(tmp_path / "adjusted", sequence_id)["occupancy"] == io.GMO
+    plain = io.read_prediction(tmp_path / "pred", sequence_id)["occupancy"] == io.GMO
+    assert not (adjusted & ~plain).any() and adjusted.sum() < plain.sum()
 
     # the forecast flow is in metres on predicted GMO voxels: the box moves +SPEED per frame, so
     # the backward centripetal flow averages to about -SPEED along x over the box

@@ -148,10 +148,13 @@ class OCFNetModule(L.LightningModule):
 
     # ----------------------------------------------------------------------- validation
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        from cam4docc.models import decision_logits
+
         outputs = self.model(batch)
         losses = self.loss(outputs, batch)
         self.log("val/total", losses["total"].detach(), batch_size=len(batch["sequence_id"]), sync_dist=True)
-        predicted = outputs["occupancy_logits"].argmax(dim=2).to(torch.uint8).cpu().numpy()
+        scores = decision_logits(outputs["occupancy_logits"], self.config.model)  # the forecast's decision rule
+        predicted = scores.argmax(dim=2).to(torch.uint8).cpu().numpy()
         labels = batch["labels"].to(torch.uint8).cpu().numpy()
         for sample in range(predicted.shape[0]):
             gt = io.SparseFrames.from_dense(labels[sample], "label", background=io.FREE)

@@ -2,7 +2,8 @@
 
 Runs a trained checkpoint over a split and writes one prediction file per sequence through
 ``cam4docc.io.write_prediction``: occupancy on the full grid (trilinear upsampling of the
-logits, then argmax, as the paper does) and 3D backward centripetal flow in metres (the
+logits, then argmax, as the paper does, after the checkpoint's decision rule
+``model.logit_adjustment``, ``cam4docc.models.decision``) and 3D backward centripetal flow in metres (the
 trilinearly upsampled model-voxel flow x the model voxel size), kept only on voxels predicted
 GMO so the files stay small. Writes ``PRED/config.yaml`` and ``PRED/result.json``. A model with
 its own BEV output (PowerBEV: ``bev_forecast``) also writes it, ``PRED/bev/<sequence_id>.npz``
@@ -30,6 +31,9 @@ from cam4docc.engine.module import load_checkpoint
 from cam4docc.instances import InstanceConfig, track_flat
 from cam4docc.io import bev as bev_io
 from cam4docc.io.atomic import atomic_write_json
+
+#: The one model.* override ``predict --ckpt`` takes: the decision rule (``cam4docc.models.decision``).
+DECISION_KEY = "model.logit_adjustment"
 
 EXAMPLE = (
     "cam4docc predict --ckpt runs/tiny/checkpoints/last.ckpt --data built --out pred --split val instances.min_mass=5"
@@ -134,18 +138,26 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             "give --ckpt (a trained checkpoint) or --reference static-oracle|constant-velocity|coarse-oracle"
         )
-    ignored = [o for o in args.overrides if not o.startswith("instances.")]
+    decision = [o for o in args.overrides if o.startswith(f"{DECISION_KEY}=")]
+    ignored = [o for o in args.overrides if not o.startswith("instances.") and o not in decision]
     if ignored:  # a checkpoint carries its own model and data settings
         raise UserError(f"predict --ckpt: {' '.join(ignored)}: model.* and data.* overrides apply to --reference "
-                        "only; a checkpoint forecasts with the model and data settings it was trained with")
-    instance_config = load_section(InstanceConfig, None, "instances", args.overrides)
+                        "only; a checkpoint forecasts with the model and data settings it was trained with "
+                        f"(and its decision rule, which {DECISION_KEY}=TAU replaces)")
+    logit_adjustment = None
+    if decision:
+        try:
+            logit_adjustment = float(decision[-1].split("=", 1)[1])
+        except ValueError as error:
+            raise UserError(f"predict: {decision[-1]}: not a number") from error
+    instance_config = load_section(InstanceConfig, None, "instances", [o for o in args.overrides if o not in decision])
     check_inputs(args)
     try:
         result = predict(
             args.ckpt, args.data, args.out, split=_split(args), device=args.device, batch_size=args.batch_size,
             workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
             max_sequences=args.max_sequences, chunk_size=args.chunk_size, instance_config=instance_config,
-            overwrite=args.overwrite,
+            overwrite=args.overwrite, logit_adjustment=logit_adjustment,
         )
     except ValueError as error:  # DataError and friends from the data layer
         raise UserError(str(error)) from error
@@ -223,15 +235,20 @@ def predict(
     ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
     workers: int = 2, dataroot: str | None = None, with_flow: bool = True, max_sequences: int | None = None,
     chunk_size: int = 32, instance_config: InstanceConfig | None = None, overwrite: bool = False,
+    logit_adjustment: float | None = None,
 ) -> dict[str, Any]:
     """Forecast every sequence of ``split`` (None: of every split); returns (and writes to OUT/result.json) a summary.
     ``instance_config``: the 3D instance options (an InstanceConfig; None: its defaults). OUT is
     claimed (``checkpoint_writer``; ``overwrite`` deletes another writer's forecasts) only once
-    the checkpoint has loaded, so a refused checkpoint leaves OUT as it was."""
-    from cam4docc.models import build_model
+    the checkpoint has loaded, so a refused checkpoint leaves OUT as it was. ``logit_adjustment``:
+    the decision rule to forecast with (``cam4docc.models.decision``; None: the checkpoint's own
+    ``model.logit_adjustment``), written to OUT/config.yaml with the rest."""
+    from cam4docc.models import build_model, decision_logits
 
     instance_config = instance_config or InstanceConfig()
     config, state, _ = load_checkpoint(ckpt)
+    if logit_adjustment is not None:  # validated by ModelConfig (ConfigError, a ValueError)
+        config.model = dataclasses.replace(config.model, logit_adjustment=float(logit_adjustment))
     config.data.batch_size, config.data.workers = batch_size, workers
     config.data.max_sequences = max_sequences
     if dataroot is not None:
@@ -271,8 +288,9 @@ def predict(
             else:
                 # Sparse: classes on the full grid, flow and 3D instances (cam4docc.instances) only
                 # at the predicted GMO voxels; the same files as the dense forecast_to_grid path.
+                scores = decision_logits(outputs["occupancy_logits"][b].float(), config.model)
                 forecast = forecast_to_sparse(
-                    outputs["occupancy_logits"][b].float(), outputs["flow"][b].float() if with_flow else None,
+                    scores, outputs["flow"][b].float() if with_flow else None,
                     config, index.grid, chunk_size, device=device, instance_config=instance_config,
                 )
             io.write_sparse_prediction(out_path, sequence_id, forecast)

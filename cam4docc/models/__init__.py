@@ -49,12 +49,14 @@ in the present LIDAR_TOP frame.
 
 Loss: ``OCFNetLoss(cfg.loss, cfg.depth_bins, cfg.voxel_grid())`` (or ``build_loss(cfg)``);
 ``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` scalar tensors (Eq. 4).
-Prediction: ``upsample_to_grid(logits, full_shape, chunk_size, flow=None)`` -> uint8 classes on the
-full grid (and the flow), memory bounded by the chunk size.
+Prediction: ``decision_logits(logits, cfg)`` (the decision rule, ``model.logit_adjustment``),
+then ``upsample_to_grid(scores, full_shape, chunk_size, flow=None)`` -> uint8 classes on the full
+grid (and the flow), memory bounded by the chunk size.
 """
 
 from cam4docc.models import baselines, occprophet  # noqa: E402,F401  (register the baselines and their losses, OccProphet)
 from cam4docc.models.config import LossConfig, ModelConfig, load_model_config, model_preset_path
+from cam4docc.models.decision import decision_logits
 from cam4docc.models.losses import OCFNetLoss, build_loss
 from cam4docc.models.ocfnet import OCFNet, build_model, expected_input_shapes
 from cam4docc.models.upsample import occupied_classes_sparse, sample_upsampled, upsample_to_grid
@@ -66,6 +68,7 @@ __all__ = [
     "OCFNetLoss",
     "build_loss",
     "build_model",
+    "decision_logits",
     "expected_input_shapes",
     "load_model_config",
     "model_preset_path",

@@ -5,6 +5,7 @@ top-level key ``model:``; load one with ``load_model_config("paper", overrides)`
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 from cam4docc.config import ConfigError, GridConfig, load_section, resolve_config_path
@@ -320,6 +321,11 @@ class ModelConfig:
     #: head's bias starts at their logs, so training does not spend its first hundreds of steps
     #: learning that most voxels are free. None: torch's default init (the paper says nothing).
     occupancy_prior: tuple[float, ...] | None = None
+    #: The forecast's decision rule (``cam4docc.models.decision``): the argmax of the occupancy
+    #: logits - logit_adjustment x log(loss.class_weights), at prediction and validation only (the
+    #: loss sees the raw logits). 0: the paper's argmax; 1: the argmax of the posterior without
+    #: the class weighting. A checkpoint carries it; docs/training.md, "The decision rule".
+    logit_adjustment: float = 0.0
     #: Recompute the residual blocks' activations in the backward (the reference's ``with_cp``):
     #: less training memory for x1.06-1.25 the CPU time of a step (docs/training.md) (cam4docc.models.checkpointing).
     checkpointing: bool = False
@@ -383,6 +389,12 @@ class ModelConfig:
             len(self.occupancy_prior) < self.num_classes or min(self.occupancy_prior[: self.num_classes]) <= 0
         ):
             fail("occupancy_prior", f"needs {self.num_classes} positive frequencies, got {list(self.occupancy_prior)}")
+        if not (math.isfinite(self.logit_adjustment) and self.logit_adjustment >= 0):
+            fail("logit_adjustment", f"must be finite and >= 0, got {self.logit_adjustment}")
+        if self.logit_adjustment and min(self.loss.class_weights[: self.num_classes]) <= 0:
+            fail("logit_adjustment", f"needs positive loss.class_weights, got {list(self.loss.class_weights)}")
+        if self.logit_adjustment and self.name == "powerbev":
+            fail("logit_adjustment", "PowerBEV-3D decides its own occupancy (its instances, sparse_forecast)")
         if self.norm_3d not in NORMS_3D_NAMES:
             fail("norm_3d", f"unknown {self.norm_3d!r}; choose one of {list(NORMS_3D_NAMES)}")
         self._check_reference_options(fail)

@@ -37,7 +37,7 @@ import lightning as L
 from cam4docc.demo.methods import BUILTIN_METHODS, Method
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import make_parser, report  # noqa: E402
+from common import make_parser, portable_command, report  # noqa: E402
 
 #: Task the figures are reported on (the paper's headline task; every model's GMO output is one).
 SCORED_TASK = 1
@@ -208,16 +208,6 @@ def learning_curve(method: Method, run: dict[str, Any], run_dir: Path, built: Pa
     return points
 
 
-def portable_command(argv: list[str]) -> str:
-    """The command line as the provenance records it: absolute paths of this machine reduced to
-    their last part (``--out /tmp/x/bf`` -> ``--out bf``), so no machine's folders are shipped."""
-    def portable(token: str) -> str:
-        key, sep, value = token.partition("=") if "=" in token and not token.startswith("-") else ("", "", token)
-        return f"{key}{sep}{Path(value).name}" if Path(value).is_absolute() else token
-
-    return " ".join(["python", "benchmarks/bench_forecast.py", *(portable(t) for t in argv)])
-
-
 def save_to_zoo(method: Method, run: dict[str, Any], world: dict[str, Any], zoo_dir: str | None) -> str:
     """The run's last checkpoint -> a zoo entry with its provenance; returns the weights path."""
     from cam4docc import zoo
@@ -227,7 +217,7 @@ def save_to_zoo(method: Method, run: dict[str, Any], world: dict[str, Any], zoo_
     config, state, _ = load_checkpoint(run["checkpoint"])
     model = build_model(config.model)
     model.load_state_dict(state)
-    provenance = {"command": portable_command(sys.argv[1:]),
+    provenance = {"command": portable_command(__file__, sys.argv[1:]),
                   "world": {k: world[k] for k in ("preset", "seed", "scenes", "frames_per_scene", "image_size",
                                                    "train", "val")},
                   "steps": run["global_step"], "minutes": round(run["elapsed_s"] / 60, 2), "flow": method.flow,

@@ -27,19 +27,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import make_parser, report  # noqa: E402
+from common import make_parser, portable_command, report  # noqa: E402
 
 REFERENCES = ("copy-present", "static-ego", "constant-velocity")
 #: The forecaster's base alone (what it forecasts untrained): the present's objects moved on at
 #: the velocity the occupancy showed since the frame before, no boxes.
 BASE = "occupancy extrapolation"
 LEARNED = "Occ3D forecaster"
-
-
-def portable_command(argv: list[str]) -> str:
-    """The command line as the provenance records it, absolute paths reduced to their last part."""
-    return " ".join(["python", "benchmarks/bench_occ3d.py",
-                     *(Path(token).name if Path(token).is_absolute() else token for token in argv)])
 
 
 def main() -> None:
@@ -99,7 +93,7 @@ def main() -> None:
     if args.save_zoo:
         from cam4docc.zoo.occ3d import save_forecaster
 
-        provenance = {"command": portable_command(sys.argv[1:]),
+        provenance = {"command": portable_command(__file__, sys.argv[1:]),
                       "world": {k: world[k] for k in ("seed", "scenes", "frames_per_scene", "windows")},
                       "steps": log["steps"], "minutes": round(log["seconds"] / 60, 2), "train": train,
                       "val_scores": {k: learned[k] for k in ("mIoU", "IoU")}}

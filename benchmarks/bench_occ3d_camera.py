@@ -30,16 +30,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import make_parser, report  # noqa: E402
+from common import make_parser, portable_command, report  # noqa: E402
 
 ORACLE = "coarse oracle"
 REFERENCES = ("copy-present", "constant-velocity")
-
-
-def portable_command(argv: list[str]) -> str:
-    """The command line as the provenance records it, absolute paths reduced to their last part."""
-    return " ".join(["python", "benchmarks/bench_occ3d_camera.py",
-                     *(Path(token).name if Path(token).is_absolute() else token for token in argv)])
 
 
 def coarse_oracle(root, out: Path, split, factor: int, rule: str, profile) -> str:
@@ -142,7 +136,7 @@ def main() -> None:
     if args.save_zoo:
         from cam4docc.zoo.occ3d_camera import save_camera_entry
 
-        provenance = {"command": portable_command(sys.argv[1:]),
+        provenance = {"command": portable_command(__file__, sys.argv[1:]),
                       "world": {"seed": args.seed, "scenes": args.scenes, "frames_per_scene": args.frames,
                                 "windows": len(worlds["train"].sequences("train"))},
                       "steps": log["steps"], "minutes": round(log["seconds"] / 60, 2), "train": figures["train"],

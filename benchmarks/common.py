@@ -44,6 +44,17 @@ def report(name: str, value: float, unit: str, figures: dict[str, Any] | None = 
     print(f"{name}: {value} {unit}".rstrip())
 
 
+def portable_command(script: str, argv: list[str]) -> str:
+    """The command line ``python benchmarks/SCRIPT ARGV`` as a provenance records it: absolute
+    paths of this machine reduced to their last part (``--out /tmp/x/bf`` -> ``--out bf``,
+    ``data.dataroot=/data/w`` -> ``data.dataroot=w``), so no machine's folders are shipped."""
+    def portable(token: str) -> str:
+        key, sep, value = token.partition("=") if "=" in token and not token.startswith("-") else ("", "", token)
+        return f"{key}{sep}{Path(value).name}" if Path(value).is_absolute() else token
+
+    return " ".join(["python", f"benchmarks/{Path(script).name}", *(portable(t) for t in argv)])
+
+
 def load_json(path: str | Path) -> dict[str, Any]:
     """Read a file written by ``report``."""
     return json.loads(Path(path).read_text())

@@ -72,7 +72,8 @@ def test_step_progress_prints_every_tenth_of_the_run(bench, capsys):
 
 
 def test_the_provenance_command_ships_no_folder_of_this_machine(bench):
-    command = bench.portable_command(["--save-zoo", "--out", "/tmp/x/bf", "--json", "/tmp/x/z.json", "--steps", "5",
-                                      "data.dataroot=/data/sets/world", "ocfnet-dagger:optim.lr=2e-3"])
+    command = bench.portable_command(bench.__file__, [
+        "--save-zoo", "--out", "/tmp/x/bf", "--json", "/tmp/x/z.json", "--steps", "5", "data.dataroot=/data/sets/world",
+        "ocfnet-dagger:optim.lr=2e-3"])
     assert command == ("python benchmarks/bench_forecast.py --save-zoo --out bf --json z.json --steps 5 "
                        "data.dataroot=world ocfnet-dagger:optim.lr=2e-3")

@@ -47,6 +47,23 @@ def test_as_checkpoint_is_a_training_checkpoint(tiny, tmp_path):
     assert loaded_config.task == 1 and set(state) == set(model.state_dict())
 
 
+def test_set_decision_changes_the_rule_and_record_not_the_weights(tiny, tmp_path):
+    config, model = tiny
+    entry = zoo.save(model, config, "static-world", "static world", {**PROVENANCE, "val_scores": {"IoU_c": 1.0}},
+                     zoo_dir=tmp_path)
+    weights = entry.weights.read_bytes()
+    zoo.set_decision(entry.name, 0.75, {"chosen_on": "train"}, {"IoU_c": 2.0}, tmp_path)
+    loaded_config, _ = zoo.load(entry.name, tmp_path)
+    assert loaded_config.model.logit_adjustment == 0.75 and loaded_config.model.name == config.model.name
+    record = zoo.find(entry.name, tmp_path).provenance
+    assert record["decision"] == {"logit_adjustment": 0.75, "chosen_on": "train"}
+    assert record["val_scores"] == {"IoU_c": 2.0} and record["command"] == PROVENANCE["command"]
+    assert entry.weights.read_bytes() == weights
+    with pytest.raises(zoo.ZooError, match="logit_adjustment -1"):
+        zoo.set_decision(entry.name, -1, {}, {}, tmp_path)
+    assert zoo.load(entry.name, tmp_path)[0].model.logit_adjustment == 0.75  # a refused rule leaves it as it was
+
+
 def test_an_entry_that_no_longer_fits_fails_loudly(tiny, tmp_path):
     config, model = tiny
     entry = zoo.save(model, config, "static-world", "static world", PROVENANCE, zoo_dir=tmp_path)

@@ -187,6 +187,27 @@ def as_checkpoint(entry: ZooEntry | str, path: str | os.PathLike, zoo_dir: str |
     return Path(path)
 
 
+def set_decision(name: str, logit_adjustment: float, decision: dict[str, Any], val_scores: dict[str, Any],
+                 zoo_dir: str | os.PathLike | None = None) -> ZooEntry:
+    """Give the entry ``name`` the decision rule ``model.logit_adjustment`` (``cam4docc.models.decision``)
+    without touching its weights: its config's value, ``decision`` (how it was chosen) and
+    ``val_scores`` (at that rule) are written into its record, which must still build the model."""
+    from cam4docc.engine.config import from_mapping
+
+    entry = find(name, zoo_dir)
+    record = dict(entry.provenance)
+    record["config"] = {**record["config"], "model": {**record["config"]["model"],
+                                                       "logit_adjustment": float(logit_adjustment)}}
+    try:
+        from_mapping(record["config"])
+    except (ConfigError, TypeError, KeyError) as error:
+        raise ZooError(f"zoo entry {name}: logit_adjustment {logit_adjustment}: {error}") from error
+    record["decision"] = {"logit_adjustment": float(logit_adjustment), **decision}
+    record["val_scores"] = {**record.get("val_scores", {}), **val_scores}
+    atomic_write_json(_folder(zoo_dir) / f"{name}.json", record)
+    return ZooEntry(name, entry.weights, record)
+
+
 def zoo_bytes(zoo_dir: str | os.PathLike | None = None) -> int:
     """Bytes of every file in ``zoo_dir``."""
     return sum(p.stat().st_size for p in _folder(zoo_dir).glob("*") if p.is_file())

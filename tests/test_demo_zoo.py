@@ -27,6 +27,8 @@ def tiny_zoo(tmp_path, monkeypatch):
     zoo.save(build_model(config.model), config, "static-world", "OpenOccupancy-C (static world)",
              {"command": "python benchmarks/bench_forecast.py --seed 7", "world": {"seed": 7, "scenes": 2},
               "steps": 3, "minutes": 0.1, "flow": False}, zoo_dir=tmp_path / "zoo")
+    zoo.set_decision("static-world_task1", 0.5, {"command": "python benchmarks/bench_decision.py --world w"}, {},
+                     tmp_path / "zoo")
     config.model.grid = GridConfig()  # the full 51.2 m grid: no forecast on the test's smaller one
     zoo.save(build_model(config.model), config, "static-world-full-grid", "static world, full grid",
              {"command": "c", "world": {"seed": 7}, "steps": 3, "minutes": 0.1, "flow": False},
@@ -49,12 +51,15 @@ def test_zoo_rows_are_scored_beside_and_a_run_that_trains_nothing_says_so(tiny_z
     assert [run["status"] for run in record["runs"]] == ["skipped"]
     row = record["zoo"]["OpenOccupancy-C (static world) (zoo)"]
     assert row["entry"] == "static-world_task1" and row["world_seed"] == 7 and "predict_s_per_sequence" in row
+    assert row["logit_adjustment"] == 0.5  # the entry's decision rule, which its forecast used:
+    assert "logit_adjustment: 0.5" in (out / "pred" / "zoo" / "static-world_task1" / "config.yaml").read_text()
     result = record["results"]["OpenOccupancy-C (static world) (zoo)"]["1"]
     assert result["motion_gain"]["GMO"] in (1.0, None)  # its future is its present
     assert record["threads"]["threads"] in (1, record["threads"]["cores"])
     assert "grid" in record["zoo"]["static world, full grid (zoo)"]["error"]  # named, not a crash
     report = (out / "report.md").read_text()
     assert "## Model zoo rows" in report and "| static-world_task1 |" in report and "--seed 7" in report
+    assert "| 0.5 |" in report and "by: `python benchmarks/bench_decision.py --world w`" in report
     assert "- static world, full grid (zoo): not forecast here: ValueError" in report
     assert next(iter(record["figures"].values()))["forecaster"] == "OpenOccupancy-C (static world) (zoo)"
 

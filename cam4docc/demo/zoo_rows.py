@@ -53,7 +53,10 @@ def zoo_forecasts(config: DemoConfig, built: Path, out: Path, has_fine: bool, cl
         record.zoo[row] = {"entry": entry.name, "task": entry.task, "command": entry.provenance.get("command"),
                            "commit": entry.provenance.get("commit"), "world_seed": world.get("seed"),
                            "world_scenes": world.get("scenes"), "steps": entry.provenance.get("steps"),
-                           "minutes": entry.provenance.get("minutes")}
+                           "minutes": entry.provenance.get("minutes"),
+                           # the decision rule it forecasts with (cam4docc.models.decision) and its choice
+                           "logit_adjustment": entry.provenance["config"]["model"].get("logit_adjustment", 0.0),
+                           "decision_command": entry.provenance.get("decision", {}).get("command")}
         record.zoo[row]["flow"] = flow = bool(entry.provenance.get("flow", True))  # flow: instances, VPQ
         clock.say(f"  {row}: forecasting the val split ({entry.name}, {entry.provenance.get('steps')} steps)")
         folder = out / "pred" / "zoo" / entry.name
@@ -83,14 +86,19 @@ def zoo_section(config: DemoConfig, record: DemoRecord, tables: str) -> list[str
              f"Rows marked \"{ZOO_SUFFIX.strip()}\" are the package's shipped models (`cam4docc.zoo`), trained "
              "before this run by the command below on a synthetic world of another seed, and forecasting this "
              "run's world; the other learned rows were trained here, in this run's budget.", "",
-             "| row | entry | trained on task | steps | minutes | world seed (scenes) | commit |",
-             "|---|---|--:|--:|--:|---|---|"]
+             "| row | entry | trained on task | steps | minutes | world seed (scenes) | logit adjustment | commit |",
+             "|---|---|--:|--:|--:|---|--:|---|"]
     for row, info in record.zoo.items():
         lines.append(f"| {row} | {info['entry']} | {info['task']} | {info['steps']} | {info['minutes']} | "
-                     f"{info['world_seed']} ({info['world_scenes']}) | {str(info['commit'])[:12]} |")
+                     f"{info['world_seed']} ({info['world_scenes']}) | {info.get('logit_adjustment', 0.0):g} | "
+                     f"{str(info['commit'])[:12]} |")
     lines += [f"- {row}: not forecast here: {info['error']}" for row, info in record.zoo.items() if "error" in info]
     commands = sorted({str(info["command"]) for info in record.zoo.values()})
     lines += ["", "Trained by: " + "; ".join(f"`{command}`" for command in commands) + "."]
+    chosen = sorted({str(info["decision_command"]) for info in record.zoo.values() if info.get("decision_command")})
+    if chosen:
+        lines += ["", "Logit adjustment (the decision rule, `model.logit_adjustment`) chosen on the training world by: "
+                  + "; ".join(f"`{command}`" for command in chosen) + "."]
     seen = [row for row, info in record.zoo.items() if info["world_seed"] == config.seed]
     if seen:
         lines += ["", f"Warning: {', '.join(seen)} trained on a world of this run's seed ({config.seed}): "

@@ -7,7 +7,8 @@ loss's class weights) and scores task 1 GMO: IoU_c, IoU_f, the held IoU_f of its
 motion gain. The entry's tau is chosen on ``--choose-on`` (default: the world's ``train`` split,
 the sequences the zoo trained on, so no scored val or unseen scene picks it): the tau of the
 highest mean of IoU_c and IoU_f (the benchmark's two headline figures; the first of a tie).
-``--score NAME=BUILT:SPLIT`` adds worlds that are scored, not chosen on. ``--save-zoo`` writes each
+``--score NAME=BUILT:SPLIT`` adds worlds that are scored, not chosen on; ``--checkpoints
+NAME=CKPT`` sweeps training checkpoints of the same world as well (a run of your own). ``--save-zoo`` writes each
 choice into its entry (``cam4docc.zoo.set_decision``: the config's ``model.logit_adjustment``, the
 sweep's record, and ``val_scores`` at the chosen tau).
 
@@ -72,7 +73,10 @@ def format_rows(entry: str, worlds: dict[str, dict[float, dict[str, float]]], ch
 def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--world", required=True, help="a bench_forecast.py --out folder (its built/ is used)")
-    parser.add_argument("--entries", nargs="+", default=None, help="zoo entries (default: the task-1 argmax ones)")
+    parser.add_argument("--entries", nargs="+", default=None,
+                        help="zoo entries (default: the task-1 argmax ones, unless --checkpoints are given)")
+    parser.add_argument("--checkpoints", nargs="+", default=[], metavar="NAME=CKPT",
+                        help="training checkpoints to sweep as well (never written: --save-zoo is for entries)")
     parser.add_argument("--taus", default="0,0.25,0.5,0.75,1,1.25", help="comma-separated logit adjustments")
     parser.add_argument("--choose-on", default="train", help="split of --world the tau is chosen on")
     parser.add_argument("--score", action="append", default=[], metavar="NAME=BUILT:SPLIT",
@@ -98,16 +102,21 @@ def main() -> None:
     zoo_dir = {"zoo_dir": args.zoo_dir} if args.zoo_dir else {}
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="bench-decision-") as tmp:
-        for name in args.entries or default_entries():
+        checkpoints = dict(item.partition("=")[::2] for item in args.checkpoints)
+        if any(not (name and path) for name, path in checkpoints.items()):
+            raise SystemExit(f"--checkpoints {' '.join(args.checkpoints)}: expected NAME=CKPT")
+        entries = args.entries if args.entries is not None else ([] if checkpoints else default_entries())
+        for name in [*entries, *checkpoints]:
             work = Path(tmp) / name
-            ckpt = zoo.as_checkpoint(name, work / "entry.ckpt", **zoo_dir)
+            ckpt = Path(checkpoints[name]) if name in checkpoints else zoo.as_checkpoint(name, work / "entry.ckpt",
+                                                                                          **zoo_dir)
             sweeps = {world: {tau: score_split(ckpt, root, split, tau, work / world.split()[0]) for tau in taus}
                       for world, (root, split) in worlds.items()}
             chosen = choose(sweeps[f"{args.choose_on} (choice)"])
             print(format_rows(name, sweeps, chosen) + "\n", flush=True)
             results[name] = {"chosen": chosen, "sweeps": {w: {f"{t:g}": r for t, r in s.items()}
                                                           for w, s in sweeps.items()}}
-            if args.save_zoo:
+            if args.save_zoo and name not in checkpoints:
                 zoo.set_decision(name, chosen, {"chosen_on": f"{args.choose_on} split of the zoo's world",
                                                 "rule": "highest mean of IoU_c and IoU_f (task 1 GMO)",
                                                 "command": portable_command(__file__, sys.argv[1:]),

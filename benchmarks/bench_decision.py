@@ -8,15 +8,16 @@ motion gain. The entry's tau is chosen on ``--choose-on`` (default: the world's 
 the sequences the zoo trained on, so no scored val or unseen scene picks it): the tau of the
 highest mean of IoU_c and IoU_f (the benchmark's two headline figures; the first of a tie).
 ``--score NAME=BUILT:SPLIT`` adds worlds that are scored, not chosen on; ``--checkpoints
-NAME=CKPT`` sweeps training checkpoints of the same world as well (a run of your own). ``--save-zoo`` writes each
-choice into its entry (``cam4docc.zoo.set_decision``: the config's ``model.logit_adjustment``, the
-sweep's record, and ``val_scores`` at the chosen tau).
+NAME=CKPT`` sweeps training checkpoints of the same world as well (a run of your own).
+``--save-zoo`` writes each entry's choice into it (``cam4docc.zoo.set_decision``: the config's
+``model.logit_adjustment``, the sweep's record, and ``val_scores`` at the chosen tau).
 
     python benchmarks/bench_decision.py --world bf --json decision.json --score unseen=bs/built:train
 
 ``--world`` is a ``bench_forecast.py --out`` folder (its ``built/``; the zoo's world is rebuilt by
-``bench_forecast.py --reuse-world`` with the zoo's world flags, docs/training.md). About 70 s of
-one CPU thread per entry and tau on the zoo's world (257 train + 32 val sequences).
+``bench_forecast.py --reuse-world`` with the zoo's world flags, docs/training.md). About 100 s of
+one CPU thread per entry and tau on the zoo's world (128 train + 32 val sequences, and the
+``--score`` worlds of docs/training.md, "The decision rule").
 """
 
 from __future__ import annotations

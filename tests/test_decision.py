@@ -75,3 +75,32 @@ def test_predict_takes_no_other_model_override(tmp_path, capsys):
                      str(tmp_path / "p"), "model.logit_adjustment=half"])
     assert code != 0
     assert "not a number" in capsys.readouterr().err
+
+
+def test_validation_iou_scores_the_decision_rule():
+    """What training validates (engine.module's val IoU) is the forecast at the config's rule: a
+    GMO logit 1.0 above free is GMO at the argmax and free once 1 x log 5 is taken off it."""
+    from torch import nn
+
+    from cam4docc.engine.config import load_experiment
+    from cam4docc.engine.module import OCFNetModule
+
+    frames, shape = 3, (4, 4, 2)
+
+    class Constant(nn.Module):
+        def forward(self, batch):
+            logits = torch.zeros(1, frames, 2, *shape)
+            logits[:, :, 1] = 1.0
+            return {"occupancy_logits": logits}
+
+    labels = torch.zeros(1, frames, *shape, dtype=torch.long)
+    labels[:, :, :2] = 1  # half the voxels GMO
+    batch = {"sequence_id": ["s"], "labels": labels}
+    scores = {}
+    for tau in (0.0, 1.0):
+        config = load_experiment("tiny", ["model.num_future=2", f"model.logit_adjustment={tau}"])
+        module = OCFNetModule(config, Constant(), lambda outputs, batch: {"total": torch.zeros(())})
+        module.log = lambda *args, **kwargs: None  # no trainer here to log to
+        module.validation_step(batch, 0)
+        scores[tau] = module.val_iou.compute()["IoU_c"]["GMO"]
+    assert scores == {0.0: pytest.approx(50.0), 1.0: 0.0}

@@ -28,11 +28,8 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_forecast import SCORED_TASK, score  # noqa: E402
 from common import make_parser, portable_command, report  # noqa: E402
-
-#: The task whose GMO figures are scored (the zoo's entries forecast task 1).
-SCORED_TASK = 1
-FIGURES = ("IoU_c", "IoU_f", "held_IoU_f", "motion_gain")
 
 
 def default_entries() -> list[str]:
@@ -44,15 +41,14 @@ def default_entries() -> list[str]:
 
 
 def score_split(ckpt: Path, built: Path, split: str, tau: float, work: Path) -> dict[str, float]:
-    """Task-1 GMO figures of the checkpoint's forecast of ``split`` at logit adjustment ``tau``."""
-    from cam4docc.engine.evaluate import evaluate
+    """Task-1 GMO figures (``bench_forecast.score``) of the checkpoint's forecast of ``split`` at
+    logit adjustment ``tau``."""
     from cam4docc.engine.predict import predict
 
     pred = work / f"{split}_{tau:g}"
     predict(str(ckpt), str(built), str(pred), split=split, workers=0, with_flow=False, overwrite=True,
             logit_adjustment=tau)
-    result = evaluate(built, pred, SCORED_TASK, split=split, progress=False)
-    return {k: result[k]["GMO"] for k in FIGURES}
+    return score(built, pred, split)
 
 
 def choose(rows: dict[float, dict[str, float]]) -> float:

@@ -157,11 +157,11 @@ def make_world(out: Path, seed: int, scenes: int, frames: int, workers: int, reu
     return built, world
 
 
-def score(built: Path, pred_dir: Path) -> dict[str, Any]:
-    """Task-1 figures of the forecasts in ``pred_dir`` on the val split (percent; gain a ratio)."""
+def score(built: Path, pred_dir: Path, split: str = "val") -> dict[str, Any]:
+    """Task-1 figures of the forecasts in ``pred_dir`` on ``split`` (percent; gain a ratio)."""
     from cam4docc.engine.evaluate import evaluate
 
-    result = evaluate(built, pred_dir, SCORED_TASK, split="val", progress=False)
+    result = evaluate(built, pred_dir, SCORED_TASK, split=split, progress=False)
     return {"IoU_c": result["IoU_c"]["GMO"], "IoU_f": result["IoU_f"]["GMO"],
             "held_IoU_f": result["held_IoU_f"]["GMO"], "motion_gain": result["motion_gain"]["GMO"]}
 

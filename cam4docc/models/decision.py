@@ -11,8 +11,6 @@ docs/training.md, "The decision rule", measures it."""
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from cam4docc.models.config import ModelConfig
@@ -26,6 +24,5 @@ def decision_logits(logits: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
     if cfg.logit_adjustment == 0:
         return logits
     classes = logits.shape[-4]
-    log_weights = torch.tensor([math.log(w) for w in cfg.loss.class_weights[:classes]],
-                               dtype=logits.dtype, device=logits.device)
-    return logits - cfg.logit_adjustment * log_weights.view(classes, 1, 1, 1)
+    weights = torch.tensor(cfg.loss.class_weights[:classes], dtype=logits.dtype, device=logits.device)
+    return logits - cfg.logit_adjustment * weights.log().view(classes, 1, 1, 1)

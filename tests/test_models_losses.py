@@ -7,6 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from cam4docc.config import ConfigError
 from cam4docc.models import LossConfig, OCFNetLoss
 from cam4docc.models.losses import LossInputError, downsample_depth
 
@@ -120,6 +121,40 @@ def test_total_is_equation_4():
     torch.testing.assert_close(result["occupancy"], occupancy.mean())
     assert set(result) == {"total", "occupancy", "flow", "depth", "semantic"}
     assert result["semantic"] == 0 and all(v.dim() == 0 for v in result.values())  # no semantic head: 0
+
+
+def test_present_weight_counts_the_present_cross_entropy_that_many_times():
+    """The total with present_weight w is Eq. 4's plus (w - 1) / T x w_occ x CE_0 (T = 3 frames);
+    "occupancy" stays the frames' plain mean; with the reference's past frame in front, the weight
+    lands on t = 0, not on t = -1."""
+    outputs, batch = make_case(frames=3, classes=3)
+    batch["labels"][0, 0, 0] = 1
+    batch["labels"][0, 1:, 1] = 2
+    plain = OCFNetLoss(LossConfig(occupancy_weight=0.5), DEPTH_BINS)
+    weighted = OCFNetLoss(LossConfig(occupancy_weight=0.5, present_weight=3.0), DEPTH_BINS)
+    occupancy = plain.occupancy_loss(outputs["occupancy_logits"], batch["labels"])
+    result = weighted(outputs, batch)
+    torch.testing.assert_close(result["total"], plain(outputs, batch)["total"] + 2.0 / 3.0 * 0.5 * occupancy[0])
+    torch.testing.assert_close(result["occupancy"], occupancy.mean())
+    past_outputs = dict(outputs, occupancy_logits=outputs["occupancy_logits"][:, 1:],
+                        occupancy_logits_past=outputs["occupancy_logits"][:, :1],
+                        flow=outputs["flow"][:, 1:], flow_past=outputs["flow"][:, :1])
+    past_batch = dict(batch, **{key: batch[key][:, 1:] for key in ("labels", "flow", "flow_mask")},
+                      **{f"{key}_past": batch[key][:, :1] for key in ("labels", "flow", "flow_mask")})
+    with_past = weighted(past_outputs, past_batch)["total"]
+    torch.testing.assert_close(with_past, plain(outputs, batch)["total"] + 2.0 / 3.0 * 0.5 * occupancy[1])
+
+
+@pytest.mark.parametrize("value", [-1.0, float("nan"), float("inf")])
+def test_present_weight_must_be_finite_and_not_negative(value):
+    with pytest.raises(ConfigError, match="present_weight"):
+        LossConfig(present_weight=value)
+
+
+def test_present_weight_needs_the_per_frame_mean():
+    with pytest.raises(ConfigError, match="present_weight.*per_frame"):
+        LossConfig(present_weight=2.0, reduction="pooled")
+    LossConfig(present_weight=1.0, reduction="pooled")  # Eq. 4's weight is always allowed
 
 
 def test_non_finite_predictions_give_a_non_finite_total():

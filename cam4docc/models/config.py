@@ -69,19 +69,27 @@ class LossConfig:
     #: Which frames the Lovasz term scores: "all" (every output frame, within Eq. 4's mean over t)
     #: or "present" (the t = 0 frame only: lovasz_weight x its Lovasz, added like the image terms).
     lovasz_frames: str = "all"
+    #: Weight of t = 0 in the mean over t of the occupancy cross-entropy (``reduction: per_frame``):
+    #: 1 is Eq. 4; T (the output frames, t = 0..Nf) gives the present the weight the static world's
+    #: loss gives its only frame, the future frames keeping theirs (docs/training.md, "The present's weight").
+    present_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.reduction not in LOSS_REDUCTIONS:
             raise ConfigError(f"model.loss.reduction: {self.reduction!r} is not one of {list(LOSS_REDUCTIONS)}")
-        for name in ("occupancy_weight", "flow_weight", "depth_weight", "semantic_weight", "lovasz_weight"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("occupancy_weight", "flow_weight", "depth_weight", "semantic_weight", "lovasz_weight",
+                     "present_weight"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ConfigError(f"model.loss.{name}: must be finite and >= 0, got {getattr(self, name)}")
         if any(w < 0 for w in self.class_weights):
             raise ConfigError(f"model.loss.class_weights: must be >= 0, got {list(self.class_weights)}")
         if self.flow_beta <= 0:
             raise ConfigError(f"model.loss.flow_beta: must be > 0, got {self.flow_beta}")
         if self.lovasz_frames not in ("all", "present"):
             raise ConfigError(f"model.loss.lovasz_frames: {self.lovasz_frames!r} is not one of ['all', 'present']")
+        if self.present_weight != 1.0 and self.reduction != "per_frame":
+            raise ConfigError(f"model.loss.present_weight: {self.present_weight} needs reduction: per_frame "
+                              f"(the pooled mean has no per-frame term to weigh), got {self.reduction!r}")
         if self.depth_loss not in ("bce", "ce"):
             raise ConfigError(f"model.loss.depth_loss: {self.depth_loss!r} is not one of ['bce', 'ce']")
 

@@ -8,7 +8,8 @@ t = 0 LiDAR depth, taken to the feature stride by the nearest point per patch. W
 ``model.semantic`` on, ``semantic_weight`` x an image-space class cross-entropy is added (ours, not
 the paper's: ``semantic_targets``); with ``lovasz_weight`` > 0, lovasz_weight x the Lovasz-softmax
 of each frame is added beside its CE (ours: ``lovasz_softmax``; ``lovasz_frames: present``: of
-t = 0 only, added once like the image terms). A frame with no valid voxel
+t = 0 only, added once like the image terms); ``present_weight`` counts CE_0 that many times in
+the sum (ours; 1 is Eq. 4). A frame with no valid voxel
 contributes 0 (never NaN)."""
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ class OCFNetLoss(nn.Module):
     """``loss(outputs, batch) -> {"total", "occupancy", "flow", "depth", "semantic"}`` (scalar
     tensors; the terms unweighted, total as Eq. 4 plus the semantic term; with ``lovasz_weight``
     > 0 also "lovasz", the frames' mean Lovasz-softmax (``lovasz_frames: present``: t = 0's), added
-    to total). ``depth_bins`` (min,
+    to total; ``present_weight`` weighs t = 0's cross-entropy in total, not in "occupancy"). ``depth_bins`` (min,
     max, step metres) must be the model's, and ``grid`` its voxel grid when it outputs
     ``semantic_logits`` (``build_loss(model_cfg)`` passes both)."""
 
@@ -279,11 +280,15 @@ class OCFNetLoss(nn.Module):
         if present:  # t = 0 is the first frame before the past frames are put in front
             lovasz_present = lovasz_softmax(outputs["occupancy_logits"][:, :1],
                                             _require(batch, "labels")[:, :1], cfg.ignore_index)
+        future = outputs["occupancy_logits"].shape[1]  # t = 0..Nf
         outputs, batch = self.with_past_frames(outputs, batch)
         logits = outputs["occupancy_logits"]
         b, t, _, nx, ny, nz = logits.shape
         labels = _require(batch, "labels", (b, t, nx, ny, nz))
         occupancy = self.occupancy_loss(logits, labels)
+        frame_weight = torch.ones_like(occupancy)
+        if cfg.present_weight != 1.0:  # per_frame only (LossConfig); t = 0 follows the past frames
+            frame_weight[t - future] = cfg.present_weight
         zero = logits.new_zeros(t, dtype=torch.float32)
         lovasz = lovasz_softmax(logits, labels, cfg.ignore_index) if cfg.lovasz_weight > 0 and not present else zero
         if cfg.flow_weight > 0 or "flow" in batch:
@@ -295,7 +300,8 @@ class OCFNetLoss(nn.Module):
         else:
             flow = zero
         image, terms = self.image_loss(outputs, batch)
-        total = (cfg.occupancy_weight * occupancy + cfg.flow_weight * flow + cfg.lovasz_weight * lovasz).mean() + image
+        occupancy_term = cfg.occupancy_weight * frame_weight * occupancy
+        total = (occupancy_term + cfg.flow_weight * flow + cfg.lovasz_weight * lovasz).mean() + image
         extra = {"lovasz": lovasz.mean()} if cfg.lovasz_weight > 0 else {}
         if present:
             total = total + cfg.lovasz_weight * lovasz_present[0]

@@ -107,8 +107,12 @@ def main() -> None:
             work = Path(tmp) / name
             ckpt = Path(checkpoints[name]) if name in checkpoints else zoo.as_checkpoint(name, work / "entry.ckpt",
                                                                                           **zoo_dir)
-            sweeps = {world: {tau: score_split(ckpt, root, split, tau, work / world.split()[0]) for tau in taus}
-                      for world, (root, split) in worlds.items()}
+            scored: dict[tuple[Path, str], dict[float, dict[str, float]]] = {}  # --choose-on val: val once
+            for world, (root, split) in worlds.items():
+                if (root, split) not in scored:
+                    scored[root, split] = {tau: score_split(ckpt, root, split, tau, work / world.split()[0])
+                                           for tau in taus}
+            sweeps = {world: scored[where] for world, where in worlds.items()}
             chosen = choose(sweeps[f"{args.choose_on} (choice)"])
             print(format_rows(name, sweeps, chosen) + "\n", flush=True)
             results[name] = {"chosen": chosen, "sweeps": {w: {f"{t:g}": r for t, r in s.items()}

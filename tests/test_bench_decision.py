@@ -1,5 +1,7 @@
 """The pieces of the decision-rule benchmark (benchmarks/bench_decision.py): the choice of tau, the
-table, and which zoo entries it sweeps."""
+table, which zoo entries it sweeps, and that each split is scored once."""
+
+import json
 
 import pytest
 
@@ -33,3 +35,24 @@ def test_default_entries_are_the_shipped_argmax_forecasters(bench):
     names = bench.default_entries()
     assert "ocfnet-dagger_task1" in names and "powerbev3d_task1" not in names
     assert all(zoo.find(name).task == 1 for name in names)
+
+
+@pytest.mark.parametrize("choose_on, calls", [("val", 2), ("train", 4)])
+def test_each_split_is_scored_once_per_tau(bench, monkeypatch, tmp_path, choose_on, calls):
+    """``--choose-on val`` makes the choice and the val world the same split: scored once (two
+    taus), the JSON still holding both worlds; the default scores train and val."""
+    scored = []
+
+    def fake_score(ckpt, built, split, tau, work):
+        scored.append((split, tau))
+        return _row(20 + tau, 10 + 4 * tau)
+
+    monkeypatch.setattr(bench, "score_split", fake_score)
+    out = tmp_path / "decision.json"
+    monkeypatch.setattr("sys.argv", ["bench_decision.py", "--world", str(tmp_path), "--checkpoints",
+                                     f"mine={tmp_path / 'last.ckpt'}", "--taus", "0,1", "--choose-on", choose_on,
+                                     "--json", str(out)])
+    bench.main()
+    assert len(scored) == calls and len(set(scored)) == calls
+    entry = json.loads(out.read_text())["figures"]["entries"]["mine"]
+    assert entry["chosen"] == 1.0 and set(entry["sweeps"]) == {f"{choose_on} (choice)", "val"}

@@ -181,28 +181,78 @@ def test_sigkill_inside_an_epoch_then_resume_is_exact(root, full_losses, tmp_pat
         assert resumed.losses[later] == pytest.approx(full_losses.losses[later], rel=1e-6, abs=1e-7), later
 
 
-def test_predict_stops_on_non_finite_outputs(root, tmp_path):
-    """R31: a checkpoint whose forecast is NaN (a diverged run) is not written as an argmax of NaN."""
+def _untrained_checkpoint(root, path, poison: bool = False):
+    """A checkpoint of the untrained tiny model on ``root``'s grid (``poison``: one occupancy weight
+    NaN, as a diverged run leaves it)."""
     from test_data import CAMERAS
 
     from cam4docc.config import to_dict
     from cam4docc.engine.config import load_experiment
-    from cam4docc.engine.predict import predict
     from cam4docc.engine.train import adopt_built_grid
     from cam4docc.models import build_model
 
     config = adopt_built_grid(load_experiment("tiny", [
         "model.image_size=[16, 32]", f"model.cameras={list(CAMERAS)}", "model.num_past=1", "model.num_future=2",
         "model.voxel_factor=2", "model.depth_bins=[0.5, 8.5, 1.0]", "model.voxel_encoder_strides=[1, 1, 2, 2]"]), root)
+    torch.manual_seed(0)
     state = build_model(config.model).state_dict()
-    name = next(k for k, v in state.items() if v.is_floating_point() and "occupancy" in k)
-    state[name] = torch.full_like(state[name], float("nan"))
-    checkpoint = tmp_path / "diverged.ckpt"
+    if poison:
+        name = next(k for k, v in state.items() if v.is_floating_point() and "occupancy" in k)
+        state[name] = torch.full_like(state[name], float("nan"))
     torch.save({"state_dict": {f"model.{k}": v for k, v in state.items()}, "cam4docc": {"config": to_dict(config)}},
-               checkpoint)
+               path)
+    return path
+
+
+def test_predict_stops_on_non_finite_outputs(root, tmp_path):
+    """R31: a checkpoint whose forecast is NaN (a diverged run) is not written as an argmax of NaN."""
+    from cam4docc.engine.predict import predict
+
+    checkpoint = _untrained_checkpoint(root, tmp_path / "diverged.ckpt", poison=True)
     with pytest.raises(ValueError, match="diverged.ckpt: non-finite occupancy logits or flow on sequence 'scene-0000"):
         predict(str(checkpoint), str(root), str(tmp_path / "pred"), split="train", workers=0)
     assert not list((tmp_path / "pred").glob("*.npz"))
+
+
+def test_predict_resume_forecasts_only_what_a_stopped_run_left(root, tmp_path, monkeypatch):
+    """A predict killed after its first file, resumed: the other sequences are forecast, the kept
+    file is not rewritten, and the folder equals an uninterrupted run's; a resume with another
+    decision rule, without a record of the settings, or with --overwrite is refused."""
+    from cam4docc import io
+    from cam4docc.engine.predict import predict
+    from cam4docc.errors import UserError
+
+    checkpoint = str(_untrained_checkpoint(root, tmp_path / "model.ckpt"))
+    whole = predict(checkpoint, str(root), str(tmp_path / "whole"), split="train", workers=0)
+    write = io.write_sparse_prediction
+    written = []
+
+    def killed_after_one(out, sequence_id, forecast):
+        if written:
+            raise Killed
+        written.append(sequence_id)
+        return write(out, sequence_id, forecast)
+
+    monkeypatch.setattr(io, "write_sparse_prediction", killed_after_one)
+    pred = tmp_path / "pred"
+    with pytest.raises(Killed):
+        predict(checkpoint, str(root), str(pred), split="train", workers=0)
+    monkeypatch.setattr(io, "write_sparse_prediction", write)
+    kept = io.predictions.prediction_path(pred, written[0])
+    stamp = kept.stat().st_mtime_ns
+    with pytest.raises(UserError, match=r"other settings \(model.logit_adjustment\)"):
+        predict(checkpoint, str(root), str(pred), split="train", workers=0, logit_adjustment=1.0, resume=True)
+    with pytest.raises(UserError, match="--resume keeps"):
+        predict(checkpoint, str(root), str(pred), split="train", workers=0, resume=True, overwrite=True)
+    resumed = predict(checkpoint, str(root), str(pred), split="train", workers=0, resume=True)
+    assert (resumed["sequences"], resumed["kept"], resumed["status"]) == (whole["sequences"] - 1, 1, "complete")
+    assert kept.stat().st_mtime_ns == stamp
+    for sequence_id in io.list_sequences(root, "train"):
+        assert (io.predictions.prediction_path(pred, sequence_id).read_bytes()
+                == io.predictions.prediction_path(tmp_path / "whole", sequence_id).read_bytes()), sequence_id
+    (pred / "result.json").unlink()
+    with pytest.raises(UserError, match="result.json: missing"):
+        predict(checkpoint, str(root), str(pred), split="train", workers=0, resume=True)
 
 
 @pytest.mark.parametrize("workers", [0, 2])

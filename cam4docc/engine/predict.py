@@ -5,7 +5,8 @@ Runs a trained checkpoint over a split and writes one prediction file per sequen
 logits, then argmax, as the paper does, after the checkpoint's decision rule
 ``model.logit_adjustment``, ``cam4docc.models.decision``) and 3D backward centripetal flow in metres (the
 trilinearly upsampled model-voxel flow x the model voxel size), kept only on voxels predicted
-GMO so the files stay small. Writes ``PRED/config.yaml`` and ``PRED/result.json``. A model with
+GMO so the files stay small. Writes ``PRED/config.yaml`` and ``PRED/result.json`` (first as
+"running", so ``--resume`` can go on with a run that stopped). A model with
 its own BEV output (PowerBEV: ``bev_forecast``) also writes it, ``PRED/bev/<sequence_id>.npz``
 (``io.bev``), scored by ``cam4docc eval --protocol bev``.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,7 @@ from cam4docc.config import load_section, save_config
 from cam4docc.data import OccupancyDataset, make_loader
 from cam4docc.engine.config import ExperimentConfig
 from cam4docc.engine.module import load_checkpoint
+from cam4docc.errors import UserError
 from cam4docc.instances import InstanceConfig, track_flat
 from cam4docc.io import bev as bev_io
 from cam4docc.io.atomic import atomic_write_json
@@ -62,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk-size", type=int, default=32, help="x-slab size of the full-grid upsampling")
     parser.add_argument("--overwrite", action="store_true",
                         help="delete the forecasts already in --out (by default a folder of another writer is refused)")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the forecasts already in --out (a run of the same checkpoint and settings that "
+                             "stopped) and forecast only the sequences it has not written")
     parser.add_argument("--allow-partial", action="store_true",
                         help="accept a built root whose build did not finish or skipped sequences")
     # model.* / data.*: the --config of --reference coarse-oracle
@@ -90,7 +96,6 @@ def check_inputs(args: argparse.Namespace) -> None:
     """Refuse, before any work: --ckpt with --reference, an unfinished build, a split the root
     lacks. (The --out folder is claimed by the writer once its model is known: a checkpoint
     after it has loaded, ``predict``; a reference in ``engine.reference.predict_reference``.)"""
-    from cam4docc.errors import UserError
     from cam4docc.io.build_check import check_complete_build
 
     if args.ckpt and args.reference:
@@ -108,8 +113,6 @@ def _split(args: argparse.Namespace) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cam4docc.errors import UserError
-
     if args.reference:
         check_inputs(args)
         from cam4docc.engine.reference import predict_reference
@@ -157,12 +160,49 @@ def run(args: argparse.Namespace) -> int:
             args.ckpt, args.data, args.out, split=_split(args), device=args.device, batch_size=args.batch_size,
             workers=args.workers, dataroot=args.dataroot, with_flow=not args.no_flow,
             max_sequences=args.max_sequences, chunk_size=args.chunk_size, instance_config=instance_config,
-            overwrite=args.overwrite, logit_adjustment=logit_adjustment,
+            overwrite=args.overwrite, logit_adjustment=logit_adjustment, resume=args.resume,
         )
     except ValueError as error:  # DataError and friends from the data layer
         raise UserError(str(error)) from error
-    print(f"wrote {result['sequences']} predictions to {args.out} ({result['seconds_per_sequence']:.3f} s/sequence)")
+    kept = f", kept the {result['kept']} written before" if args.resume else ""
+    print(f"wrote {result['sequences']} predictions to {args.out} ({result['seconds_per_sequence']:.3f} s/sequence)"
+          + kept)
     return 0
+
+
+def forecast_settings(config: ExperimentConfig, split: str | None, with_flow: bool,
+                      instance_config: InstanceConfig) -> dict[str, Any]:
+    """What decides a checkpoint's forecast files beside its weights (which the folder's writer
+    record holds): the model config with its decision rule, task, split, flow and the instance
+    options, as JSON values (a resumed run must match them)."""
+    return json.loads(json.dumps({
+        "model": dataclasses.asdict(config.model), "task": config.task, "split": split, "flow": with_flow,
+        "instances": dataclasses.asdict(instance_config) if with_flow else None,
+    }))
+
+
+def unwritten_sequences(out: Path, sequence_ids: list[str], settings: dict[str, Any]) -> list[str]:
+    """The sequences of ``sequence_ids`` without a forecast in ``out``, for ``predict(resume=True)``;
+    UserError when ``out``'s run had other settings (naming them) or left no record of them."""
+    record = out / "result.json"
+    written = [s for s in sequence_ids if io.predictions.prediction_path(out, s).is_file()]
+    if not record.is_file():
+        if written:
+            raise UserError(f"{record}: missing, so the settings of the {len(written)} forecasts in {out} are "
+                            "unknown: --overwrite to forecast them again")
+        return list(sequence_ids)
+    before = json.loads(record.read_text()).get("settings") or {}
+    if before != settings:
+        differ = []
+        for key, value in settings.items():
+            if isinstance(value, dict) and isinstance(before.get(key), dict):
+                differ += [f"{key}.{field}" for field in value if before[key].get(field) != value[field]]
+            elif before.get(key) != value:
+                differ.append(key)
+        raise UserError(f"predict --resume: {out} was forecast with other settings ({', '.join(differ)}); give "
+                        "the same checkpoint, split and options, or --overwrite")
+    done = set(written)
+    return [s for s in sequence_ids if s not in done]
 
 
 def forecast_to_grid(
@@ -235,14 +275,17 @@ def predict(
     ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
     workers: int = 2, dataroot: str | None = None, with_flow: bool = True, max_sequences: int | None = None,
     chunk_size: int = 32, instance_config: InstanceConfig | None = None, overwrite: bool = False,
-    logit_adjustment: float | None = None,
+    logit_adjustment: float | None = None, resume: bool = False,
 ) -> dict[str, Any]:
     """Forecast every sequence of ``split`` (None: of every split); returns (and writes to OUT/result.json) a summary.
     ``instance_config``: the 3D instance options (an InstanceConfig; None: its defaults). OUT is
     claimed (``checkpoint_writer``; ``overwrite`` deletes another writer's forecasts) only once
     the checkpoint has loaded, so a refused checkpoint leaves OUT as it was. ``logit_adjustment``:
     the decision rule to forecast with (``cam4docc.models.decision``; None: the checkpoint's own
-    ``model.logit_adjustment``), written to OUT/config.yaml with the rest."""
+    ``model.logit_adjustment``), written to OUT/config.yaml with the rest. ``resume``: keep the
+    forecasts of a run that stopped (its OUT/result.json, written at the start with status
+    "running", must hold the same settings: ``forecast_settings``) and forecast the sequences it had
+    not written; each file is written atomically, so one that exists is whole."""
     from cam4docc.models import build_model, decision_logits
 
     instance_config = instance_config or InstanceConfig()
@@ -255,6 +298,8 @@ def predict(
         config.data.dataroot = dataroot
     config.data.full_resolution_labels = False
     # the checkpoint holds every weight: no ImageNet start to fetch (model.pretrained)
+    if resume and overwrite:
+        raise UserError("predict: --resume keeps the forecasts in --out and --overwrite deletes them: give one")
     model = build_model(dataclasses.replace(config.model, pretrained=None, pretrained_path=None))
     model.load_state_dict(state)
     model.to(device).eval()
@@ -268,9 +313,14 @@ def predict(
     # refused when another writer's files are there (the same checkpoint path retrained included)
     out_path = io.predictions.claim_folder(
         out, checkpoint_writer(ckpt, config.task, index.grid, getattr(config.data, "gmo_classes", "one")), overwrite)
+    settings = forecast_settings(config, split, with_flow, instance_config)
+    requested = len(dataset)
+    if resume:
+        dataset.sequence_ids = unwritten_sequences(out_path, dataset.sequence_ids, settings)
     save_config(config, out_path / "config.yaml")
+    atomic_write_json(out_path / "result.json", {"status": "running", "settings": settings})
     writes_bev = hasattr(model, "bev_forecast")  # PowerBEV: its own BEV output too (io.bev, PRED/bev/)
-    if writes_bev:
+    if writes_bev and not resume:
         for stale in sorted((out_path / bev_io.BEV_DIR).glob("*.npz")):
             stale.unlink()  # claim_folder let us write here: BEV forecasts there are ours to replace
         bev_writer = io.predictions.writer_id(io.predictions.read_writer(out_path))
@@ -301,9 +351,10 @@ def predict(
             count += 1
     elapsed = time.time() - started
     result = {
+        "status": "complete", "settings": settings,
         "checkpoint": str(ckpt), "data": str(data_root), "split": split, "task": config.task, "sequences": count,
-        "seconds": round(elapsed, 3), "seconds_per_sequence": elapsed / max(count, 1), "flow": with_flow,
-        "instances": dataclasses.asdict(instance_config) if with_flow else None,
+        "kept": requested - count, "seconds": round(elapsed, 3), "seconds_per_sequence": elapsed / max(count, 1),
+        "flow": with_flow, "instances": dataclasses.asdict(instance_config) if with_flow else None,
     }
     atomic_write_json(out_path / "result.json", result)
     return result

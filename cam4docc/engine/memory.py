@@ -18,17 +18,17 @@ both and the table of docs/training.md ("Training memory").
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess
 import sys
 import warnings
-from contextlib import nullcontext
 from typing import Any
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
+
+from cam4docc.engine.profile import training_objects, training_step
 
 GiB = 2**30
 PRECISIONS = ("32", "bf16-mixed")
@@ -114,31 +114,6 @@ def _device_peak_tracker():
     return DevicePeakTracker()
 
 
-def _training_objects(cfg, batch_size: int):
-    """Model (train mode), loss, AdamW and a synthetic batch of the contract's shapes, on the
-    current default device / tensor mode."""
-    from cam4docc.engine.profile import synthetic_batch
-    from cam4docc.models import build_loss, build_model
-
-    cfg = dataclasses.replace(cfg, pretrained_path=None, pretrained=None)
-    torch.manual_seed(0)
-    model = build_model(cfg).train()
-    loss_fn = build_loss(cfg)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=0.01)
-    return model, loss_fn, optimizer, synthetic_batch(cfg, batch_size)
-
-
-def _training_step(model, loss_fn, optimizer, batch, precision: str) -> None:
-    """One step in Lightning's order: forward (under autocast for ``bf16-mixed``), zero_grad,
-    backward, optimiser step."""
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16-mixed" else nullcontext()
-    with autocast:
-        total = loss_fn(model(batch), batch)["total"]
-    optimizer.zero_grad(set_to_none=True)
-    total.backward()
-    optimizer.step()
-
-
 def _check_precision(precision: str) -> None:
     if precision not in PRECISIONS:
         raise ValueError(f"precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
@@ -156,14 +131,14 @@ def estimate_training_memory(cfg, batch_size: int = 1, precision: str = "32") ->
     with FakeTensorMode(), _AssumeValidData(), warnings.catch_warnings():
         # (its module tracker warns for each module the checkpointed blocks' recomputation re-enters)
         warnings.filterwarnings("ignore", message="Module is None", category=UserWarning)
-        model, loss_fn, optimizer, batch = _training_objects(cfg, batch_size)
+        model, loss_fn, optimizer, batch = training_objects(cfg, batch_size)
         # a warm-up step creates the optimiser state and the gradients a steady-state step starts with
-        _training_step(model, loss_fn, optimizer, batch, precision)
+        training_step(model, loss_fn, optimizer, batch, precision)
         tracker = _device_peak_tracker()
         tracker.track_external(model, optimizer, *batch.values())
         with tracker:
             before = tracker.get_tracker_snapshot("current")[torch.device("cpu")]["Total"]
-            _training_step(model, loss_fn, optimizer, batch, precision)
+            training_step(model, loss_fn, optimizer, batch, precision)
         peak = tracker.get_tracker_snapshot("peak")[torch.device("cpu")]
     total = peak.pop("Total")
     return {
@@ -186,12 +161,12 @@ def _status_kib(field: str) -> int:
 
 
 def _measure_in_this_process(cfg, batch_size: int, precision: str) -> dict[str, Any]:
-    model, loss_fn, optimizer, batch = _training_objects(cfg, batch_size)
-    _training_step(model, loss_fn, optimizer, batch, precision)  # warm-up, as in the estimate
+    model, loss_fn, optimizer, batch = training_objects(cfg, batch_size)
+    training_step(model, loss_fn, optimizer, batch, precision)  # warm-up, as in the estimate
     with open("/proc/self/clear_refs", "w") as clear:  # "5": reset the peak resident set (VmHWM)
         clear.write("5")
     before = _status_kib("VmRSS")
-    _training_step(model, loss_fn, optimizer, batch, precision)
+    training_step(model, loss_fn, optimizer, batch, precision)
     return {"rss_before_step": before * 1024, "peak_rss": _status_kib("VmHWM") * 1024,
             "step_rise": (_status_kib("VmHWM") - before) * 1024}
 

@@ -133,6 +133,40 @@ def _rss_mib() -> float:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def training_objects(cfg, batch_size: int, device: Any = None):
+    """Model (train mode), loss, AdamW and a ``synthetic_batch`` of the contract's shapes, moved to
+    ``device`` (None: where they are made, under the current tensor mode: ``engine.memory`` makes
+    them as fake tensors, which cannot be moved); no ImageNet start is fetched."""
+    import torch
+
+    from cam4docc.models import build_loss, build_model
+
+    cfg = dataclasses.replace(cfg, pretrained_path=None, pretrained=None)
+    torch.manual_seed(0)
+    model, loss_fn = build_model(cfg).train(), build_loss(cfg)
+    if device is not None:
+        model, loss_fn = model.to(device), loss_fn.to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=0.01)
+    return model, loss_fn, optimizer, synthetic_batch(cfg, batch_size, device or "cpu")
+
+
+def training_step(model, loss_fn, optimizer, batch: dict, precision: str = "32"):
+    """One step in Lightning's order: forward (under bf16 autocast for ``bf16-mixed``), zero_grad,
+    backward, optimiser step; returns the detached total loss (a 0-d tensor)."""
+    from contextlib import nullcontext
+
+    import torch
+
+    autocast = (torch.autocast(batch["images"].device.type, dtype=torch.bfloat16) if precision == "bf16-mixed"
+                else nullcontext())
+    with autocast:
+        total = loss_fn(model(batch), batch)["total"]
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    optimizer.step()
+    return total.detach()
+
+
 def measure_train_step(
     cfg, batch_size: int = 1, device: str = "cpu", threads: int | None = None, steps: int = 1
 ) -> dict[str, Any]:
@@ -141,23 +175,14 @@ def measure_train_step(
     set (``ru_maxrss``); on CUDA it is ``torch.cuda.max_memory_allocated``."""
     import torch
 
-    from cam4docc.models import build_loss, build_model
 
     if threads:
         torch.set_num_threads(threads)
     device = torch.device(device)
-    torch.manual_seed(0)
-    model = build_model(dataclasses.replace(cfg, pretrained_path=None)).to(device).train()
-    loss_fn = build_loss(cfg).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=0.01)
-    batch = synthetic_batch(cfg, batch_size, device)
+    model, loss_fn, optimizer, batch = training_objects(cfg, batch_size, device)
 
     def step() -> float:
-        losses = loss_fn(model(batch), batch)
-        optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        optimizer.step()
-        return float(losses["total"].detach())
+        return float(training_step(model, loss_fn, optimizer, batch))
 
     rss_before = _rss_mib()
     step()  # warm-up: allocator, lazy inits, optimizer state

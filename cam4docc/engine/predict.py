@@ -270,6 +270,36 @@ def forecast_to_sparse(
     return io.SparseFrames.from_frames(shape, frames)
 
 
+def sample_forecast(model, outputs: dict, b: int, config: ExperimentConfig, grid, with_flow: bool,
+                    chunk_size: int, device: str, instance_config: InstanceConfig) -> io.SparseFrames:
+    """Sample ``b`` of a batch's ``outputs`` -> its stored forecast (``io.write_sparse_prediction``):
+    classes on the full ``grid`` after the config's decision rule, flow and 3D instances
+    (``cam4docc.instances``) only at the predicted GMO voxels, the files of the dense
+    ``forecast_to_grid`` path; a model with its own full-grid forecast (PowerBEV-3D: its BEV
+    instances lifted as the reference lifts them) makes it itself."""
+    from cam4docc.models import decision_logits
+
+    if hasattr(model, "sparse_forecast"):
+        return model.sparse_forecast(outputs, b, grid, with_flow)
+    scores = decision_logits(outputs["occupancy_logits"][b].float(), config.model)
+    return forecast_to_sparse(scores, outputs["flow"][b].float() if with_flow else None, config, grid, chunk_size,
+                              device=device, instance_config=instance_config)
+
+
+def load_forecaster(ckpt: str, device: str, logit_adjustment: float | None) -> tuple[ExperimentConfig, torch.nn.Module]:
+    """A checkpoint's config (its decision rule replaced by ``logit_adjustment`` unless None;
+    ConfigError, a ValueError, when that is not valid) and its model in eval mode on ``device``."""
+    from cam4docc.models import build_model
+
+    config, state, _ = load_checkpoint(ckpt)
+    if logit_adjustment is not None:
+        config.model = dataclasses.replace(config.model, logit_adjustment=float(logit_adjustment))
+    # the checkpoint holds every weight: no ImageNet start to fetch (model.pretrained)
+    model = build_model(dataclasses.replace(config.model, pretrained=None, pretrained_path=None))
+    model.load_state_dict(state)
+    return config, model.to(device).eval()
+
+
 @torch.no_grad()
 def predict(
     ckpt: str, data_root: str, out: str, split: str = "val", device: str = "cpu", batch_size: int = 1,
@@ -286,23 +316,15 @@ def predict(
     forecasts of a run that stopped (its OUT/result.json, written at the start with status
     "running", must hold the same settings: ``forecast_settings``) and forecast the sequences it had
     not written; each file is written atomically, so one that exists is whole."""
-    from cam4docc.models import build_model, decision_logits
-
+    if resume and overwrite:
+        raise UserError("predict: --resume keeps the forecasts in --out and --overwrite deletes them: give one")
     instance_config = instance_config or InstanceConfig()
-    config, state, _ = load_checkpoint(ckpt)
-    if logit_adjustment is not None:  # validated by ModelConfig (ConfigError, a ValueError)
-        config.model = dataclasses.replace(config.model, logit_adjustment=float(logit_adjustment))
+    config, model = load_forecaster(ckpt, device, logit_adjustment)
     config.data.batch_size, config.data.workers = batch_size, workers
     config.data.max_sequences = max_sequences
     if dataroot is not None:
         config.data.dataroot = dataroot
     config.data.full_resolution_labels = False
-    # the checkpoint holds every weight: no ImageNet start to fetch (model.pretrained)
-    if resume and overwrite:
-        raise UserError("predict: --resume keeps the forecasts in --out and --overwrite deletes them: give one")
-    model = build_model(dataclasses.replace(config.model, pretrained=None, pretrained_path=None))
-    model.load_state_dict(state)
-    model.to(device).eval()
     index = io.read_index(data_root)
     dataset = OccupancyDataset(data_root, split, config.task, config.input_spec(), config.data, train=False)
     model_grid = (tuple(config.model.grid.lower), tuple(config.model.grid.upper), config.model.grid.voxel_size)
@@ -320,8 +342,8 @@ def predict(
     save_config(config, out_path / "config.yaml")
     atomic_write_json(out_path / "result.json", {"status": "running", "settings": settings})
     writes_bev = hasattr(model, "bev_forecast")  # PowerBEV: its own BEV output too (io.bev, PRED/bev/)
-    if writes_bev and not resume:
-        for stale in sorted((out_path / bev_io.BEV_DIR).glob("*.npz")):
+    if writes_bev:
+        for stale in [] if resume else sorted((out_path / bev_io.BEV_DIR).glob("*.npz")):
             stale.unlink()  # claim_folder let us write here: BEV forecasts there are ours to replace
         bev_writer = io.predictions.writer_id(io.predictions.read_writer(out_path))
     started = time.time()
@@ -332,17 +354,8 @@ def predict(
         for b, sequence_id in enumerate(batch["sequence_id"]):
             if not all(bool(torch.isfinite(outputs[key][b]).all()) for key in ("occupancy_logits", "flow")):
                 raise ValueError(f"{ckpt}: non-finite occupancy logits or flow on sequence {sequence_id!r}")
-            if hasattr(model, "sparse_forecast"):  # a model that writes its own full-grid forecast
-                # (PowerBEV-3D: its BEV instances lifted as the reference lifts them)
-                forecast = model.sparse_forecast(outputs, b, index.grid, with_flow)
-            else:
-                # Sparse: classes on the full grid, flow and 3D instances (cam4docc.instances) only
-                # at the predicted GMO voxels; the same files as the dense forecast_to_grid path.
-                scores = decision_logits(outputs["occupancy_logits"][b].float(), config.model)
-                forecast = forecast_to_sparse(
-                    scores, outputs["flow"][b].float() if with_flow else None,
-                    config, index.grid, chunk_size, device=device, instance_config=instance_config,
-                )
+            forecast = sample_forecast(model, outputs, b, config, index.grid, with_flow, chunk_size, device,
+                                       instance_config)
             io.write_sparse_prediction(out_path, sequence_id, forecast)
             if writes_bev:
                 bev = model.bev_forecast(outputs, b)

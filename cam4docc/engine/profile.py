@@ -175,7 +175,6 @@ def measure_train_step(
     set (``ru_maxrss``); on CUDA it is ``torch.cuda.max_memory_allocated``."""
     import torch
 
-
     if threads:
         torch.set_num_threads(threads)
     device = torch.device(device)

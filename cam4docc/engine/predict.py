@@ -343,8 +343,9 @@ def predict(
     atomic_write_json(out_path / "result.json", {"status": "running", "settings": settings})
     writes_bev = hasattr(model, "bev_forecast")  # PowerBEV: its own BEV output too (io.bev, PRED/bev/)
     if writes_bev:
-        for stale in [] if resume else sorted((out_path / bev_io.BEV_DIR).glob("*.npz")):
-            stale.unlink()  # claim_folder let us write here: BEV forecasts there are ours to replace
+        if not resume:  # claim_folder let us write here: BEV forecasts there are ours to replace
+            for stale in sorted((out_path / bev_io.BEV_DIR).glob("*.npz")):
+                stale.unlink()
         bev_writer = io.predictions.writer_id(io.predictions.read_writer(out_path))
     started = time.time()
     count = 0
